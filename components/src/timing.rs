@@ -1,0 +1,155 @@
+//! Wall time of each stage in each frame, and the summary printed at the end of a run.
+
+use bevy_ecs::resource::Resource;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use crate::stage::Stage;
+
+/// Per-stage wall times. `enter`/`exit` are called by the engine's edge systems; frames that ended the
+/// feed (no frame ingested) are dropped with `discard_frame`.
+#[derive(Resource, Default, Debug)]
+pub struct StageTimings {
+    open: BTreeMap<&'static str, Instant>,
+    current: Vec<(&'static str, Duration)>,
+    frame_started: Option<Instant>,
+    /// One entry per completed frame: stage name → seconds.
+    pub frames: Vec<Vec<(&'static str, f64)>>,
+    /// Wall time of each completed frame, in seconds.
+    pub frame_seconds: Vec<f64>,
+}
+
+impl StageTimings {
+    pub fn enter(&mut self, stage: Stage) {
+        let now = Instant::now();
+        self.frame_started.get_or_insert(now);
+        self.open.insert(stage.name(), now);
+    }
+
+    pub fn exit(&mut self, stage: Stage) {
+        if let Some(start) = self.open.remove(stage.name()) {
+            self.current.push((stage.name(), start.elapsed()));
+        }
+    }
+
+    /// Closes the frame: its stage times join the record.
+    pub fn finish_frame(&mut self) {
+        let total = self.frame_started.take().map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
+        let frame = self.current.drain(..).map(|(name, d)| (name, d.as_secs_f64())).collect();
+        self.frames.push(frame);
+        self.frame_seconds.push(total);
+        self.open.clear();
+    }
+
+    /// Forgets the frame in progress (a run of the schedule that found the feed exhausted).
+    pub fn discard_frame(&mut self) {
+        self.current.clear();
+        self.open.clear();
+        self.frame_started = None;
+    }
+
+    pub fn summary(&self) -> TimingSummary {
+        let mut order: Vec<&'static str> = Vec::new();
+        let mut by_stage: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+        for frame in &self.frames {
+            for (name, secs) in frame {
+                if !by_stage.contains_key(name) {
+                    order.push(name);
+                }
+                by_stage.entry(name).or_default().push(*secs);
+            }
+        }
+        let stages = order
+            .into_iter()
+            .map(|name| {
+                let samples = &by_stage[name];
+                StageSummary::from_samples(name, samples)
+            })
+            .collect();
+        let total: f64 = self.frame_seconds.iter().sum();
+        let frames = self.frame_seconds.len();
+        TimingSummary {
+            frames,
+            total_seconds: total,
+            fps: if total > 0.0 { frames as f64 / total } else { 0.0 },
+            frame: StageSummary::from_samples("frame", &self.frame_seconds),
+            stages,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct StageSummary {
+    pub stage: String,
+    pub mean_ms: f64,
+    pub p50_ms: f64,
+    pub p95_ms: f64,
+    pub total_s: f64,
+}
+
+impl StageSummary {
+    fn from_samples(name: &str, samples: &[f64]) -> Self {
+        let mut sorted = samples.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        let total: f64 = sorted.iter().sum();
+        let mean = if sorted.is_empty() { 0.0 } else { total / sorted.len() as f64 };
+        Self {
+            stage: name.to_string(),
+            mean_ms: mean * 1e3,
+            p50_ms: percentile(&sorted, 0.50) * 1e3,
+            p95_ms: percentile(&sorted, 0.95) * 1e3,
+            total_s: total,
+        }
+    }
+}
+
+/// Nearest-rank percentile of sorted samples (0 for none): with few frames, interpolating would invent
+/// times no frame took.
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return 0.0;
+    }
+    let rank = (q * sorted.len() as f64).ceil() as usize;
+    sorted[rank.clamp(1, sorted.len()) - 1]
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct TimingSummary {
+    pub frames: usize,
+    pub total_seconds: f64,
+    pub fps: f64,
+    pub frame: StageSummary,
+    pub stages: Vec<StageSummary>,
+}
+
+impl TimingSummary {
+    /// A fixed-width table for the terminal.
+    pub fn table(&self) -> String {
+        let mut out = format!(
+            "{:<16} {:>10} {:>10} {:>10} {:>10}\n",
+            "stage", "mean ms", "p50 ms", "p95 ms", "total s"
+        );
+        for s in self.stages.iter().chain(std::iter::once(&self.frame)) {
+            out.push_str(&format!(
+                "{:<16} {:>10.3} {:>10.3} {:>10.3} {:>10.3}\n",
+                s.stage, s.mean_ms, s.p50_ms, s.p95_ms, s.total_s
+            ));
+        }
+        out.push_str(&format!("{} frames in {:.3} s: {:.2} frames/s\n", self.frames, self.total_seconds, self.fps));
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_use_nearest_rank() {
+        let sorted: Vec<f64> = (1..=20).map(f64::from).collect();
+        assert_eq!(percentile(&sorted, 0.5), 10.0);
+        assert_eq!(percentile(&sorted, 0.95), 19.0);
+        assert_eq!(percentile(&[3.0], 0.95), 3.0);
+    }
+}

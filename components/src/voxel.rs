@@ -1,0 +1,77 @@
+//! Sparse probabilistic voxel grid: blocks of 8³ voxels are the entities, each voxel keeps up to three
+//! candidate instance ids with hit counts, its total hit count, and the Gaussian it seeded.
+
+use bevy_ecs::component::Component;
+use bevy_ecs::entity::Entity;
+use bevy_ecs::resource::Resource;
+use glam::IVec3;
+use std::collections::HashMap;
+
+/// Voxels along one edge of a block.
+pub const BLOCK_EDGE: i32 = 8;
+/// Voxels in a block.
+pub const BLOCK_VOXELS: usize = (BLOCK_EDGE * BLOCK_EDGE * BLOCK_EDGE) as usize;
+/// Candidate instance slots per voxel (the paper keeps three).
+pub const CANDIDATE_SLOTS: usize = 3;
+
+/// Integer coordinate of a block: world position / (voxel size · 8), floored.
+#[derive(Component, Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct BlockCoord(pub IVec3);
+
+/// The statistics of one voxel.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Voxel {
+    /// Candidate instance ids; 0 marks a free slot.
+    pub candidate_ids: [u32; CANDIDATE_SLOTS],
+    pub candidate_hits: [u32; CANDIDATE_SLOTS],
+    /// Every observation that hit this voxel, whatever its instance: c(v).
+    pub total_hits: u32,
+    /// The Gaussian this voxel seeded, if any (the voxel→Gaussian table).
+    pub gaussian: Option<Entity>,
+}
+
+impl Voxel {
+    /// P_k(v) = c_k(v) / c(v); zero for an id not among the candidates.
+    pub fn probability(&self, instance_id: u32) -> f32 {
+        if self.total_hits == 0 || instance_id == 0 {
+            return 0.0;
+        }
+        self.candidate_ids
+            .iter()
+            .zip(self.candidate_hits.iter())
+            .find(|(id, _)| **id == instance_id)
+            .map_or(0.0, |(_, hits)| *hits as f32 / self.total_hits as f32)
+    }
+}
+
+/// 8³ voxels, x fastest.
+#[derive(Component, Clone, Debug)]
+pub struct VoxelBlock {
+    pub voxels: Box<[Voxel; BLOCK_VOXELS]>,
+}
+
+impl Default for VoxelBlock {
+    fn default() -> Self {
+        Self { voxels: Box::new([Voxel::default(); BLOCK_VOXELS]) }
+    }
+}
+
+impl VoxelBlock {
+    #[inline]
+    pub fn voxel_index(local: IVec3) -> usize {
+        (local.x + BLOCK_EDGE * (local.y + BLOCK_EDGE * local.z)) as usize
+    }
+}
+
+/// Block coordinate → block entity.
+#[derive(Resource, Default, Debug)]
+pub struct VoxelIndex {
+    pub blocks: HashMap<IVec3, Entity>,
+}
+
+/// Block coordinate and voxel index inside it of a global voxel coordinate.
+#[inline]
+pub fn block_and_local(voxel: IVec3) -> (IVec3, IVec3) {
+    let block = voxel.div_euclid(IVec3::splat(BLOCK_EDGE));
+    (block, voxel - block * BLOCK_EDGE)
+}

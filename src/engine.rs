@@ -1,0 +1,315 @@
+//! The engine: one bevy_ecs World, one schedule per session mode built from the same stage sets, and the
+//! plug-in surface experiments use to add or replace systems, resources and stages.
+
+use bevy_ecs::message::{MessageRegistry, message_update_system};
+use bevy_ecs::prelude::*;
+use bevy_ecs::schedule::{MultiThreadedExecutor, ScheduleConfigs};
+use bevy_ecs::system::ScheduleSystem;
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::messages::FrameIngested;
+use dgsg_components::timing::StageTimings;
+use dgsg_components::voxel::VoxelIndex;
+use dgsg_components::{Config, CurrentFrame, FrameFeed, SessionMode, Stage, StageEdge};
+use std::collections::HashMap;
+
+/// A unit of engine setup: systems, resources, stages. Experiments are plug-ins.
+pub trait Plugin {
+    fn name(&self) -> String {
+        std::any::type_name::<Self>().to_string()
+    }
+    fn build(&self, engine: &mut Engine);
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EngineError {
+    #[error("no default system named `{0}` (known: {1})")]
+    UnknownSystem(String, String),
+    #[error("stage `{stage}` is not in the {mode} schedule (its stages: {order})")]
+    UnknownStage { stage: String, mode: &'static str, order: String },
+    #[error("stage `{0}` already exists")]
+    DuplicateStage(String),
+    #[error("systems were added to stage `{0}`, which no session mode runs; place it with add_stage_after")]
+    OrphanStage(String),
+    #[error("{0}")]
+    Source(String),
+}
+
+type SystemFactory = Box<dyn Fn() -> ScheduleConfigs<ScheduleSystem> + Send + Sync>;
+
+/// Which modes a registered system runs in.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Modes {
+    /// Every mode whose order holds the stage.
+    All,
+    Only(SessionMode),
+}
+
+struct SystemEntry {
+    /// Named entries are the stages' default systems; a plug-in can replace them by name.
+    name: Option<String>,
+    stage: Stage,
+    modes: Modes,
+    factory: SystemFactory,
+}
+
+/// The engine. `world` is public so that tools and tests can inspect entities and resources directly.
+pub struct Engine {
+    pub world: World,
+    orders: HashMap<SessionMode, Vec<Stage>>,
+    entries: Vec<SystemEntry>,
+    schedules: HashMap<SessionMode, Schedule>,
+    mode: SessionMode,
+    plugins: Vec<String>,
+}
+
+fn boxed<M>(systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static) -> SystemFactory {
+    Box::new(move || systems.clone().into_configs())
+}
+
+impl Engine {
+    /// An engine with the default stage systems and resources, in mapping mode.
+    pub fn new(config: Config) -> Self {
+        let mut world = World::new();
+        world.insert_resource(config);
+        world.init_resource::<CurrentFrame>();
+        world.init_resource::<FeedStatus>();
+        world.init_resource::<StageTimings>();
+        world.init_resource::<VoxelIndex>();
+        MessageRegistry::register_message::<FrameIngested>(&mut world);
+        let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
+        let mut engine =
+            Self { world, orders, entries: Vec::new(), schedules: HashMap::new(), mode: SessionMode::Mapping, plugins: Vec::new() };
+        engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
+        engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
+        engine
+    }
+
+    pub fn config(&self) -> &Config {
+        self.world.resource::<Config>()
+    }
+
+    pub fn add_plugin(&mut self, plugin: impl Plugin) -> &mut Self {
+        self.plugins.push(plugin.name());
+        plugin.build(self);
+        self
+    }
+
+    /// Names of the plug-ins added, in order.
+    pub fn plugins(&self) -> &[String] {
+        &self.plugins
+    }
+
+    /// Adds systems to `stage` in every session mode that runs it.
+    pub fn add_systems<M>(
+        &mut self,
+        stage: Stage,
+        systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
+    ) -> &mut Self {
+        self.entries.push(SystemEntry { name: None, stage, modes: Modes::All, factory: boxed(systems) });
+        self.schedules.clear();
+        self
+    }
+
+    /// Adds systems to `stage` of one session mode only.
+    pub fn add_systems_to<M>(
+        &mut self,
+        mode: SessionMode,
+        stage: Stage,
+        systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
+    ) -> &mut Self {
+        self.entries.push(SystemEntry { name: None, stage, modes: Modes::Only(mode), factory: boxed(systems) });
+        self.schedules.clear();
+        self
+    }
+
+    /// Registers the default system of a stage under a name that plug-ins can replace.
+    pub fn add_default_system<M>(
+        &mut self,
+        name: &str,
+        stage: Stage,
+        systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
+    ) -> &mut Self {
+        self.entries.retain(|e| e.name.as_deref() != Some(name));
+        self.entries.push(SystemEntry { name: Some(name.to_string()), stage, modes: Modes::All, factory: boxed(systems) });
+        self.schedules.clear();
+        self
+    }
+
+    /// Replaces the default system registered as `name`; it keeps its stage.
+    pub fn replace_system<M>(
+        &mut self,
+        name: &str,
+        systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
+    ) -> Result<&mut Self, EngineError> {
+        let known = self.default_system_names().join(", ");
+        let entry = self
+            .entries
+            .iter_mut()
+            .find(|e| e.name.as_deref() == Some(name))
+            .ok_or_else(|| EngineError::UnknownSystem(name.to_string(), known))?;
+        entry.factory = boxed(systems);
+        self.schedules.clear();
+        Ok(self)
+    }
+
+    /// Removes the default system registered as `name`, leaving its stage to other systems.
+    pub fn remove_default_system(&mut self, name: &str) -> Result<&mut Self, EngineError> {
+        let known = self.default_system_names().join(", ");
+        let before = self.entries.len();
+        self.entries.retain(|e| e.name.as_deref() != Some(name));
+        if self.entries.len() == before {
+            return Err(EngineError::UnknownSystem(name.to_string(), known));
+        }
+        self.schedules.clear();
+        Ok(self)
+    }
+
+    pub fn default_system_names(&self) -> Vec<String> {
+        self.entries.iter().filter_map(|e| e.name.clone()).collect()
+    }
+
+    pub fn insert_resource<R: Resource>(&mut self, resource: R) -> &mut Self {
+        self.world.insert_resource(resource);
+        self
+    }
+
+    /// Inserts a new stage right after `anchor` in every mode that has `anchor` (or only `mode`).
+    pub fn add_stage_after(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage) -> Result<&mut Self, EngineError> {
+        self.insert_stage(mode, stage, anchor, 1)
+    }
+
+    /// Inserts a new stage right before `anchor` in every mode that has `anchor` (or only `mode`).
+    pub fn add_stage_before(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage) -> Result<&mut Self, EngineError> {
+        self.insert_stage(mode, stage, anchor, 0)
+    }
+
+    fn insert_stage(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage, offset: usize) -> Result<&mut Self, EngineError> {
+        let modes: Vec<SessionMode> = match mode {
+            Some(m) => vec![m],
+            None => SessionMode::ALL.iter().copied().filter(|m| self.orders[m].contains(&anchor)).collect(),
+        };
+        if modes.is_empty() {
+            return Err(EngineError::UnknownStage { stage: anchor.name().into(), mode: "any", order: String::new() });
+        }
+        for m in &modes {
+            let order = &self.orders[m];
+            if order.contains(&stage) {
+                return Err(EngineError::DuplicateStage(stage.name().into()));
+            }
+            if !order.contains(&anchor) {
+                return Err(EngineError::UnknownStage { stage: anchor.name().into(), mode: m.name(), order: order_names(order) });
+            }
+        }
+        for m in modes {
+            let order = self.orders.get_mut(&m).expect("every mode has an order");
+            let at = order.iter().position(|s| *s == anchor).expect("checked above") + offset;
+            order.insert(at, stage);
+        }
+        self.schedules.clear();
+        Ok(self)
+    }
+
+    pub fn stage_order(&self, mode: SessionMode) -> &[Stage] {
+        &self.orders[&mode]
+    }
+
+    pub fn mode(&self) -> SessionMode {
+        self.mode
+    }
+
+    /// Switches the session mode; the next frame runs that mode's schedule.
+    pub fn set_mode(&mut self, mode: SessionMode) {
+        self.mode = mode;
+    }
+
+    /// Connects a frame feed for the following frames.
+    pub fn attach_feed(&mut self, feed: FrameFeed) {
+        self.world.insert_resource(feed);
+        let mut status = self.world.resource_mut::<FeedStatus>();
+        status.ended = false;
+    }
+
+    fn build_schedule(&self, mode: SessionMode) -> Result<Schedule, EngineError> {
+        let order = &self.orders[&mode];
+        let mut schedule = Schedule::new(mode);
+        schedule.set_executor(MultiThreadedExecutor::new());
+        for (i, &stage) in order.iter().enumerate() {
+            schedule.configure_sets(StageEdge::Enter(stage).before(stage));
+            schedule.configure_sets(stage.before(StageEdge::Exit(stage)));
+            if let Some(&next) = order.get(i + 1) {
+                schedule.configure_sets(StageEdge::Exit(stage).before(StageEdge::Enter(next)));
+            }
+            if stage != Stage::Ingest {
+                schedule.configure_sets(stage.run_if(dgsg_systems::frame_present));
+            }
+            schedule.add_systems(dgsg_systems::timing::enter_stage(stage).in_set(StageEdge::Enter(stage)));
+            schedule.add_systems(dgsg_systems::timing::exit_stage(stage).in_set(StageEdge::Exit(stage)));
+        }
+        // Messages written last frame are readable this frame, then dropped: the standard double buffer.
+        if let Some(&first) = order.first() {
+            schedule.add_systems(message_update_system.in_set(StageEdge::Enter(first)));
+        }
+        for entry in &self.entries {
+            let runs_here = match entry.modes {
+                Modes::All => true,
+                Modes::Only(m) => m == mode,
+            };
+            if !runs_here {
+                continue;
+            }
+            if !order.contains(&entry.stage) {
+                let anywhere = self.orders.values().any(|o| o.contains(&entry.stage));
+                if !anywhere || matches!(entry.modes, Modes::Only(_)) {
+                    return Err(EngineError::OrphanStage(entry.stage.name().into()));
+                }
+                continue;
+            }
+            schedule.add_systems((entry.factory)().in_set(entry.stage));
+        }
+        Ok(schedule)
+    }
+
+    /// Builds the schedules now (otherwise the first frame does), so configuration errors surface early.
+    pub fn finalize(&mut self) -> Result<(), EngineError> {
+        for mode in SessionMode::ALL {
+            if !self.schedules.contains_key(&mode) {
+                let schedule = self.build_schedule(mode)?;
+                self.schedules.insert(mode, schedule);
+            }
+        }
+        Ok(())
+    }
+
+    /// Runs one frame of the current mode's schedule. `Ok(false)` when the feed had no frame left.
+    pub fn step(&mut self) -> Result<bool, EngineError> {
+        self.finalize()?;
+        let schedule = self.schedules.get_mut(&self.mode).expect("built by finalize");
+        schedule.run(&mut self.world);
+        let status = self.world.resource::<FeedStatus>();
+        if let Some(error) = status.error.clone() {
+            return Err(EngineError::Source(error));
+        }
+        let processed = self.world.resource::<CurrentFrame>().frame.is_some();
+        let mut timings = self.world.resource_mut::<StageTimings>();
+        if processed {
+            timings.finish_frame();
+        } else {
+            timings.discard_frame();
+        }
+        Ok(processed)
+    }
+
+    /// Runs frames until the feed ends; calls `on_frame` after each.
+    pub fn run_feed(&mut self, mut on_frame: impl FnMut(&Engine)) -> Result<usize, EngineError> {
+        let mut frames = 0;
+        while self.step()? {
+            frames += 1;
+            on_frame(self);
+        }
+        Ok(frames)
+    }
+}
+
+fn order_names(order: &[Stage]) -> String {
+    order.iter().map(|s| s.name()).collect::<Vec<_>>().join(" → ")
+}

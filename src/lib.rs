@@ -1,0 +1,17 @@
+//! dgsg: a dynamic 3D Gaussian scene graph engine (the DGSG-Mind system) on bevy_ecs.
+//!
+//! This crate is the shell around the data (`dgsg-components`) and behaviour (`dgsg-systems`): the
+//! [`engine::Engine`] with its schedules and plug-ins, frame sources, the native sequence format, Rerun
+//! logging and the `dgsg` command line.
+
+pub mod atomic;
+pub mod engine;
+#[cfg(feature = "rerun")]
+pub mod logging;
+pub mod run;
+pub mod sequence;
+pub mod sources;
+
+pub use dgsg_components as components;
+pub use dgsg_systems as systems;
+pub use engine::{Engine, EngineError, Plugin};

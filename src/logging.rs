@@ -1,0 +1,159 @@
+//! Live logging to Rerun, as the Log stage. Everything sits on the `frame` timeline; entity paths:
+//!
+//! | path | what |
+//! | --- | --- |
+//! | `world` | view coordinates (right-handed, Z up) |
+//! | `world/camera` | camera-to-world transform and pinhole |
+//! | `world/camera/image/rgb` | colour |
+//! | `world/camera/image/depth` | depth in metres |
+//! | `world/camera/image/observations` | segmentation image of the 2D observations, with its annotation context |
+//! | `world/camera/image/boxes` | observation boxes with labels |
+//!
+//! Glam types are not passed to rerun (it links another glam version): only arrays.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::{CurrentFrame, Frame, Observation, Stage};
+use rerun::RecordingStream;
+
+use crate::engine::Engine;
+use crate::run::RerunSink;
+
+pub const TIMELINE: &str = "frame";
+
+/// The recording stream the Log stage writes to.
+#[derive(Resource, Clone)]
+pub struct RerunLog {
+    pub stream: RecordingStream,
+}
+
+/// Opens the sink and adds the logging system to the Log stage.
+pub fn install(engine: &mut Engine, sink: &RerunSink, recording_name: &str) -> anyhow::Result<()> {
+    let builder = rerun::RecordingStreamBuilder::new(format!("dgsg {recording_name}"));
+    let stream = match sink {
+        RerunSink::Save(path) => {
+            if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+                std::fs::create_dir_all(parent)?;
+            }
+            builder.save(path).map_err(|e| anyhow::anyhow!("cannot write Rerun recording {}: {e}", path.display()))?
+        }
+        RerunSink::Spawn => builder.spawn().map_err(|e| anyhow::anyhow!("cannot spawn the Rerun viewer: {e}"))?,
+        RerunSink::Connect(url) => {
+            let url = url.clone().unwrap_or_else(|| format!("rerun+http://127.0.0.1:{}/proxy", rerun::DEFAULT_SERVER_PORT));
+            builder.connect_grpc_opts(url.clone()).map_err(|e| anyhow::anyhow!("cannot connect to Rerun at {url}: {e}"))?
+        }
+    };
+    stream.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
+    engine.insert_resource(RerunLog { stream });
+    engine.add_default_system("log_frame", Stage::Log, log_frame);
+    Ok(())
+}
+
+/// Flushes and closes the recording, so a saved file gets its footer.
+pub fn finish(engine: &mut Engine) -> anyhow::Result<()> {
+    if let Some(log) = engine.world.remove_resource::<RerunLog>() {
+        log.stream.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the Rerun recording: {e}"))?;
+        log.stream.disconnect();
+    }
+    Ok(())
+}
+
+/// Logs the current frame: camera, colour, depth and observations.
+pub fn log_frame(log: Res<RerunLog>, current: Res<CurrentFrame>) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    if let Err(e) = log_frame_inner(&log.stream, frame, &current.observations) {
+        tracing::warn!("Rerun logging failed on frame {}: {e}", frame.index);
+    }
+}
+
+fn log_frame_inner(rec: &RecordingStream, frame: &Frame, observations: &[Observation]) -> anyhow::Result<()> {
+    rec.set_time_sequence(TIMELINE, frame.index as i64);
+    let k = frame.intrinsics;
+    if let Some(pose) = frame.world_from_camera {
+        let rotation = glam::Mat3::from(pose.matrix3);
+        let cols = rotation.to_cols_array_2d();
+        let t = pose.translation;
+        rec.log("world/camera", &rerun::Transform3D::from_translation_mat3x3([t.x, t.y, t.z], cols))?;
+    }
+    rec.log(
+        "world/camera",
+        &rerun::Pinhole::from_focal_length_and_resolution([k.fx, k.fy], [k.width as f32, k.height as f32])
+            .with_principal_point([k.cx, k.cy])
+            .with_camera_xyz(rerun::components::ViewCoordinates::RDF),
+    )?;
+    let size = [frame.color.width, frame.color.height];
+    let rgb: Vec<u8> = frame.color.pixels.iter().flatten().copied().collect();
+    rec.log("world/camera/image/rgb", &rerun::Image::from_rgb24(rgb, size))?;
+    let depth: Vec<u8> = frame.depth.pixels.iter().flat_map(|d| d.to_le_bytes()).collect();
+    rec.log(
+        "world/camera/image/depth",
+        &rerun::DepthImage::from_data_type_and_bytes(depth, [frame.depth.width, frame.depth.height], rerun::ChannelDatatype::F32)
+            .with_meter(1.0),
+    )?;
+    if !observations.is_empty() {
+        log_observations(rec, frame, observations)?;
+    }
+    Ok(())
+}
+
+fn log_observations(rec: &RecordingStream, frame: &Frame, observations: &[Observation]) -> anyhow::Result<()> {
+    let (w, h) = (frame.color.width, frame.color.height);
+    // Later observations overwrite earlier ones where masks overlap; ids are 1-based, 0 is background.
+    let mut segmentation = vec![0u16; (w * h) as usize];
+    for (i, obs) in observations.iter().enumerate() {
+        if obs.mask.width != w || obs.mask.height != h {
+            continue;
+        }
+        for (dst, &on) in segmentation.iter_mut().zip(&obs.mask.pixels) {
+            if on {
+                *dst = (i + 1) as u16;
+            }
+        }
+    }
+    let label_of = |i: usize, obs: &Observation| obs.label.clone().unwrap_or_else(|| format!("obs {i}"));
+    let annotations: Vec<rerun::datatypes::AnnotationInfo> = observations
+        .iter()
+        .enumerate()
+        .map(|(i, obs)| {
+            let [r, g, b] = palette_color(i as u32 + 1);
+            ((i + 1) as u16, label_of(i, obs).as_str(), rerun::Rgba32::from_rgb(r, g, b)).into()
+        })
+        .collect();
+    rec.log("world/camera/image/observations", &rerun::AnnotationContext::new(annotations))?;
+    let bytes: Vec<u8> = segmentation.iter().flat_map(|v| v.to_le_bytes()).collect();
+    rec.log(
+        "world/camera/image/observations",
+        &rerun::SegmentationImage::new(
+            bytes,
+            rerun::components::ImageFormat::segmentation([w, h], rerun::ChannelDatatype::U16),
+        ),
+    )?;
+    let mins: Vec<[f32; 2]> = observations.iter().map(|o| [o.bbox[0] as f32, o.bbox[1] as f32]).collect();
+    let sizes: Vec<[f32; 2]> =
+        observations.iter().map(|o| [(o.bbox[2] - o.bbox[0]) as f32, (o.bbox[3] - o.bbox[1]) as f32]).collect();
+    let labels: Vec<String> = observations.iter().enumerate().map(|(i, o)| label_of(i, o)).collect();
+    let ids: Vec<u16> = (1..=observations.len() as u16).collect();
+    rec.log(
+        "world/camera/image/boxes",
+        &rerun::Boxes2D::from_mins_and_sizes(mins, sizes).with_labels(labels).with_class_ids(ids),
+    )?;
+    Ok(())
+}
+
+/// A distinct, stable colour per id (golden-ratio hue steps), so an instance keeps its colour.
+pub fn palette_color(id: u32) -> [u8; 3] {
+    let hue = (id as f32 * 0.618_034).fract();
+    let (s, v) = (0.65f32, 0.95f32);
+    let h6 = hue * 6.0;
+    let c = v * s;
+    let x = c * (1.0 - ((h6 % 2.0) - 1.0).abs());
+    let (r, g, b) = match h6 as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = v - c;
+    [((r + m) * 255.0) as u8, ((g + m) * 255.0) as u8, ((b + m) * 255.0) as u8]
+}

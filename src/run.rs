@@ -1,0 +1,153 @@
+//! Replaying a recording through the frame loop: sessions in order, progress, the timing summary and
+//! `run.json`.
+
+use anyhow::Context;
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::timing::{StageTimings, TimingSummary};
+use dgsg_components::{Config, SessionMode};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+
+use crate::engine::Engine;
+use crate::sources::{self, spawn_reader};
+
+/// Where the Log stage sends its recording.
+#[derive(Clone, Debug, PartialEq)]
+pub enum RerunSink {
+    /// `save:FILE.rrd`
+    Save(PathBuf),
+    /// `spawn`: start a viewer.
+    Spawn,
+    /// `connect` or `connect:URL`: a running viewer or server.
+    Connect(Option<String>),
+}
+
+impl std::str::FromStr for RerunSink {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if let Some(path) = s.strip_prefix("save:") {
+            if path.is_empty() {
+                return Err("`save:` needs a file, as in save:out/run.rrd".into());
+            }
+            return Ok(RerunSink::Save(PathBuf::from(path)));
+        }
+        match s {
+            "spawn" => Ok(RerunSink::Spawn),
+            "connect" => Ok(RerunSink::Connect(None)),
+            _ => match s.strip_prefix("connect:") {
+                Some(url) if !url.is_empty() => Ok(RerunSink::Connect(Some(url.to_string()))),
+                _ => Err(format!("unknown Rerun sink `{s}`: expected save:FILE.rrd, spawn, connect or connect:URL")),
+            },
+        }
+    }
+}
+
+pub struct RunOptions {
+    pub source: PathBuf,
+    pub config: Config,
+    pub rerun: Option<RerunSink>,
+    pub out: Option<PathBuf>,
+    pub progress: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct SessionReport {
+    pub name: String,
+    pub mode: SessionMode,
+    pub source: String,
+    pub frames: usize,
+    pub skipped: usize,
+    pub skip_reasons: Vec<String>,
+}
+
+/// What `run.json` holds.
+#[derive(Clone, Debug, Serialize)]
+pub struct RunReport {
+    pub source: String,
+    pub frames: usize,
+    pub skipped: usize,
+    pub sessions: Vec<SessionReport>,
+    pub timings: TimingSummary,
+    pub config_hash: String,
+    pub plugins: Vec<String>,
+    pub dgsg_version: &'static str,
+}
+
+/// Replays every session of `options.source` through `engine`, which the caller has set up (plug-ins,
+/// backends). Sessions run in their recorded order, each in its own mode's schedule.
+pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunReport> {
+    let config = engine.config().clone();
+    let sessions = sources::open(&options.source, &config.source)?;
+    #[cfg(feature = "rerun")]
+    if let Some(sink) = &options.rerun {
+        let name = options.source.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        crate::logging::install(engine, sink, &name)?;
+    }
+    #[cfg(not(feature = "rerun"))]
+    if options.rerun.is_some() {
+        anyhow::bail!("this dgsg was built without the `rerun` feature; rebuild with default features to log to Rerun");
+    }
+    engine.finalize()?;
+    let mut reports = Vec::new();
+    let total: usize = sessions.iter().map(|s| s.source.len()).sum();
+    let bar = progress_bar(options.progress, total);
+    for session in sessions {
+        let describe = session.source.describe();
+        tracing::info!("session {} ({}): {describe}", session.name, session.mode.name());
+        bar.set_message(session.name.clone());
+        let before = engine.world.resource::<FeedStatus>().clone();
+        let reader = spawn_reader(session.source, &config.source);
+        engine.set_mode(session.mode);
+        engine.attach_feed(reader.feed);
+        let result = engine.run_feed(|_| bar.inc(1));
+        // Dropping the feed first lets a reader blocked on a full channel see the hang-up and exit.
+        engine.world.remove_resource::<dgsg_components::FrameFeed>();
+        let _ = reader.handle.join();
+        result.with_context(|| format!("session {} of {}", session.name, options.source.display()))?;
+        let after = engine.world.resource::<FeedStatus>().clone();
+        reports.push(SessionReport {
+            name: session.name,
+            mode: session.mode,
+            source: describe,
+            frames: after.frames - before.frames,
+            skipped: after.skipped - before.skipped,
+            skip_reasons: after.skip_reasons[before.skip_reasons.len()..].to_vec(),
+        });
+    }
+    bar.finish_and_clear();
+    #[cfg(feature = "rerun")]
+    crate::logging::finish(engine)?;
+    let report = RunReport {
+        source: options.source.display().to_string(),
+        frames: reports.iter().map(|r| r.frames).sum(),
+        skipped: reports.iter().map(|r| r.skipped).sum(),
+        sessions: reports,
+        timings: engine.world.resource::<StageTimings>().summary(),
+        config_hash: config.hash_hex(),
+        plugins: engine.plugins().to_vec(),
+        dgsg_version: env!("CARGO_PKG_VERSION"),
+    };
+    if let Some(out) = &options.out {
+        write_run_json(out, &report)?;
+    }
+    Ok(report)
+}
+
+pub fn write_run_json(out: &Path, report: &RunReport) -> anyhow::Result<()> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))?;
+    let path = out.join("run.json");
+    crate::atomic::write_json_atomic(&path, report).with_context(|| format!("writing {}", path.display()))
+}
+
+fn progress_bar(enabled: bool, total: usize) -> indicatif::ProgressBar {
+    if !enabled {
+        return indicatif::ProgressBar::hidden();
+    }
+    let bar = indicatif::ProgressBar::new(total as u64);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{spinner} {msg:>10} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    bar
+}

@@ -1,0 +1,204 @@
+//! The native recorded-sequence format (docs/FORMATS.md): what the scenario generator writes and the
+//! native reader replays. Types here are the files' schemas; `write_*` helpers write them atomically.
+
+use dgsg_components::frame::Intrinsics;
+use dgsg_components::SessionMode;
+use glam::{Affine3A, Quat, Vec3};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+use crate::atomic::{write_atomic, write_json_atomic};
+
+pub const FORMAT_NAME: &str = "dgsg-sequence";
+pub const FORMAT_VERSION: u32 = 1;
+/// Name of the manifest at the root of a sequence folder.
+pub const MANIFEST: &str = "sequence.json";
+
+/// `sequence.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SequenceManifest {
+    pub format: String,
+    pub version: u32,
+    pub name: String,
+    /// Stored depth units per metre (1000: millimetres).
+    pub depth_scale: f32,
+    /// In replay order: the mapping session first, then revisits.
+    pub sessions: Vec<SessionInfo>,
+    /// Ground-truth scene file relative to the sequence root, when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scene: Option<String>,
+    /// Referring-expression queries relative to the sequence root, when present.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub queries: Option<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SessionInfo {
+    pub name: String,
+    pub mode: SessionMode,
+    /// Folder relative to the sequence root.
+    pub dir: String,
+    pub intrinsics: Intrinsics,
+    pub frames: usize,
+    /// Whether `instance/` holds ground-truth instance images.
+    #[serde(default)]
+    pub has_instances: bool,
+    /// Whether `odometry.txt` holds a drifting pose prior (revisits).
+    #[serde(default)]
+    pub has_odometry: bool,
+    /// The changes applied to the scene before this session (revisits).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub changes: Vec<SceneChange>,
+}
+
+/// One change between sessions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SceneChange {
+    Remove { object: u32 },
+    Move { object: u32, from: [f32; 3], to: [f32; 3] },
+    Add { object: u32 },
+}
+
+/// The paper's three roles, as ground truth.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub enum GtRole {
+    Asset,
+    Standalone,
+    Ordinary,
+}
+
+/// `scene.json`: every object of the scenario with its ground truth.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SceneGroundTruth {
+    /// Room extent, metres: min and max corner.
+    pub room_min: [f32; 3],
+    pub room_max: [f32; 3],
+    pub objects: Vec<GtObject>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GtObject {
+    /// The id written into instance images (never 0).
+    pub id: u32,
+    pub name: String,
+    pub category: String,
+    pub role: GtRole,
+    pub aabb_min: [f32; 3],
+    pub aabb_max: [f32; 3],
+    /// The Asset this object rests on or in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent: Option<u32>,
+    /// "on" (support) or "in" (containment), with `parent`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relation: Option<String>,
+    /// Names of the sessions in which the object exists.
+    pub sessions: Vec<String>,
+}
+
+/// `queries.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct QuerySet {
+    pub queries: Vec<GtQuery>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GtQuery {
+    pub id: u32,
+    pub text: String,
+    /// The session whose scene the query is about.
+    pub session: String,
+    pub target: u32,
+    #[serde(default)]
+    pub anchors: Vec<u32>,
+    /// category, relation, superlative, between, near.
+    pub kind: String,
+    /// "unique" when the target's category occurs once in the scene, else "multiple".
+    pub difficulty: String,
+}
+
+/// The paths of one frame inside a session folder.
+pub fn frame_paths(session_dir: &Path, index: usize) -> FramePaths {
+    let name = format!("{index:06}.png");
+    FramePaths {
+        color: session_dir.join("color").join(&name),
+        depth: session_dir.join("depth").join(&name),
+        instance: session_dir.join("instance").join(&name),
+    }
+}
+
+pub struct FramePaths {
+    pub color: PathBuf,
+    pub depth: PathBuf,
+    pub instance: PathBuf,
+}
+
+/// A pose line: `index timestamp tx ty tz qx qy qz qw` (camera-to-world, Hamilton quaternion).
+pub fn pose_line(index: usize, timestamp: f64, world_from_camera: &Affine3A) -> String {
+    let (_, rotation, translation) = world_from_camera.to_scale_rotation_translation();
+    let q = rotation.normalize();
+    format!(
+        "{index} {timestamp:.6} {:.7} {:.7} {:.7} {:.8} {:.8} {:.8} {:.8}",
+        translation.x, translation.y, translation.z, q.x, q.y, q.z, q.w
+    )
+}
+
+/// Writes `poses.txt` / `odometry.txt` atomically.
+pub fn write_poses(path: &Path, poses: &[(usize, f64, Affine3A)]) -> std::io::Result<()> {
+    let mut text = String::from("# index timestamp tx ty tz qx qy qz qw (camera-to-world, metres)\n");
+    for (index, t, pose) in poses {
+        text.push_str(&pose_line(*index, *t, pose));
+        text.push('\n');
+    }
+    write_atomic(path, text.as_bytes())
+}
+
+pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Option<Affine3A> {
+    if !t.iter().chain(q.iter()).all(|v| v.is_finite()) {
+        return None;
+    }
+    let quat = Quat::from_xyzw(q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32);
+    let norm = quat.length();
+    if !(norm > 1e-6) {
+        return None;
+    }
+    Some(Affine3A::from_rotation_translation(quat / norm, Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32)))
+}
+
+/// Writes a colour PNG atomically.
+pub fn write_color_png(path: &Path, image: &dgsg_components::image::ColorImage) -> Result<(), image::ImageError> {
+    let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
+    let buffer = image::RgbImage::from_raw(image.width, image.height, flat).expect("buffer sized by the image");
+    encode_png_atomic(path, |w| buffer.write_to(w, image::ImageFormat::Png))
+}
+
+/// Writes a 16-bit grey PNG atomically (depth in stored units, or instance ids).
+pub fn write_u16_png(path: &Path, width: u32, height: u32, values: &[u16]) -> Result<(), image::ImageError> {
+    let buffer = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, values.to_vec())
+        .expect("buffer sized by the image");
+    encode_png_atomic(path, |w| buffer.write_to(w, image::ImageFormat::Png))
+}
+
+/// Depth in metres to stored units, saturating; invalid (≤ 0 or non-finite) becomes 0.
+pub fn depth_to_units(depth: &[f32], depth_scale: f32) -> Vec<u16> {
+    depth
+        .iter()
+        .map(|&d| if d.is_finite() && d > 0.0 { (d * depth_scale).round().clamp(0.0, 65535.0) as u16 } else { 0 })
+        .collect()
+}
+
+fn encode_png_atomic(
+    path: &Path,
+    encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> Result<(), image::ImageError>,
+) -> Result<(), image::ImageError> {
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    encode(&mut cursor)?;
+    write_atomic(path, &cursor.into_inner()).map_err(image::ImageError::IoError)
+}
+
+/// Writes the manifest atomically.
+pub fn write_manifest(root: &Path, manifest: &SequenceManifest) -> std::io::Result<()> {
+    write_json_atomic(&root.join(MANIFEST), manifest)
+}
