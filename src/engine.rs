@@ -110,6 +110,18 @@ impl Engine {
         self
     }
 
+    /// Adds systems built by `factory`, for configurations that are not `Clone` (`.chain()`, `.after(..)`):
+    /// each mode's schedule calls it once.
+    pub fn add_systems_with<M, C>(&mut self, stage: Stage, factory: impl Fn() -> C + Send + Sync + 'static) -> &mut Self
+    where
+        C: IntoScheduleConfigs<ScheduleSystem, M>,
+    {
+        let factory: SystemFactory = Box::new(move || factory().into_configs());
+        self.entries.push(SystemEntry { name: None, stage, modes: Modes::All, factory });
+        self.schedules.clear();
+        self
+    }
+
     /// Adds systems to `stage` of one session mode only.
     pub fn add_systems_to<M>(
         &mut self,

@@ -28,7 +28,7 @@ pub struct RerunLog {
 
 /// Opens the sink and adds the logging system to the Log stage.
 pub fn install(engine: &mut Engine, sink: &RerunSink, recording_name: &str) -> anyhow::Result<()> {
-    let builder = rerun::RecordingStreamBuilder::new(format!("dgsg {recording_name}"));
+    let builder = rerun::RecordingStreamBuilder::new("dgsg").recording_name(recording_name.to_string());
     let stream = match sink {
         RerunSink::Save(path) => {
             if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {

@@ -138,6 +138,9 @@ fn interpolate_pose(gt: &[(f64, Option<Affine3A>)], gt_t: &[f64], t: f64, max_dt
     let before = i.checked_sub(1).and_then(|j| gt.get(j));
     let near = |s: &&(f64, Option<Affine3A>)| (s.0 - t).abs() <= max_dt;
     match (before.filter(near), after.filter(near)) {
+        // A non-finite sample next to the frame poisons it: interpolating past it, or falling back to
+        // the other side, would hand out a pose the recording does not support.
+        (Some((_, None)), _) | (_, Some((_, None))) => Err("non-finite ground-truth pose".into()),
         (Some((t0, Some(p0))), Some((t1, Some(p1)))) if t1 > t0 => {
             let w = ((t - t0) / (t1 - t0)) as f32;
             let (_, r0, x0) = p0.to_scale_rotation_translation();
@@ -145,7 +148,6 @@ fn interpolate_pose(gt: &[(f64, Option<Affine3A>)], gt_t: &[f64], t: f64, max_dt
             Ok(Affine3A::from_rotation_translation(r0.slerp(r1, w), x0.lerp(x1, w)))
         }
         (Some((_, Some(p))), _) | (_, Some((_, Some(p)))) => Ok(*p),
-        (Some((_, None)), _) | (_, Some((_, None))) => Err("non-finite ground-truth pose".into()),
         (None, None) => Err(format!("no ground-truth pose within {max_dt} s")),
     }
 }

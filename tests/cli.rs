@@ -1,0 +1,74 @@
+//! The `dgsg` binary end to end: `run` on a Replica-layout fixture and `config`.
+
+mod common;
+
+use std::process::Command;
+
+fn dgsg() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_dgsg"));
+    c.env("RUST_LOG", "warn");
+    c
+}
+
+#[test]
+fn run_prints_stage_timings_and_writes_run_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let replica = dir.path().join("replica");
+    common::write_replica(&replica, 5);
+    let config = dir.path().join("small.toml");
+    std::fs::write(&config, common::fixture_config().to_toml()).unwrap();
+    let out = dir.path().join("out");
+    let output = dgsg()
+        .args(["run", replica.to_str().unwrap(), "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
+    for stage in ["ingest", "perceive", "integrate", "optimize", "log", "frames/s"] {
+        assert!(stdout.contains(stage), "missing {stage} in\n{stdout}");
+    }
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    assert_eq!(run["frames"], 5);
+    assert_eq!(run["config_hash"], common::fixture_config().hash_hex());
+    assert!(run["source"].as_str().unwrap().ends_with("replica"));
+    let stages = run["timings"]["stages"].as_array().unwrap();
+    assert_eq!(stages.len(), 9, "the mapping schedule's nine stages");
+    assert!(stages.iter().all(|s| s["p95_ms"].as_f64().unwrap() >= 0.0));
+}
+
+#[test]
+fn run_names_a_bad_source() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = dgsg().args(["run", dir.path().to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("not a recognised source layout"));
+}
+
+#[test]
+fn config_prints_the_effective_configuration() {
+    let output = dgsg().arg("config").output().unwrap();
+    assert!(output.status.success());
+    let text = String::from_utf8(output.stdout).unwrap();
+    let parsed = dgsg_components::Config::from_toml_str(&text, "stdout").unwrap();
+    assert_eq!(parsed, dgsg_components::Config::default());
+
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("c.toml");
+    std::fs::write(&file, "[association]\ntau = 0.3\n").unwrap();
+    let output = dgsg().args(["config", "--config", file.to_str().unwrap()]).output().unwrap();
+    let text = String::from_utf8(output.stdout).unwrap();
+    assert!(text.contains("tau = 0.3"), "{text}");
+
+    std::fs::write(&file, "[association]\ntau_typo = 0.3\n").unwrap();
+    let output = dgsg().args(["config", "--config", file.to_str().unwrap()]).output().unwrap();
+    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("tau_typo") && err.contains("c.toml"), "{err}");
+}
+
+#[test]
+fn bad_rerun_sinks_are_explained() {
+    let output = dgsg().args(["run", ".", "--rerun", "savefile.rrd"]).output().unwrap();
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("save:FILE.rrd"));
+}

@@ -1,0 +1,171 @@
+//! Fixtures the tests write themselves: tiny recordings in every supported layout.
+#![allow(dead_code)]
+
+use dgsg::sequence::{self, SequenceManifest, SessionInfo};
+use dgsg_components::image::ColorImage;
+use dgsg_components::{Config, Intrinsics, SessionMode};
+use glam::{Affine3A, Quat, Vec3};
+use std::path::Path;
+
+pub const W: u32 = 32;
+pub const H: u32 = 24;
+
+pub fn intrinsics() -> Intrinsics {
+    Intrinsics { width: W, height: H, fx: 30.0, fy: 30.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 }
+}
+
+/// A config whose source intrinsics match the fixtures (Replica and TUM carry none of their own).
+pub fn fixture_config() -> Config {
+    let mut c = Config::default();
+    c.source.intrinsics = Some(intrinsics());
+    c
+}
+
+/// Frame `i`'s pose: a slow translation along x with a small yaw, so every frame differs.
+pub fn pose(i: usize) -> Affine3A {
+    Affine3A::from_rotation_translation(
+        Quat::from_rotation_z(0.05 * i as f32),
+        Vec3::new(0.1 * i as f32, 0.2, 1.5),
+    )
+}
+
+pub fn color(i: usize, w: u32, h: u32) -> ColorImage {
+    let pixels = (0..h)
+        .flat_map(|y| (0..w).map(move |x| [(x * 7 + i as u32 * 13) as u8, (y * 9) as u8, (128 + i * 5) as u8]))
+        .collect();
+    ColorImage { width: w, height: h, pixels }
+}
+
+/// Depth in metres; tests compare within one stored unit. Pixel (0, 0) is invalid (0).
+pub fn depth(i: usize, w: u32, h: u32) -> Vec<f32> {
+    (0..h).flat_map(|y| (0..w).map(move |x| if x == 0 && y == 0 { 0.0 } else { 1.0 + 0.01 * x as f32 + 0.1 * i as f32 + 0.005 * y as f32 })).collect()
+}
+
+pub fn row_major(p: &Affine3A) -> String {
+    let m = glam::Mat4::from(*p).transpose().to_cols_array();
+    m.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")
+}
+
+pub fn write_color_jpg(path: &Path, image: &ColorImage) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
+    let buffer = image::RgbImage::from_raw(image.width, image.height, flat).unwrap();
+    buffer.save_with_format(path, image::ImageFormat::Jpeg).unwrap();
+}
+
+pub fn write_depth_png(path: &Path, depth: &[f32], w: u32, h: u32, scale: f32) {
+    std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+    sequence::write_u16_png(path, w, h, &sequence::depth_to_units(depth, scale)).unwrap();
+}
+
+/// Replica (NICE-SLAM layout) with `n` frames.
+pub fn write_replica(dir: &Path, n: usize) {
+    let results = dir.join("results");
+    let mut traj = String::new();
+    for i in 0..n {
+        write_color_jpg(&results.join(format!("frame{i:06}.jpg")), &color(i, W, H));
+        write_depth_png(&results.join(format!("depth{i:06}.png")), &depth(i, W, H), W, H, 6553.5);
+        traj.push_str(&row_major(&pose(i)));
+        traj.push('\n');
+    }
+    std::fs::write(dir.join("traj.txt"), traj).unwrap();
+}
+
+/// ScanNet export with `n` frames; colour at twice the depth resolution, as real exports have.
+pub fn write_scannet(dir: &Path, n: usize) {
+    for i in 0..n {
+        write_color_jpg(&dir.join("color").join(format!("{i}.jpg")), &color(i, W * 2, H * 2));
+        write_depth_png(&dir.join("depth").join(format!("{i}.png")), &depth(i, W, H), W, H, 1000.0);
+        let m = glam::Mat4::from(pose(i)).transpose().to_cols_array();
+        let rows: Vec<String> = m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
+        std::fs::create_dir_all(dir.join("pose")).unwrap();
+        std::fs::write(dir.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
+    }
+    let k = intrinsics();
+    std::fs::create_dir_all(dir.join("intrinsic")).unwrap();
+    std::fs::write(
+        dir.join("intrinsic/intrinsic_depth.txt"),
+        format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy),
+    )
+    .unwrap();
+}
+
+/// TUM RGB-D with `n` frames at 30 Hz, depth 5 ms after colour, ground truth at 100 Hz.
+pub fn write_tum(dir: &Path, n: usize) {
+    let mut rgb = String::from("# color images\n# timestamp filename\n");
+    let mut dep = String::from("# depth maps\n# timestamp filename\n");
+    for i in 0..n {
+        let t = 1000.0 + i as f64 / 30.0;
+        write_color_jpg(&dir.join(format!("rgb/{t:.6}.png")).with_extension("jpg"), &color(i, W, H));
+        write_depth_png(&dir.join(format!("depth/{:.6}.png", t + 0.005)), &depth(i, W, H), W, H, 5000.0);
+        rgb.push_str(&format!("{t:.6} rgb/{t:.6}.jpg\n"));
+        dep.push_str(&format!("{:.6} depth/{:.6}.png\n", t + 0.005, t + 0.005));
+    }
+    let mut gt = String::from("# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw\n");
+    // Ground truth is the same pose path sampled on its own clock; frame i's pose is at t_i exactly.
+    for i in 0..n {
+        let t = 1000.0 + i as f64 / 30.0;
+        let (_, q, x) = pose(i).to_scale_rotation_translation();
+        gt.push_str(&format!("{t:.6} {} {} {} {} {} {} {}\n", x.x, x.y, x.z, q.x, q.y, q.z, q.w));
+    }
+    std::fs::write(dir.join("rgb.txt"), rgb).unwrap();
+    std::fs::write(dir.join("depth.txt"), dep).unwrap();
+    std::fs::write(dir.join("groundtruth.txt"), gt).unwrap();
+}
+
+/// A native sequence: a mapping session of `n_map` frames and a revisit of `n_revisit` frames with an
+/// odometry prior and instance images.
+pub fn write_native(dir: &Path, n_map: usize, n_revisit: usize) {
+    let k = intrinsics();
+    let mut sessions = Vec::new();
+    for (name, mode, n) in [("map", SessionMode::Mapping, n_map), ("revisit", SessionMode::Revisit, n_revisit)] {
+        if n == 0 {
+            continue;
+        }
+        let session_dir = dir.join("sessions").join(name);
+        let mut poses = Vec::new();
+        let mut odometry = Vec::new();
+        for i in 0..n {
+            let paths = sequence::frame_paths(&session_dir, i);
+            sequence::write_color_png(&paths.color, &color(i, W, H)).unwrap();
+            write_depth_png(&paths.depth, &depth(i, W, H), W, H, 1000.0);
+            let ids: Vec<u16> = (0..W * H).map(|p| if p % W < W / 2 { 1 } else { 2 }).collect();
+            sequence::write_u16_png(&paths.instance, W, H, &ids).unwrap();
+            poses.push((i, i as f64 / 30.0, pose(i)));
+            odometry.push((i, i as f64 / 30.0, Affine3A::from_translation(Vec3::new(0.01, 0.0, 0.0)) * pose(i)));
+        }
+        sequence::write_poses(&session_dir.join("poses.txt"), &poses).unwrap();
+        let has_odometry = mode == SessionMode::Revisit;
+        if has_odometry {
+            sequence::write_poses(&session_dir.join("odometry.txt"), &odometry).unwrap();
+        }
+        sessions.push(SessionInfo {
+            name: name.into(),
+            mode,
+            dir: format!("sessions/{name}"),
+            intrinsics: k,
+            frames: n,
+            has_instances: true,
+            has_odometry,
+            changes: vec![],
+        });
+    }
+    let manifest = SequenceManifest {
+        format: sequence::FORMAT_NAME.into(),
+        version: sequence::FORMAT_VERSION,
+        name: "fixture".into(),
+        depth_scale: 1000.0,
+        sessions,
+        scene: None,
+        queries: None,
+    };
+    sequence::write_manifest(dir, &manifest).unwrap();
+}
+
+/// Replaces a line of a text file (1-based).
+pub fn replace_line(path: &Path, line: usize, text: &str) {
+    let content = std::fs::read_to_string(path).unwrap();
+    let mut lines: Vec<String> = content.lines().map(str::to_string).collect();
+    lines[line - 1] = text.to_string();
+    std::fs::write(path, lines.join("\n") + "\n").unwrap();
+}

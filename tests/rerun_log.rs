@@ -1,0 +1,92 @@
+//! The Log stage's recording: saved, verified by the Rerun CLI, and holding the camera, colour, depth and
+//! observation entities on the `frame` timeline.
+#![cfg(feature = "rerun")]
+
+mod common;
+
+use bevy_ecs::prelude::*;
+use common::*;
+use dgsg::engine::Engine;
+use dgsg::run::{RerunSink, RunOptions, replay};
+use dgsg_components::{CurrentFrame, Image, Observation};
+use std::path::Path;
+use std::process::Command;
+
+/// The Rerun CLI: `DGSG_RERUN_CLI`, else `rerun` on PATH (scripts/setup.sh installs it).
+fn rerun_cli() -> String {
+    std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into())
+}
+
+fn cli(args: &[&str]) -> std::process::Output {
+    Command::new(rerun_cli())
+        .args(args)
+        .env("RERUN_ANALYTICS", "false")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{}` ({e}); run scripts/setup.sh or set DGSG_RERUN_CLI", rerun_cli()))
+}
+
+/// Two observations per frame: the left and right halves.
+fn halves(mut current: ResMut<CurrentFrame>) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    let (w, h) = (frame.color.width, frame.color.height);
+    current.observations = (0..2u32)
+        .map(|side| {
+            let pixels = (0..w * h).map(|p| (p % w < w / 2) == (side == 0)).collect();
+            let mask = Image::from_pixels(w, h, pixels).unwrap();
+            let area = mask.pixels.iter().filter(|m| **m).count() as u32;
+            Observation {
+                bbox: [side * w / 2, 0, (side + 1) * w / 2, h],
+                mask,
+                area,
+                feature: vec![1.0, 0.0],
+                score: 0.9,
+                label: Some(["chair", "table"][side as usize].into()),
+            }
+        })
+        .collect();
+}
+
+fn record(path: &Path) {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 4, 2);
+    let mut engine = Engine::new(fixture_config());
+    engine.replace_system("perceive", halves).unwrap();
+    let config = engine.config().clone();
+    let options = RunOptions {
+        source: dir.path().into(),
+        config,
+        rerun: Some(RerunSink::Save(path.to_path_buf())),
+        out: None,
+        progress: false,
+    };
+    let report = replay(&mut engine, &options).unwrap();
+    assert_eq!(report.frames, 6);
+}
+
+#[test]
+fn saved_recording_verifies_and_holds_the_frame_entities() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("nested/run.rrd");
+    record(&rrd);
+    assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
+
+    let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
+    assert!(verify.status.success(), "rerun rrd verify failed:\n{}\n{}", String::from_utf8_lossy(&verify.stdout), String::from_utf8_lossy(&verify.stderr));
+
+    let print = cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
+    let text = String::from_utf8_lossy(&print.stdout);
+    for entity in [
+        "/world/camera",
+        "/world/camera/image/rgb",
+        "/world/camera/image/depth",
+        "/world/camera/image/observations",
+        "/world/camera/image/boxes",
+    ] {
+        assert!(text.lines().any(|l| l.contains(entity)), "entity {entity} not in the recording");
+    }
+    for archetype in ["Pinhole", "Transform3D", "Image", "DepthImage", "SegmentationImage", "AnnotationContext", "Boxes2D"] {
+        assert!(text.contains(archetype), "no {archetype} in the recording");
+    }
+    assert!(text.contains("index_name: frame"), "no `frame` timeline in the recording");
+}

@@ -1,0 +1,343 @@
+//! Every frame source on fixtures written here, and on bad input: each failure is an error naming the
+//! file (and line), or a counted skip; never a panic.
+
+mod common;
+
+use common::*;
+use dgsg::sources::{self, FrameSource, SourceItem, spawn_reader};
+use dgsg_components::config::SourceConfig;
+use dgsg_components::{FeedItem, Frame, SessionMode};
+use std::path::Path;
+
+fn source_config() -> SourceConfig {
+    fixture_config().source
+}
+
+/// All items of the single-session source at `dir`.
+fn read_all(dir: &Path, config: &SourceConfig) -> Result<Vec<SourceItem>, String> {
+    let mut sessions = sources::open(dir, config).map_err(|e| e.to_string())?;
+    assert_eq!(sessions.len(), 1);
+    let source: &mut Box<dyn FrameSource> = &mut sessions[0].source;
+    let mut items = Vec::new();
+    while let Some(item) = source.next_item() {
+        items.push(item.map_err(|e| e.to_string())?);
+    }
+    Ok(items)
+}
+
+fn frames(items: Vec<SourceItem>) -> Vec<Frame> {
+    items
+        .into_iter()
+        .filter_map(|i| match i {
+            SourceItem::Frame(f) => Some(*f),
+            SourceItem::Skipped { .. } => None,
+        })
+        .collect()
+}
+
+fn assert_pose_close(frame: &Frame, i: usize) {
+    let got = frame.world_from_camera.expect("pose");
+    let want = pose(i);
+    assert!(got.translation.abs_diff_eq(want.translation, 1e-5), "frame {i}: {got:?} vs {want:?}");
+    assert!(got.matrix3.abs_diff_eq(want.matrix3, 1e-5), "frame {i}");
+}
+
+fn assert_depth_close(frame: &Frame, i: usize, unit: f32) {
+    let want = depth(i, W, H);
+    assert_eq!(frame.depth.pixels.len(), want.len());
+    assert_eq!(frame.depth.pixels[0], 0.0, "invalid depth stays 0");
+    for (g, w) in frame.depth.pixels.iter().zip(&want) {
+        assert!((g - w).abs() <= unit, "depth {g} vs {w}");
+    }
+}
+
+fn assert_color_close(frame: &Frame, i: usize, tolerance: i32) {
+    let want = color(i, W, H);
+    let mean_err: f64 = frame
+        .color
+        .pixels
+        .iter()
+        .zip(&want.pixels)
+        .map(|(a, b)| (0..3).map(|c| (a[c] as i32 - b[c] as i32).abs() as f64).sum::<f64>() / 3.0)
+        .sum::<f64>()
+        / want.pixels.len() as f64;
+    assert!(mean_err <= tolerance as f64, "mean colour error {mean_err}");
+}
+
+#[test]
+fn replica_reads_poses_depth_and_colour() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 4);
+    let frames = frames(read_all(dir.path(), &source_config()).unwrap());
+    assert_eq!(frames.len(), 4);
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!(f.index, i);
+        assert_pose_close(f, i);
+        assert_depth_close(f, i, 1.0 / 6553.5 + 1e-6);
+        assert_color_close(f, i, 12);
+        assert!(f.gt_instances.is_none());
+    }
+}
+
+#[test]
+fn scannet_resizes_colour_to_depth_and_reads_intrinsics() {
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 3);
+    let sessions = sources::open(dir.path(), &SourceConfig::default()).unwrap();
+    assert_eq!(sessions[0].source.intrinsics(), intrinsics());
+    let frames = frames(read_all(dir.path(), &SourceConfig::default()).unwrap());
+    assert_eq!(frames.len(), 3);
+    for (i, f) in frames.iter().enumerate() {
+        assert_eq!((f.color.width, f.color.height), (W, H));
+        assert_pose_close(f, i);
+        assert_depth_close(f, i, 1e-3 + 1e-6);
+    }
+}
+
+#[test]
+fn scannet_skips_inf_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 3);
+    std::fs::write(dir.path().join("pose/1.txt"), "-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n").unwrap();
+    let items = read_all(dir.path(), &SourceConfig::default()).unwrap();
+    assert!(matches!(&items[1], SourceItem::Skipped { index: 1, reason } if reason.contains("pose/1.txt")));
+    assert_eq!(frames(items).len(), 2);
+}
+
+#[test]
+fn tum_associates_depth_and_interpolates_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 5);
+    let frames = frames(read_all(dir.path(), &source_config()).unwrap());
+    assert_eq!(frames.len(), 5);
+    for (i, f) in frames.iter().enumerate() {
+        assert!((f.timestamp - (1000.0 + i as f64 / 30.0)).abs() < 1e-6);
+        assert_pose_close(f, i);
+        assert_depth_close(f, i, 1.0 / 5000.0 + 1e-6);
+    }
+}
+
+#[test]
+fn tum_default_intrinsics_follow_the_freiburg_camera() {
+    let k = dgsg::sources::tum::tum_intrinsics(Path::new("/data/rgbd_dataset_freiburg1_desk"));
+    assert_eq!((k.fx, k.fy, k.cx, k.cy), (517.3, 516.5, 318.6, 255.3));
+}
+
+#[test]
+fn native_reads_sessions_in_order_with_odometry_and_instances() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 2);
+    let mut sessions = sources::open(dir.path(), &SourceConfig::default()).unwrap();
+    assert_eq!(sessions.iter().map(|s| (s.name.as_str(), s.mode)).collect::<Vec<_>>(), [
+        ("map", SessionMode::Mapping),
+        ("revisit", SessionMode::Revisit)
+    ]);
+    for (s, n) in sessions.iter_mut().zip([3, 2]) {
+        let mut count = 0;
+        while let Some(item) = s.source.next_item() {
+            let SourceItem::Frame(f) = item.unwrap() else { panic!("no skips expected") };
+            assert_pose_close(&f, count);
+            assert_depth_close(&f, count, 1e-3 + 1e-6);
+            assert_color_close(&f, count, 0);
+            let ids = f.gt_instances.as_ref().expect("instance images");
+            assert_eq!((ids.pixels[0], ids.pixels[W as usize - 1]), (1, 2));
+            assert_eq!(f.odometry_world_from_camera.is_some(), s.mode == SessionMode::Revisit);
+            count += 1;
+        }
+        assert_eq!(count, n);
+    }
+}
+
+// ---- bad input ----
+
+fn error_of(dir: &Path, config: &SourceConfig) -> String {
+    read_all(dir, config).expect_err("expected an error")
+}
+
+#[test]
+fn missing_files_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 3);
+    std::fs::remove_file(dir.path().join("results/depth000001.png")).unwrap();
+    let e = error_of(dir.path(), &source_config());
+    assert!(e.contains("depth000001.png") && e.contains("missing"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 0);
+    std::fs::remove_file(dir.path().join("sessions/map/poses.txt")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("poses.txt") && e.contains("missing"), "{e}");
+
+    let e = sources::open(Path::new("/definitely/not/here"), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("/definitely/not/here"), "{e}");
+}
+
+#[test]
+fn truncated_images_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 2);
+    let path = dir.path().join("depth/1.png");
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let e = error_of(dir.path(), &SourceConfig::default());
+    assert!(e.contains("depth/1.png") && e.contains("decode"), "{e}");
+}
+
+#[test]
+fn wrong_image_sizes_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 3);
+    let depth_name = std::fs::read_to_string(dir.path().join("depth.txt")).unwrap().lines().nth(3).unwrap().split_whitespace().nth(1).unwrap().to_string();
+    write_depth_png(&dir.path().join(&depth_name), &vec![1.0; 8 * 8], 8, 8, 5000.0);
+    let e = error_of(dir.path(), &source_config());
+    assert!(e.contains(&depth_name) && e.contains("8×8") && e.contains(&format!("{W}×{H}")), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 0);
+    let path = sequence_color(dir.path(), 1);
+    dgsg::sequence::write_color_png(&path, &color(1, W + 1, H)).unwrap();
+    let mut sessions = sources::open(dir.path(), &SourceConfig::default()).unwrap();
+    let source = &mut sessions[0].source;
+    assert!(source.next_item().unwrap().is_ok());
+    let e = source.next_item().unwrap().err().unwrap().to_string();
+    assert!(e.contains("000001.png") && e.contains("size"), "{e}");
+}
+
+fn sequence_color(dir: &Path, i: usize) -> std::path::PathBuf {
+    dgsg::sequence::frame_paths(&dir.join("sessions/map"), i).color
+}
+
+#[test]
+fn eight_bit_depth_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 2);
+    let path = dir.path().join("results/depth000000.png");
+    image::GrayImage::new(W, H).save(&path).unwrap();
+    let e = error_of(dir.path(), &source_config());
+    assert!(e.contains("depth000000.png") && e.contains("16-bit"), "{e}");
+}
+
+#[test]
+fn non_finite_poses_are_skipped_and_counted() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 4);
+    replace_line(&dir.path().join("traj.txt"), 2, &["nan"; 16].join(" "));
+    let items = read_all(dir.path(), &source_config()).unwrap();
+    assert_eq!(items.len(), 4);
+    assert!(matches!(&items[1], SourceItem::Skipped { index: 1, .. }));
+    assert_eq!(frames(items).len(), 3);
+
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    replace_line(&dir.path().join("sessions/map/poses.txt"), 3, "1 0.033 inf 0 0 0 0 0 1");
+    let items = read_all(dir.path(), &SourceConfig::default()).unwrap();
+    assert!(matches!(&items[1], SourceItem::Skipped { index: 1, .. }));
+
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 3);
+    let gt = dir.path().join("groundtruth.txt");
+    let line = std::fs::read_to_string(&gt).unwrap().lines().nth(3).unwrap().to_string();
+    let t = line.split_whitespace().next().unwrap().to_string();
+    replace_line(&gt, 4, &format!("{t} nan 0 0 0 0 0 1"));
+    let items = read_all(dir.path(), &source_config()).unwrap();
+    assert!(matches!(&items[1], SourceItem::Skipped { index: 1, reason } if reason.contains("non-finite")));
+}
+
+#[test]
+fn malformed_lines_name_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 3);
+    replace_line(&dir.path().join("traj.txt"), 2, "1 0 0 0 0 1 0 0");
+    let e = sources::open(dir.path(), &source_config()).err().unwrap().to_string();
+    assert!(e.contains("traj.txt:2") && e.contains("16 numbers"), "{e}");
+
+    replace_line(&dir.path().join("traj.txt"), 2, &(["0.5"; 15].join(" ").replace("0.5 0.5 0.5", "0.5 x 0.5") + " 1"));
+    let e = sources::open(dir.path(), &source_config()).err().unwrap().to_string();
+    assert!(e.contains("traj.txt:2") && e.contains("`x`"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 3);
+    replace_line(&dir.path().join("rgb.txt"), 4, "oops");
+    let e = sources::open(dir.path(), &source_config()).err().unwrap().to_string();
+    assert!(e.contains("rgb.txt:4"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    replace_line(&dir.path().join("sessions/map/poses.txt"), 2, "0 0.0 1 2 3");
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("poses.txt:2") && e.contains("9 fields"), "{e}");
+
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 2);
+    std::fs::write(dir.path().join("pose/0.txt"), "1 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n").unwrap();
+    let e = error_of(dir.path(), &SourceConfig::default());
+    assert!(e.contains("pose/0.txt:1"), "{e}");
+}
+
+#[test]
+fn bad_manifests_name_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 0);
+    let path = dir.path().join("sequence.json");
+    let text = std::fs::read_to_string(&path).unwrap();
+    std::fs::write(&path, text.replace("\"version\": 1", "\"version\": 7")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("sequence.json") && e.contains("version") && e.contains('7'), "{e}");
+    std::fs::write(&path, text.replace("\"frames\": 2", "\"frames\": \"two\"")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("sequence.json:") && e.contains("frames") || e.contains("invalid type"), "{e}");
+    std::fs::write(&path, text.replace("\"frames\": 2", "\"frames\": 5")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("poses.txt") && e.contains("5"), "{e}");
+}
+
+#[test]
+fn unknown_layouts_say_what_is_expected() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("readme.txt"), "hi").unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().unwrap().to_string();
+    assert!(e.contains("not a recognised source layout") && e.contains("traj.txt"), "{e}");
+}
+
+// ---- the reader thread ----
+
+fn drain(reader: dgsg::sources::Reader) -> Vec<FeedItem> {
+    let items: Vec<FeedItem> = reader.feed.receiver.iter().collect();
+    reader.handle.join().unwrap();
+    items
+}
+
+#[test]
+fn reader_thread_applies_stride_and_limit_and_forwards_skips() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 7);
+    replace_line(&dir.path().join("traj.txt"), 3, &["inf"; 16].join(" "));
+    let mut config = source_config();
+    config.stride = 2;
+    config.read_ahead = 1;
+    let session = sources::open(dir.path(), &config).unwrap().remove(0);
+    let items = drain(spawn_reader(session.source, &config));
+    let kept: Vec<usize> = items.iter().filter_map(|i| if let FeedItem::Frame(f) = i { Some(f.index) } else { None }).collect();
+    assert_eq!(kept, [0, 4, 6]);
+    assert!(items.iter().any(|i| matches!(i, FeedItem::Skipped { index: 2, .. })));
+
+    config.stride = 1;
+    config.max_frames = 2;
+    let session = sources::open(dir.path(), &config).unwrap().remove(0);
+    let items = drain(spawn_reader(session.source, &config));
+    assert_eq!(items.iter().filter(|i| matches!(i, FeedItem::Frame(_))).count(), 2);
+}
+
+#[test]
+fn reader_thread_reports_a_failing_source() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 3);
+    std::fs::remove_file(dir.path().join("results/frame000002.jpg")).unwrap();
+    let config = source_config();
+    let session = sources::open(dir.path(), &config).unwrap().remove(0);
+    let items = drain(spawn_reader(session.source, &config));
+    match items.last().unwrap() {
+        FeedItem::Failed(message) => assert!(message.contains("frame000002.jpg"), "{message}"),
+        other => panic!("expected a failure, got {other:?}"),
+    }
+}
