@@ -8,7 +8,8 @@ use bevy_ecs::system::ScheduleSystem;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::messages::FrameIngested;
 use dgsg_components::timing::StageTimings;
-use dgsg_components::voxel::VoxelIndex;
+use dgsg_components::instance::InstanceIndex;
+use dgsg_components::voxel::{FrameVoxels, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame, FrameFeed, SessionMode, Stage, StageEdge};
 use std::collections::HashMap;
 
@@ -75,12 +76,16 @@ impl Engine {
         world.init_resource::<FeedStatus>();
         world.init_resource::<StageTimings>();
         world.init_resource::<VoxelIndex>();
+        world.init_resource::<FrameVoxels>();
+        world.init_resource::<InstanceIndex>();
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
         let mut engine =
             Self { world, orders, entries: Vec::new(), schedules: HashMap::new(), mode: SessionMode::Mapping, plugins: Vec::new() };
         engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
         engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
+        engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
+        engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
         engine
     }
 

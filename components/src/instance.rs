@@ -42,3 +42,17 @@ pub enum InstanceState {
     /// Removed by change detection; kept until its Gaussians and votes are gone.
     Removed,
 }
+
+/// Instance id → instance entity, and the next id to hand out.
+#[derive(bevy_ecs::resource::Resource, Debug)]
+pub struct InstanceIndex {
+    pub entities: std::collections::HashMap<u32, bevy_ecs::entity::Entity>,
+    pub next_id: u32,
+}
+
+impl Default for InstanceIndex {
+    fn default() -> Self {
+        // Id 0 marks a free voxel slot, so ids start at 1.
+        Self { entities: Default::default(), next_id: 1 }
+    }
+}

@@ -75,3 +75,34 @@ pub fn block_and_local(voxel: IVec3) -> (IVec3, IVec3) {
     let block = voxel.div_euclid(IVec3::splat(BLOCK_EDGE));
     (block, voxel - block * BLOCK_EDGE)
 }
+
+/// One voxel the current frame's valid depth fell into.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ObservedVoxel {
+    pub voxel: IVec3,
+    /// Mean observed sRGB colour of the pixels that fell into it, in [0, 1].
+    pub rgb: [f32; 3],
+    pub pixels: u32,
+}
+
+/// What Integrate found in the current frame, for Associate and Densify.
+#[derive(Resource, Default, Debug)]
+pub struct FrameVoxels {
+    /// Every voxel hit by valid depth, sorted by coordinate, each once.
+    pub observed: Vec<ObservedVoxel>,
+    /// V_i^t: the occupied voxels of each 2D observation (same order as `CurrentFrame::observations`),
+    /// sorted, each once.
+    pub of_observation: Vec<Vec<IVec3>>,
+}
+
+/// Global voxel coordinate of a world point.
+#[inline]
+pub fn voxel_of(point: glam::Vec3, voxel_size: f32) -> IVec3 {
+    (point / voxel_size).floor().as_ivec3()
+}
+
+/// World centre of a voxel.
+#[inline]
+pub fn voxel_center(voxel: IVec3, voxel_size: f32) -> glam::Vec3 {
+    (voxel.as_vec3() + glam::Vec3::splat(0.5)) * voxel_size
+}

@@ -1,0 +1,56 @@
+#!/usr/bin/env bash
+# Installs what dgsg's tests and tools need beyond cargo, idempotently:
+#   - a Python virtual environment with the Rerun CLI (rerun-sdk) and the ONNX Runtime library (onnxruntime);
+#   - Mesa's lavapipe Vulkan driver, for the GPU backend's tests on machines without a GPU (root only).
+# Prints nothing to do when everything is present. Writes $DGSG_TOOLS/env.sh, which scripts/test.sh sources.
+set -euo pipefail
+
+RERUN_VERSION=0.36.3
+ORT_VERSION=1.31.1
+DGSG_TOOLS="${DGSG_TOOLS:-$HOME/.cache/dgsg/tools}"
+venv="$DGSG_TOOLS/venv"
+
+python_bin="$(command -v python3 || true)"
+if [ -z "$python_bin" ]; then
+  echo "setup: python3 is needed to install the Rerun CLI and ONNX Runtime (apt-get install python3 python3-venv)" >&2
+  exit 1
+fi
+
+if [ ! -x "$venv/bin/python" ]; then
+  echo "setup: creating $venv"
+  mkdir -p "$DGSG_TOOLS"
+  "$python_bin" -m venv "$venv"
+fi
+
+have() { "$venv/bin/python" -m pip show "$1" 2>/dev/null | grep -q "^Version: $2\$"; }
+missing=()
+have rerun-sdk "$RERUN_VERSION" || missing+=("rerun-sdk==$RERUN_VERSION")
+have onnxruntime "$ORT_VERSION" || missing+=("onnxruntime==$ORT_VERSION")
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "setup: installing ${missing[*]}"
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${missing[@]}"
+fi
+
+ort_lib="$("$venv/bin/python" - <<'PY'
+import os, onnxruntime
+print(os.path.join(os.path.dirname(onnxruntime.__file__), "capi", "libonnxruntime.so.1.31.1"))
+PY
+)"
+if [ ! -f "$ort_lib" ]; then
+  echo "setup: the onnxruntime wheel has no $ort_lib" >&2
+  exit 1
+fi
+
+# The Vulkan driver is only needed by the GPU backend's tests; install it when we can, never fail on it.
+if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null && ! ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1; then
+  echo "setup: installing mesa-vulkan-drivers (lavapipe)"
+  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers >/dev/null) ||
+    echo "setup: could not install mesa-vulkan-drivers; GPU tests will report no adapter" >&2
+fi
+
+cat > "$DGSG_TOOLS/env.sh" <<ENV
+# Written by scripts/setup.sh
+export DGSG_RERUN_CLI="$venv/bin/rerun"
+export ORT_DYLIB_PATH="$ort_lib"
+export RERUN_ANALYTICS=false
+ENV

@@ -1,0 +1,72 @@
+//! Densify: one Gaussian per newly observed voxel, linked to its voxel (the voxel→Gaussian table) and to
+//! the instance the voxel votes for.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::gaussian::{Mean, LogScale, OfInstance, OpacityLogit, Rotation, SeededBy, Sh0, logit, sh0_from_rgb};
+use dgsg_components::instance::InstanceIndex;
+use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
+use dgsg_components::Config;
+use glam::{Quat, Vec3};
+
+/// The instance id a voxel votes for: the candidate with the most hits (0 when it has none). Ties go to
+/// the earlier slot, which holds the older instance.
+pub fn voted_instance(voxel: &Voxel) -> u32 {
+    let mut best = (0u32, 0u32);
+    for (&id, &hits) in voxel.candidate_ids.iter().zip(&voxel.candidate_hits) {
+        if id != 0 && hits > best.1 {
+            best = (id, hits);
+        }
+    }
+    best.0
+}
+
+/// The Densify stage's system.
+pub fn densify_new_voxels(
+    mut commands: Commands,
+    config: Res<Config>,
+    frame_voxels: Res<FrameVoxels>,
+    index: Res<VoxelIndex>,
+    instances: Res<InstanceIndex>,
+    mut blocks: Query<&mut VoxelBlock>,
+) {
+    let log_scale = Vec3::splat(config.gaussian.log_scale);
+    let opacity_logit = logit(config.gaussian.opacity);
+    // Group by block so that each block is fetched once, not once per voxel.
+    let mut by_block: Vec<_> = frame_voxels
+        .observed
+        .iter()
+        .map(|o| {
+            let (block, local) = block_and_local(o.voxel);
+            (block, VoxelBlock::voxel_index(local), o)
+        })
+        .collect();
+    by_block.sort_by_key(|(b, i, _)| (b.z, b.y, b.x, *i));
+    let mut current: Option<(glam::IVec3, Entity)> = None;
+    for (block, voxel_index, observed) in by_block {
+        let block_entity = match current {
+            Some((b, e)) if b == block => e,
+            _ => {
+                let Some(&e) = index.blocks.get(&block) else { continue };
+                current = Some((block, e));
+                e
+            }
+        };
+        let Ok(mut voxels) = blocks.get_mut(block_entity) else { continue };
+        let voxel = &mut voxels.voxels[voxel_index];
+        if voxel.gaussian.is_some() {
+            continue;
+        }
+        let mut gaussian = commands.spawn((
+            Mean(voxel_center(observed.voxel, config.voxel.size)),
+            LogScale(log_scale),
+            Rotation(Quat::IDENTITY),
+            Sh0(sh0_from_rgb(Vec3::from(observed.rgb))),
+            OpacityLogit(opacity_logit),
+            SeededBy { block: block_entity, voxel: voxel_index as u16 },
+        ));
+        if let Some(&instance) = instances.entities.get(&voted_instance(voxel)) {
+            gaussian.insert(OfInstance(instance));
+        }
+        voxel.gaussian = Some(gaussian.id());
+    }
+}

@@ -1,0 +1,116 @@
+//! Integrate and Densify on fixtures: the voxels of back-projected depth, block activation, and one
+//! Gaussian per newly observed voxel, linked both ways.
+
+mod common;
+
+use common::*;
+use dgsg::engine::Engine;
+use dgsg::run::{RunOptions, replay};
+use dgsg_components::gaussian::{Mean, SeededBy, Sh0, rgb_from_sh0};
+use dgsg_components::voxel::{BlockCoord, VoxelBlock, VoxelIndex, block_and_local, voxel_of};
+use dgsg_components::{Frame, Image, Intrinsics};
+use dgsg_systems::integrate::{mask_voxels, voxel_per_pixel};
+use glam::{Affine3A, IVec3, Vec3};
+use std::collections::HashSet;
+
+fn plane_frame(depth_m: f32, pose: Affine3A) -> Frame {
+    let k = Intrinsics { width: 40, height: 30, fx: 40.0, fy: 40.0, cx: 20.0, cy: 15.0 };
+    Frame {
+        index: 0,
+        timestamp: 0.0,
+        intrinsics: k,
+        color: Image::filled(k.width, k.height, [255, 128, 0]),
+        depth: Image::filled(k.width, k.height, depth_m),
+        world_from_camera: Some(pose),
+        odometry_world_from_camera: None,
+        gt_instances: None,
+    }
+}
+
+#[test]
+fn back_projection_lands_in_the_analytic_voxels() {
+    // Camera at the origin looking along +z at a plane z = 2 m: every voxel has z index ⌊2 / 0.03⌋, and
+    // pixel (u, v) lands at x = (u + 0.5 − cx) / fx · 2.
+    let frame = plane_frame(2.0, Affine3A::IDENTITY);
+    let voxels = voxel_per_pixel(&frame, 0.03, 10.0);
+    for (i, v) in voxels.iter().enumerate() {
+        let (u, v_px) = ((i % 40) as f32 + 0.5, (i / 40) as f32 + 0.5);
+        let want = voxel_of(Vec3::new((u - 20.0) / 40.0 * 2.0, (v_px - 15.0) / 40.0 * 2.0, 2.0), 0.03);
+        assert_eq!(v.unwrap(), want);
+        assert_eq!(want.z, (2.0f32 / 0.03).floor() as i32);
+    }
+    // Depth beyond the limit or invalid is not integrated.
+    assert!(voxel_per_pixel(&frame, 0.03, 1.5).iter().all(Option::is_none));
+    let mut holes = frame.clone();
+    holes.depth.pixels[5] = 0.0;
+    holes.depth.pixels[6] = f32::NAN;
+    let v = voxel_per_pixel(&holes, 0.03, 10.0);
+    assert!(v[5].is_none() && v[6].is_none() && v[7].is_some());
+    // A mask's voxels are the unique voxels under it.
+    let mask: Vec<bool> = (0..1200).map(|i| i % 40 < 10).collect();
+    let under = mask_voxels(&mask, &voxels);
+    let want: HashSet<IVec3> = voxels.iter().zip(&mask).filter(|(_, m)| **m).map(|(v, _)| v.unwrap()).collect();
+    assert_eq!(under.len(), want.len());
+    assert!(under.iter().all(|v| want.contains(v)));
+}
+
+fn run(engine: &mut Engine, dir: &std::path::Path) {
+    let config = engine.config().clone();
+    replay(engine, &RunOptions { source: dir.into(), config, rerun: None, out: None, progress: false }).unwrap();
+}
+
+#[test]
+fn every_observed_voxel_seeds_exactly_one_gaussian() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    let mut engine = Engine::new(fixture_config());
+    run(&mut engine, dir.path());
+
+    // The voxels the fixture's depth falls into, computed independently of the stage.
+    let voxel_size = engine.config().voxel.size;
+    let mut expected: HashSet<IVec3> = HashSet::new();
+    for i in 0..3 {
+        let frame = Frame {
+            index: i,
+            timestamp: 0.0,
+            intrinsics: intrinsics(),
+            color: color(i, W, H),
+            // As stored: millimetres.
+            depth: Image::from_pixels(W, H, depth(i, W, H).iter().map(|d| (d * 1000.0).round() / 1000.0).collect()).unwrap(),
+            world_from_camera: Some(pose(i)),
+            odometry_world_from_camera: None,
+            gt_instances: None,
+        };
+        expected.extend(voxel_per_pixel(&frame, voxel_size, 10.0).into_iter().flatten());
+    }
+    let world = &mut engine.world;
+    let mut means = world.query::<(bevy_ecs::entity::Entity, &Mean, &SeededBy, &Sh0)>();
+    let gaussians: Vec<_> = means.iter(world).map(|(e, m, s, c)| (e, m.0, *s, c.0)).collect();
+    assert_eq!(gaussians.len(), expected.len(), "one Gaussian per voxel");
+    let mut blocks = world.query::<(&BlockCoord, &VoxelBlock)>();
+    let index = world.resource::<VoxelIndex>();
+    let expected_blocks: HashSet<IVec3> = expected.iter().map(|v| block_and_local(*v).0).collect();
+    assert_eq!(index.blocks.len(), expected_blocks.len());
+    for (entity, mean, seeded, sh0) in &gaussians {
+        let voxel = voxel_of(*mean, voxel_size);
+        assert!(expected.contains(&voxel));
+        // The Gaussian sits at its voxel's centre and is the one its voxel records.
+        assert!((*mean - dgsg_components::voxel::voxel_center(voxel, voxel_size)).length() < 1e-5);
+        let (_, block) = blocks.get(world, seeded.block).map(|(c, b)| (c.0, b)).unwrap();
+        assert_eq!(block.voxels[seeded.voxel as usize].gaussian, Some(*entity));
+        let rgb = rgb_from_sh0(*sh0);
+        assert!(rgb.min_element() >= -1e-4 && rgb.max_element() <= 1.0 + 1e-4);
+    }
+}
+
+#[test]
+fn revisiting_the_same_surface_adds_no_gaussians() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    let mut engine = Engine::new(fixture_config());
+    run(&mut engine, dir.path());
+    let count = |engine: &mut Engine| engine.world.query::<&Mean>().iter(&engine.world).count();
+    let first = count(&mut engine);
+    run(&mut engine, dir.path());
+    assert_eq!(count(&mut engine), first);
+}
