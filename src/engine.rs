@@ -85,6 +85,7 @@ impl Engine {
         engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
         engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
         engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
+        engine.add_default_system("associate", Stage::Associate, dgsg_systems::associate::associate_observations);
         engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
         engine
     }

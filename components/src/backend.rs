@@ -31,3 +31,7 @@ pub struct PerceptionBackend(pub Box<dyn Perception>);
 
 #[derive(Resource)]
 pub struct TextEncoderBackend(pub Box<dyn TextEncoder>);
+
+/// The differentiable rasterizer every stage renders with (the CPU reference unless a plug-in swaps it).
+#[derive(Resource)]
+pub struct SplatRenderer(pub Box<dyn crate::splat::SplatBackend>);

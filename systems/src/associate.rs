@@ -1,0 +1,364 @@
+//! Associate: cross-modal instance association (paper Sec. III-B). Each 2D observation O_i is scored
+//! against the instances its voxels V_i^t already vote for,
+//!
+//! S(i, k) = λ1·S_geo + λ2·S_iou + λ3·S_sem,
+//!
+//! with S_geo the mean of P_k(v) = c_k(v)/c(v) over V_i^t, S_iou the IoU of the observed mask with the
+//! rendered mask of instance k's Gaussians alone, and S_sem the cosine of the observation's feature with the
+//! instance's fused feature. The best instance above τ absorbs the observation; otherwise it starts a new
+//! instance. Scores are computed for all observations of a frame against the map as it was at the start of
+//! the frame (in parallel), then applied in observation order.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::backend::SplatRenderer;
+use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0};
+use dgsg_components::instance::{
+    DetectionCount, FusedFeature, InstanceId, InstanceIndex, InstanceState, Observations, ViewObservation, VoxelCount,
+};
+use dgsg_components::splat::{GaussianParams, RenderOptions, SplatCamera};
+use dgsg_components::voxel::{CANDIDATE_SLOTS, FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local};
+use dgsg_components::{Config, CurrentFrame, Observation};
+use glam::IVec3;
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+/// Rendered alpha above this counts as inside an instance's silhouette: half coverage is the symmetric
+/// choice between an opaque core and its soft falloff.
+pub const SILHOUETTE_ALPHA: f32 = 0.5;
+
+/// The three terms of one (observation, instance) score.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ScoreTerms {
+    pub geo: f32,
+    pub iou: f32,
+    pub sem: f32,
+}
+
+impl ScoreTerms {
+    pub fn total(&self, config: &dgsg_components::config::AssociationConfig) -> f32 {
+        config.lambda_geo * self.geo + config.lambda_iou * self.iou + config.lambda_sem * self.sem
+    }
+}
+
+/// The decision for one observation.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Association {
+    Fuse { instance_id: u32, score: f32 },
+    New,
+    /// Too small or without voxels: ignored.
+    Skip,
+}
+
+/// Cosine similarity; 0 when either vector is empty, zero or of another length.
+pub fn cosine(a: &[f32], b: &[f32]) -> f32 {
+    if a.len() != b.len() || a.is_empty() {
+        return 0.0;
+    }
+    let (mut dot, mut na, mut nb) = (0.0f32, 0.0f32, 0.0f32);
+    for (x, y) in a.iter().zip(b) {
+        dot += x * y;
+        na += x * x;
+        nb += y * y;
+    }
+    if na <= 0.0 || nb <= 0.0 { 0.0 } else { dot / (na.sqrt() * nb.sqrt()) }
+}
+
+/// IoU of a rendered alpha silhouette with an observed mask.
+pub fn mask_iou(alpha: &[f32], mask: &[bool]) -> f32 {
+    let (mut inter, mut union) = (0u32, 0u32);
+    for (&a, &m) in alpha.iter().zip(mask) {
+        let r = a > SILHOUETTE_ALPHA;
+        inter += (r && m) as u32;
+        union += (r || m) as u32;
+    }
+    if union == 0 { 0.0 } else { inter as f32 / union as f32 }
+}
+
+/// Adds one observation of `instance_id` to a voxel: its slot's count goes up, or it takes a free slot.
+/// When all three slots are taken, the weakest candidate is evicted and the newcomer inherits its count
+/// plus one (the Space-Saving rule: a candidate's count then over-estimates its true hits by at most the
+/// evicted count, so a persistent instance is never locked out by older noise). The total c(v) always
+/// counts. Returns (the id that gained a slot, the id that lost one), for the instances' voxel counts.
+pub fn vote(voxel: &mut Voxel, instance_id: u32) -> (Option<u32>, Option<u32>) {
+    voxel.total_hits += 1;
+    if let Some(slot) = voxel.candidate_ids.iter().position(|&id| id == instance_id) {
+        voxel.candidate_hits[slot] += 1;
+        return (None, None);
+    }
+    if let Some(slot) = voxel.candidate_ids.iter().position(|&id| id == 0) {
+        voxel.candidate_ids[slot] = instance_id;
+        voxel.candidate_hits[slot] = 1;
+        return (Some(instance_id), None);
+    }
+    let weakest = (0..CANDIDATE_SLOTS).min_by_key(|&s| voxel.candidate_hits[s]).expect("three slots");
+    let evicted = voxel.candidate_ids[weakest];
+    voxel.candidate_ids[weakest] = instance_id;
+    voxel.candidate_hits[weakest] += 1;
+    (Some(instance_id), Some(evicted))
+}
+
+/// Read-only view of the voxel grid for scoring.
+pub struct VoxelLookup<'a> {
+    pub index: &'a VoxelIndex,
+    pub blocks: HashMap<Entity, &'a VoxelBlock>,
+}
+
+impl VoxelLookup<'_> {
+    pub fn voxel(&self, v: IVec3) -> Option<&Voxel> {
+        let (block, local) = block_and_local(v);
+        let entity = self.index.blocks.get(&block)?;
+        Some(&self.blocks.get(entity)?.voxels[VoxelBlock::voxel_index(local)])
+    }
+}
+
+/// S_geo for every candidate of one observation: mean over its voxels of P_k(v) (voxels without
+/// statistics count as 0).
+pub fn geometric_scores(voxels: &[IVec3], lookup: &VoxelLookup) -> HashMap<u32, f32> {
+    let mut sums: HashMap<u32, f32> = HashMap::new();
+    for &v in voxels {
+        let Some(voxel) = lookup.voxel(v) else { continue };
+        for &id in voxel.candidate_ids.iter().filter(|id| **id != 0) {
+            *sums.entry(id).or_default() += voxel.probability(id);
+        }
+    }
+    let n = voxels.len().max(1) as f32;
+    sums.into_iter().map(|(id, s)| (id, s / n)).collect()
+}
+
+/// The Gaussians of each instance, packed for rendering: `params` holds every instanced Gaussian, grouped
+/// by instance; `rows_of_instance` gives each instance's rows.
+#[derive(Default)]
+pub struct InstanceGaussians {
+    pub params: GaussianParams,
+    pub rows_of_instance: HashMap<Entity, Vec<u32>>,
+}
+
+/// Scores every observation of the frame and decides what to do with it.
+#[allow(clippy::too_many_arguments)]
+pub fn decide(
+    observations: &[Observation],
+    voxels_of_observation: &[Vec<IVec3>],
+    lookup: &VoxelLookup,
+    features: &HashMap<u32, (Entity, &[f32])>,
+    gaussians: &InstanceGaussians,
+    renderer: &dyn dgsg_components::splat::SplatBackend,
+    camera: Option<&SplatCamera>,
+    config: &Config,
+) -> Vec<(Association, HashMap<u32, ScoreTerms>)> {
+    let options = RenderOptions::default();
+    observations
+        .par_iter()
+        .zip(voxels_of_observation.par_iter())
+        .map(|(obs, voxels)| {
+            if obs.area < config.association.min_mask_pixels || voxels.is_empty() {
+                return (Association::Skip, HashMap::new());
+            }
+            let mut terms = HashMap::new();
+            for (id, geo) in geometric_scores(voxels, lookup) {
+                let Some(&(entity, feature)) = features.get(&id) else { continue };
+                let iou = match (camera, gaussians.rows_of_instance.get(&entity)) {
+                    (Some(camera), Some(rows)) if !rows.is_empty() => renderer
+                        .render_subset_alpha(&gaussians.params, rows, camera, &options)
+                        .map(|alpha| mask_iou(&alpha, &obs.mask.pixels))
+                        .unwrap_or(0.0),
+                    _ => 0.0,
+                };
+                terms.insert(id, ScoreTerms { geo, iou, sem: cosine(&obs.feature, feature) });
+            }
+            let best = terms
+                .iter()
+                .map(|(&id, t)| (id, t.total(&config.association)))
+                // Ties go to the older (smaller) id, so the outcome does not depend on hash order.
+                .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)));
+            let decision = match best {
+                Some((instance_id, score)) if score > config.association.tau => Association::Fuse { instance_id, score },
+                _ => Association::New,
+            };
+            (decision, terms)
+        })
+        .collect()
+}
+
+type InstanceItem<'a> = (
+    Entity,
+    &'a InstanceId,
+    &'a mut FusedFeature,
+    &'a mut VoxelCount,
+    &'a mut DetectionCount,
+    &'a mut Observations,
+);
+
+/// The Associate stage's system.
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+pub fn associate_observations(
+    mut commands: Commands,
+    config: Res<Config>,
+    current: Res<CurrentFrame>,
+    frame_voxels: Res<FrameVoxels>,
+    voxel_index: Res<VoxelIndex>,
+    mut instance_index: ResMut<InstanceIndex>,
+    renderer: Option<Res<SplatRenderer>>,
+    mut blocks: Query<&mut VoxelBlock>,
+    mut instances: Query<InstanceItem>,
+    gaussian_query: Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
+) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    if current.observations.is_empty() {
+        return;
+    }
+    let camera = frame.world_from_camera.map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
+    let gaussians = pack_instance_gaussians(&gaussian_query);
+    let decisions = {
+        let block_refs: HashMap<Entity, &VoxelBlock> =
+            voxel_index.blocks.values().filter_map(|&e| blocks.get(e).ok().map(|b| (e, b))).collect();
+        let lookup = VoxelLookup { index: &voxel_index, blocks: block_refs };
+        let features: HashMap<u32, (Entity, &[f32])> =
+            instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.as_slice()))).collect();
+        let cpu = crate::splat::CpuSplat;
+        let renderer: &dyn dgsg_components::splat::SplatBackend = match renderer.as_deref() {
+            Some(r) => r.0.as_ref(),
+            None => &cpu,
+        };
+        decide(&current.observations, &frame_voxels.of_observation, &lookup, &features, &gaussians, renderer, camera.as_ref(), &config)
+    };
+    let image_pixels = frame.depth.len() as u32;
+    for ((obs, voxels), (decision, _)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
+        let (instance_id, score) = match decision {
+            Association::Skip => continue,
+            Association::Fuse { instance_id, score } => (instance_id, score),
+            Association::New => {
+                let id = instance_index.next_id;
+                instance_index.next_id += 1;
+                let entity = commands
+                    .spawn((
+                        InstanceId(id),
+                        FusedFeature { feature: obs.feature.clone(), weight: 1.0 },
+                        VoxelCount(0),
+                        DetectionCount(1),
+                        Observations(vec![view(frame, obs, image_pixels, 0)]),
+                        InstanceState::Live,
+                    ))
+                    .id();
+                instance_index.entities.insert(id, entity);
+                (id, f32::NAN)
+            }
+        };
+        let (gained, lost) = apply_votes(&mut blocks, &voxel_index, voxels, instance_id);
+        adjust_voxel_counts(&mut instances, &mut commands, &instance_index, instance_id, gained, &lost);
+        if score.is_finite() {
+            let Some(&entity) = instance_index.entities.get(&instance_id) else { continue };
+            let Ok((_, _, mut fused, count, mut detections, mut observations)) = instances.get_mut(entity) else { continue };
+            // w = |V_i^t| / V̂ · S: a detection covering more of the instance, and matching it better, moves
+            // the fused feature more.
+            let w = voxels.len() as f32 / count.0.max(1) as f32 * score;
+            fuse_feature(&mut fused, &obs.feature, w);
+            detections.0 += 1;
+            let visible = gaussians.rows_of_instance.get(&entity).map_or(0, |rows| rows.len() as u32);
+            observations.0.push(view(frame, obs, image_pixels, visible));
+        }
+    }
+}
+
+fn view(frame: &dgsg_components::Frame, obs: &Observation, image_pixels: u32, visible_gaussians: u32) -> ViewObservation {
+    ViewObservation {
+        frame_index: frame.index,
+        world_from_camera: frame.world_from_camera.unwrap_or_default(),
+        mask_pixels: obs.area,
+        image_pixels,
+        visible_gaussians,
+    }
+}
+
+/// F ← (F·W + f·w) / (W + w), W ← W + w, renormalized to unit length (features are compared by cosine).
+pub fn fuse_feature(fused: &mut FusedFeature, feature: &[f32], w: f32) {
+    if !(w.is_finite() && w > 0.0) || feature.len() != fused.feature.len() {
+        return;
+    }
+    let total = fused.weight + w;
+    for (f, x) in fused.feature.iter_mut().zip(feature) {
+        *f = (*f * fused.weight + x * w) / total;
+    }
+    let norm = fused.feature.iter().map(|v| v * v).sum::<f32>().sqrt();
+    if norm > 0.0 {
+        fused.feature.iter_mut().for_each(|v| *v /= norm);
+    }
+    fused.weight = total;
+}
+
+/// Votes `instance_id` into every voxel of `voxels`, block by block. Returns how many voxels it newly
+/// entered and, per evicted instance, how many it left.
+fn apply_votes(blocks: &mut Query<&mut VoxelBlock>, index: &VoxelIndex, voxels: &[IVec3], instance_id: u32) -> (u32, HashMap<u32, u32>) {
+    let mut gained = 0;
+    let mut lost: HashMap<u32, u32> = HashMap::new();
+    let mut by_block: Vec<(IVec3, usize)> = voxels
+        .iter()
+        .map(|&v| {
+            let (b, l) = block_and_local(v);
+            (b, VoxelBlock::voxel_index(l))
+        })
+        .collect();
+    by_block.sort_by_key(|(b, i)| (b.z, b.y, b.x, *i));
+    let mut i = 0;
+    while i < by_block.len() {
+        let block = by_block[i].0;
+        let end = i + by_block[i..].iter().take_while(|(b, _)| *b == block).count();
+        if let Some(mut voxels) = index.blocks.get(&block).and_then(|&e| blocks.get_mut(e).ok()) {
+            for &(_, local) in &by_block[i..end] {
+                let (g, l) = vote(&mut voxels.voxels[local], instance_id);
+                gained += g.is_some() as u32;
+                if let Some(l) = l {
+                    *lost.entry(l).or_default() += 1;
+                }
+            }
+        }
+        i = end;
+    }
+    (gained, lost)
+}
+
+fn adjust_voxel_counts(
+    instances: &mut Query<InstanceItem>,
+    commands: &mut Commands,
+    index: &InstanceIndex,
+    instance_id: u32,
+    gained: u32,
+    lost: &HashMap<u32, u32>,
+) {
+    let mut add = |id: u32, delta: i64| {
+        let Some(&entity) = index.entities.get(&id) else { return };
+        match instances.get_mut(entity) {
+            Ok((_, _, _, mut count, ..)) => count.0 = (count.0 as i64 + delta).max(0) as u32,
+            // Created this frame: its components are not applied yet, so the count goes in with a command.
+            Err(_) => {
+                commands.entity(entity).insert(VoxelCount(delta.max(0) as u32));
+            }
+        }
+    };
+    add(instance_id, gained as i64);
+    for (&id, &n) in lost {
+        add(id, -(n as i64));
+    }
+}
+
+/// Groups every instanced Gaussian by instance, packed for rendering.
+pub fn pack_instance_gaussians(query: &Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>) -> InstanceGaussians {
+    let mut grouped: HashMap<Entity, Vec<usize>> = HashMap::new();
+    let rows: Vec<_> = query.iter().collect();
+    for (row, (.., of)) in rows.iter().enumerate() {
+        grouped.entry(of.0).or_default().push(row);
+    }
+    let mut out = InstanceGaussians { params: GaussianParams::with_capacity(rows.len()), rows_of_instance: HashMap::new() };
+    for (instance, members) in grouped {
+        let start = out.params.len() as u32;
+        for &row in &members {
+            let (m, s, r, c, o, _) = rows[row];
+            out.params.means.push(m.0.to_array());
+            out.params.log_scales.push(s.0.to_array());
+            out.params.rotations.push([r.0.w, r.0.x, r.0.y, r.0.z]);
+            out.params.sh0.push(c.0.to_array());
+            out.params.opacity_logits.push(o.0);
+        }
+        out.rows_of_instance.insert(instance, (start..start + members.len() as u32).collect());
+    }
+    out
+}

@@ -1,0 +1,153 @@
+//! Associate on a constructed scene: two planes side by side, seen from a slowly moving camera, with
+//! ground-truth masks as observations. Each plane must become exactly one instance, by geometry and
+//! semantics together, and by the rendered-mask IoU alone.
+
+use bevy_ecs::prelude::*;
+use dgsg::engine::Engine;
+use dgsg_components::gaussian::{Mean, OfInstance};
+use dgsg_components::instance::{DetectionCount, InstanceId};
+use dgsg_components::{Config, CurrentFrame, FeedItem, Frame, FrameFeed, Image, Intrinsics, Observation};
+use dgsg_systems::associate::{cosine, fuse_feature, mask_iou, vote};
+use glam::{Affine3A, Vec3};
+
+const W: u32 = 64;
+const H: u32 = 48;
+
+/// The camera looks along +z from (x0, 0, 0); the plane z = 2 holds object 1 for x < 0 and object 2 for
+/// x ≥ 0 (object 2 sits 0.3 m further back, so the two never share voxels).
+fn frame(index: usize, x0: f32) -> Frame {
+    let k = Intrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 };
+    let mut depth = Vec::new();
+    let mut ids = Vec::new();
+    let mut color = Vec::new();
+    for _ in 0..H {
+        for x in 0..W {
+            let ray_x = (x as f32 + 0.5 - k.cx) / k.fx;
+            // World x of the ray at z = 2.
+            let left = x0 + ray_x * 2.0 < 0.0;
+            depth.push(if left { 2.0 } else { 2.3 });
+            ids.push(if left { 1u16 } else { 2 });
+            color.push(if left { [200, 40, 40] } else { [40, 40, 200] });
+        }
+    }
+    Frame {
+        index,
+        timestamp: index as f64,
+        intrinsics: k,
+        color: Image::from_pixels(W, H, color).unwrap(),
+        depth: Image::from_pixels(W, H, depth).unwrap(),
+        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
+        odometry_world_from_camera: None,
+        gt_instances: Some(Image::from_pixels(W, H, ids).unwrap()),
+    }
+}
+
+/// Observations straight from the ground-truth ids; the feature is a one-hot of the id.
+fn gt_perception(mut current: ResMut<CurrentFrame>) {
+    let Some(f) = current.frame.as_ref() else { return };
+    let ids = f.gt_instances.clone().unwrap();
+    current.observations = [1u16, 2]
+        .into_iter()
+        .map(|id| {
+            let mask = Image::from_pixels(W, H, ids.pixels.iter().map(|&v| v == id).collect()).unwrap();
+            let area = mask.pixels.iter().filter(|m| **m).count() as u32;
+            let mut feature = vec![0.0; 4];
+            feature[id as usize] = 1.0;
+            Observation { bbox: [0, 0, W, H], mask, area, feature, score: 1.0, label: None }
+        })
+        .collect();
+}
+
+fn run(config: Config, frames: usize) -> Engine {
+    let mut engine = Engine::new(config);
+    engine.replace_system("perceive", gt_perception).unwrap();
+    let (tx, rx) = crossbeam_channel::unbounded();
+    for i in 0..frames {
+        tx.send(FeedItem::Frame(Box::new(frame(i, -0.1 + 0.05 * i as f32)))).unwrap();
+    }
+    drop(tx);
+    engine.attach_feed(FrameFeed { receiver: rx });
+    assert_eq!(engine.run_feed(|_| {}).unwrap(), frames);
+    engine
+}
+
+fn check_two_instances(engine: &mut Engine, frames: u32) {
+    let world = &mut engine.world;
+    let mut instances = world.query::<(Entity, &InstanceId, &DetectionCount)>();
+    let found: Vec<_> = instances.iter(world).map(|(e, id, d)| (e, id.0, d.0)).collect();
+    assert_eq!(found.len(), 2, "{found:?}");
+    assert!(found.iter().all(|(_, _, detections)| *detections == frames), "{found:?}");
+    // Every Gaussian belongs to the instance of the plane it sits on.
+    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
+    let mut instance_of_plane = [None, None];
+    let mut count = 0;
+    for (mean, of) in gaussians.iter(world) {
+        let plane = if mean.0.z < 2.15 { 0 } else { 1 };
+        assert_eq!(*instance_of_plane[plane].get_or_insert(of.0), of.0);
+        count += 1;
+    }
+    assert!(count > 100);
+    assert_ne!(instance_of_plane[0], instance_of_plane[1]);
+}
+
+#[test]
+fn each_plane_becomes_one_instance() {
+    let mut engine = run(Config::default(), 5);
+    check_two_instances(&mut engine, 5);
+}
+
+#[test]
+fn rendered_mask_iou_alone_associates_across_views() {
+    // With only the IoU term, fusing needs the rendered silhouette of the instance's Gaussians to overlap
+    // the new mask: this fails unless the subset render, the camera and the voxel→Gaussian links agree.
+    let mut config = Config::default();
+    config.association.lambda_geo = 0.0;
+    config.association.lambda_sem = 0.0;
+    config.association.lambda_iou = 1.0;
+    config.association.tau = 0.5;
+    let mut engine = run(config, 4);
+    check_two_instances(&mut engine, 4);
+}
+
+#[test]
+fn without_any_evidence_every_observation_is_new() {
+    let mut config = Config::default();
+    config.association.tau = 1.0; // no score can exceed it
+    let mut engine = run(config, 3);
+    let n = engine.world.query::<&InstanceId>().iter(&engine.world).count();
+    assert_eq!(n, 6);
+}
+
+#[test]
+fn voxel_slots_evict_the_weakest_with_space_saving_counts() {
+    let mut v = dgsg_components::voxel::Voxel::default();
+    assert_eq!(vote(&mut v, 7), (Some(7), None));
+    vote(&mut v, 7);
+    vote(&mut v, 8);
+    vote(&mut v, 9);
+    vote(&mut v, 9);
+    assert_eq!(v.candidate_ids, [7, 8, 9]);
+    assert_eq!(v.candidate_hits, [2, 1, 2]);
+    // A fourth instance replaces the weakest (8) and inherits its count plus one.
+    assert_eq!(vote(&mut v, 10), (Some(10), Some(8)));
+    assert_eq!(v.candidate_ids, [7, 10, 9]);
+    assert_eq!(v.candidate_hits, [2, 2, 2]);
+    assert_eq!(v.total_hits, 6);
+    assert!((v.probability(7) - 2.0 / 6.0).abs() < 1e-6);
+    assert_eq!(v.probability(8), 0.0);
+}
+
+#[test]
+fn scoring_helpers_are_exact_on_small_cases() {
+    assert!((cosine(&[1.0, 0.0], &[1.0, 1.0]) - std::f32::consts::FRAC_1_SQRT_2).abs() < 1e-6);
+    assert_eq!(cosine(&[1.0], &[1.0, 0.0]), 0.0);
+    assert_eq!(cosine(&[0.0, 0.0], &[1.0, 0.0]), 0.0);
+    let alpha = [0.9, 0.9, 0.1, 0.6];
+    let mask = [true, false, true, true];
+    assert!((mask_iou(&alpha, &mask) - 2.0 / 4.0).abs() < 1e-6);
+    let mut fused = dgsg_components::instance::FusedFeature { feature: vec![1.0, 0.0], weight: 1.0 };
+    fuse_feature(&mut fused, &[0.0, 1.0], 1.0);
+    assert!((fused.feature[0] - fused.feature[1]).abs() < 1e-6 && (fused.weight - 2.0).abs() < 1e-6);
+    fuse_feature(&mut fused, &[0.0, 1.0], f32::NAN);
+    assert_eq!(fused.weight, 2.0);
+}
