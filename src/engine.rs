@@ -9,6 +9,7 @@ use dgsg_components::frame::FeedStatus;
 use dgsg_components::messages::FrameIngested;
 use dgsg_components::timing::StageTimings;
 use dgsg_components::instance::InstanceIndex;
+use dgsg_components::keyframe::KeyframeState;
 use dgsg_components::voxel::{FrameVoxels, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame, FrameFeed, SessionMode, Stage, StageEdge};
 use std::collections::HashMap;
@@ -34,6 +35,9 @@ pub enum EngineError {
     #[error("{0}")]
     Source(String),
 }
+
+/// The stages that change the map from a frame's content.
+const MAPPING_STAGES: [Stage; 4] = [Stage::Integrate, Stage::Associate, Stage::Densify, Stage::Optimize];
 
 type SystemFactory = Box<dyn Fn() -> ScheduleConfigs<ScheduleSystem> + Send + Sync>;
 
@@ -78,6 +82,7 @@ impl Engine {
         world.init_resource::<VoxelIndex>();
         world.init_resource::<FrameVoxels>();
         world.init_resource::<InstanceIndex>();
+        world.init_resource::<KeyframeState>();
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
         let mut engine =
@@ -87,6 +92,7 @@ impl Engine {
         engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
         engine.add_default_system("associate", Stage::Associate, dgsg_systems::associate::associate_observations);
         engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
+        engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
         engine
     }
 
@@ -259,6 +265,10 @@ impl Engine {
             }
             if stage != Stage::Ingest {
                 schedule.configure_sets(stage.run_if(dgsg_systems::frame_present));
+            }
+            // Held-out frames of a mapping session are for evaluation only: they never reach the map.
+            if mode == SessionMode::Mapping && MAPPING_STAGES.contains(&stage) {
+                schedule.configure_sets(stage.run_if(dgsg_systems::frame_not_held_out));
             }
             schedule.add_systems(dgsg_systems::timing::enter_stage(stage).in_set(StageEdge::Enter(stage)));
             schedule.add_systems(dgsg_systems::timing::exit_stage(stage).in_set(StageEdge::Exit(stage)));

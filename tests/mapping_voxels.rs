@@ -63,7 +63,10 @@ fn run(engine: &mut Engine, dir: &std::path::Path) {
 fn every_observed_voxel_seeds_exactly_one_gaussian() {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), 3, 0);
-    let mut engine = Engine::new(fixture_config());
+    // Without optimization Gaussians stay where they were seeded.
+    let mut config = fixture_config();
+    config.keyframe.iterations = 0;
+    let mut engine = Engine::new(config);
     run(&mut engine, dir.path());
 
     // The voxels the fixture's depth falls into, computed independently of the stage.

@@ -121,10 +121,20 @@ pub struct KeyframeConfig {
     pub window: u32,
     /// Iterations per keyframe update.
     pub iterations: u32,
+    /// Every n-th frame of a mapping session (the 10th, 20th, …) is held out for evaluation: never
+    /// integrated, densified or optimized on. 0 holds out none.
+    pub holdout_every: u32,
 }
 impl Default for KeyframeConfig {
     fn default() -> Self {
-        Self { every_frames: 5, translation: 0.1, rotation: 0.1, window: 10, iterations: 10 }
+        Self { every_frames: 5, translation: 0.1, rotation: 0.1, window: 10, iterations: 10, holdout_every: 10 }
+    }
+}
+
+impl KeyframeConfig {
+    /// Whether frame `index` of a mapping session is held out for evaluation.
+    pub fn is_held_out(&self, index: usize) -> bool {
+        self.holdout_every > 0 && (index + 1) % self.holdout_every as usize == 0
     }
 }
 

@@ -19,3 +19,13 @@ pub struct KeyframeImages {
     pub color: ColorImage,
     pub depth: DepthImage,
 }
+
+/// The keyframe policy's memory: the last keyframe's frame index and pose.
+#[derive(bevy_ecs::resource::Resource, Clone, Debug, Default)]
+pub struct KeyframeState {
+    pub last: Option<(usize, Affine3A)>,
+    /// Keyframe updates run so far.
+    pub updates: u32,
+    /// Total loss of the last iteration of the last update.
+    pub last_loss: f32,
+}

@@ -3,9 +3,24 @@
 //! Systems read and write the components and resources of `dgsg-components`; they never know which
 //! backend implementation is behind a trait resource.
 
+pub mod associate;
+pub mod densify;
 pub mod ingest;
+pub mod integrate;
+pub mod loss;
+pub mod optim;
+pub mod optimize;
 pub mod perceive;
+pub mod splat;
 pub mod timing;
+
+/// Run condition of the mapping stages: the frame is not held out for evaluation.
+pub fn frame_not_held_out(
+    current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>,
+    config: bevy_ecs::system::Res<dgsg_components::Config>,
+) -> bool {
+    current.frame.as_ref().is_some_and(|f| !config.keyframe.is_held_out(f.index))
+}
 
 /// Run condition for every stage after Ingest: a frame is in the loop.
 pub fn frame_present(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>) -> bool {
