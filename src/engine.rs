@@ -83,6 +83,7 @@ impl Engine {
         world.init_resource::<FrameVoxels>();
         world.init_resource::<InstanceIndex>();
         world.init_resource::<KeyframeState>();
+        world.init_resource::<dgsg_systems::evaluate::HeldOutViews>();
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
         let mut engine =
@@ -93,6 +94,7 @@ impl Engine {
         engine.add_default_system("associate", Stage::Associate, dgsg_systems::associate::associate_observations);
         engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
         engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
+        engine.add_systems_to(SessionMode::Mapping, Stage::Log, dgsg_systems::evaluate::keep_held_out_view);
         engine
     }
 

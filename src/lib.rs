@@ -8,7 +8,10 @@ pub mod atomic;
 pub mod engine;
 #[cfg(feature = "rerun")]
 pub mod logging;
+pub mod oracle;
+pub mod metrics;
 pub mod run;
+pub mod scenario;
 pub mod sequence;
 pub mod sources;
 

@@ -8,10 +8,14 @@
 //! | `world/camera/image/depth` | depth in metres |
 //! | `world/camera/image/observations` | segmentation image of the 2D observations, with its annotation context |
 //! | `world/camera/image/boxes` | observation boxes with labels |
+//! | `world/camera/image/render` | the map rendered at the camera, every `log.map_every` frames |
+//! | `world/map/gaussians` | the Gaussians, as points or ellipsoids, coloured by colour or instance |
+//! | `world/map/instances` | a box per instance, labelled |
 //!
 //! Glam types are not passed to rerun (it links another glam version): only arrays.
 
 use bevy_ecs::prelude::*;
+use dgsg_components::frame::FeedStatus;
 use dgsg_components::{CurrentFrame, Frame, Observation, Stage};
 use rerun::RecordingStream;
 
@@ -45,11 +49,15 @@ pub fn install(engine: &mut Engine, sink: &RerunSink, recording_name: &str) -> a
     stream.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     engine.insert_resource(RerunLog { stream });
     engine.add_default_system("log_frame", Stage::Log, log_frame);
+    engine.add_default_system("log_map", Stage::Log, log_map);
     Ok(())
 }
 
 /// Flushes and closes the recording, so a saved file gets its footer.
 pub fn finish(engine: &mut Engine) -> anyhow::Result<()> {
+    if engine.world.contains_resource::<RerunLog>() {
+        log_map_now(&mut engine.world)?;
+    }
     if let Some(log) = engine.world.remove_resource::<RerunLog>() {
         log.stream.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the Rerun recording: {e}"))?;
         log.stream.disconnect();
@@ -57,16 +65,26 @@ pub fn finish(engine: &mut Engine) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The `frame` timeline counts frames over all sessions of a run (a revisit's frames follow the mapping
+/// session's), so sessions never overlap on it; `session_frame` holds the index inside the session.
+/// Rerun keeps the time per thread, so every logging system sets it itself.
+fn set_time(rec: &RecordingStream, status: &FeedStatus, frame: Option<&Frame>) {
+    rec.set_time_sequence(TIMELINE, status.frames.saturating_sub(1) as i64);
+    if let Some(frame) = frame {
+        rec.set_time_sequence("session_frame", frame.index as i64);
+    }
+}
+
 /// Logs the current frame: camera, colour, depth and observations.
-pub fn log_frame(log: Res<RerunLog>, current: Res<CurrentFrame>) {
+pub fn log_frame(log: Res<RerunLog>, current: Res<CurrentFrame>, status: Res<FeedStatus>) {
     let Some(frame) = current.frame.as_ref() else { return };
+    set_time(&log.stream, &status, Some(frame));
     if let Err(e) = log_frame_inner(&log.stream, frame, &current.observations) {
         tracing::warn!("Rerun logging failed on frame {}: {e}", frame.index);
     }
 }
 
 fn log_frame_inner(rec: &RecordingStream, frame: &Frame, observations: &[Observation]) -> anyhow::Result<()> {
-    rec.set_time_sequence(TIMELINE, frame.index as i64);
     let k = frame.intrinsics;
     if let Some(pose) = frame.world_from_camera {
         let rotation = glam::Mat3::from(pose.matrix3);
@@ -156,4 +174,98 @@ pub fn palette_color(id: u32) -> [u8; 3] {
     };
     let m = v - c;
     [((r + m) * 255.0) as u8, ((g + m) * 255.0) as u8, ((b + m) * 255.0) as u8]
+}
+
+/// Logs the map every `log.map_every` frames: Gaussians, instance boxes and the rendered view.
+pub fn log_map(world: &mut World) {
+    let every = world.resource::<dgsg_components::Config>().log.map_every;
+    let frames = world.resource::<FeedStatus>().frames;
+    if every == 0 || frames % every as usize != 0 {
+        return;
+    }
+    if let Err(e) = log_map_now(world) {
+        tracing::warn!("Rerun map logging failed: {e}");
+    }
+}
+
+/// Logs the map as it is now (also called once at the end of a run).
+pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
+    use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0, rgb_from_sh0, sigmoid};
+    use dgsg_components::instance::InstanceId;
+    let Some(log) = world.get_resource::<RerunLog>().cloned() else { return Ok(()) };
+    let config = world.resource::<dgsg_components::Config>().log.clone();
+    let rec = &log.stream;
+    set_time(rec, world.resource::<FeedStatus>(), world.resource::<CurrentFrame>().frame.as_ref());
+    let mut ids = world.query::<(Entity, &InstanceId)>();
+    let id_of: std::collections::HashMap<Entity, u32> = ids.iter(world).map(|(e, id)| (e, id.0)).collect();
+    let mut query = world.query::<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, Option<&OfInstance>)>();
+    let mut centers = Vec::new();
+    let mut half_sizes = Vec::new();
+    let mut quats = Vec::new();
+    let mut colors = Vec::new();
+    let mut boxes: std::collections::BTreeMap<u32, ([f32; 3], [f32; 3])> = Default::default();
+    for (mean, scale, rotation, sh0, opacity, of) in query.iter(world) {
+        // Nearly transparent Gaussians would clutter the view without showing anything the render shows.
+        if sigmoid(opacity.0) < 0.05 || !mean.0.is_finite() {
+            continue;
+        }
+        let instance = of.and_then(|o| id_of.get(&o.0)).copied();
+        let color = match (config.color_by.as_str(), instance) {
+            ("instance", Some(id)) => palette_color(id),
+            ("instance", None) => [128, 128, 128],
+            _ => rgb_from_sh0(sh0.0).clamp(glam::Vec3::ZERO, glam::Vec3::ONE).to_array().map(|c| (c * 255.0) as u8),
+        };
+        let p = mean.0.to_array();
+        if let Some(id) = instance {
+            let b = boxes.entry(id).or_insert((p, p));
+            for c in 0..3 {
+                b.0[c] = b.0[c].min(p[c]);
+                b.1[c] = b.1[c].max(p[c]);
+            }
+        }
+        centers.push(p);
+        half_sizes.push(scale.0.exp().to_array());
+        let q = rotation.0.normalize();
+        quats.push(rerun::Quaternion::from_xyzw([q.x, q.y, q.z, q.w]));
+        colors.push(rerun::Color::from_rgb(color[0], color[1], color[2]));
+    }
+    if config.gaussians == "ellipsoids" {
+        rec.log(
+            "world/map/gaussians",
+            &rerun::Ellipsoids3D::from_centers_and_half_sizes(centers, half_sizes).with_quaternions(quats).with_colors(colors),
+        )?;
+    } else {
+        let radii: Vec<f32> = half_sizes.iter().map(|h| h.iter().copied().fold(0.0, f32::max)).collect();
+        rec.log("world/map/gaussians", &rerun::Points3D::new(centers).with_colors(colors).with_radii(radii))?;
+    }
+    let (box_centers, box_halves): (Vec<[f32; 3]>, Vec<[f32; 3]>) = boxes
+        .values()
+        .map(|(lo, hi)| ([0, 1, 2].map(|c| 0.5 * (lo[c] + hi[c])), [0, 1, 2].map(|c| 0.5 * (hi[c] - lo[c]))))
+        .unzip();
+    let labels: Vec<String> = boxes.keys().map(|id| format!("instance {id}")).collect();
+    let box_colors: Vec<rerun::Color> = boxes.keys().map(|&id| {
+        let [r, g, b] = palette_color(id);
+        rerun::Color::from_rgb(r, g, b)
+    }).collect();
+    rec.log(
+        "world/map/instances",
+        &rerun::Boxes3D::from_centers_and_half_sizes(box_centers, box_halves).with_labels(labels).with_colors(box_colors),
+    )?;
+    if config.render_view {
+        log_rendered_view(world, rec)?;
+    }
+    Ok(())
+}
+
+/// The map rendered at the current camera, beside the input image.
+fn log_rendered_view(world: &mut World, rec: &RecordingStream) -> anyhow::Result<()> {
+    use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
+    let Some(frame) = world.resource::<CurrentFrame>().frame.clone() else { return Ok(()) };
+    let Some(world_from_camera) = frame.world_from_camera else { return Ok(()) };
+    let params = dgsg_systems::evaluate::pack_gaussians(world);
+    let camera = SplatCamera { intrinsics: frame.intrinsics, world_from_camera };
+    let out = dgsg_systems::splat::CpuSplat.render(&params, None, &camera, &RenderOptions::default())?.images;
+    let rgb: Vec<u8> = out.color.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
+    rec.log("world/camera/image/render", &rerun::Image::from_rgb24(rgb, [out.width, out.height]))?;
+    Ok(())
 }

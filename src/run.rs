@@ -71,6 +71,9 @@ pub struct RunReport {
     pub config_hash: String,
     pub plugins: Vec<String>,
     pub dgsg_version: &'static str,
+    /// Written to `metrics.json`, not to `run.json`.
+    #[serde(skip)]
+    pub metrics: crate::metrics::Metrics,
 }
 
 /// Replays every session of `options.source` through `engine`, which the caller has set up (plug-ins,
@@ -117,7 +120,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     bar.finish_and_clear();
     #[cfg(feature = "rerun")]
     crate::logging::finish(engine)?;
-    let report = RunReport {
+    let mut report = RunReport {
         source: options.source.display().to_string(),
         frames: reports.iter().map(|r| r.frames).sum(),
         skipped: reports.iter().map(|r| r.skipped).sum(),
@@ -126,11 +129,28 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         config_hash: config.hash_hex(),
         plugins: engine.plugins().to_vec(),
         dgsg_version: env!("CARGO_PKG_VERSION"),
+        metrics: Default::default(),
     };
+    let scene = load_scene(&options.source)?;
+    report.metrics = crate::metrics::collect(engine, &report, scene.as_ref());
     if let Some(out) = &options.out {
         write_run_json(out, &report)?;
+        crate::metrics::write(out, &report.metrics).with_context(|| format!("writing {}", out.join("metrics.json").display()))?;
     }
     Ok(report)
+}
+
+/// The ground truth of a native sequence, when it has one.
+pub fn load_scene(source: &Path) -> anyhow::Result<Option<crate::sequence::SceneGroundTruth>> {
+    if !source.join(crate::sequence::MANIFEST).is_file() {
+        return Ok(None);
+    }
+    let manifest = crate::sources::native::read_manifest(source)?;
+    let Some(scene) = manifest.scene else { return Ok(None) };
+    let path = source.join(scene);
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let scene = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(Some(scene))
 }
 
 pub fn write_run_json(out: &Path, report: &RunReport) -> anyhow::Result<()> {

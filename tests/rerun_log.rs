@@ -46,10 +46,10 @@ fn halves(mut current: ResMut<CurrentFrame>) {
         .collect();
 }
 
-fn record(path: &Path) {
+fn record(path: &Path, config: dgsg_components::Config) {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), 4, 2);
-    let mut engine = Engine::new(fixture_config());
+    let mut engine = Engine::new(config);
     engine.replace_system("perceive", halves).unwrap();
     let config = engine.config().clone();
     let options = RunOptions {
@@ -67,7 +67,7 @@ fn record(path: &Path) {
 fn saved_recording_verifies_and_holds_the_frame_entities() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("nested/run.rrd");
-    record(&rrd);
+    record(&rrd, fixture_config());
     assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
 
     let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
@@ -82,11 +82,31 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
         "/world/camera/image/depth",
         "/world/camera/image/observations",
         "/world/camera/image/boxes",
+        "/world/camera/image/render",
+        "/world/map/gaussians",
+        "/world/map/instances",
     ] {
         assert!(text.lines().any(|l| l.contains(entity)), "entity {entity} not in the recording");
     }
-    for archetype in ["Pinhole", "Transform3D", "Image", "DepthImage", "SegmentationImage", "AnnotationContext", "Boxes2D"] {
+    for archetype in ["Pinhole", "Transform3D", "Image", "DepthImage", "SegmentationImage", "AnnotationContext", "Boxes2D", "Points3D", "Boxes3D"] {
         assert!(text.contains(archetype), "no {archetype} in the recording");
     }
     assert!(text.contains("index_name: frame"), "no `frame` timeline in the recording");
+    assert!(text.contains("index_name: session_frame"), "no `session_frame` timeline in the recording");
+}
+
+#[test]
+fn gaussians_can_be_logged_as_ellipsoids_coloured_by_instance() {
+    let dir = tempfile::tempdir().unwrap();
+    let rrd = dir.path().join("ellipsoids.rrd");
+    let mut config = fixture_config();
+    config.log.gaussians = "ellipsoids".into();
+    config.log.color_by = "instance".into();
+    config.log.map_every = 1;
+    record(&rrd, config);
+    let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
+    assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stderr));
+    let print = cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&print.stdout);
+    assert!(text.contains("Ellipsoids3D") && !text.contains("Points3D"), "ellipsoids expected");
 }

@@ -35,6 +35,7 @@ pub struct Config {
     pub lookat: LookAtConfig,
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
+    pub log: LogConfig,
 }
 
 /// Sparse probabilistic voxel grid (Sec. III-B).
@@ -312,6 +313,25 @@ impl Default for PerceptionConfig {
     }
 }
 
+/// What the Log stage sends to Rerun besides the frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Log the map (Gaussians, instance boxes, the rendered view) every this many frames; 0 never.
+    pub map_every: u32,
+    /// "points" (one coloured point per Gaussian) or "ellipsoids" (their 1σ shapes).
+    pub gaussians: String,
+    /// "rgb" (the Gaussians' colours) or "instance" (a colour per instance).
+    pub color_by: String,
+    /// Render the map at the camera and log it beside the input image.
+    pub render_view: bool,
+}
+impl Default for LogConfig {
+    fn default() -> Self {
+        Self { map_every: 5, gaussians: "points".into(), color_by: "rgb".into(), render_view: true }
+    }
+}
+
 impl Config {
     /// Parses TOML text; `origin` names the file in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
@@ -435,6 +455,12 @@ impl Config {
         }
         if !(self.source.tum_max_dt.is_finite() && self.source.tum_max_dt > 0.0) {
             return Err(err("source.tum_max_dt", self.source.tum_max_dt.to_string(), "a finite number > 0"));
+        }
+        if !["points", "ellipsoids"].contains(&self.log.gaussians.as_str()) {
+            return Err(err("log.gaussians", format!("\"{}\"", self.log.gaussians), "\"points\" or \"ellipsoids\""));
+        }
+        if !["rgb", "instance"].contains(&self.log.color_by.as_str()) {
+            return Err(err("log.color_by", format!("\"{}\"", self.log.color_by), "\"rgb\" or \"instance\""));
         }
         let backends = ["auto", "oracle", "none", "onnx"];
         if !backends.contains(&self.perception.backend.as_str()) {

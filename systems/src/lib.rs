@@ -5,6 +5,7 @@
 
 pub mod associate;
 pub mod densify;
+pub mod evaluate;
 pub mod ingest;
 pub mod integrate;
 pub mod loss;

@@ -1,0 +1,79 @@
+//! Evaluation helpers: the held-out views of a mapping session, and image metrics of the map rendered at
+//! given views (PSNR, SSIM with the loss's 11-tap Gaussian window).
+
+use bevy_ecs::prelude::*;
+use dgsg_components::gaussian::{LogScale, Mean, OpacityLogit, Rotation, Sh0};
+use dgsg_components::image::ColorImage;
+use dgsg_components::splat::{GaussianParams, RenderOptions, SplatBackend, SplatCamera};
+use dgsg_components::{Config, CurrentFrame};
+use rayon::prelude::*;
+
+/// A view with its ground-truth colour.
+#[derive(Clone, Debug)]
+pub struct EvalView {
+    pub frame_index: usize,
+    pub camera: SplatCamera,
+    pub color: ColorImage,
+}
+
+/// The held-out frames of the mapping session(s), kept for the end-of-run reconstruction metrics.
+#[derive(Resource, Default, Debug)]
+pub struct HeldOutViews(pub Vec<EvalView>);
+
+/// Keeps the current frame when it is held out. Runs in the mapping schedule only.
+pub fn keep_held_out_view(config: Res<Config>, current: Res<CurrentFrame>, mut views: ResMut<HeldOutViews>) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    let Some(world_from_camera) = frame.world_from_camera else { return };
+    if config.keyframe.is_held_out(frame.index) {
+        views.0.push(EvalView {
+            frame_index: frame.index,
+            camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
+            color: frame.color.clone(),
+        });
+    }
+}
+
+/// PSNR in dB of a render (clamped to [0, 1], as it would be displayed) against 8-bit ground truth.
+pub fn psnr(rendered: &[[f32; 3]], target: &ColorImage) -> f64 {
+    let mse = rendered
+        .iter()
+        .zip(&target.pixels)
+        .map(|(r, t)| (0..3).map(|c| (r[c].clamp(0.0, 1.0) as f64 - t[c] as f64 / 255.0).powi(2)).sum::<f64>())
+        .sum::<f64>()
+        / (3 * rendered.len().max(1)) as f64;
+    // A perfect render would give +∞; 100 dB stands for it so that means stay finite.
+    if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() }
+}
+
+/// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).
+pub fn view_metrics(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Option<(f64, f64)> {
+    if views.is_empty() {
+        return None;
+    }
+    let scores: Vec<(f64, f64)> = views
+        .par_iter()
+        .map(|view| {
+            let Ok(out) = renderer.render(params, None, &view.camera, &RenderOptions::default()) else { return (0.0, 0.0) };
+            let clamped: Vec<[f32; 3]> = out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect();
+            let target: Vec<[f32; 3]> = view.color.pixels.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect();
+            let (ssim, _) = crate::loss::ssim::ssim(&clamped, &target, view.color.width, view.color.height, None);
+            (psnr(&clamped, &view.color), ssim as f64)
+        })
+        .collect();
+    let n = scores.len() as f64;
+    Some((scores.iter().map(|s| s.0).sum::<f64>() / n, scores.iter().map(|s| s.1).sum::<f64>() / n))
+}
+
+/// Every Gaussian of the world packed for rendering.
+pub fn pack_gaussians(world: &mut World) -> GaussianParams {
+    let mut query = world.query::<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit)>();
+    let mut params = GaussianParams::default();
+    for (m, s, r, c, o) in query.iter(world) {
+        params.means.push(m.0.to_array());
+        params.log_scales.push(s.0.to_array());
+        params.rotations.push([r.0.w, r.0.x, r.0.y, r.0.z]);
+        params.sh0.push(c.0.to_array());
+        params.opacity_logits.push(o.0);
+    }
+    params
+}
