@@ -65,6 +65,7 @@ pub struct Engine {
     schedules: HashMap<SessionMode, Schedule>,
     mode: SessionMode,
     plugins: Vec<String>,
+    replaced: std::collections::HashSet<String>,
 }
 
 fn boxed<M>(systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static) -> SystemFactory {
@@ -87,13 +88,16 @@ impl Engine {
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
         let mut engine =
-            Self { world, orders, entries: Vec::new(), schedules: HashMap::new(), mode: SessionMode::Mapping, plugins: Vec::new() };
+            Self { world, orders, entries: Vec::new(), schedules: HashMap::new(), mode: SessionMode::Mapping, plugins: Vec::new(), replaced: Default::default() };
         engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
         engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
         engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
         engine.add_default_system("associate", Stage::Associate, dgsg_systems::associate::associate_observations);
         engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
+        engine.add_default_system("relabel", Stage::Densify, dgsg_systems::densify::relabel_observed_gaussians);
         engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
+        // After the Optimize stage's pruning has been applied.
+        engine.add_default_system("remove_pruned_instances", Stage::Graph, dgsg_systems::instances::remove_pruned_instances);
         engine.add_systems_to(SessionMode::Mapping, Stage::Log, dgsg_systems::evaluate::keep_held_out_view);
         engine
     }
@@ -174,6 +178,7 @@ impl Engine {
             .find(|e| e.name.as_deref() == Some(name))
             .ok_or_else(|| EngineError::UnknownSystem(name.to_string(), known))?;
         entry.factory = boxed(systems);
+        self.replaced.insert(name.to_string());
         self.schedules.clear();
         Ok(self)
     }
@@ -186,8 +191,14 @@ impl Engine {
         if self.entries.len() == before {
             return Err(EngineError::UnknownSystem(name.to_string(), known));
         }
+        self.replaced.insert(name.to_string());
         self.schedules.clear();
         Ok(self)
+    }
+
+    /// Whether the default system `name` was replaced or removed by a plug-in.
+    pub fn is_replaced(&self, name: &str) -> bool {
+        self.replaced.contains(name)
     }
 
     pub fn default_system_names(&self) -> Vec<String> {

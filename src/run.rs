@@ -91,6 +91,12 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         anyhow::bail!("this dgsg was built without the `rerun` feature; rebuild with default features to log to Rerun");
     }
     engine.finalize()?;
+    if !engine.world.contains_resource::<dgsg_components::backend::PerceptionBackend>() && !engine.is_replaced("perceive") {
+        tracing::warn!(
+            "no perception backend for {}: mapping without observations gives an uninstanced Gaussian map",
+            options.source.display()
+        );
+    }
     let mut reports = Vec::new();
     let total: usize = sessions.iter().map(|s| s.source.len()).sum();
     let bar = progress_bar(options.progress, total);

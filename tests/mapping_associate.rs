@@ -151,3 +151,56 @@ fn scoring_helpers_are_exact_on_small_cases() {
     fuse_feature(&mut fused, &[0.0, 1.0], f32::NAN);
     assert_eq!(fused.weight, 2.0);
 }
+
+#[test]
+fn an_instance_whose_gaussians_are_all_pruned_is_removed_with_its_votes() {
+    use dgsg_components::gaussian::OpacityLogit;
+    use dgsg_components::instance::InstanceIndex;
+    use dgsg_components::voxel::VoxelBlock;
+    let mut engine = run(Config::default(), 3);
+    // Make every Gaussian of one instance transparent; the next keyframe update prunes them.
+    let victim = {
+        let world = &mut engine.world;
+        let mut q = world.query::<(&OfInstance, &mut OpacityLogit)>();
+        let victim = q.iter(world).next().unwrap().0.0;
+        for (of, mut opacity) in q.iter_mut(world) {
+            if of.0 == victim {
+                opacity.0 = -20.0;
+            }
+        }
+        victim
+    };
+    let victim_id = engine.world.get::<InstanceId>(victim).unwrap().0;
+    // Frame 5 is a keyframe (δn = 5 after frame 0); its observations of the victim's plane then start a new
+    // instance, because the victim's votes are gone.
+    let (tx, rx) = crossbeam_channel::unbounded();
+    for i in 3..6 {
+        tx.send(FeedItem::Frame(Box::new(frame(i, -0.1 + 0.05 * i as f32)))).unwrap();
+    }
+    drop(tx);
+    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.run_feed(|_| {}).unwrap();
+    let world = &mut engine.world;
+    assert!(world.get_entity(victim).is_err(), "the emptied instance is despawned");
+    assert!(!world.resource::<InstanceIndex>().entities.contains_key(&victim_id));
+    let mut blocks = world.query::<&VoxelBlock>();
+    assert!(blocks.iter(world).all(|b| b.voxels.iter().all(|v| !v.candidate_ids.contains(&victim_id))));
+    let mut gaussians = world.query::<&OfInstance>();
+    assert!(gaussians.iter(world).all(|of| of.0 != victim));
+}
+
+#[test]
+fn without_perception_the_map_is_uninstanced() {
+    let mut engine = Engine::new(Config::default());
+    let (tx, rx) = crossbeam_channel::unbounded();
+    for i in 0..3 {
+        tx.send(FeedItem::Frame(Box::new(frame(i, 0.05 * i as f32)))).unwrap();
+    }
+    drop(tx);
+    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.run_feed(|_| {}).unwrap();
+    let world = &mut engine.world;
+    assert_eq!(world.query::<&InstanceId>().iter(world).count(), 0);
+    assert!(world.query::<&Mean>().iter(world).count() > 100);
+    assert_eq!(world.query::<&OfInstance>().iter(world).count(), 0);
+}

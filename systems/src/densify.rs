@@ -70,3 +70,35 @@ pub fn densify_new_voxels(
         voxel.gaussian = Some(gaussian.id());
     }
 }
+
+/// Keeps each re-observed Gaussian on the instance its voxel votes for now: when later views split what an
+/// early view merged, the Gaussians follow the voxel statistics to the instance that won.
+pub fn relabel_observed_gaussians(
+    mut commands: Commands,
+    frame_voxels: Res<FrameVoxels>,
+    index: Res<VoxelIndex>,
+    instances: Res<InstanceIndex>,
+    blocks: Query<&VoxelBlock>,
+    labels: Query<Option<&OfInstance>>,
+) {
+    let mut current: Option<(glam::IVec3, &VoxelBlock)> = None;
+    for observed in &frame_voxels.observed {
+        let (block, local) = block_and_local(observed.voxel);
+        let voxels = match current {
+            Some((b, v)) if b == block => v,
+            _ => {
+                let Some(v) = index.blocks.get(&block).and_then(|&e| blocks.get(e).ok()) else { continue };
+                current = Some((block, v));
+                v
+            }
+        };
+        let voxel = &voxels.voxels[VoxelBlock::voxel_index(local)];
+        let Some(gaussian) = voxel.gaussian else { continue };
+        let Some(&instance) = instances.entities.get(&voted_instance(voxel)) else { continue };
+        // Pruned Gaussians keep their voxel link as a tombstone; they are gone from the world.
+        let Ok(label) = labels.get(gaussian) else { continue };
+        if label.map(|l| l.0) != Some(instance) {
+            commands.entity(gaussian).insert(OfInstance(instance));
+        }
+    }
+}

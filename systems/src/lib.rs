@@ -7,6 +7,7 @@ pub mod associate;
 pub mod densify;
 pub mod evaluate;
 pub mod ingest;
+pub mod instances;
 pub mod integrate;
 pub mod loss;
 pub mod optim;
