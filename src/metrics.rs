@@ -45,7 +45,7 @@ impl Metrics {
 }
 
 /// Computes every metric the current capabilities support.
-pub fn collect(engine: &mut Engine, report: &RunReport, scene: Option<&SceneGroundTruth>) -> Metrics {
+pub fn collect(engine: &mut Engine, report: &RunReport, source: &Path, scene: Option<&SceneGroundTruth>) -> Metrics {
     let mut m = Metrics::default();
     let params = pack_gaussians(&mut engine.world);
     let cpu = dgsg_systems::splat::CpuSplat;
@@ -89,6 +89,20 @@ pub fn collect(engine: &mut Engine, report: &RunReport, scene: Option<&SceneGrou
         m.set("instances.gt_count", gt);
     }
 
+    // Semantic segmentation, against the mapping session's labelled ground-truth cloud.
+    if let Some(scene) = scene {
+        match semseg_scores(world, report, source, scene) {
+            Ok(Some(scores)) => {
+                m.set("semseg.macc", scores.macc);
+                m.set("semseg.miou", scores.miou);
+                m.set("semseg.fmiou", scores.fmiou);
+                m.set("semseg.primitives", scores.matched);
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!("semantic segmentation metrics skipped: {e}"),
+        }
+    }
+
     // Map size.
     let blocks = world.query::<&VoxelBlock>().iter(world).count();
     m.set("map.gaussians", params.len());
@@ -109,4 +123,53 @@ pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
     std::fs::create_dir_all(out)?;
     crate::atomic::write_json_atomic(&out.join("metrics.json"), &json!(metrics.0))?;
     Ok(())
+}
+
+/// The segmentation scores, or `None` when the sequence has no ground-truth cloud or no text encoder runs.
+fn semseg_scores(
+    world: &mut bevy_ecs::world::World,
+    report: &RunReport,
+    source: &Path,
+    scene: &SceneGroundTruth,
+) -> anyhow::Result<Option<crate::semseg::SegmentationScores>> {
+    use crate::semseg::{Confusion, PointGrid, classify};
+    use dgsg_components::backend::TextEncoderBackend;
+    use dgsg_components::gaussian::{Mean, OfInstance};
+    use dgsg_components::instance::FusedFeature;
+    let Some(mapping) = report.sessions.first().map(|s| s.name.clone()) else { return Ok(None) };
+    let Some(points_file) = scene.sessions.iter().find(|s| s.name == mapping).and_then(|s| s.points.clone()) else {
+        return Ok(None);
+    };
+    let Some(encoder) = world.get_resource::<TextEncoderBackend>() else { return Ok(None) };
+    let path = source.join(&points_file);
+    let points = crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    // Classes: the categories of the session's objects, walls, floor and ceiling excluded.
+    let mut classes: Vec<String> = scene
+        .objects
+        .iter()
+        .filter(|o| o.role != GtRole::Structure && o.sessions.contains(&mapping))
+        .map(|o| o.category.clone())
+        .collect();
+    classes.sort();
+    classes.dedup();
+    let class_features = classes.iter().map(|c| encoder.0.encode(c)).collect::<Result<Vec<_>, _>>()?;
+    let class_of_object: std::collections::HashMap<u32, Option<usize>> = scene
+        .objects
+        .iter()
+        .map(|o| (o.id, if o.role == GtRole::Structure { None } else { classes.iter().position(|c| *c == o.category) }))
+        .collect();
+    let labels: Vec<Option<usize>> = points.iter().map(|p| class_of_object.get(&p.instance).copied().flatten()).collect();
+    let grid = PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
+    let mut instances = world.query::<(bevy_ecs::entity::Entity, &FusedFeature)>();
+    let predicted: std::collections::HashMap<bevy_ecs::entity::Entity, usize> =
+        instances.iter(world).filter_map(|(e, f)| classify(&f.feature, &class_features).map(|c| (e, c))).collect();
+    let mut confusion = Confusion::new(classes.len());
+    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
+    for (mean, of) in gaussians.iter(world) {
+        let (Some(&pred), Some(nearest)) = (predicted.get(&of.0), grid.nearest(mean.0)) else { continue };
+        if let Some(gt) = labels[nearest] {
+            confusion.add(gt, pred);
+        }
+    }
+    Ok(Some(confusion.scores()))
 }

@@ -138,7 +138,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         metrics: Default::default(),
     };
     let scene = load_scene(&options.source)?;
-    report.metrics = crate::metrics::collect(engine, &report, scene.as_ref());
+    report.metrics = crate::metrics::collect(engine, &report, &options.source, scene.as_ref());
     if let Some(out) = &options.out {
         write_run_json(out, &report)?;
         crate::metrics::write(out, &report.metrics).with_context(|| format!("writing {}", out.join("metrics.json").display()))?;
