@@ -12,6 +12,7 @@ pub mod oracle;
 pub mod metrics;
 pub mod run;
 pub mod scenario;
+pub mod semseg;
 pub mod sequence;
 pub mod sources;
 

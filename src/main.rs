@@ -18,7 +18,8 @@ struct Cli {
 enum Command {
     /// Replay a recording through the frame loop and print per-stage timings.
     Run {
-        /// A dgsg sequence folder, a Replica (NICE-SLAM layout) folder, a ScanNet export or a TUM RGB-D folder.
+        /// A dgsg sequence folder, a scenario file (.toml, generated once into the cache), a Replica (NICE-SLAM
+        /// layout) folder, a ScanNet export or a TUM RGB-D folder.
         source: PathBuf,
         /// TOML file overriding parameters (see `dgsg config`).
         #[arg(long)]
@@ -32,11 +33,34 @@ enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// The paper's ablation: association without the rendered-mask IoU term (λ2 = 0).
+        #[arg(long)]
+        ablate_mask_iou: bool,
     },
     /// Print the effective configuration as TOML.
     Config {
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Synthetic scenarios (scenarios/*.toml).
+    Scenario {
+        #[command(subcommand)]
+        command: ScenarioCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum ScenarioCommand {
+    /// Render a scenario file into a dgsg sequence folder with full ground truth.
+    Generate {
+        /// The scenario file (TOML).
+        file: PathBuf,
+        /// Output folder; an existing dgsg sequence there is replaced.
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
 }
 
@@ -69,12 +93,47 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             print!("{}", load_config(config.as_ref())?.to_toml());
             Ok(())
         }
-        Command::Run { source, config, rerun, out, quiet } => {
-            let config = load_config(config.as_ref())?;
+        Command::Scenario { command: ScenarioCommand::Generate { file, out, quiet } } => {
+            let report = dgsg::scenario::write::generate_file(&file, &out, !quiet)?;
+            println!(
+                "wrote {}: {} sessions, {} frames, {} objects, {} queries, {} ground-truth points in {:.1} s",
+                report.dir.display(),
+                report.sessions,
+                report.frames,
+                report.objects,
+                report.queries,
+                report.points,
+                report.seconds
+            );
+            Ok(())
+        }
+        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou } => {
+            let mut config = load_config(config.as_ref())?;
+            if ablate_mask_iou {
+                config.association.lambda_iou = 0.0;
+            }
+            if config.perception.backend == "onnx" {
+                anyhow::bail!("perception.backend = \"onnx\" is not available yet in this build; use \"oracle\" or \"none\"");
+            }
+            // A scenario file replays its generated sequence, rendered once per file content.
+            let source = if source.extension().is_some_and(|e| e == "toml") {
+                dgsg::scenario::ensure_generated(&source)?
+            } else {
+                source
+            };
             let mut engine = Engine::new(config.clone());
+            let backend = config.perception.backend.as_str();
+            let oracle = matches!(backend, "auto" | "oracle") && dgsg::oracle::install_oracle(&mut engine, &source)?;
+            if backend == "oracle" && !oracle {
+                anyhow::bail!(
+                    "perception.backend = \"oracle\" needs a dgsg sequence with ground-truth instance images; {} has none",
+                    source.display()
+                );
+            }
             let options = RunOptions { source: source.clone(), config, rerun, out: out.clone(), progress: !quiet };
             let report = replay(&mut engine, &options).with_context(|| format!("replaying {}", source.display()))?;
             println!("{}", report.timings.table());
+            println!("{}", report.metrics.table());
             if report.skipped > 0 {
                 println!("{} frames skipped (see run.json for reasons)", report.skipped);
             }

@@ -62,12 +62,14 @@ pub enum SceneChange {
     Add { object: u32 },
 }
 
-/// The paper's three roles, as ground truth.
+/// The paper's three roles, as ground truth, and `Structure` for walls, floor and ceiling (which have
+/// instance ids but are no scene-graph nodes; metrics exclude them).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 pub enum GtRole {
     Asset,
     Standalone,
     Ordinary,
+    Structure,
 }
 
 /// `scene.json`: every object of the scenario with its ground truth.
@@ -77,6 +79,39 @@ pub struct SceneGroundTruth {
     pub room_min: [f32; 3],
     pub room_max: [f32; 3],
     pub objects: Vec<GtObject>,
+    /// The sessions in replay order, with their ground-truth point clouds.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub sessions: Vec<GtSession>,
+}
+
+impl SceneGroundTruth {
+    pub fn object(&self, id: u32) -> Option<&GtObject> {
+        self.objects.iter().find(|o| o.id == id)
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GtSession {
+    pub name: String,
+    /// Labelled surface points of this session's scene (`gt_points.ply`), relative to the sequence root.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub points: Option<String>,
+}
+
+/// Where an object is in one session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GtObjectState {
+    pub session: String,
+    pub aabb_min: [f32; 3],
+    pub aabb_max: [f32; 3],
+    /// Centre of the object's footprint on its bottom face, world.
+    pub position: [f32; 3],
+    /// Rotation about Z, radians.
+    pub yaw: f32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent: Option<u32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub relation: Option<String>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -96,6 +131,44 @@ pub struct GtObject {
     pub relation: Option<String>,
     /// Names of the sessions in which the object exists.
     pub sessions: Vec<String>,
+    /// The generator's shape (box, cylinder, table, …), when generated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shape: Option<String>,
+    /// Main sRGB colour in [0, 1], when generated.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color: Option<[f32; 3]>,
+    /// Extent in the object's own frame (before its yaw), metres, when generated. Unlike the world
+    /// AABB it does not grow when the object turns, so "largest" and "tallest" compare objects themselves.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub size: Option<[f32; 3]>,
+    /// Per session in which it exists: bounds, pose and parent there (the fields above are those of its
+    /// first session).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub states: Vec<GtObjectState>,
+}
+
+impl GtObject {
+    /// The object's state in `session`; `None` when it does not exist there. Objects written without
+    /// per-session states exist with their top-level bounds in the sessions they list.
+    pub fn state_in(&self, session: &str) -> Option<GtObjectState> {
+        if let Some(s) = self.states.iter().find(|s| s.session == session) {
+            return Some(s.clone());
+        }
+        if !self.states.is_empty() || !self.sessions.iter().any(|s| s == session) {
+            return None;
+        }
+        let min = glam::Vec3::from(self.aabb_min);
+        let max = glam::Vec3::from(self.aabb_max);
+        Some(GtObjectState {
+            session: session.to_string(),
+            aabb_min: self.aabb_min,
+            aabb_max: self.aabb_max,
+            position: [(min.x + max.x) * 0.5, (min.y + max.y) * 0.5, min.z],
+            yaw: 0.0,
+            parent: self.parent,
+            relation: self.relation.clone(),
+        })
+    }
 }
 
 /// `queries.json`.
@@ -169,16 +242,33 @@ pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Option<Affine3A> {
 
 /// Writes a colour PNG atomically.
 pub fn write_color_png(path: &Path, image: &dgsg_components::image::ColorImage) -> Result<(), image::ImageError> {
-    let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
-    let buffer = image::RgbImage::from_raw(image.width, image.height, flat).expect("buffer sized by the image");
-    encode_png_atomic(path, |w| buffer.write_to(w, image::ImageFormat::Png))
+    let bytes = color_png_bytes(image)?;
+    write_atomic(path, &bytes).map_err(image::ImageError::IoError)
 }
 
 /// Writes a 16-bit grey PNG atomically (depth in stored units, or instance ids).
 pub fn write_u16_png(path: &Path, width: u32, height: u32, values: &[u16]) -> Result<(), image::ImageError> {
+    let bytes = u16_png_bytes(width, height, values)?;
+    write_atomic(path, &bytes).map_err(image::ImageError::IoError)
+}
+
+/// A colour image encoded as PNG, for writers that stage a whole folder and rename it into place (and so
+/// need no per-file atomic write).
+pub fn color_png_bytes(image: &dgsg_components::image::ColorImage) -> Result<Vec<u8>, image::ImageError> {
+    let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
+    let buffer = image::RgbImage::from_raw(image.width, image.height, flat).expect("buffer sized by the image");
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    buffer.write_to(&mut cursor, image::ImageFormat::Png)?;
+    Ok(cursor.into_inner())
+}
+
+/// 16-bit grey values encoded as PNG.
+pub fn u16_png_bytes(width: u32, height: u32, values: &[u16]) -> Result<Vec<u8>, image::ImageError> {
     let buffer = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_raw(width, height, values.to_vec())
         .expect("buffer sized by the image");
-    encode_png_atomic(path, |w| buffer.write_to(w, image::ImageFormat::Png))
+    let mut cursor = std::io::Cursor::new(Vec::new());
+    buffer.write_to(&mut cursor, image::ImageFormat::Png)?;
+    Ok(cursor.into_inner())
 }
 
 /// Depth in metres to stored units, saturating; invalid (≤ 0 or non-finite) becomes 0.
@@ -187,15 +277,6 @@ pub fn depth_to_units(depth: &[f32], depth_scale: f32) -> Vec<u16> {
         .iter()
         .map(|&d| if d.is_finite() && d > 0.0 { (d * depth_scale).round().clamp(0.0, 65535.0) as u16 } else { 0 })
         .collect()
-}
-
-fn encode_png_atomic(
-    path: &Path,
-    encode: impl FnOnce(&mut std::io::Cursor<Vec<u8>>) -> Result<(), image::ImageError>,
-) -> Result<(), image::ImageError> {
-    let mut cursor = std::io::Cursor::new(Vec::new());
-    encode(&mut cursor)?;
-    write_atomic(path, &cursor.into_inner()).map_err(image::ImageError::IoError)
 }
 
 /// Writes the manifest atomically.

@@ -12,6 +12,7 @@ pub mod image;
 pub mod instance;
 pub mod keyframe;
 pub mod messages;
+pub mod splat;
 pub mod stage;
 pub mod timing;
 pub mod voxel;

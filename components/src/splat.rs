@@ -1,0 +1,305 @@
+//! The differentiable Gaussian rasterizer's data and backend trait.
+//!
+//! Everything a backend (the CPU reference in `dgsg-systems::splat`, a wgpu backend later) reads or writes is
+//! plain structure-of-arrays data defined here, so both implement [`SplatBackend`] with the same stage
+//! boundaries: project (cull, 2D conic, depth, tile extent) → sort by depth → tile intersections → stable sort by
+//! tile → tile ranges → rasterize 16×16 tiles front to back; and the backward pass in reverse.
+//!
+//! Conventions: OpenCV camera (x right, y down, z forward), pixel centres at +0.5, poses camera-to-world
+//! (`world_from_camera`). Gradients are named `v_x` for ∂L/∂x.
+//!
+//! Camera-pose gradients are with respect to the SE(3) tangent δ = (ρ, φ) (translation first, then rotation,
+//! both expressed in the camera frame) of the right perturbation
+//! `world_from_camera ← world_from_camera · exp(δ)`, evaluated at δ = 0.
+
+use std::any::Any;
+
+use glam::{Affine3A, Vec3};
+
+use crate::frame::Intrinsics;
+use crate::gaussian::SH_C0;
+
+/// Side of the square screen tiles every backend rasterizes, in pixels.
+pub const TILE_SIZE: u32 = 16;
+
+/// `RenderOutput::dominant` where no Gaussian contributed to a pixel.
+pub const NO_GAUSSIAN: u32 = u32::MAX;
+
+/// Gaussian parameters as contiguous arrays (structure of arrays), index = Gaussian.
+///
+/// Parameters are stored before activation: `log_scales` (natural log of the per-axis standard deviation,
+/// metres), `rotations` as `[w, x, y, z]` (renderers normalize, so the norm is free), `sh0` with
+/// rgb = 0.5 + SH_C0·sh0, `opacity_logits` before the sigmoid.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianParams {
+    pub means: Vec<[f32; 3]>,
+    pub log_scales: Vec<[f32; 3]>,
+    pub rotations: Vec<[f32; 4]>,
+    pub sh0: Vec<[f32; 3]>,
+    pub opacity_logits: Vec<f32>,
+}
+
+impl GaussianParams {
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            means: Vec::with_capacity(n),
+            log_scales: Vec::with_capacity(n),
+            rotations: Vec::with_capacity(n),
+            sh0: Vec::with_capacity(n),
+            opacity_logits: Vec::with_capacity(n),
+        }
+    }
+
+    /// Number of Gaussians (the length of `means`; see [`GaussianParams::consistent`]).
+    pub fn len(&self) -> usize {
+        self.means.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.means.is_empty()
+    }
+
+    /// All arrays have the same length.
+    pub fn consistent(&self) -> bool {
+        let n = self.means.len();
+        self.log_scales.len() == n && self.rotations.len() == n && self.sh0.len() == n && self.opacity_logits.len() == n
+    }
+
+    /// Appends one Gaussian given its activated colour (rgb) and opacity in (0, 1).
+    pub fn push(&mut self, mean: Vec3, log_scale: Vec3, rotation_wxyz: [f32; 4], rgb: Vec3, opacity: f32) {
+        self.means.push(mean.to_array());
+        self.log_scales.push(log_scale.to_array());
+        self.rotations.push(rotation_wxyz);
+        self.sh0.push(((rgb - Vec3::splat(0.5)) / SH_C0).to_array());
+        self.opacity_logits.push((opacity / (1.0 - opacity)).ln());
+    }
+
+    /// The Gaussians listed in `indices`, in that order (e.g. a subset, or the kept ones after pruning).
+    pub fn gather(&self, indices: &[u32]) -> Self {
+        let pick = |i: &u32| *i as usize;
+        Self {
+            means: indices.iter().map(|i| self.means[pick(i)]).collect(),
+            log_scales: indices.iter().map(|i| self.log_scales[pick(i)]).collect(),
+            rotations: indices.iter().map(|i| self.rotations[pick(i)]).collect(),
+            sh0: indices.iter().map(|i| self.sh0[pick(i)]).collect(),
+            opacity_logits: indices.iter().map(|i| self.opacity_logits[pick(i)]).collect(),
+        }
+    }
+
+    /// Appends all Gaussians of `other`.
+    pub fn extend_from(&mut self, other: &GaussianParams) {
+        self.means.extend_from_slice(&other.means);
+        self.log_scales.extend_from_slice(&other.log_scales);
+        self.rotations.extend_from_slice(&other.rotations);
+        self.sh0.extend_from_slice(&other.sh0);
+        self.opacity_logits.extend_from_slice(&other.opacity_logits);
+    }
+}
+
+/// ∂L/∂(Gaussian parameters), laid out like [`GaussianParams`]. Culled Gaussians have exactly zero gradients.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianGrads {
+    pub v_means: Vec<[f32; 3]>,
+    pub v_log_scales: Vec<[f32; 3]>,
+    /// With respect to the stored (unnormalized) `[w, x, y, z]`.
+    pub v_rotations: Vec<[f32; 4]>,
+    pub v_sh0: Vec<[f32; 3]>,
+    pub v_opacity_logits: Vec<f32>,
+}
+
+impl GaussianGrads {
+    pub fn zeros(n: usize) -> Self {
+        Self {
+            v_means: vec![[0.0; 3]; n],
+            v_log_scales: vec![[0.0; 3]; n],
+            v_rotations: vec![[0.0; 4]; n],
+            v_sh0: vec![[0.0; 3]; n],
+            v_opacity_logits: vec![0.0; n],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.v_means.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.v_means.is_empty()
+    }
+}
+
+/// A pinhole camera: intrinsics (with the image size) and the camera-to-world pose.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SplatCamera {
+    pub intrinsics: Intrinsics,
+    pub world_from_camera: Affine3A,
+}
+
+/// The numerical constants of the rasterizer. The defaults are the reference 3DGS values.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RasterSettings {
+    /// Gaussians whose camera-space depth is below this are culled, metres.
+    pub near: f32,
+    /// Added to the diagonal of every 2D covariance, px²: a pixel-sized low-pass filter that keeps conics of
+    /// sub-pixel Gaussians bounded.
+    pub blur: f32,
+    /// A Gaussian is skipped at pixels where its alpha is below this. Also sets each Gaussian's screen extent
+    /// (the ellipse where opacity·G = alpha_min), so the image does not depend on the tiling.
+    pub alpha_min: f32,
+    /// Alpha is clamped to this so that transmittance stays invertible in the backward pass.
+    pub alpha_max: f32,
+    /// A pixel stops blending once its transmittance would fall below this.
+    pub transmittance_min: f32,
+    /// Screen-space tangent clamp of the EWA Jacobian, as a multiple of the field of view's half-tangent on
+    /// each side: keeps the affine approximation sane for Gaussians far outside the frustum.
+    pub frustum_clamp: f32,
+}
+
+impl Default for RasterSettings {
+    fn default() -> Self {
+        Self { near: 0.01, blur: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, transmittance_min: 1e-4, frustum_clamp: 1.3 }
+    }
+}
+
+/// What to render besides the Gaussians.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RenderOptions {
+    /// Colour behind the Gaussians, composited with the final transmittance. Depth has background 0.
+    pub background: [f32; 3],
+    pub settings: RasterSettings,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        Self { background: [0.0; 3], settings: RasterSettings::default() }
+    }
+}
+
+/// Row-major render images, `pixels[y * width + x]`.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct RenderOutput {
+    pub width: u32,
+    pub height: u32,
+    /// C = Σ wᵢ cᵢ + T·background with wᵢ = αᵢ Tᵢ. Not clamped (see `dgsg_systems::splat`).
+    pub color: Vec<[f32; 3]>,
+    /// D = Σ wᵢ zᵢ, camera-space depth of the means; not normalized by alpha.
+    pub depth: Vec<f32>,
+    /// 1 − T, T the final transmittance.
+    pub alpha: Vec<f32>,
+    /// Index (into the `GaussianParams` rendered) of the Gaussian with the largest weight wᵢ at each pixel,
+    /// the front-most on ties; [`NO_GAUSSIAN`] where none contributed.
+    pub dominant: Vec<u32>,
+}
+
+impl RenderOutput {
+    /// Per-pixel label of the dominant Gaussian: `label_of_gaussian[dominant]`, or `no_label` where no Gaussian
+    /// contributed or the dominant index is outside `label_of_gaussian`.
+    pub fn label_image(&self, label_of_gaussian: &[u32], no_label: u32) -> Vec<u32> {
+        self.dominant.iter().map(|&g| label_of_gaussian.get(g as usize).copied().unwrap_or(no_label)).collect()
+    }
+}
+
+/// ∂L/∂(render images), one entry per pixel, laid out like [`RenderOutput`].
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct ImageGrads {
+    pub v_color: Vec<[f32; 3]>,
+    pub v_depth: Vec<f32>,
+    pub v_alpha: Vec<f32>,
+}
+
+impl ImageGrads {
+    pub fn zeros(width: u32, height: u32) -> Self {
+        let n = width as usize * height as usize;
+        Self { v_color: vec![[0.0; 3]; n], v_depth: vec![0.0; n], v_alpha: vec![0.0; n] }
+    }
+}
+
+/// The backward pass's result.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct SplatGrads {
+    pub gaussians: GaussianGrads,
+    /// ∂L/∂δ for `world_from_camera · exp(δ)`, δ = (ρx, ρy, ρz, φx, φy, φz) in the camera frame.
+    pub v_pose: [f32; 6],
+}
+
+/// What a backend keeps from a forward pass for its backward pass (projected splats, tile lists, per-pixel
+/// transmittance...). Opaque to callers; each backend downcasts its own type.
+pub struct SavedForward(pub Box<dyn Any + Send + Sync>);
+
+impl std::fmt::Debug for SavedForward {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("SavedForward(..)")
+    }
+}
+
+/// A forward pass: its images and what its backward pass needs.
+#[derive(Debug)]
+pub struct Rendered {
+    pub images: RenderOutput,
+    pub saved: SavedForward,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum SplatError {
+    #[error("splat: {what} has {got} entries, expected {expected}")]
+    Length { what: &'static str, got: usize, expected: usize },
+    #[error("splat: invalid intrinsics {0:?} (positive size and focal lengths, finite centre)")]
+    Intrinsics(Intrinsics),
+    #[error("splat: subset index {index} is out of range for {len} Gaussians")]
+    SubsetIndex { index: u32, len: usize },
+    #[error("splat: invalid raster settings: {0}")]
+    Settings(String),
+    #[error("splat: the saved forward pass was made by another backend than {0}")]
+    ForeignSavedState(String),
+}
+
+/// A differentiable Gaussian rasterizer. Implementations must be deterministic: the same inputs give
+/// bit-identical images and gradients.
+pub trait SplatBackend: Send + Sync {
+    fn name(&self) -> &str;
+
+    /// Renders the Gaussians of `gaussians` listed in `subset` (all when `None`). Only the listed Gaussians
+    /// are projected; duplicates in the list render once, and the list's order does not matter.
+    fn render(
+        &self,
+        gaussians: &GaussianParams,
+        subset: Option<&[u32]>,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Rendered, SplatError>;
+
+    /// Gradients of a scalar loss given its gradients with respect to the images of `rendered`, which must
+    /// come from this backend's `render` of the same `gaussians`.
+    fn backward(
+        &self,
+        gaussians: &GaussianParams,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError>;
+
+    /// Alpha (1 − T) of the listed Gaussians alone, projecting only those: the rendered mask of an instance.
+    fn render_subset_alpha(
+        &self,
+        gaussians: &GaussianParams,
+        subset: &[u32],
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Vec<f32>, SplatError> {
+        Ok(self.render(gaussians, Some(subset), camera, options)?.images.alpha)
+    }
+
+    /// Per-pixel label (`label_of_gaussian[i]`, e.g. an instance id) of the Gaussian with the largest weight
+    /// wᵢ at that pixel; `no_label` where none contributed.
+    fn render_labels(
+        &self,
+        gaussians: &GaussianParams,
+        label_of_gaussian: &[u32],
+        no_label: u32,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Vec<u32>, SplatError> {
+        if label_of_gaussian.len() != gaussians.len() {
+            return Err(SplatError::Length { what: "label_of_gaussian", got: label_of_gaussian.len(), expected: gaussians.len() });
+        }
+        Ok(self.render(gaussians, None, camera, options)?.images.label_image(label_of_gaussian, no_label))
+    }
+}

@@ -1,0 +1,114 @@
+//! CPU rasterizer throughput: forward, and forward + backward, at 320×240 and 640×480 with 10⁴, 10⁵ and 10⁶
+//! Gaussians.
+//!
+//! The synthetic scene (seeded, identical at every resolution): camera at the origin looking down +z with
+//! fx = fy = 0.8·width (a 64° horizontal field of view), principal point at the centre. Means uniform in the
+//! view frustum between 2 and 6 m depth (the image widened by 10 % on every side); per-axis scales
+//! log-uniform in [1 cm, 4 cm]; uniformly random rotations; opacities uniform in [0.2, 0.9]; colours uniform
+//! in [0, 1]. Gradient images are fixed pseudo-random values in [−1, 1].
+//!
+//! Run with `cargo bench -p dgsg-systems --bench splat`. Each benchmark prints its work counts (visible
+//! Gaussians, tile intersections, Gaussian–pixel evaluations of the forward kernel) once; the throughput
+//! criterion reports for `forward` is evaluations per second.
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
+use dgsg_components::frame::Intrinsics;
+use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
+use dgsg_systems::splat::{backward, forward};
+use glam::{Affine3A, Quat, Vec3};
+
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    fn range(&mut self, lo: f32, hi: f32) -> f32 {
+        lo + (hi - lo) * self.next()
+    }
+}
+
+/// Normalized camera (width 1): the scene is defined in angles and metres, not pixels.
+const FOCAL_PER_WIDTH: f32 = 0.8;
+
+fn scene(n: usize) -> GaussianParams {
+    let mut rng = SplitMix(0x5eed);
+    let aspect = 0.75;
+    let mut p = GaussianParams::with_capacity(n);
+    for _ in 0..n {
+        let z = rng.range(2.0, 6.0);
+        // Tangents of the widened frustum: half width 0.5·1.2 over focal 0.8.
+        let x = rng.range(-0.6, 0.6) / FOCAL_PER_WIDTH * z;
+        let y = rng.range(-0.6, 0.6) * aspect / FOCAL_PER_WIDTH * z;
+        let log_scale = Vec3::new(rng.range(0.01f32.ln(), 0.04f32.ln()), rng.range(0.01f32.ln(), 0.04f32.ln()), rng.range(0.01f32.ln(), 0.04f32.ln()));
+        // Uniform rotation (Shoemake).
+        let (u1, u2, u3) = (rng.next(), rng.range(0.0, std::f32::consts::TAU), rng.range(0.0, std::f32::consts::TAU));
+        let q = Quat::from_xyzw((1.0 - u1).sqrt() * u2.sin(), (1.0 - u1).sqrt() * u2.cos(), u1.sqrt() * u3.sin(), u1.sqrt() * u3.cos());
+        let rgb = Vec3::new(rng.next(), rng.next(), rng.next());
+        p.push(Vec3::new(x, y, z), log_scale, [q.w, q.x, q.y, q.z], rgb, rng.range(0.2, 0.9));
+    }
+    p
+}
+
+fn camera(width: u32, height: u32) -> SplatCamera {
+    let f = FOCAL_PER_WIDTH * width as f32;
+    SplatCamera {
+        intrinsics: Intrinsics { width, height, fx: f, fy: f, cx: width as f32 / 2.0, cy: height as f32 / 2.0 },
+        world_from_camera: Affine3A::IDENTITY,
+    }
+}
+
+fn gradient_images(width: u32, height: u32) -> ImageGrads {
+    let mut rng = SplitMix(7);
+    let n = (width * height) as usize;
+    ImageGrads {
+        v_color: (0..n).map(|_| [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]).collect(),
+        v_depth: (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
+        v_alpha: (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
+    }
+}
+
+fn rasterizer(c: &mut Criterion) {
+    let options = RenderOptions::default();
+    let mut group = c.benchmark_group("splat_cpu");
+    // Flat sampling: every sample runs the same number of iterations, so 10 samples of a 10⁶ render take
+    // seconds, not the minutes of criterion's default linear ramp.
+    group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_millis(500));
+    for n in [10_000usize, 100_000, 1_000_000] {
+        let params = scene(n);
+        group.measurement_time(Duration::from_secs(if n >= 1_000_000 { 8 } else { 3 }));
+        for (width, height) in [(320u32, 240u32), (640, 480)] {
+            let cam = camera(width, height);
+            let v = gradient_images(width, height);
+            let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+            let stats = saved.stats;
+            eprintln!(
+                "{width}x{height} n={n}: visible {} intersections {} evaluations {}",
+                stats.visible, stats.intersections, stats.evaluations
+            );
+            let id = format!("{width}x{height}/{n}");
+            group.throughput(Throughput::Elements(stats.evaluations));
+            group.bench_function(BenchmarkId::new("forward", &id), |b| {
+                b.iter(|| black_box(forward(black_box(&params), None, &cam, &options).unwrap()))
+            });
+            group.bench_function(BenchmarkId::new("forward_backward", &id), |b| {
+                b.iter(|| {
+                    let (_, saved) = forward(black_box(&params), None, &cam, &options).unwrap();
+                    black_box(backward(&params, &saved, &v).unwrap())
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, rasterizer);
+criterion_main!(benches);

@@ -1,0 +1,132 @@
+//! SSIM with an 11-tap Gaussian window (σ = 1.5), C1 = 0.01², C2 = 0.03², per channel, and its gradient.
+//!
+//! Padding: "same" size with zeros outside the image — the convolution the reference 3DGS training loss uses
+//! (`conv2d(..., padding = 5)`), so the loss matches the one the paper's weights were tuned with. The value is
+//! the mean of the SSIM map over the counted pixels and the three channels. (Evaluation code that wants the
+//! "valid" convention can crop the map; this module is the training loss.)
+//!
+//! Gradient: with μx = G∗x, Exx = G∗x², Exy = G∗xy, σx² = Exx − μx², σxy = Exy − μxμy and
+//! S = (2μxμy + C1)(2σxy + C2) / ((μx² + μy² + C1)(σx² + σy² + C2)), the mean's gradient is
+//! ∂/∂x = G∗(w·∂S/∂μx) + 2x·G∗(w·∂S/∂Exx) + y·G∗(w·∂S/∂Exy), w the per-pixel weight of the mean; the adjoint
+//! of a zero-padded convolution with a symmetric kernel is the same convolution.
+
+use rayon::prelude::*;
+
+use super::{check_len, counts};
+
+pub const WINDOW: usize = 11;
+pub const SIGMA: f32 = 1.5;
+pub const C1: f32 = 0.01 * 0.01;
+pub const C2: f32 = 0.03 * 0.03;
+const HALF: usize = WINDOW / 2;
+
+/// The normalized 1D window; the 2D window is its outer product.
+pub fn window() -> [f32; WINDOW] {
+    let mut w = [0.0f32; WINDOW];
+    for (i, v) in w.iter_mut().enumerate() {
+        let d = i as f32 - HALF as f32;
+        *v = (-d * d / (2.0 * SIGMA * SIGMA)).exp();
+    }
+    let sum: f32 = w.iter().sum();
+    w.map(|v| v / sum)
+}
+
+/// Separable zero-padded "same" Gaussian blur of one plane.
+pub fn blur(src: &[f32], width: usize, height: usize) -> Vec<f32> {
+    let w = window();
+    let mut horizontal = vec![0.0f32; src.len()];
+    horizontal.par_chunks_mut(width).zip(src.par_chunks(width)).for_each(|(out, row)| {
+        for x in 0..width {
+            let mut acc = 0.0;
+            for (k, wk) in w.iter().enumerate() {
+                let xs = x as isize + k as isize - HALF as isize;
+                if xs >= 0 && (xs as usize) < width {
+                    acc += wk * row[xs as usize];
+                }
+            }
+            out[x] = acc;
+        }
+    });
+    let mut out = vec![0.0f32; src.len()];
+    out.par_chunks_mut(width).enumerate().for_each(|(y, row)| {
+        for (k, wk) in w.iter().enumerate() {
+            let ys = y as isize + k as isize - HALF as isize;
+            if ys < 0 || ys as usize >= height {
+                continue;
+            }
+            let src_row = &horizontal[ys as usize * width..(ys as usize + 1) * width];
+            for (o, s) in row.iter_mut().zip(src_row) {
+                *o += wk * s;
+            }
+        }
+    });
+    out
+}
+
+/// Mean SSIM (not 1 − SSIM) over counted pixels and channels, and its gradient with respect to `rendered`.
+///
+/// # Panics
+/// When the slices do not all have `width * height` pixels.
+pub fn ssim(
+    rendered: &[[f32; 3]],
+    target: &[[f32; 3]],
+    width: u32,
+    height: u32,
+    mask: Option<&[bool]>,
+) -> (f32, Vec<[f32; 3]>) {
+    let (w, h) = (width as usize, height as usize);
+    let n = w * h;
+    check_len("rendered", rendered.len(), n);
+    check_len("target", target.len(), n);
+    if let Some(m) = mask {
+        check_len("mask", m.len(), n);
+    }
+    let pixels = (0..n).filter(|&p| counts(mask, p)).count();
+    let mut grad = vec![[0.0f32; 3]; n];
+    if pixels == 0 {
+        return (0.0, grad);
+    }
+    let weight = 1.0 / (3 * pixels) as f32;
+    let mut total = 0.0f64;
+    for ch in 0..3 {
+        let x: Vec<f32> = rendered.iter().map(|c| c[ch]).collect();
+        let y: Vec<f32> = target.iter().map(|c| c[ch]).collect();
+        let mu_x = blur(&x, w, h);
+        let mu_y = blur(&y, w, h);
+        let e_xx = blur(&x.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
+        let e_yy = blur(&y.iter().map(|v| v * v).collect::<Vec<_>>(), w, h);
+        let e_xy = blur(&x.iter().zip(&y).map(|(a, b)| a * b).collect::<Vec<_>>(), w, h);
+        let mut d_mu = vec![0.0f32; n];
+        let mut d_xx = vec![0.0f32; n];
+        let mut d_xy = vec![0.0f32; n];
+        for p in 0..n {
+            if !counts(mask, p) {
+                continue;
+            }
+            let (mx, my) = (mu_x[p], mu_y[p]);
+            let sxx = e_xx[p] - mx * mx;
+            let syy = e_yy[p] - my * my;
+            let sxy = e_xy[p] - mx * my;
+            let a1 = 2.0 * mx * my + C1;
+            let a2 = 2.0 * sxy + C2;
+            let b1 = mx * mx + my * my + C1;
+            let b2 = sxx + syy + C2;
+            let s = a1 * a2 / (b1 * b2);
+            total += s as f64;
+            let ds_da1 = a2 / (b1 * b2);
+            let ds_da2 = a1 / (b1 * b2);
+            let ds_db1 = -s / b1;
+            let ds_db2 = -s / b2;
+            d_mu[p] = weight * (ds_da1 * 2.0 * my - ds_da2 * 2.0 * my + ds_db1 * 2.0 * mx - ds_db2 * 2.0 * mx);
+            d_xx[p] = weight * ds_db2;
+            d_xy[p] = weight * 2.0 * ds_da2;
+        }
+        let g_mu = blur(&d_mu, w, h);
+        let g_xx = blur(&d_xx, w, h);
+        let g_xy = blur(&d_xy, w, h);
+        for p in 0..n {
+            grad[p][ch] = g_mu[p] + 2.0 * x[p] * g_xx[p] + y[p] * g_xy[p];
+        }
+    }
+    ((total / (3 * pixels) as f64) as f32, grad)
+}

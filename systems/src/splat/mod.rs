@@ -1,0 +1,255 @@
+//! The differentiable Gaussian rasterizer, CPU reference backend ([`CpuSplat`]).
+//!
+//! Stages, each a module testable alone (the GPU backend keeps the same boundaries):
+//! 1. [`project`]: cull, EWA 2D covariance → conic, depth, colour, opacity, pixel rectangle;
+//! 2. [`sort::depth`]: front-to-back order;
+//! 3. [`sort::tiles::tile_intersections`]: (tile, Gaussian) pairs in depth order;
+//! 4. [`sort::tiles::sort_by_tile`]: stable sort by tile, so each tile's list stays depth-ordered;
+//! 5. [`sort::tiles::tile_ranges`]: each tile's slice of the sorted list;
+//! 6. [`rasterize`]: blend 16×16 tiles front to back, in parallel;
+//!
+//! and backward: [`rasterize_backward`] (per-intersection 2D gradients, per tile) → [`project_backward`]
+//! (per-Gaussian sum in a fixed order, chain to parameters, camera gradient) → [`camera::pose_gradient`].
+//! [`reference`] holds a plain per-pixel renderer the tiled one is compared against.
+//!
+//! Decisions that hold throughout:
+//! - colours are not clamped (`project::Splat2d::color`), so images may leave [0, 1] slightly; clamp for display;
+//! - a Gaussian's screen extent is where its alpha can reach `alpha_min`, so images do not depend on tiling;
+//! - the pose gradient follows `camera`'s convention: `world_from_camera ← world_from_camera · exp(δ)`;
+//! - everything is deterministic: fixed chunking and ordered reductions, so repeated renders are bit-identical
+//!   whatever the thread count.
+
+pub mod camera;
+pub mod fast_exp;
+pub mod lanes;
+pub mod project;
+pub mod project_backward;
+pub mod rasterize;
+pub mod rasterize_backward;
+pub mod reference;
+pub mod sort;
+
+use dgsg_components::splat::{
+    GaussianParams, ImageGrads, NO_GAUSSIAN, RasterSettings, RenderOptions, RenderOutput, Rendered, SavedForward,
+    SplatBackend, SplatCamera, SplatError, SplatGrads,
+};
+
+use camera::CameraModel;
+pub use lanes::SimdLevel;
+use project::Projected;
+use project_backward::IsectLookup;
+use sort::tiles::{TileGrid, TileSorted};
+
+/// The CPU (rayon) backend.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct CpuSplat;
+
+/// Work counts of one forward pass.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RenderStats {
+    /// Gaussians that survived culling.
+    pub visible: usize,
+    /// (tile, Gaussian) pairs.
+    pub intersections: usize,
+    /// Gaussian–pixel alpha evaluations of the forward kernel.
+    pub evaluations: u64,
+}
+
+/// What the CPU forward pass keeps for its backward pass.
+#[derive(Clone, Debug)]
+pub struct CpuForward {
+    pub camera: SplatCamera,
+    pub options: RenderOptions,
+    pub model: CameraModel,
+    pub grid: TileGrid,
+    pub gaussian_count: usize,
+    pub projected: Projected,
+    pub rank_of_compact: Vec<u32>,
+    /// Per depth rank, its range of intersections in emission order.
+    pub isect_offsets: Vec<usize>,
+    pub sorted: TileSorted,
+    pub ranges: Vec<[u32; 2]>,
+    pub final_transmittance: Vec<f32>,
+    pub contrib_end: Vec<u32>,
+    pub stats: RenderStats,
+    pub simd: SimdLevel,
+}
+
+fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
+    let ok = s.near > 0.0
+        && s.blur >= 0.0
+        && s.alpha_min > 0.0
+        && s.alpha_min <= s.alpha_max
+        && s.alpha_max < 1.0
+        && s.transmittance_min >= 0.0
+        && s.frustum_clamp > 0.0
+        && [s.near, s.blur, s.alpha_min, s.alpha_max, s.transmittance_min, s.frustum_clamp].iter().all(|v| v.is_finite());
+    // alpha_max < 1 keeps T / (1 − α) finite in the backward pass; alpha_min > 0 keeps footprints finite.
+    if ok {
+        Ok(())
+    } else {
+        Err(SplatError::Settings(format!(
+            "{s:?}: need near > 0, blur ≥ 0, 0 < alpha_min ≤ alpha_max < 1, transmittance_min ≥ 0, frustum_clamp > 0"
+        )))
+    }
+}
+
+fn check_params(params: &GaussianParams) -> Result<(), SplatError> {
+    let n = params.len();
+    let lengths = [
+        ("log_scales", params.log_scales.len()),
+        ("rotations", params.rotations.len()),
+        ("sh0", params.sh0.len()),
+        ("opacity_logits", params.opacity_logits.len()),
+    ];
+    for (what, got) in lengths {
+        if got != n {
+            return Err(SplatError::Length { what, got, expected: n });
+        }
+    }
+    Ok(())
+}
+
+/// The forward pass: images, and the state its backward pass needs. Uses the widest SIMD this machine has.
+pub fn forward(
+    params: &GaussianParams,
+    subset: Option<&[u32]>,
+    camera: &SplatCamera,
+    options: &RenderOptions,
+) -> Result<(RenderOutput, CpuForward), SplatError> {
+    forward_with(params, subset, camera, options, SimdLevel::detect())
+}
+
+/// [`forward`] with a chosen instruction set (its backward pass uses the same). Every level gives
+/// bit-identical results; an unavailable level falls back to portable lanes.
+pub fn forward_with(
+    params: &GaussianParams,
+    subset: Option<&[u32]>,
+    camera: &SplatCamera,
+    options: &RenderOptions,
+    simd: SimdLevel,
+) -> Result<(RenderOutput, CpuForward), SplatError> {
+    check_params(params)?;
+    check_settings(&options.settings)?;
+    if !camera.intrinsics.is_valid() {
+        return Err(SplatError::Intrinsics(camera.intrinsics));
+    }
+    // Sorted and unique, so the compact order is ascending global order (the backward pass relies on it) and a
+    // Gaussian listed twice renders once.
+    let candidates = subset.map(|list| {
+        let mut list = list.to_vec();
+        list.sort_unstable();
+        list.dedup();
+        list
+    });
+    if let Some(&last) = candidates.as_ref().and_then(|c| c.last()) {
+        if last as usize >= params.len() {
+            return Err(SplatError::SubsetIndex { index: last, len: params.len() });
+        }
+    }
+    let settings = &options.settings;
+    let model = CameraModel::new(camera, settings);
+    let grid = TileGrid::new(camera.intrinsics.width, camera.intrinsics.height);
+
+    let projected = project::project(params, candidates.as_deref(), &model, settings);
+    let compact_from_rank = sort::depth::depth_order(&projected.depth);
+    let rank_of_compact = sort::depth::invert_order(&compact_from_rank);
+    let isects = sort::tiles::tile_intersections(|c| projected.rect[c], &compact_from_rank, &grid);
+    let mut sorted = sort::tiles::sort_by_tile(&isects, grid.count());
+    let ranges = sort::tiles::tile_ranges(&sorted.tile_of_isect, grid.count());
+    // Only the ranges are needed from here on.
+    sorted.tile_of_isect = Vec::new();
+    let mut images = rasterize::rasterize(&projected, &sorted, &ranges, &grid, options.background, settings, simd);
+
+    let dominant = images
+        .dominant
+        .iter()
+        .map(|&c| if c == NO_GAUSSIAN { NO_GAUSSIAN } else { projected.global_from_compact[c as usize] })
+        .collect();
+    let output = RenderOutput {
+        width: grid.width,
+        height: grid.height,
+        color: std::mem::take(&mut images.color),
+        depth: std::mem::take(&mut images.depth),
+        alpha: images.final_transmittance.iter().map(|t| 1.0 - t).collect(),
+        dominant,
+    };
+    let stats =
+        RenderStats { visible: projected.len(), intersections: sorted.compact_of_isect.len(), evaluations: images.evaluations };
+    let saved = CpuForward {
+        camera: *camera,
+        options: *options,
+        model,
+        grid,
+        gaussian_count: params.len(),
+        projected,
+        rank_of_compact,
+        isect_offsets: isects.offsets,
+        sorted,
+        ranges,
+        final_transmittance: images.final_transmittance,
+        contrib_end: images.contrib_end,
+        stats,
+        simd,
+    };
+    Ok((output, saved))
+}
+
+/// The backward pass of [`forward`] for the same `params`.
+pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+    check_params(params)?;
+    if params.len() != saved.gaussian_count {
+        return Err(SplatError::Length { what: "Gaussians (vs the forward pass)", got: params.len(), expected: saved.gaussian_count });
+    }
+    let pixels = saved.grid.width as usize * saved.grid.height as usize;
+    for (what, got) in [("v_color", v_images.v_color.len()), ("v_depth", v_images.v_depth.len()), ("v_alpha", v_images.v_alpha.len())] {
+        if got != pixels {
+            return Err(SplatError::Length { what, got, expected: pixels });
+        }
+    }
+    let settings = &saved.options.settings;
+    let isect_grads = rasterize_backward::rasterize_backward(
+        &saved.projected,
+        &saved.sorted,
+        &saved.ranges,
+        &saved.grid,
+        &saved.final_transmittance,
+        &saved.contrib_end,
+        v_images,
+        saved.options.background,
+        settings,
+        saved.simd,
+    );
+    let lookup = IsectLookup {
+        rank_of_compact: &saved.rank_of_compact,
+        offsets: &saved.isect_offsets,
+        sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
+        isect_grads: &isect_grads,
+    };
+    let (gaussians, camera_grad) = project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup);
+    let v_pose = camera::pose_gradient(&camera_grad, &saved.model);
+    Ok(SplatGrads { gaussians, v_pose })
+}
+
+impl SplatBackend for CpuSplat {
+    fn name(&self) -> &str {
+        "cpu"
+    }
+
+    fn render(
+        &self,
+        gaussians: &GaussianParams,
+        subset: Option<&[u32]>,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Rendered, SplatError> {
+        let (images, saved) = forward(gaussians, subset, camera, options)?;
+        Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+    }
+
+    fn backward(&self, gaussians: &GaussianParams, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+        let saved =
+            rendered.saved.0.downcast_ref::<CpuForward>().ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
+        backward(gaussians, saved, v_images)
+    }
+}

@@ -1,0 +1,184 @@
+//! Every gradient of the rasterizer against central finite differences.
+//!
+//! The scalar is L = Σₚ v_C·C + v_D·D + v_A·alpha with fixed random weight images, so its gradient is
+//! exactly what the backward pass computes from (v_C, v_D, v_A). Renders are f32; L is summed in f64. Scenes
+//! keep away from the cut-offs: smooth settings (alpha_min 1e-7, no early termination, opacities < 0.8 so the
+//! 0.99 clamp never acts) and means well inside the image (no Jacobian clamp).
+
+mod common;
+
+use common::{Rng, camera, random_scene, smooth_options};
+use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
+use dgsg_systems::splat::camera::se3_exp;
+use dgsg_systems::splat::{backward, forward};
+
+fn weight_images(rng: &mut Rng, width: u32, height: u32) -> ImageGrads {
+    let n = (width * height) as usize;
+    ImageGrads {
+        v_color: (0..n).map(|_| [rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0)]).collect(),
+        v_depth: (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect(),
+        v_alpha: (0..n).map(|_| rng.uniform(-1.0, 1.0)).collect(),
+    }
+}
+
+fn scalar(params: &GaussianParams, camera: &SplatCamera, options: &RenderOptions, v: &ImageGrads) -> f64 {
+    let (out, _) = forward(params, None, camera, options).unwrap();
+    let mut sum = 0.0f64;
+    for p in 0..out.color.len() {
+        for ch in 0..3 {
+            sum += (v.v_color[p][ch] * out.color[p][ch]) as f64;
+        }
+        sum += (v.v_depth[p] * out.depth[p]) as f64 + (v.v_alpha[p] * out.alpha[p]) as f64;
+    }
+    sum
+}
+
+/// Compares analytic and numeric gradients of one parameter group; the absolute part of the tolerance is
+/// relative to the group's largest gradient, since f32 rendering noise in L is the same for every entry.
+fn check_group(name: &str, pairs: &[(f64, f64)], rtol: f64, atol: f64) {
+    let scale = pairs.iter().map(|(a, _)| a.abs()).fold(0.0, f64::max);
+    assert!(scale > 0.0, "{name}: all gradients are zero, the test would prove nothing");
+    let mut worst = (0.0, 0usize);
+    for (i, &(a, fd)) in pairs.iter().enumerate() {
+        let err = (a - fd).abs();
+        let allowed = rtol * a.abs().max(fd.abs()) + atol * scale;
+        if err / allowed > worst.0 {
+            worst = (err / allowed, i);
+        }
+    }
+    let (a, fd) = pairs[worst.1];
+    eprintln!("{name}: worst ratio {:.3} at {} ({a} vs {fd}), scale {scale}", worst.0, worst.1);
+    assert!(worst.0 <= 1.0, "{name}: entry {} analytic {a} vs finite difference {fd} (scale {scale})", worst.1);
+}
+
+#[test]
+fn gaussian_parameter_gradients_match_finite_differences() {
+    let mut rng = Rng::new(1);
+    let cam = camera(48, 40);
+    let params = random_scene(&mut rng, &cam, 12, [2.0, 3.5], [0.08, 0.25]);
+    let options = smooth_options([0.2, 0.3, 0.4]);
+    let v = weight_images(&mut rng, 48, 40);
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    assert_eq!(saved.stats.visible, 12);
+    let grads = backward(&params, &saved, &v).unwrap().gaussians;
+
+    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32), eps: f32| -> f64 {
+        let mut plus = params.clone();
+        perturb(&mut plus, eps);
+        let mut minus = params.clone();
+        perturb(&mut minus, -eps);
+        (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / (2.0 * eps as f64)
+    };
+    let n = params.len();
+    let mut means = Vec::new();
+    let mut scales = Vec::new();
+    let mut rotations = Vec::new();
+    let mut colours = Vec::new();
+    let mut opacities = Vec::new();
+    for i in 0..n {
+        for k in 0..3 {
+            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e, 1e-3)));
+            scales.push((grads.v_log_scales[i][k] as f64, fd(&|p, e| p.log_scales[i][k] += e, 1e-3)));
+            colours.push((grads.v_sh0[i][k] as f64, fd(&|p, e| p.sh0[i][k] += e, 1e-2)));
+        }
+        for k in 0..4 {
+            rotations.push((grads.v_rotations[i][k] as f64, fd(&|p, e| p.rotations[i][k] += e, 1e-3)));
+        }
+        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e, 1e-3)));
+    }
+    check_group("means", &means, 1e-2, 1e-3);
+    check_group("log_scales", &scales, 1e-2, 1e-3);
+    check_group("rotations", &rotations, 1e-2, 1e-3);
+    check_group("sh0", &colours, 1e-2, 1e-3);
+    check_group("opacity_logits", &opacities, 1e-2, 1e-3);
+}
+
+#[test]
+fn camera_pose_gradient_matches_finite_differences_of_the_right_perturbation() {
+    let mut rng = Rng::new(2);
+    let cam = camera(48, 40);
+    let params = random_scene(&mut rng, &cam, 25, [1.5, 3.0], [0.05, 0.2]);
+    let options = smooth_options([0.1, 0.1, 0.1]);
+    let v = weight_images(&mut rng, 48, 40);
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    let v_pose = backward(&params, &saved, &v).unwrap().v_pose;
+    let mut pairs = Vec::new();
+    for k in 0..6 {
+        let eps = 1e-3f32;
+        let at = |sign: f32| {
+            let mut d = [0.0f32; 6];
+            d[k] = sign * eps;
+            let moved = SplatCamera { world_from_camera: cam.world_from_camera * se3_exp(d), ..cam };
+            scalar(&params, &moved, &options, &v)
+        };
+        pairs.push((v_pose[k] as f64, (at(1.0) - at(-1.0)) / (2.0 * eps as f64)));
+    }
+    check_group("pose", &pairs, 1e-2, 1e-3);
+}
+
+#[test]
+fn gradients_through_the_frustum_clamp_match_finite_differences() {
+    // Large Gaussians centred beyond the image edge, so x/z or y/z is clamped in the Jacobian but their
+    // footprints still reach the image: the clamp's constant tangent must be differentiated as such.
+    let mut rng = Rng::new(3);
+    let cam = camera(48, 40);
+    let mut params = GaussianParams::default();
+    let (w, h) = (48.0, 40.0);
+    for (u, v) in [(-1.2 * w, 0.5 * h), (2.2 * w, 0.4 * h), (0.5 * w, -1.1 * h), (0.6 * w, 2.3 * h)] {
+        let mean = common::world_point(&cam, u, v, 2.0);
+        let q = rng.unit_quat();
+        params.push(mean, glam::Vec3::new(0.5f32.ln(), 0.9f32.ln(), 0.3f32.ln()), [q.w, q.x, q.y, q.z], glam::Vec3::new(0.8, 0.4, 0.2), 0.6);
+    }
+    let options = smooth_options([0.0; 3]);
+    let v = weight_images(&mut rng, 48, 40);
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    assert_eq!(saved.stats.visible, 4, "all four must reach the image for the test to mean anything");
+    let grads = backward(&params, &saved, &v).unwrap().gaussians;
+    let mut means = Vec::new();
+    let mut scales = Vec::new();
+    for i in 0..params.len() {
+        for k in 0..3 {
+            let fd = |field: &dyn Fn(&mut GaussianParams, f32)| {
+                let mut plus = params.clone();
+                field(&mut plus, 1e-3);
+                let mut minus = params.clone();
+                field(&mut minus, -1e-3);
+                (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / 2e-3
+            };
+            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
+            scales.push((grads.v_log_scales[i][k] as f64, fd(&|p, e| p.log_scales[i][k] += e)));
+        }
+    }
+    check_group("clamped means", &means, 1e-2, 1e-3);
+    check_group("clamped log_scales", &scales, 1e-2, 1e-3);
+}
+
+#[test]
+fn gradients_without_background_or_alpha_loss_match_finite_differences() {
+    // Black background and no alpha gradient: the backward kernel then skips the transmittance-share terms.
+    let mut rng = Rng::new(4);
+    let cam = camera(48, 40);
+    let params = random_scene(&mut rng, &cam, 12, [2.0, 3.5], [0.08, 0.25]);
+    let options = smooth_options([0.0; 3]);
+    let mut v = weight_images(&mut rng, 48, 40);
+    v.v_alpha.iter_mut().for_each(|a| *a = 0.0);
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    let grads = backward(&params, &saved, &v).unwrap().gaussians;
+    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32)| {
+        let mut plus = params.clone();
+        perturb(&mut plus, 1e-3);
+        let mut minus = params.clone();
+        perturb(&mut minus, -1e-3);
+        (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / 2e-3
+    };
+    let mut means = Vec::new();
+    let mut opacities = Vec::new();
+    for i in 0..params.len() {
+        for k in 0..3 {
+            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
+        }
+        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e)));
+    }
+    check_group("means (no alpha terms)", &means, 1e-2, 1e-3);
+    check_group("opacity_logits (no alpha terms)", &opacities, 1e-2, 1e-3);
+}

@@ -1,0 +1,112 @@
+//! End-to-end optimization through the rasterizer: fitting Gaussians with Adam on the paper's total loss,
+//! and refining a camera pose against a frozen map.
+
+mod common;
+
+use common::{Rng, camera, psnr, random_scene, textured_wall};
+use dgsg_components::config::{LossConfig, OptimConfig};
+use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
+use dgsg_systems::loss::depth::l1_depth;
+use dgsg_systems::loss::l1::l1_color;
+use dgsg_systems::loss::total::{TargetView, total_loss};
+use dgsg_systems::optim::adam::{GaussianAdam, PoseAdam};
+use dgsg_systems::splat::camera::se3_exp;
+use dgsg_systems::splat::{backward, forward};
+use glam::{Affine3A, Vec3};
+
+#[test]
+fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
+    let mut rng = Rng::new(100);
+    let cam = camera(64, 48);
+    let options = RenderOptions::default();
+    let target_scene = random_scene(&mut rng, &cam, 150, [1.5, 3.0], [0.03, 0.12]);
+    let (target, _) = forward(&target_scene, None, &cam, &options).unwrap();
+
+    // Perturb every parameter group.
+    let mut params = target_scene.clone();
+    for i in 0..params.len() {
+        for k in 0..3 {
+            params.means[i][k] += 0.02 * rng.normal();
+            params.log_scales[i][k] += 0.3 * rng.normal();
+            params.sh0[i][k] += 0.8 * rng.normal();
+        }
+        for k in 0..4 {
+            params.rotations[i][k] += 0.2 * rng.normal();
+        }
+        params.opacity_logits[i] += 0.8 * rng.normal();
+    }
+    let view = TargetView { color: &target.color, depth: Some(&target.depth), mask: None, intrinsics: cam.intrinsics };
+    let loss_config = LossConfig::default();
+    // Faster than the mapping defaults: one view, a few hundred iterations.
+    let optim = OptimConfig { lr_mean: 1e-3, lr_log_scale: 1e-2, lr_rotation: 1e-2, lr_sh0: 1e-2, lr_opacity: 2e-2, ..Default::default() };
+    let mut adam = GaussianAdam::new(params.len());
+
+    let evaluate = |params: &GaussianParams| {
+        let (out, saved) = forward(params, None, &cam, &options).unwrap();
+        let loss = total_loss(&out, &view, &params.log_scales, &loss_config);
+        (out, saved, loss)
+    };
+    let (start_image, _, start_loss) = evaluate(&params);
+    let start_psnr = psnr(&start_image.color, &target.color);
+    for _ in 0..400 {
+        let (_, saved, loss) = evaluate(&params);
+        let mut grads = backward(&params, &saved, &loss.v_images).unwrap().gaussians;
+        for (g, s) in grads.v_log_scales.iter_mut().zip(&loss.v_log_scales) {
+            for k in 0..3 {
+                g[k] += s[k];
+            }
+        }
+        adam.step(&mut params, &grads, &optim, None);
+    }
+    let (end_image, _, end_loss) = evaluate(&params);
+    let end_psnr = psnr(&end_image.color, &target.color);
+    eprintln!("total loss {:.4} → {:.4}, PSNR {start_psnr:.1} → {end_psnr:.1} dB", start_loss.terms.total, end_loss.terms.total);
+    assert!(start_psnr < 22.0, "the perturbation must be visible ({start_psnr:.1} dB)");
+    assert!(end_loss.terms.total < 0.25 * start_loss.terms.total);
+    assert!(end_psnr > 40.0, "PSNR {end_psnr:.1} dB");
+}
+
+/// Translation (m) and rotation (degrees) between two poses.
+fn pose_error(a: &Affine3A, b: &Affine3A) -> (f32, f32) {
+    let d = a.inverse() * *b;
+    let (_, rotation, translation) = d.to_scale_rotation_translation();
+    (translation.length(), rotation.to_axis_angle().1.to_degrees().min(360.0 - rotation.to_axis_angle().1.to_degrees()))
+}
+
+#[test]
+fn pose_refinement_against_a_frozen_map_converges_from_5_cm_and_3_degrees() {
+    let mut rng = Rng::new(200);
+    let true_camera = camera(80, 60);
+    let mut map = textured_wall(&mut rng, &true_camera, 2.5, 3.0, 0.8);
+    // Objects in front of the wall give parallax between translation and rotation.
+    map.extend_from(&random_scene(&mut rng, &true_camera, 60, [1.2, 2.0], [0.03, 0.1]));
+    let options = RenderOptions::default();
+    let (target, _) = forward(&map, None, &true_camera, &options).unwrap();
+
+    let axis_t = Vec3::new(0.6, -0.3, 0.74).normalize() * 0.05;
+    let axis_r = Vec3::new(-0.2, 0.9, 0.4).normalize() * 3f32.to_radians();
+    let start = true_camera.world_from_camera * se3_exp([axis_t.x, axis_t.y, axis_t.z, axis_r.x, axis_r.y, axis_r.z]);
+    let (t0, r0) = pose_error(&true_camera.world_from_camera, &start);
+    assert!((t0 - 0.05).abs() < 1e-3 && (r0 - 3.0).abs() < 0.05, "start {t0} m {r0}°");
+
+    // The relocalization loss: L1 colour + 0.5 L1 depth.
+    let mut pose = start;
+    let mut adam = PoseAdam::new(0.0, 0.0);
+    let iterations = 250;
+    for it in 0..iterations {
+        // Exponential decay from 5e-3 to 1e-4: fast approach, then settling well below the tolerance.
+        let lr = 5e-3 * (1e-4f32 / 5e-3).powf(it as f32 / (iterations - 1) as f32);
+        adam.lr_translation = lr;
+        adam.lr_rotation = lr;
+        let cam = SplatCamera { world_from_camera: pose, ..true_camera };
+        let (out, saved) = forward(&map, None, &cam, &options).unwrap();
+        let (_, v_color) = l1_color(&out.color, &target.color, None);
+        let (_, v_depth) = l1_depth(&out.depth, &target.depth, None);
+        let v = ImageGrads { v_color, v_depth: v_depth.iter().map(|g| 0.5 * g).collect(), v_alpha: vec![0.0; out.alpha.len()] };
+        let v_pose = backward(&map, &saved, &v).unwrap().v_pose;
+        pose = adam.step(&pose, v_pose);
+    }
+    let (t, r) = pose_error(&true_camera.world_from_camera, &pose);
+    eprintln!("pose error {:.2} mm {:.3}° (from {:.0} mm {:.1}°)", t * 1e3, r, t0 * 1e3, r0);
+    assert!(t < 0.005 && r < 0.2, "pose error {:.2} mm {:.3}°", t * 1e3, r);
+}
