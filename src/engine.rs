@@ -266,6 +266,16 @@ impl Engine {
         status.ended = false;
     }
 
+    /// Feeds frames held in memory (frames made by an experiment, or by a test), then ends the feed.
+    pub fn attach_frames(&mut self, frames: impl IntoIterator<Item = dgsg_components::Frame>) {
+        let (sender, receiver) = crossbeam_channel::unbounded();
+        for frame in frames {
+            // The receiver lives in `self` below, so the send cannot fail.
+            let _ = sender.send(dgsg_components::FeedItem::Frame(Box::new(frame)));
+        }
+        self.attach_feed(FrameFeed { receiver });
+    }
+
     fn build_schedule(&self, mode: SessionMode) -> Result<Schedule, EngineError> {
         let order = &self.orders[&mode];
         let mut schedule = Schedule::new(mode);

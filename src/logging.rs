@@ -262,7 +262,7 @@ fn log_rendered_view(world: &mut World, rec: &RecordingStream) -> anyhow::Result
     use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
     let Some(frame) = world.resource::<CurrentFrame>().frame.clone() else { return Ok(()) };
     let Some(world_from_camera) = frame.world_from_camera else { return Ok(()) };
-    let params = dgsg_systems::evaluate::pack_gaussians(world);
+    let params = dgsg_systems::pack::pack_gaussians(world);
     let camera = SplatCamera { intrinsics: frame.intrinsics, world_from_camera };
     let out = dgsg_systems::splat::CpuSplat.render(&params, None, &camera, &RenderOptions::default())?.images;
     let rgb: Vec<u8> = out.color.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();

@@ -6,7 +6,7 @@ use bevy_ecs::prelude::*;
 use dgsg::engine::Engine;
 use dgsg_components::gaussian::{Mean, OfInstance};
 use dgsg_components::instance::{DetectionCount, InstanceId};
-use dgsg_components::{Config, CurrentFrame, FeedItem, Frame, FrameFeed, Image, Intrinsics, Observation};
+use dgsg_components::{Config, CurrentFrame, Frame, Image, Intrinsics, Observation};
 use dgsg_systems::associate::{cosine, fuse_feature, mask_iou, vote};
 use glam::{Affine3A, Vec3};
 
@@ -61,12 +61,7 @@ fn gt_perception(mut current: ResMut<CurrentFrame>) {
 fn run(config: Config, frames: usize) -> Engine {
     let mut engine = Engine::new(config);
     engine.replace_system("perceive", gt_perception).unwrap();
-    let (tx, rx) = crossbeam_channel::unbounded();
-    for i in 0..frames {
-        tx.send(FeedItem::Frame(Box::new(frame(i, -0.1 + 0.05 * i as f32)))).unwrap();
-    }
-    drop(tx);
-    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.attach_frames((0..frames).map(|i| frame(i, -0.1 + 0.05 * i as f32)));
     assert_eq!(engine.run_feed(|_| {}).unwrap(), frames);
     engine
 }
@@ -173,12 +168,7 @@ fn an_instance_whose_gaussians_are_all_pruned_is_removed_with_its_votes() {
     let victim_id = engine.world.get::<InstanceId>(victim).unwrap().0;
     // Frame 5 is a keyframe (δn = 5 after frame 0); its observations of the victim's plane then start a new
     // instance, because the victim's votes are gone.
-    let (tx, rx) = crossbeam_channel::unbounded();
-    for i in 3..6 {
-        tx.send(FeedItem::Frame(Box::new(frame(i, -0.1 + 0.05 * i as f32)))).unwrap();
-    }
-    drop(tx);
-    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.attach_frames((3..6).map(|i| frame(i, -0.1 + 0.05 * i as f32)));
     engine.run_feed(|_| {}).unwrap();
     let world = &mut engine.world;
     assert!(world.get_entity(victim).is_err(), "the emptied instance is despawned");
@@ -192,12 +182,7 @@ fn an_instance_whose_gaussians_are_all_pruned_is_removed_with_its_votes() {
 #[test]
 fn without_perception_the_map_is_uninstanced() {
     let mut engine = Engine::new(Config::default());
-    let (tx, rx) = crossbeam_channel::unbounded();
-    for i in 0..3 {
-        tx.send(FeedItem::Frame(Box::new(frame(i, 0.05 * i as f32)))).unwrap();
-    }
-    drop(tx);
-    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.attach_frames((0..3).map(|i| frame(i, 0.05 * i as f32)));
     engine.run_feed(|_| {}).unwrap();
     let world = &mut engine.world;
     assert_eq!(world.query::<&InstanceId>().iter(world).count(), 0);

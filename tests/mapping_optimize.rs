@@ -1,10 +1,9 @@
 //! Optimize: the keyframe policy, and multi-view optimization improving the rendered training views.
 
 use dgsg::engine::Engine;
-use dgsg_components::gaussian::{LogScale, Mean, OpacityLogit, Rotation, Sh0};
 use dgsg_components::keyframe::{Keyframe, KeyframeState};
-use dgsg_components::splat::{GaussianParams, RenderOptions, SplatBackend, SplatCamera};
-use dgsg_components::{Config, FeedItem, Frame, FrameFeed, Image, Intrinsics};
+use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
+use dgsg_components::{Config, Frame, Image, Intrinsics};
 use dgsg_systems::optimize::{is_keyframe, sample_indices};
 use glam::{Affine3A, Quat, Vec3};
 
@@ -45,32 +44,14 @@ fn x_of(i: usize) -> f32 {
 
 fn run(config: Config, frames: usize) -> Engine {
     let mut engine = Engine::new(config);
-    let (tx, rx) = crossbeam_channel::unbounded();
-    for i in 0..frames {
-        tx.send(FeedItem::Frame(Box::new(frame(i, x_of(i))))).unwrap();
-    }
-    drop(tx);
-    engine.attach_feed(FrameFeed { receiver: rx });
+    engine.attach_frames((0..frames).map(|i| frame(i, x_of(i))));
     engine.run_feed(|_| {}).unwrap();
     engine
 }
 
-fn pack(engine: &mut Engine) -> GaussianParams {
-    let mut q = engine.world.query::<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit)>();
-    let mut p = GaussianParams::default();
-    for (m, s, r, c, o) in q.iter(&engine.world) {
-        p.means.push(m.0.to_array());
-        p.log_scales.push(s.0.to_array());
-        p.rotations.push([r.0.w, r.0.x, r.0.y, r.0.z]);
-        p.sh0.push(c.0.to_array());
-        p.opacity_logits.push(o.0);
-    }
-    p
-}
-
 /// Mean PSNR of the map rendered at the training frames.
 fn training_psnr(engine: &mut Engine, frames: usize) -> f64 {
-    let params = pack(engine);
+    let params = dgsg_systems::pack::pack_gaussians(&mut engine.world);
     let renderer = dgsg_systems::splat::CpuSplat;
     let mut total = 0.0;
     for i in 0..frames {

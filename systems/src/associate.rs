@@ -352,11 +352,7 @@ pub fn pack_instance_gaussians(query: &Query<(&Mean, &LogScale, &Rotation, &Sh0,
         let start = out.params.len() as u32;
         for &row in &members {
             let (m, s, r, c, o, _) = rows[row];
-            out.params.means.push(m.0.to_array());
-            out.params.log_scales.push(s.0.to_array());
-            out.params.rotations.push([r.0.w, r.0.x, r.0.y, r.0.z]);
-            out.params.sh0.push(c.0.to_array());
-            out.params.opacity_logits.push(o.0);
+            crate::pack::push_gaussian(&mut out.params, m, s, r, c, o);
         }
         out.rows_of_instance.insert(instance, (start..start + members.len() as u32).collect());
     }

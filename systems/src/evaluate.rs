@@ -2,7 +2,6 @@
 //! given views (PSNR, SSIM with the loss's 11-tap Gaussian window).
 
 use bevy_ecs::prelude::*;
-use dgsg_components::gaussian::{LogScale, Mean, OpacityLogit, Rotation, Sh0};
 use dgsg_components::image::ColorImage;
 use dgsg_components::splat::{GaussianParams, RenderOptions, SplatBackend, SplatCamera};
 use dgsg_components::{Config, CurrentFrame};
@@ -62,18 +61,4 @@ pub fn view_metrics(params: &GaussianParams, views: &[EvalView], renderer: &dyn 
         .collect();
     let n = scores.len() as f64;
     Some((scores.iter().map(|s| s.0).sum::<f64>() / n, scores.iter().map(|s| s.1).sum::<f64>() / n))
-}
-
-/// Every Gaussian of the world packed for rendering.
-pub fn pack_gaussians(world: &mut World) -> GaussianParams {
-    let mut query = world.query::<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit)>();
-    let mut params = GaussianParams::default();
-    for (m, s, r, c, o) in query.iter(world) {
-        params.means.push(m.0.to_array());
-        params.log_scales.push(s.0.to_array());
-        params.rotations.push([r.0.w, r.0.x, r.0.y, r.0.z]);
-        params.sh0.push(c.0.to_array());
-        params.opacity_logits.push(o.0);
-    }
-    params
 }

@@ -12,6 +12,7 @@ pub mod integrate;
 pub mod loss;
 pub mod optim;
 pub mod optimize;
+pub mod pack;
 pub mod perceive;
 pub mod splat;
 pub mod timing;

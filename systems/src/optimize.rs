@@ -149,12 +149,7 @@ pub fn optimize_map(
     let mut frozen = Vec::with_capacity(n);
     for (row, (entity, mean, scale, rotation, sh0, opacity, moments, is_frozen)) in gaussians.iter().enumerate() {
         entities.push(entity);
-        let q = rotation.0;
-        params.means.push(mean.0.to_array());
-        params.log_scales.push(scale.0.to_array());
-        params.rotations.push([q.w, q.x, q.y, q.z]);
-        params.sh0.push(sh0.0.to_array());
-        params.opacity_logits.push(opacity.0);
+        crate::pack::push_gaussian(&mut params, &mean, &scale, &rotation, &sh0, &opacity);
         frozen.push(is_frozen);
         if let Some(m) = moments {
             unpack_moments(&mut adam, row, m);
