@@ -156,7 +156,14 @@ pub struct RasterSettings {
 
 impl Default for RasterSettings {
     fn default() -> Self {
-        Self { near: 0.01, blur: 0.3, alpha_min: 1.0 / 255.0, alpha_max: 0.99, transmittance_min: 1e-4, frustum_clamp: 1.3 }
+        Self {
+            near: 0.01,
+            blur: 0.3,
+            alpha_min: 1.0 / 255.0,
+            alpha_max: 0.99,
+            transmittance_min: 1e-4,
+            frustum_clamp: 1.3,
+        }
     }
 }
 
@@ -246,6 +253,8 @@ pub enum SplatError {
     Intrinsics(Intrinsics),
     #[error("splat: subset index {index} is out of range for {len} Gaussians")]
     SubsetIndex { index: u32, len: usize },
+    #[error("splat: {0} tile intersections exceed the 2³² the backend indexes")]
+    TooManyIntersections(usize),
     #[error("splat: invalid raster settings: {0}")]
     Settings(String),
     #[error("splat: the saved forward pass was made by another backend than {0}")]
@@ -298,7 +307,11 @@ pub trait SplatBackend: Send + Sync {
         options: &RenderOptions,
     ) -> Result<Vec<u32>, SplatError> {
         if label_of_gaussian.len() != gaussians.len() {
-            return Err(SplatError::Length { what: "label_of_gaussian", got: label_of_gaussian.len(), expected: gaussians.len() });
+            return Err(SplatError::Length {
+                what: "label_of_gaussian",
+                got: label_of_gaussian.len(),
+                expected: gaussians.len(),
+            });
         }
         Ok(self.render(gaussians, None, camera, options)?.images.label_image(label_of_gaussian, no_label))
     }

@@ -5,7 +5,8 @@
 //! fx = fy = 0.8·width (a 64° horizontal field of view), principal point at the centre. Means uniform in the
 //! view frustum between 2 and 6 m depth (the image widened by 10 % on every side); per-axis scales
 //! log-uniform in [1 cm, 4 cm]; uniformly random rotations; opacities uniform in [0.2, 0.9]; colours uniform
-//! in [0, 1]. Gradient images are fixed pseudo-random values in [−1, 1].
+//! in [0, 1]. Gradient images are fixed pseudo-random colour and depth gradients in [−1, 1] and a zero alpha
+//! gradient, like the paper's losses (none of its terms depends on the alpha image), on a black background.
 //!
 //! Run with `cargo bench -p dgsg-systems --bench splat`. Each benchmark prints its work counts (visible
 //! Gaussians, tile intersections, Gaussian–pixel evaluations of the forward kernel) once; the throughput
@@ -48,10 +49,19 @@ fn scene(n: usize) -> GaussianParams {
         // Tangents of the widened frustum: half width 0.5·1.2 over focal 0.8.
         let x = rng.range(-0.6, 0.6) / FOCAL_PER_WIDTH * z;
         let y = rng.range(-0.6, 0.6) * aspect / FOCAL_PER_WIDTH * z;
-        let log_scale = Vec3::new(rng.range(0.01f32.ln(), 0.04f32.ln()), rng.range(0.01f32.ln(), 0.04f32.ln()), rng.range(0.01f32.ln(), 0.04f32.ln()));
+        let log_scale = Vec3::new(
+            rng.range(0.01f32.ln(), 0.04f32.ln()),
+            rng.range(0.01f32.ln(), 0.04f32.ln()),
+            rng.range(0.01f32.ln(), 0.04f32.ln()),
+        );
         // Uniform rotation (Shoemake).
         let (u1, u2, u3) = (rng.next(), rng.range(0.0, std::f32::consts::TAU), rng.range(0.0, std::f32::consts::TAU));
-        let q = Quat::from_xyzw((1.0 - u1).sqrt() * u2.sin(), (1.0 - u1).sqrt() * u2.cos(), u1.sqrt() * u3.sin(), u1.sqrt() * u3.cos());
+        let q = Quat::from_xyzw(
+            (1.0 - u1).sqrt() * u2.sin(),
+            (1.0 - u1).sqrt() * u2.cos(),
+            u1.sqrt() * u3.sin(),
+            u1.sqrt() * u3.cos(),
+        );
         let rgb = Vec3::new(rng.next(), rng.next(), rng.next());
         p.push(Vec3::new(x, y, z), log_scale, [q.w, q.x, q.y, q.z], rgb, rng.range(0.2, 0.9));
     }
@@ -72,7 +82,7 @@ fn gradient_images(width: u32, height: u32) -> ImageGrads {
     ImageGrads {
         v_color: (0..n).map(|_| [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]).collect(),
         v_depth: (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
-        v_alpha: (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
+        v_alpha: vec![0.0; n],
     }
 }
 

@@ -15,15 +15,21 @@ use dgsg_systems::loss::total::{TargetView, total_loss};
 
 fn assert_close(name: &str, analytic: f32, fd: f32, scale: f32) {
     let err = (analytic - fd).abs();
-    assert!(err <= 2e-2 * analytic.abs().max(fd.abs()) + 2e-3 * scale, "{name}: analytic {analytic} vs finite difference {fd}");
+    assert!(
+        err <= 2e-2 * analytic.abs().max(fd.abs()) + 2e-3 * scale,
+        "{name}: analytic {analytic} vs finite difference {fd}"
+    );
 }
 
 fn image(rng: &mut Rng, n: usize) -> Vec<[f32; 3]> {
     (0..n).map(|_| [rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0)]).collect()
 }
 
+/// A colour loss: its value and gradient for an image.
+type ColorLoss<'a> = &'a dyn Fn(&[[f32; 3]]) -> (f32, Vec<[f32; 3]>);
+
 /// Finite-difference check of a colour loss at every pixel and channel.
-fn check_color_loss(name: &str, f: &dyn Fn(&[[f32; 3]]) -> (f32, Vec<[f32; 3]>), x: &[[f32; 3]], eps: f32) {
+fn check_color_loss(name: &str, f: ColorLoss<'_>, x: &[[f32; 3]], eps: f32) {
     let (_, grad) = f(x);
     let scale = grad.iter().flatten().fold(0.0f32, |m, g| m.max(g.abs()));
     assert!(scale > 0.0, "{name}: zero gradient");

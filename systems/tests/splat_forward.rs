@@ -115,11 +115,11 @@ fn culled_and_broken_gaussians_change_nothing_and_get_zero_gradients() {
     let mut bad_at = Vec::new();
     let mut bad_iter = bad.iter();
     for i in 0..base.len() {
-        if i % 3 == 0 {
-            if let Some((_, g)) = bad_iter.next() {
-                bad_at.push(mixed.len());
-                mixed.extend_from(g);
-            }
+        if i % 3 == 0
+            && let Some((_, g)) = bad_iter.next()
+        {
+            bad_at.push(mixed.len());
+            mixed.extend_from(g);
         }
         good_at.push(mixed.len() as u32);
         mixed.extend_from(&base.gather(&[i as u32]));
@@ -135,7 +135,8 @@ fn culled_and_broken_gaussians_change_nothing_and_get_zero_gradients() {
     assert_eq!(out.color, base_out.color);
     assert_eq!(out.depth, base_out.depth);
     assert_eq!(out.alpha, base_out.alpha);
-    let remapped: Vec<u32> = base_out.dominant.iter().map(|&d| if d == NO_GAUSSIAN { d } else { good_at[d as usize] }).collect();
+    let remapped: Vec<u32> =
+        base_out.dominant.iter().map(|&d| if d == NO_GAUSSIAN { d } else { good_at[d as usize] }).collect();
     assert_eq!(out.dominant, remapped);
 
     let grads = backward(&mixed, &saved, &v).unwrap();
@@ -172,7 +173,8 @@ fn huge_finite_and_tiny_scales_render_finite_images_and_gradients() {
     let v = random_weights(48 * 40, &mut rng);
     let g = backward(&params, &saved, &v).unwrap();
     let gs = &g.gaussians;
-    let all = gs.v_means.iter().flatten().chain(gs.v_log_scales.iter().flatten()).chain(gs.v_rotations.iter().flatten());
+    let all =
+        gs.v_means.iter().flatten().chain(gs.v_log_scales.iter().flatten()).chain(gs.v_rotations.iter().flatten());
     assert!(all.chain(gs.v_sh0.iter().flatten()).chain(&gs.v_opacity_logits).chain(&g.v_pose).all(|v| v.is_finite()));
 }
 
@@ -206,7 +208,13 @@ fn label_image_carries_the_label_of_the_largest_weight() {
     let unit = [1.0, 0.0, 0.0, 0.0];
     // Left: one near opaque Gaussian (label 7) in front of a wide faint one (label 9) spanning both halves.
     params.push(world_point(&cam, 16.0, 24.0, 2.0), Vec3::splat(0.08f32.ln()), unit, Vec3::ONE, 0.9);
-    params.push(world_point(&cam, 32.0, 24.0, 3.0), Vec3::new(0.8f32.ln(), 0.3f32.ln(), 0.1f32.ln()), unit, Vec3::ZERO, 0.3);
+    params.push(
+        world_point(&cam, 32.0, 24.0, 3.0),
+        Vec3::new(0.8f32.ln(), 0.3f32.ln(), 0.1f32.ln()),
+        unit,
+        Vec3::ZERO,
+        0.3,
+    );
     let labels = [7u32, 9];
     let image = CpuSplat.render_labels(&params, &labels, 0, &cam, &options()).unwrap();
     assert_eq!(image[24 * 64 + 16], 7);
@@ -252,7 +260,10 @@ fn bad_calls_are_errors_not_panics() {
     let rendered = CpuSplat.render(&params, None, &cam, &options()).unwrap();
     assert!(matches!(CpuSplat.backward(&params, &rendered, &ImageGrads::zeros(8, 8)), Err(SplatError::Length { .. })));
     let foreign = Rendered { images: rendered.images.clone(), saved: SavedForward(Box::new(3u8)) };
-    assert!(matches!(CpuSplat.backward(&params, &foreign, &ImageGrads::zeros(32, 32)), Err(SplatError::ForeignSavedState(_))));
+    assert!(matches!(
+        CpuSplat.backward(&params, &foreign, &ImageGrads::zeros(32, 32)),
+        Err(SplatError::ForeignSavedState(_))
+    ));
 }
 
 #[test]
@@ -266,7 +277,11 @@ fn projection_alone_culls_what_the_full_pipeline_culls() {
     }
     let settings = options().settings;
     let projected = project::project(&all, None, &CameraModel::new(&cam, &settings), &settings);
-    assert!(projected.is_empty(), "kept {:?}", projected.global_from_compact.iter().map(|&g| bad[g as usize].0).collect::<Vec<_>>());
+    assert!(
+        projected.is_empty(),
+        "kept {:?}",
+        projected.global_from_compact.iter().map(|&g| bad[g as usize].0).collect::<Vec<_>>()
+    );
 }
 
 #[test]

@@ -127,7 +127,13 @@ fn gradients_through_the_frustum_clamp_match_finite_differences() {
     for (u, v) in [(-1.2 * w, 0.5 * h), (2.2 * w, 0.4 * h), (0.5 * w, -1.1 * h), (0.6 * w, 2.3 * h)] {
         let mean = common::world_point(&cam, u, v, 2.0);
         let q = rng.unit_quat();
-        params.push(mean, glam::Vec3::new(0.5f32.ln(), 0.9f32.ln(), 0.3f32.ln()), [q.w, q.x, q.y, q.z], glam::Vec3::new(0.8, 0.4, 0.2), 0.6);
+        params.push(
+            mean,
+            glam::Vec3::new(0.5f32.ln(), 0.9f32.ln(), 0.3f32.ln()),
+            [q.w, q.x, q.y, q.z],
+            glam::Vec3::new(0.8, 0.4, 0.2),
+            0.6,
+        );
     }
     let options = smooth_options([0.0; 3]);
     let v = weight_images(&mut rng, 48, 40);

@@ -38,7 +38,14 @@ fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
     let view = TargetView { color: &target.color, depth: Some(&target.depth), mask: None, intrinsics: cam.intrinsics };
     let loss_config = LossConfig::default();
     // Faster than the mapping defaults: one view, a few hundred iterations.
-    let optim = OptimConfig { lr_mean: 1e-3, lr_log_scale: 1e-2, lr_rotation: 1e-2, lr_sh0: 1e-2, lr_opacity: 2e-2, ..Default::default() };
+    let optim = OptimConfig {
+        lr_mean: 1e-3,
+        lr_log_scale: 1e-2,
+        lr_rotation: 1e-2,
+        lr_sh0: 1e-2,
+        lr_opacity: 2e-2,
+        ..Default::default()
+    };
     let mut adam = GaussianAdam::new(params.len());
 
     let evaluate = |params: &GaussianParams| {
@@ -60,7 +67,10 @@ fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
     }
     let (end_image, _, end_loss) = evaluate(&params);
     let end_psnr = psnr(&end_image.color, &target.color);
-    eprintln!("total loss {:.4} → {:.4}, PSNR {start_psnr:.1} → {end_psnr:.1} dB", start_loss.terms.total, end_loss.terms.total);
+    eprintln!(
+        "total loss {:.4} → {:.4}, PSNR {start_psnr:.1} → {end_psnr:.1} dB",
+        start_loss.terms.total, end_loss.terms.total
+    );
     assert!(start_psnr < 22.0, "the perturbation must be visible ({start_psnr:.1} dB)");
     assert!(end_loss.terms.total < 0.25 * start_loss.terms.total);
     assert!(end_psnr > 40.0, "PSNR {end_psnr:.1} dB");
@@ -102,7 +112,11 @@ fn pose_refinement_against_a_frozen_map_converges_from_5_cm_and_3_degrees() {
         let (out, saved) = forward(&map, None, &cam, &options).unwrap();
         let (_, v_color) = l1_color(&out.color, &target.color, None);
         let (_, v_depth) = l1_depth(&out.depth, &target.depth, None);
-        let v = ImageGrads { v_color, v_depth: v_depth.iter().map(|g| 0.5 * g).collect(), v_alpha: vec![0.0; out.alpha.len()] };
+        let v = ImageGrads {
+            v_color,
+            v_depth: v_depth.iter().map(|g| 0.5 * g).collect(),
+            v_alpha: vec![0.0; out.alpha.len()],
+        };
         let v_pose = backward(&map, &saved, &v).unwrap().v_pose;
         pose = adam.step(&pose, v_pose);
     }

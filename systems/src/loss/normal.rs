@@ -19,7 +19,13 @@ fn ray(intrinsics: &Intrinsics, x: usize, y: usize) -> Vec3 {
 
 /// The unnormalized normal at (x, y) and its two tangents, when all four neighbours are usable.
 #[inline]
-fn raw_normal(depth: &[f32], intrinsics: &Intrinsics, x: usize, y: usize, usable: impl Fn(f32) -> bool) -> Option<(Vec3, Vec3, Vec3)> {
+fn raw_normal(
+    depth: &[f32],
+    intrinsics: &Intrinsics,
+    x: usize,
+    y: usize,
+    usable: impl Fn(f32) -> bool,
+) -> Option<(Vec3, Vec3, Vec3)> {
     let w = intrinsics.width as usize;
     let h = intrinsics.height as usize;
     if x == 0 || y == 0 || x + 1 >= w || y + 1 >= h {
@@ -46,10 +52,10 @@ pub fn normals_from_depth(depth: &[f32], intrinsics: &Intrinsics) -> Vec<[f32; 3
     let mut out = vec![[0.0f32; 3]; w * h];
     for y in 0..h {
         for x in 0..w {
-            if let Some((n, _, _)) = raw_normal(depth, intrinsics, x, y, valid_depth) {
-                if n.length_squared() > MIN_NORMAL_SQ {
-                    out[y * w + x] = n.normalize().to_array();
-                }
+            if let Some((n, _, _)) = raw_normal(depth, intrinsics, x, y, valid_depth)
+                && n.length_squared() > MIN_NORMAL_SQ
+            {
+                out[y * w + x] = n.normalize().to_array();
             }
         }
     }

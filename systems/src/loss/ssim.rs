@@ -10,6 +10,9 @@
 //! ∂/∂x = G∗(w·∂S/∂μx) + 2x·G∗(w·∂S/∂Exx) + y·G∗(w·∂S/∂Exy), w the per-pixel weight of the mean; the adjoint
 //! of a zero-padded convolution with a symmetric kernel is the same convolution.
 
+// Index loops on purpose: the pixel indices address several planes at once.
+#![allow(clippy::needless_range_loop)]
+
 use rayon::prelude::*;
 
 use super::{check_len, counts};

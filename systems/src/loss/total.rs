@@ -48,17 +48,21 @@ pub struct TotalLoss {
 ///
 /// # Panics
 /// When the target's images do not match the render's size.
-pub fn total_loss(rendered: &RenderOutput, target: &TargetView<'_>, log_scales: &[[f32; 3]], config: &LossConfig) -> TotalLoss {
-    let n = rendered.color.len();
+pub fn total_loss(
+    rendered: &RenderOutput,
+    target: &TargetView<'_>,
+    log_scales: &[[f32; 3]],
+    config: &LossConfig,
+) -> TotalLoss {
     let mut v = ImageGrads::zeros(rendered.width, rendered.height);
     let mut terms = LossTerms { ssim: 1.0, ..Default::default() };
     let w_l1 = 1.0 - config.lambda_ssim;
     if w_l1 != 0.0 {
         let (value, grad) = l1_color(&rendered.color, target.color, target.mask);
         terms.l1 = value;
-        for p in 0..n {
+        for (out, g) in v.v_color.iter_mut().zip(&grad) {
             for ch in 0..3 {
-                v.v_color[p][ch] += w_l1 * grad[p][ch];
+                out[ch] += w_l1 * g[ch];
             }
         }
     }
@@ -66,9 +70,9 @@ pub fn total_loss(rendered: &RenderOutput, target: &TargetView<'_>, log_scales: 
         let (value, grad) = ssim(&rendered.color, target.color, rendered.width, rendered.height, target.mask);
         terms.ssim = value;
         // d(1 − SSIM) = −dSSIM.
-        for p in 0..n {
+        for (out, g) in v.v_color.iter_mut().zip(&grad) {
             for ch in 0..3 {
-                v.v_color[p][ch] -= config.lambda_ssim * grad[p][ch];
+                out[ch] -= config.lambda_ssim * g[ch];
             }
         }
     }
@@ -77,15 +81,15 @@ pub fn total_loss(rendered: &RenderOutput, target: &TargetView<'_>, log_scales: 
         if config.lambda_depth != 0.0 {
             let (value, grad) = l1_depth(&rendered.depth, observed, target.mask);
             terms.depth = value;
-            for p in 0..n {
-                v.v_depth[p] += config.lambda_depth * grad[p];
+            for (out, g) in v.v_depth.iter_mut().zip(&grad) {
+                *out += config.lambda_depth * g;
             }
         }
         if config.lambda_normal != 0.0 {
             let (value, grad) = normal_consistency(&rendered.depth, observed, &target.intrinsics, target.mask);
             terms.normal = value;
-            for p in 0..n {
-                v.v_depth[p] += config.lambda_normal * grad[p];
+            for (out, g) in v.v_depth.iter_mut().zip(&grad) {
+                *out += config.lambda_normal * g;
             }
         }
     }
@@ -97,6 +101,9 @@ pub fn total_loss(rendered: &RenderOutput, target: &TargetView<'_>, log_scales: 
             *out = g.map(|x| config.lambda_scale * x);
         }
     }
-    terms.total = terms.rgb + config.lambda_depth * terms.depth + config.lambda_normal * terms.normal + config.lambda_scale * terms.scale;
+    terms.total = terms.rgb
+        + config.lambda_depth * terms.depth
+        + config.lambda_normal * terms.normal
+        + config.lambda_scale * terms.scale;
     TotalLoss { terms, v_images: v, v_log_scales }
 }

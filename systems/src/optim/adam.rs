@@ -106,9 +106,18 @@ impl GaussianAdam {
     ///
     /// # Panics
     /// When the gradients, `frozen` or this state do not have one entry per Gaussian.
-    pub fn step(&mut self, params: &mut GaussianParams, grads: &GaussianGrads, config: &OptimConfig, frozen: Option<&[bool]>) {
+    pub fn step(
+        &mut self,
+        params: &mut GaussianParams,
+        grads: &GaussianGrads,
+        config: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) {
         let n = params.len();
-        assert!(params.consistent() && grads.len() == n && self.len() == n, "adam: parameters, gradients and state differ in length");
+        assert!(
+            params.consistent() && grads.len() == n && self.len() == n,
+            "adam: parameters, gradients and state differ in length"
+        );
         if let Some(f) = frozen {
             assert_eq!(f.len(), n, "adam: frozen has {} entries for {n} Gaussians", f.len());
         }
@@ -210,7 +219,16 @@ pub struct PoseAdam {
 impl PoseAdam {
     pub fn new(lr_translation: f32, lr_rotation: f32) -> Self {
         // ε relative to gradients of order 1e-3..1: small enough not to damp them, large enough to avoid 0/0.
-        Self { lr_translation, lr_rotation, beta1: 0.9, beta2: 0.999, epsilon: 1e-12, first: [0.0; 6], second: [0.0; 6], steps: 0 }
+        Self {
+            lr_translation,
+            lr_rotation,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-12,
+            first: [0.0; 6],
+            second: [0.0; 6],
+            steps: 0,
+        }
     }
 
     pub fn step(&mut self, world_from_camera: &Affine3A, v_pose: [f32; 6]) -> Affine3A {
@@ -240,7 +258,13 @@ mod tests {
     fn params(n: usize) -> GaussianParams {
         let mut p = GaussianParams::default();
         for i in 0..n {
-            p.push(glam::Vec3::splat(i as f32), glam::Vec3::splat(-3.0), [1.0, 0.0, 0.0, 0.0], glam::Vec3::splat(0.5), 0.5);
+            p.push(
+                glam::Vec3::splat(i as f32),
+                glam::Vec3::splat(-3.0),
+                [1.0, 0.0, 0.0, 0.0],
+                glam::Vec3::splat(0.5),
+                0.5,
+            );
         }
         p
     }

@@ -10,7 +10,12 @@ use crate::splat::project::sigmoid;
 /// Whether Gaussian `i` stays: opacity ≥ prune_opacity, largest scale ≤ prune_max_scale, and every parameter
 /// finite (a non-finite Gaussian is culled by the rasterizer and can never recover).
 pub fn keeps(params: &GaussianParams, i: usize, config: &OptimConfig) -> bool {
-    let finite = params.means[i].iter().chain(&params.log_scales[i]).chain(&params.rotations[i]).chain(&params.sh0[i]).all(|v| v.is_finite())
+    let finite = params.means[i]
+        .iter()
+        .chain(&params.log_scales[i])
+        .chain(&params.rotations[i])
+        .chain(&params.sh0[i])
+        .all(|v| v.is_finite())
         && params.opacity_logits[i].is_finite();
     let max_log_scale = params.log_scales[i].iter().copied().fold(f32::NEG_INFINITY, f32::max);
     finite && sigmoid(params.opacity_logits[i]) >= config.prune_opacity && max_log_scale.exp() <= config.prune_max_scale

@@ -7,15 +7,15 @@
 
 use dgsg_components::frame::Intrinsics;
 use dgsg_components::splat::{RasterSettings, SplatCamera};
-use glam::{Affine3A, DMat3, DVec3, Mat3, Vec3};
+use glam::{Affine3A, DMat3, DVec3, Mat3A, Vec3, Vec3A};
 
 /// Everything per camera that the per-Gaussian kernels need, computed once per render.
 #[derive(Clone, Copy, Debug)]
 pub struct CameraModel {
     /// Rotation (linear) part of camera_from_world, W.
-    pub rotation: Mat3,
+    pub rotation: Mat3A,
     /// Translation part of camera_from_world, t.
-    pub translation: Vec3,
+    pub translation: Vec3A,
     pub fx: f32,
     pub fy: f32,
     pub cx: f32,
@@ -36,8 +36,8 @@ impl CameraModel {
         let camera_from_world = camera.world_from_camera.inverse();
         let k = settings.frustum_clamp;
         Self {
-            rotation: Mat3::from(camera_from_world.matrix3),
-            translation: Vec3::from(camera_from_world.translation),
+            rotation: camera_from_world.matrix3,
+            translation: camera_from_world.translation,
             fx,
             fy,
             cx,
@@ -100,7 +100,7 @@ impl Default for CameraFromWorldGrad {
 
 impl CameraFromWorldGrad {
     #[inline]
-    pub fn add(&mut self, v_rotation: Mat3, v_translation: Vec3) {
+    pub fn add(&mut self, v_rotation: Mat3A, v_translation: Vec3A) {
         self.v_rotation += v_rotation.as_dmat3();
         self.v_translation += v_translation.as_dvec3();
     }
@@ -133,14 +133,14 @@ fn outer(a: DVec3, b: DVec3) -> DMat3 {
 
 /// Camera-space position of a world point.
 #[inline]
-pub fn to_camera(camera: &CameraModel, world: Vec3) -> Vec3 {
+pub fn to_camera(camera: &CameraModel, world: Vec3A) -> Vec3A {
     camera.rotation * world + camera.translation
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use glam::{Mat3A, Vec3A};
+    use glam::Mat3;
 
     fn close(a: Affine3A, b: Affine3A, tol: f32) -> bool {
         a.matrix3.abs_diff_eq(b.matrix3, tol) && a.translation.abs_diff_eq(b.translation, tol)
@@ -181,14 +181,15 @@ mod tests {
         );
         let intrinsics = Intrinsics { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 32.0, cy: 24.0 };
         let loss = |pose: Affine3A| -> f64 {
-            let cam = CameraModel::new(&SplatCamera { intrinsics, world_from_camera: pose }, &RasterSettings::default());
-            points.iter().zip(&weights).map(|(p, a)| a.dot(to_camera(&cam, *p)) as f64).sum()
+            let cam =
+                CameraModel::new(&SplatCamera { intrinsics, world_from_camera: pose }, &RasterSettings::default());
+            points.iter().zip(&weights).map(|(p, a)| a.dot(to_camera(&cam, Vec3A::from(*p)).into()) as f64).sum()
         };
         let cam = CameraModel::new(&SplatCamera { intrinsics, world_from_camera: pose }, &RasterSettings::default());
         let mut grad = CameraFromWorldGrad::default();
         for (p, a) in points.iter().zip(&weights) {
             // p_c = W p + t: ∂L/∂W = a pᵀ, ∂L/∂t = a.
-            grad.add(Mat3::from_cols(*a * p.x, *a * p.y, *a * p.z), *a);
+            grad.add(Mat3A::from(Mat3::from_cols(*a * p.x, *a * p.y, *a * p.z)), Vec3A::from(*a));
         }
         let analytic = pose_gradient(&grad, &cam);
         for k in 0..6 {
@@ -199,7 +200,11 @@ mod tests {
             d[k] = -eps;
             let minus = loss(pose * se3_exp(d));
             let fd = (plus - minus) / (2.0 * eps as f64);
-            assert!((fd - analytic[k] as f64).abs() < 2e-3 * (1.0 + fd.abs()), "k {k}: fd {fd} analytic {}", analytic[k]);
+            assert!(
+                (fd - analytic[k] as f64).abs() < 2e-3 * (1.0 + fd.abs()),
+                "k {k}: fd {fd} analytic {}",
+                analytic[k]
+            );
         }
     }
 }

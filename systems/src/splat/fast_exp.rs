@@ -13,6 +13,9 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 // Adding then subtracting 1.5·2²³ rounds an f32 of magnitude < 2²² to the nearest integer with plain adds
 // (vectorizable, unlike `round`, under the baseline x86-64 target).
 const ROUND_MAGIC: f32 = 12_582_912.0;
+// Degree-5 minimax polynomial of (e^r − 1 − r)/r² on |r| ≤ ln2/2 (the classic Cephes expf coefficients,
+// highest degree first; the last is 0.5 in f32).
+const POLY: [f32; 6] = [1.987_569_2e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
 
 /// e^x for x ≤ 0, relative error below 3e-7 down to x = −87; inputs below −87 (and NaN) return 0 —
 /// the rasterizer only asks for exp of non-positive powers, and anything under e^−87 is far below alpha_min.
@@ -23,13 +26,10 @@ pub fn exp_nonpositive(x: f32) -> f32 {
     let x = if in_range { x.min(0.0) } else { -87.0 };
     let k = (x * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
     let r = x - k * LN2_HI - k * LN2_LO;
-    // Degree-5 minimax polynomial of (e^r − 1 − r)/r² on |r| ≤ ln2/2 (the classic Cephes expf coefficients).
-    let mut p = 1.987_569_2e-4;
-    p = p * r + 1.398_2e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    let mut p = POLY[0];
+    for c in &POLY[1..] {
+        p = p * r + c;
+    }
     let er = p * (r * r) + r + 1.0;
     // 2^k by building the exponent bits; k ∈ [−126, 0] here, so the result is a normal float.
     let two_k = f32::from_bits(((k as i32 + 127) as u32) << 23);
@@ -52,12 +52,10 @@ pub fn exp_fast(x: f32) -> f32 {
     }
     let k = (x * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
     let r = x - k * LN2_HI - k * LN2_LO;
-    let mut p = 1.987_569_2e-4;
-    p = p * r + 1.398_2e-3;
-    p = p * r + 8.333_452e-3;
-    p = p * r + 4.166_579_6e-2;
-    p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    let mut p = POLY[0];
+    for c in &POLY[1..] {
+        p = p * r + c;
+    }
     let er = p * (r * r) + r + 1.0;
     // k ∈ [−126, 127] here: a normal power of two.
     er * f32::from_bits(((k as i32 + 127) as u32) << 23)
@@ -72,12 +70,10 @@ pub fn exp_nonpositive_lanes<L: Lanes>(x: L) -> L {
     let magic = L::splat(ROUND_MAGIC);
     let k = (x * L::splat(LOG2_E) + magic) - magic;
     let r = x - k * L::splat(LN2_HI) - k * L::splat(LN2_LO);
-    let mut p = L::splat(1.987_569_2e-4);
-    p = p * r + L::splat(1.398_2e-3);
-    p = p * r + L::splat(8.333_452e-3);
-    p = p * r + L::splat(4.166_579_6e-2);
-    p = p * r + L::splat(1.666_666_5e-1);
-    p = p * r + L::splat(5.000_000_1e-1);
+    let mut p = L::splat(POLY[0]);
+    for &c in &POLY[1..] {
+        p = p * r + L::splat(c);
+    }
     let er = p * (r * r) + r + L::splat(1.0);
     let two_k = k.to_int().add(<L::Int as LaneInt>::splat(127)).shl23().bits_as_float();
     L::select(in_range, er * two_k, L::splat(0.0))

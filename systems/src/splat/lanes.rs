@@ -293,8 +293,9 @@ pub mod portable {
     }
 }
 
+// Private: the wide types must only ever be used through `SimdLevel::dispatch`, after detection.
 #[cfg(target_arch = "x86_64")]
-pub mod x86 {
+mod x86 {
     //! SSE2 (4 lanes), AVX2 (8) and AVX-512F (16).
     //!
     //! SAFETY, for every `unsafe` block here: the SSE2 intrinsics are part of the x86-64 baseline, so they
@@ -484,7 +485,9 @@ pub mod x86 {
         }
         #[inline(always)]
         fn to_mask(self) -> M4 {
-            unsafe { M4(_mm_castsi128_ps(_mm_xor_si128(_mm_cmpeq_epi32(self.0, _mm_setzero_si128()), _mm_set1_epi32(-1)))) }
+            unsafe {
+                M4(_mm_castsi128_ps(_mm_xor_si128(_mm_cmpeq_epi32(self.0, _mm_setzero_si128()), _mm_set1_epi32(-1))))
+            }
         }
     }
 
@@ -786,7 +789,8 @@ mod tests {
             let ints: Vec<u32> = (0..n as u32).collect();
             let li = <L::Int as LaneInt>::load(&ints);
             let mut iout = vec![0u32; n];
-            <L::Int as LaneInt>::select(li.lt(<L::Int as LaneInt>::splat(3)), <L::Int as LaneInt>::splat(9), li).store(&mut iout);
+            <L::Int as LaneInt>::select(li.lt(<L::Int as LaneInt>::splat(3)), <L::Int as LaneInt>::splat(9), li)
+                .store(&mut iout);
             assert!(iout.iter().enumerate().all(|(i, &v)| v == if i < 3 { 9 } else { i as u32 }));
             <L::Int as LaneInt>::from_mask(la.gt(lb)).to_mask().count();
             assert_eq!(<L::Int as LaneInt>::from_mask(la.gt(lb)).to_mask().count(), la.gt(lb).count());

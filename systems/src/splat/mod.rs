@@ -6,7 +6,7 @@
 //! 3. [`sort::tiles::tile_intersections`]: (tile, Gaussian) pairs in depth order;
 //! 4. [`sort::tiles::sort_by_tile`]: stable sort by tile, so each tile's list stays depth-ordered;
 //! 5. [`sort::tiles::tile_ranges`]: each tile's slice of the sorted list;
-//! 6. [`rasterize`]: blend 16×16 tiles front to back, in parallel;
+//! 6. [`rasterize`]: blend 16×16 tiles front to back, in parallel, in SIMD rows;
 //!
 //! and backward: [`rasterize_backward`] (per-intersection 2D gradients, per tile) → [`project_backward`]
 //! (per-Gaussian sum in a fixed order, chain to parameters, camera gradient) → [`camera::pose_gradient`].
@@ -16,8 +16,13 @@
 //! - colours are not clamped (`project::Splat2d::color`), so images may leave [0, 1] slightly; clamp for display;
 //! - a Gaussian's screen extent is where its alpha can reach `alpha_min`, so images do not depend on tiling;
 //! - the pose gradient follows `camera`'s convention: `world_from_camera ← world_from_camera · exp(δ)`;
+//! - a Gaussian's pixel rectangle is its support: the kernels never let it touch a pixel outside, whatever
+//!   the lane width of the vectors that cover it;
 //! - everything is deterministic: fixed chunking and ordered reductions, so repeated renders are bit-identical
-//!   whatever the thread count.
+//!   whatever the thread count, and whatever the SIMD level ([`lanes`]: portable, SSE2, AVX2, AVX-512F, the
+//!   widest chosen at run time) — every lane computes the scalar IEEE operations in the scalar order;
+//! - gradients accumulate without atomics: each tile writes its own slice of a per-intersection buffer, and
+//!   each Gaussian then sums its own intersections.
 
 pub mod camera;
 pub mod fast_exp;
@@ -51,7 +56,7 @@ pub struct RenderStats {
     pub visible: usize,
     /// (tile, Gaussian) pairs.
     pub intersections: usize,
-    /// Gaussian–pixel alpha evaluations of the forward kernel.
+    /// Gaussian–pixel pairs the forward kernel evaluated (footprint pixels in rows not yet saturated).
     pub evaluations: u64,
 }
 
@@ -83,7 +88,9 @@ fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
         && s.alpha_max < 1.0
         && s.transmittance_min >= 0.0
         && s.frustum_clamp > 0.0
-        && [s.near, s.blur, s.alpha_min, s.alpha_max, s.transmittance_min, s.frustum_clamp].iter().all(|v| v.is_finite());
+        && [s.near, s.blur, s.alpha_min, s.alpha_max, s.transmittance_min, s.frustum_clamp]
+            .iter()
+            .all(|v| v.is_finite());
     // alpha_max < 1 keeps T / (1 − α) finite in the backward pass; alpha_min > 0 keeps footprints finite.
     if ok {
         Ok(())
@@ -142,10 +149,10 @@ pub fn forward_with(
         list.dedup();
         list
     });
-    if let Some(&last) = candidates.as_ref().and_then(|c| c.last()) {
-        if last as usize >= params.len() {
-            return Err(SplatError::SubsetIndex { index: last, len: params.len() });
-        }
+    if let Some(&last) = candidates.as_ref().and_then(|c| c.last())
+        && last as usize >= params.len()
+    {
+        return Err(SplatError::SubsetIndex { index: last, len: params.len() });
     }
     let settings = &options.settings;
     let model = CameraModel::new(camera, settings);
@@ -155,6 +162,10 @@ pub fn forward_with(
     let compact_from_rank = sort::depth::depth_order(&projected.depth);
     let rank_of_compact = sort::depth::invert_order(&compact_from_rank);
     let isects = sort::tiles::tile_intersections(|c| projected.rect[c], &compact_from_rank, &grid);
+    // Positions in the sorted list are u32 (half the memory of usize, for lists of millions).
+    if isects.tile_of_isect.len() > u32::MAX as usize {
+        return Err(SplatError::TooManyIntersections(isects.tile_of_isect.len()));
+    }
     let mut sorted = sort::tiles::sort_by_tile(&isects, grid.count());
     let ranges = sort::tiles::tile_ranges(&sorted.tile_of_isect, grid.count());
     // Only the ranges are needed from here on.
@@ -174,8 +185,11 @@ pub fn forward_with(
         alpha: images.final_transmittance.iter().map(|t| 1.0 - t).collect(),
         dominant,
     };
-    let stats =
-        RenderStats { visible: projected.len(), intersections: sorted.compact_of_isect.len(), evaluations: images.evaluations };
+    let stats = RenderStats {
+        visible: projected.len(),
+        intersections: sorted.compact_of_isect.len(),
+        evaluations: images.evaluations,
+    };
     let saved = CpuForward {
         camera: *camera,
         options: *options,
@@ -199,10 +213,16 @@ pub fn forward_with(
 pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
     check_params(params)?;
     if params.len() != saved.gaussian_count {
-        return Err(SplatError::Length { what: "Gaussians (vs the forward pass)", got: params.len(), expected: saved.gaussian_count });
+        return Err(SplatError::Length {
+            what: "Gaussians (vs the forward pass)",
+            got: params.len(),
+            expected: saved.gaussian_count,
+        });
     }
     let pixels = saved.grid.width as usize * saved.grid.height as usize;
-    for (what, got) in [("v_color", v_images.v_color.len()), ("v_depth", v_images.v_depth.len()), ("v_alpha", v_images.v_alpha.len())] {
+    for (what, got) in
+        [("v_color", v_images.v_color.len()), ("v_depth", v_images.v_depth.len()), ("v_alpha", v_images.v_alpha.len())]
+    {
         if got != pixels {
             return Err(SplatError::Length { what, got, expected: pixels });
         }
@@ -226,7 +246,8 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
         sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
         isect_grads: &isect_grads,
     };
-    let (gaussians, camera_grad) = project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup);
+    let (gaussians, camera_grad) =
+        project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup);
     let v_pose = camera::pose_gradient(&camera_grad, &saved.model);
     Ok(SplatGrads { gaussians, v_pose })
 }
@@ -247,9 +268,17 @@ impl SplatBackend for CpuSplat {
         Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
     }
 
-    fn backward(&self, gaussians: &GaussianParams, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
-        let saved =
-            rendered.saved.0.downcast_ref::<CpuForward>().ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
+    fn backward(
+        &self,
+        gaussians: &GaussianParams,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
+        let saved = rendered
+            .saved
+            .0
+            .downcast_ref::<CpuForward>()
+            .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
         backward(gaussians, saved, v_images)
     }
 }

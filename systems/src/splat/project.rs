@@ -1,13 +1,17 @@
 //! Stage 1, project: cull each Gaussian, and give the survivors a 2D mean, conic, depth, colour, opacity and
 //! the pixel rectangle of their footprint.
 //!
+//! Comparisons are written negated (`!(x >= near)`) where NaN must fail them.
+//!
 //! EWA splatting as in the reference 3DGS: Σ₂ = J W Σ₃ Wᵀ Jᵀ + blur·I with Σ₃ = R S Sᵀ Rᵀ, W the rotation of
 //! camera_from_world and J the Jacobian of the perspective projection at the mean, whose x/z, y/z are clamped
 //! to a widened frustum.
 
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 use dgsg_components::gaussian::SH_C0;
 use dgsg_components::splat::{GaussianParams, RasterSettings};
-use glam::{Mat3, Vec3};
+use glam::{Mat3A, Vec3A};
 use rayon::prelude::*;
 
 use super::camera::{CameraModel, to_camera};
@@ -85,33 +89,33 @@ pub struct EwaTerms {
     /// Normalized rotation [w, x, y, z] and the norm it had.
     pub quat: [f32; 4],
     pub quat_norm: f32,
-    pub rotation: Mat3,
-    pub scale: Vec3,
+    pub rotation: Mat3A,
+    pub scale: Vec3A,
     /// M = R·diag(scale), so Σ₃ = M Mᵀ.
-    pub rs: Mat3,
-    pub cov3d: Mat3,
-    pub p_cam: Vec3,
+    pub rs: Mat3A,
+    pub cov3d: Mat3A,
+    pub p_cam: Vec3A,
     /// x/z and y/z after the frustum clamp, and whether the clamp was active.
     pub u: f32,
     pub v: f32,
     pub u_clamped: bool,
     pub v_clamped: bool,
     /// Rows of J (2×3) and of T = J W (2×3).
-    pub j_rows: [Vec3; 2],
-    pub t_rows: [Vec3; 2],
+    pub j_rows: [Vec3A; 2],
+    pub t_rows: [Vec3A; 2],
     /// Σ₂ upper triangle (a, b, c), blur included.
     pub cov2d: [f32; 3],
 }
 
 /// Rotation matrix of a unit quaternion [w, x, y, z].
 #[inline]
-pub fn rotation_from_quat(q: [f32; 4]) -> Mat3 {
+pub fn rotation_from_quat(q: [f32; 4]) -> Mat3A {
     let [w, x, y, z] = q;
     // Columns (glam is column-major) of the usual row-major formula.
-    Mat3::from_cols(
-        Vec3::new(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
-        Vec3::new(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
-        Vec3::new(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
+    Mat3A::from_cols(
+        Vec3A::new(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)),
+        Vec3A::new(2.0 * (x * y - w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z + w * x)),
+        Vec3A::new(2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)),
     )
 }
 
@@ -128,8 +132,8 @@ pub fn ewa_terms(
     camera: &CameraModel,
     settings: &RasterSettings,
 ) -> Option<EwaTerms> {
-    let mean = Vec3::from_array(params.means[index]);
-    let log_scale = Vec3::from_array(params.log_scales[index]);
+    let mean = Vec3A::from_array(params.means[index]);
+    let log_scale = Vec3A::from_array(params.log_scales[index]);
     let q_raw = params.rotations[index];
     if !(mean.is_finite() && log_scale.is_finite() && q_raw.iter().all(|c| c.is_finite())) {
         return None;
@@ -145,8 +149,8 @@ pub fn ewa_terms(
     }
     let quat = q_raw.map(|c| c / quat_norm);
     let rotation = rotation_from_quat(quat);
-    let scale = Vec3::new(exp_fast(log_scale.x), exp_fast(log_scale.y), exp_fast(log_scale.z));
-    let rs = Mat3::from_cols(rotation.x_axis * scale.x, rotation.y_axis * scale.y, rotation.z_axis * scale.z);
+    let scale = Vec3A::new(exp_fast(log_scale.x), exp_fast(log_scale.y), exp_fast(log_scale.z));
+    let rs = Mat3A::from_cols(rotation.x_axis * scale.x, rotation.y_axis * scale.y, rotation.z_axis * scale.z);
     let cov3d = rs * rs.transpose();
 
     let z = p_cam.z;
@@ -154,7 +158,8 @@ pub fn ewa_terms(
     let v_raw = p_cam.y / z;
     let u = u_raw.clamp(camera.tan_x[0], camera.tan_x[1]);
     let v = v_raw.clamp(camera.tan_y[0], camera.tan_y[1]);
-    let j_rows = [Vec3::new(camera.fx / z, 0.0, -camera.fx * u / z), Vec3::new(0.0, camera.fy / z, -camera.fy * v / z)];
+    let j_rows =
+        [Vec3A::new(camera.fx / z, 0.0, -camera.fx * u / z), Vec3A::new(0.0, camera.fy / z, -camera.fy * v / z)];
     // Row i of T = J W is Wᵀ Jᵢ.
     let wt = camera.rotation.transpose();
     let t_rows = [wt * j_rows[0], wt * j_rows[1]];
@@ -330,7 +335,7 @@ mod tests {
     fn quaternion_matrix_matches_glam() {
         let q = Quat::from_euler(glam::EulerRot::XYZ, 0.3, -1.1, 2.0);
         let m = rotation_from_quat([q.w, q.x, q.y, q.z]);
-        assert!(m.abs_diff_eq(Mat3::from_quat(q), 1e-6));
+        assert!(m.abs_diff_eq(Mat3A::from_quat(q), 1e-6));
     }
 
     #[test]
@@ -339,7 +344,9 @@ mod tests {
         let p = one([0.0, 0.0, 2.0], [0.1f32.ln(); 3], [1.0, 0.0, 0.0, 0.0]);
         let s = project_gaussian(&p, 0, &camera(), &RasterSettings::default()).unwrap();
         assert!((s.xy[0] - 32.0).abs() < 1e-5 && (s.xy[1] - 24.0).abs() < 1e-5);
-        assert!((s.conic[0] - 1.0 / 9.3).abs() < 1e-5 && s.conic[1].abs() < 1e-6 && (s.conic[2] - 1.0 / 9.3).abs() < 1e-5);
+        assert!(
+            (s.conic[0] - 1.0 / 9.3).abs() < 1e-5 && s.conic[1].abs() < 1e-6 && (s.conic[2] - 1.0 / 9.3).abs() < 1e-5
+        );
         assert_eq!(s.depth, 2.0);
         // Half extent sqrt(2 ln(0.5·255)·9.3) ≈ 9.4 px about the centre 32.
         let half = (2.0 * (0.5f32 * 255.0).ln() * 9.3).sqrt();
@@ -354,14 +361,14 @@ mod tests {
         let unit = [1.0, 0.0, 0.0, 0.0];
         let ls = [-3.0; 3];
         for p in [
-            one([0.0, 0.0, -1.0], ls, unit),                   // behind the camera
-            one([0.0, 0.0, 0.005], ls, unit),                  // before the near plane
-            one([f32::NAN, 0.0, 2.0], ls, unit),               // NaN mean
+            one([0.0, 0.0, -1.0], ls, unit),                       // behind the camera
+            one([0.0, 0.0, 0.005], ls, unit),                      // before the near plane
+            one([f32::NAN, 0.0, 2.0], ls, unit),                   // NaN mean
             one([0.0, 0.0, 2.0], [f32::INFINITY, 0.0, 0.0], unit), // infinite scale
-            one([0.0, 0.0, 2.0], [60.0, 0.0, 0.0], unit),      // scale whose square overflows
-            one([0.0, 0.0, 2.0], ls, [0.0; 4]),                // zero quaternion
+            one([0.0, 0.0, 2.0], [60.0, 0.0, 0.0], unit),          // scale whose square overflows
+            one([0.0, 0.0, 2.0], ls, [0.0; 4]),                    // zero quaternion
             one([0.0, 0.0, 2.0], ls, [f32::NAN, 0.0, 0.0, 0.0]),
-            one([50.0, 0.0, 2.0], ls, unit),                   // outside the image
+            one([50.0, 0.0, 2.0], ls, unit), // outside the image
         ] {
             assert!(project_gaussian(&p, 0, &cam, &st).is_none(), "{p:?}");
         }

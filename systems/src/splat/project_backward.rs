@@ -12,7 +12,7 @@
 
 use dgsg_components::gaussian::SH_C0;
 use dgsg_components::splat::{GaussianGrads, GaussianParams, RasterSettings};
-use glam::{Mat3, Vec3};
+use glam::{Mat3A, Vec3A};
 use rayon::prelude::*;
 
 use super::camera::{CameraFromWorldGrad, CameraModel};
@@ -37,7 +37,7 @@ pub fn gaussian_backward(
     camera: &CameraModel,
     settings: &RasterSettings,
     v2d: &IsectGrad,
-) -> Option<(ParamGrad, Mat3, Vec3)> {
+) -> Option<(ParamGrad, Mat3A, Vec3A)> {
     let e: EwaTerms = ewa_terms(params, index, camera, settings)?;
     let [qa, qb, qc] = conic_from_cov2d(e.cov2d)?;
     let opacity = sigmoid(params.opacity_logits[index]);
@@ -61,8 +61,8 @@ pub fn gaussian_backward(
     let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1);
 
     let v_rs = 2.0 * (v_cov3d * e.rs);
-    let v_rotation_matrix = Mat3::from_cols(v_rs.x_axis * e.scale.x, v_rs.y_axis * e.scale.y, v_rs.z_axis * e.scale.z);
-    let v_scale = Vec3::new(
+    let v_rotation_matrix = Mat3A::from_cols(v_rs.x_axis * e.scale.x, v_rs.y_axis * e.scale.y, v_rs.z_axis * e.scale.z);
+    let v_scale = Vec3A::new(
         v_rs.x_axis.dot(e.rotation.x_axis),
         v_rs.y_axis.dot(e.rotation.y_axis),
         v_rs.z_axis.dot(e.rotation.z_axis),
@@ -76,10 +76,10 @@ pub fn gaussian_backward(
     let v_j1 = w * v_t1;
     let v_w_cov = outer(e.j_rows[0], v_t0) + outer(e.j_rows[1], v_t1);
 
-    let Vec3 { x, y, z } = e.p_cam;
+    let (x, y, z) = (e.p_cam.x, e.p_cam.y, e.p_cam.z);
     let (fx, fy) = (camera.fx, camera.fy);
     let (iz, iz2) = (1.0 / z, 1.0 / (z * z));
-    let mut v_p = Vec3::ZERO;
+    let mut v_p = Vec3A::ZERO;
     // J = [[fx/z, 0, −fx·u/z], [0, fy/z, −fy·v/z]].
     v_p.z += -fx * iz2 * v_j0.x - fy * iz2 * v_j1.y + fx * e.u * iz2 * v_j0.z + fy * e.v * iz2 * v_j1.z;
     let v_u = -fx * iz * v_j0.z;
@@ -100,12 +100,18 @@ pub fn gaussian_backward(
     v_p.z -= (v_mx * fx * x + v_my * fy * y) * iz2;
     v_p.z += v2d[V_DEPTH];
 
-    let mean = Vec3::from_array(params.means[index]);
+    let mean = Vec3A::from_array(params.means[index]);
     let v_mean = (w.transpose() * v_p).to_array();
     let v_w = v_w_cov + outer(v_p, mean);
     let grads = ParamGrad { v_mean, v_log_scale, v_rotation, v_sh0, v_opacity_logit };
     // Overflow in a near-degenerate Gaussian must not leak into the pose sum or the optimizer.
-    let finite = grads.v_mean.iter().chain(&grads.v_log_scale).chain(&grads.v_rotation).chain(&grads.v_sh0).all(|v| v.is_finite())
+    let finite = grads
+        .v_mean
+        .iter()
+        .chain(&grads.v_log_scale)
+        .chain(&grads.v_rotation)
+        .chain(&grads.v_sh0)
+        .all(|v| v.is_finite())
         && grads.v_opacity_logit.is_finite()
         && v_w.is_finite()
         && v_p.is_finite();
@@ -113,23 +119,27 @@ pub fn gaussian_backward(
 }
 
 #[inline]
-fn outer(a: Vec3, b: Vec3) -> Mat3 {
-    Mat3::from_cols(a * b.x, a * b.y, a * b.z)
+fn outer(a: Vec3A, b: Vec3A) -> Mat3A {
+    Mat3A::from_cols(a * b.x, a * b.y, a * b.z)
 }
 
 /// ∂L/∂q (stored, unnormalized) from ∂L/∂R, R the rotation of the normalized q̂ = q/|q|.
-pub fn quat_backward(q: [f32; 4], norm: f32, v_r: &Mat3) -> [f32; 4] {
+pub fn quat_backward(q: [f32; 4], norm: f32, v_r: &Mat3A) -> [f32; 4] {
     let [w, x, y, z] = q;
     // g(i, j) = ∂L/∂R[i][j] (glam is column-major).
     let g = |i: usize, j: usize| v_r.col(j)[i];
     let dw = 2.0 * (-z * g(0, 1) + y * g(0, 2) + z * g(1, 0) - x * g(1, 2) - y * g(2, 0) + x * g(2, 1));
-    let dx = 2.0 * (y * g(0, 1) + z * g(0, 2) + y * g(1, 0) - 2.0 * x * g(1, 1) - w * g(1, 2) + z * g(2, 0) + w * g(2, 1)
-        - 2.0 * x * g(2, 2));
-    let dy = 2.0 * (-2.0 * y * g(0, 0) + x * g(0, 1) + w * g(0, 2) + x * g(1, 0) + z * g(1, 2) - w * g(2, 0) + z * g(2, 1)
-        - 2.0 * y * g(2, 2));
-    let dz = 2.0 * (-2.0 * z * g(0, 0) - w * g(0, 1) + x * g(0, 2) + w * g(1, 0) - 2.0 * z * g(1, 1) + y * g(1, 2)
-        + x * g(2, 0)
-        + y * g(2, 1));
+    let dx = 2.0
+        * (y * g(0, 1) + z * g(0, 2) + y * g(1, 0) - 2.0 * x * g(1, 1) - w * g(1, 2) + z * g(2, 0) + w * g(2, 1)
+            - 2.0 * x * g(2, 2));
+    let dy = 2.0
+        * (-2.0 * y * g(0, 0) + x * g(0, 1) + w * g(0, 2) + x * g(1, 0) + z * g(1, 2) - w * g(2, 0) + z * g(2, 1)
+            - 2.0 * y * g(2, 2));
+    let dz = 2.0
+        * (-2.0 * z * g(0, 0) - w * g(0, 1) + x * g(0, 2) + w * g(1, 0) - 2.0 * z * g(1, 1)
+            + y * g(1, 2)
+            + x * g(2, 0)
+            + y * g(2, 1));
     // Through the normalization: remove the radial part and divide by the norm.
     let v = [dw, dx, dy, dz];
     let radial: f32 = (0..4).map(|i| q[i] * v[i]).sum();

@@ -10,6 +10,9 @@
 //! same order, a Gaussian costs only the vectors it touches, and a tile whose pixels have all saturated stops
 //! early. Tiles are independent rayon tasks.
 
+// Index loops on purpose: the row and lane indices address several per-pixel arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use dgsg_components::splat::{NO_GAUSSIAN, RasterSettings, TILE_SIZE};
 use rayon::prelude::*;
 
@@ -293,7 +296,8 @@ fn rasterize_tile<L: Lanes>(
                 let best = L::load(&best_weight[q..]);
                 let better = w.gt(best);
                 L::select(better, w, best).store(&mut best_weight[q..]);
-                <L::Int as LaneInt>::select(better, id, <L::Int as LaneInt>::load(&o.dominant[q..])).store(&mut o.dominant[q..]);
+                <L::Int as LaneInt>::select(better, id, <L::Int as LaneInt>::load(&o.dominant[q..]))
+                    .store(&mut o.dominant[q..]);
                 L::select(contributes, next_t, t).store(&mut o.transmittance[q..]);
                 <L::Int as LaneInt>::select(contributes, end, <L::Int as LaneInt>::load(&o.contrib_end[q..]))
                     .store(&mut o.contrib_end[q..]);

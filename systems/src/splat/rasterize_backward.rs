@@ -10,14 +10,17 @@
 //! list), so tiles run in parallel with no atomics and no shared accumulators; the per-Gaussian sum happens
 //! afterwards in `project_backward`, in a fixed order, so results do not depend on the thread count.
 
+// Index loops on purpose: the row and lane indices address several per-pixel arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use dgsg_components::splat::{ImageGrads, RasterSettings};
 use rayon::prelude::*;
 
 use super::lanes::{LaneInt, LaneKernel, LaneMask, Lanes, SimdLevel, TILE_COLUMNS, sum_columns};
 use super::project::Projected;
 use super::rasterize::{
-    GATHER_BLOCK, RowPower, T, TILE_PIXELS, gather_splats, gaussian_alpha_lanes, inside_columns, rows_in_tile, tile_columns,
-    vectors_in_tile,
+    GATHER_BLOCK, RowPower, T, TILE_PIXELS, gather_splats, gaussian_alpha_lanes, inside_columns, rows_in_tile,
+    tile_columns, vectors_in_tile,
 };
 use super::sort::tiles::{TileGrid, TileSorted};
 
@@ -65,7 +68,16 @@ pub fn rasterize_backward(
     jobs.into_par_iter().for_each(|(tile, out)| {
         let r = ranges[tile];
         let list = &sorted.compact_of_isect[r[0] as usize..r[1] as usize];
-        let inputs = TileInputs { projected, grid, final_transmittance, contrib_end, v_images, background, settings, alpha_terms };
+        let inputs = TileInputs {
+            projected,
+            grid,
+            final_transmittance,
+            contrib_end,
+            v_images,
+            background,
+            settings,
+            alpha_terms,
+        };
         simd.dispatch(BackwardTile { inputs: &inputs, list, tile, out });
     });
     grads
@@ -119,7 +131,12 @@ struct TileState {
 }
 
 #[inline(always)]
-fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(inputs: &TileInputs<'_>, list: &[u32], tile: usize, out: &mut [IsectGrad]) {
+fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
+    inputs: &TileInputs<'_>,
+    list: &[u32],
+    tile: usize,
+    out: &mut [IsectGrad],
+) {
     let TileInputs { projected, grid, final_transmittance, contrib_end, v_images, background, settings, .. } = *inputs;
     let n = L::N;
     let [ox, oy] = grid.origin(tile);
@@ -194,14 +211,17 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(inputs: &TileInputs<'_>, lis
         for j in j0..j1 {
             let inside = inside_columns(L::load(&columns[j * n..]), rect);
             let dx = L::load(&centres[j * n..]) - mx;
-            let mut acc = [zero; 10];
+            // Per lane: colour, depth and opacity gradients, and the power gradient's moments over the rows,
+            // S₀ = Σ v_power, S₁ = Σ v_power·dy, S₂ = Σ v_power·dy². dx is fixed down a column, so the conic and
+            // mean gradients (polynomials in dx and dy) follow from the moments once per column instead of
+            // five products per pixel.
+            let mut acc = [zero; 8];
             for r in r0..r1 {
                 if k as u32 >= row_end[r] {
                     continue;
                 }
                 let dy_scalar = (oy + r as u32) as f32 + 0.5 - my;
                 let row = RowPower::new(conic, dy_scalar);
-                let dy = L::splat(dy_scalar);
                 let q = r * T + j * n;
                 let power = row.at_lanes(dx);
                 let (g, alpha) = gaussian_alpha_lanes(power, opacity, alpha_max);
@@ -232,29 +252,44 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(inputs: &TileInputs<'_>, lis
                 }
                 let v_alpha = t_i * v_alpha_sum;
                 let w = L::select(active, alpha * t_i, zero);
-                acc[V_COLOR] = acc[V_COLOR] + w * vc0;
-                acc[V_COLOR + 1] = acc[V_COLOR + 1] + w * vc1;
-                acc[V_COLOR + 2] = acc[V_COLOR + 2] + w * vc2;
-                acc[V_DEPTH] = acc[V_DEPTH] + w * vd;
+                acc[0] = acc[0] + w * vc0;
+                acc[1] = acc[1] + w * vc1;
+                acc[2] = acc[2] + w * vc2;
+                acc[3] = acc[3] + w * vd;
                 // Where the clamp at alpha_max is active, α does not move with opacity or position.
                 let og = opacity * g;
                 let v_og = L::select(active.and(og.lt(alpha_max)), v_alpha, zero);
-                acc[V_OPACITY] = acc[V_OPACITY] + v_og * g;
+                acc[4] = acc[4] + v_og * g;
                 let v_power = v_og * og;
-                acc[V_CONIC] = acc[V_CONIC] + v_power * (minus_half * dx * dx);
-                acc[V_CONIC + 1] = acc[V_CONIC + 1] + v_power * (zero - dx * dy);
-                acc[V_CONIC + 2] = acc[V_CONIC + 2] + v_power * (minus_half * dy * dy);
-                acc[V_XY] = acc[V_XY] + v_power * (ca * dx + cb * dy);
-                acc[V_XY + 1] = acc[V_XY + 1] + v_power * (cb * dx + cc * dy);
-                // Step the state from "behind i" to "behind i − 1" where this Gaussian contributed.
-                L::select(active, alpha * col0 + one_minus * rc0, rc0).store(&mut st.behind_color[0][q..]);
-                L::select(active, alpha * col1 + one_minus * rc1, rc1).store(&mut st.behind_color[1][q..]);
-                L::select(active, alpha * col2 + one_minus * rc2, rc2).store(&mut st.behind_color[2][q..]);
-                L::select(active, alpha * z + one_minus * rz, rz).store(&mut st.behind_depth[q..]);
+                let v_power_dy = v_power * L::splat(dy_scalar);
+                acc[5] = acc[5] + v_power;
+                acc[6] = acc[6] + v_power_dy;
+                acc[7] = acc[7] + v_power_dy * L::splat(dy_scalar);
+                // Step the state from "behind i" to "behind i − 1" where this Gaussian contributed:
+                // R ← αc + (1 − α)R, written R + α(c − R).
+                L::select(active, rc0 + alpha * (col0 - rc0), rc0).store(&mut st.behind_color[0][q..]);
+                L::select(active, rc1 + alpha * (col1 - rc1), rc1).store(&mut st.behind_color[1][q..]);
+                L::select(active, rc2 + alpha * (col2 - rc2), rc2).store(&mut st.behind_color[2][q..]);
+                L::select(active, rz + alpha * (z - rz), rz).store(&mut st.behind_depth[q..]);
                 L::select(active, t_i, t_next).store(&mut st.transmittance[q..]);
             }
-            for (quantity, a) in acc.iter().enumerate() {
-                a.store(&mut column_sums[quantity][j * n..]);
+            // power = −½a·dx² − b·dx·dy − ½c·dy²;  ∂power/∂(mean x) = a·dx + b·dy, ∂power/∂(mean y) = b·dx + c·dy.
+            let [a_c0, a_c1, a_c2, a_depth, a_opacity, s0, s1, s2] = acc;
+            let column = [
+                ca * dx * s0 + cb * s1,
+                cb * dx * s0 + cc * s1,
+                minus_half * dx * dx * s0,
+                zero - dx * s1,
+                minus_half * s2,
+                a_c0,
+                a_c1,
+                a_c2,
+                a_opacity,
+                a_depth,
+            ];
+            debug_assert_eq!((V_XY, V_CONIC, V_COLOR, V_OPACITY, V_DEPTH), (0, 2, 5, 8, 9));
+            for (quantity, value) in column.iter().enumerate() {
+                value.store(&mut column_sums[quantity][j * n..]);
             }
         }
         // Left to right over the rectangle's columns in this tile: the columns outside hold exact zeros, so

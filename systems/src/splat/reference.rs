@@ -3,6 +3,9 @@
 //! produce the same images; the alpha of a pixel is computed by the same two functions in both, so any
 //! difference comes from the tiling, the sorting or the rectangles.
 
+// Index loops on purpose: the channel indices address several arrays at once.
+#![allow(clippy::needless_range_loop)]
+
 use dgsg_components::splat::{NO_GAUSSIAN, RasterSettings};
 
 use super::project::Projected;

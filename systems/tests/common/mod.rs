@@ -43,7 +43,8 @@ impl Rng {
 /// that asymmetric code paths are exercised.
 pub fn camera(width: u32, height: u32) -> SplatCamera {
     let f = 1.2 * width as f32;
-    let intrinsics = Intrinsics { width, height, fx: f, fy: f * 1.02, cx: width as f32 * 0.52, cy: height as f32 * 0.47 };
+    let intrinsics =
+        Intrinsics { width, height, fx: f, fy: f * 1.02, cx: width as f32 * 0.52, cy: height as f32 * 0.47 };
     // OpenCV camera (z forward, y down) turned to look along world +y with world z up, then tilted a little.
     let look_along_y = Quat::from_rotation_x(-std::f32::consts::FRAC_PI_2);
     let tilt = Quat::from_euler(EulerRot::XYZ, 0.05, -0.08, 0.03);
@@ -62,12 +63,21 @@ pub fn world_point(camera: &SplatCamera, u: f32, v: f32, z: f32) -> Vec3 {
 /// to alpha_min) is a jump of ~1e-7 instead of 1/255, and no early termination (a jump too). With opacities
 /// below 0.8 the alpha_max clamp never acts.
 pub fn smooth_options(background: [f32; 3]) -> RenderOptions {
-    RenderOptions { background, settings: RasterSettings { alpha_min: 1e-7, transmittance_min: 0.0, ..Default::default() } }
+    RenderOptions {
+        background,
+        settings: RasterSettings { alpha_min: 1e-7, transmittance_min: 0.0, ..Default::default() },
+    }
 }
 
 /// `n` random Gaussians whose means project inside the image (away from the border), at depths in
 /// [z_near, z_far], with per-axis scales in [scale_lo, scale_hi] metres and opacities in [0.3, 0.75].
-pub fn random_scene(rng: &mut Rng, camera: &SplatCamera, n: usize, z_range: [f32; 2], scale_range: [f32; 2]) -> GaussianParams {
+pub fn random_scene(
+    rng: &mut Rng,
+    camera: &SplatCamera,
+    n: usize,
+    z_range: [f32; 2],
+    scale_range: [f32; 2],
+) -> GaussianParams {
     let (w, h) = (camera.intrinsics.width as f32, camera.intrinsics.height as f32);
     let mut p = GaussianParams::default();
     for _ in 0..n {
@@ -95,7 +105,13 @@ pub fn textured_wall(rng: &mut Rng, camera: &SplatCamera, z: f32, spacing_px: f3
     let (w, h) = (camera.intrinsics.width as f32, camera.intrinsics.height as f32);
     let mut p = GaussianParams::default();
     let blobs: Vec<(f32, f32, Vec3)> = (0..12)
-        .map(|_| (rng.uniform(-0.1, 1.1) * w, rng.uniform(-0.1, 1.1) * h, Vec3::new(rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0))))
+        .map(|_| {
+            (
+                rng.uniform(-0.1, 1.1) * w,
+                rng.uniform(-0.1, 1.1) * h,
+                Vec3::new(rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0)),
+            )
+        })
         .collect();
     let sigma_m = spacing_px * z / camera.intrinsics.fx * 0.7;
     let mut v = -0.15 * h;

@@ -49,7 +49,11 @@ pub struct Intersections {
 const EMIT_CHUNK: usize = 2048;
 
 /// Stage 3: the intersection list in depth order; `rect_of(compact)` is a Gaussian's pixel rectangle.
-pub fn tile_intersections(rect_of: impl Fn(usize) -> [u32; 4] + Sync, compact_from_rank: &[u32], grid: &TileGrid) -> Intersections {
+pub fn tile_intersections(
+    rect_of: impl Fn(usize) -> [u32; 4] + Sync,
+    compact_from_rank: &[u32],
+    grid: &TileGrid,
+) -> Intersections {
     let n = compact_from_rank.len();
     // The tile rectangles in depth order, gathered once in parallel: the reads are random (compact order is
     // not depth order) but independent, and everything after reads them in sequence.
@@ -194,7 +198,7 @@ mod tests {
     fn intersections_cover_exactly_the_touched_tiles() {
         let grid = TileGrid::new(100, 70); // partial tiles on the right and bottom
         assert_eq!((grid.tiles_x, grid.tiles_y), (7, 5));
-        let rects = vec![[0, 0, 1, 1], [15, 15, 17, 17], [99, 69, 100, 70]];
+        let rects = [[0, 0, 1, 1], [15, 15, 17, 17], [99, 69, 100, 70]];
         let isects = tile_intersections(|c| rects[c], &[2, 0, 1], &grid);
         assert_eq!(isects.offsets, vec![0, 1, 2, 6]);
         assert_eq!(isects.tile_of_isect, vec![34, 0, 0, 1, 7, 8]);
