@@ -22,7 +22,12 @@ if [ ! -x "$venv/bin/python" ]; then
   "$python_bin" -m venv "$venv"
 fi
 
-have() { "$venv/bin/python" -m pip show "$1" 2>/dev/null | grep -q "^Version: $2\$"; }
+# Read the whole output first: `grep -q` would stop early, and pip's broken pipe would fail under pipefail.
+have() {
+  local shown
+  shown="$("$venv/bin/python" -m pip show "$1" 2>/dev/null || true)"
+  grep -qx "Version: $2" <<<"$shown"
+}
 missing=()
 have rerun-sdk "$RERUN_VERSION" || missing+=("rerun-sdk==$RERUN_VERSION")
 have onnxruntime "$ORT_VERSION" || missing+=("onnxruntime==$ORT_VERSION")
