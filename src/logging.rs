@@ -180,7 +180,7 @@ pub fn palette_color(id: u32) -> [u8; 3] {
 pub fn log_map(world: &mut World) {
     let every = world.resource::<dgsg_components::Config>().log.map_every;
     let frames = world.resource::<FeedStatus>().frames;
-    if every == 0 || frames % every as usize != 0 {
+    if every == 0 || !frames.is_multiple_of(every as usize) {
         return;
     }
     if let Err(e) = log_map_now(world) {

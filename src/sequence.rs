@@ -234,7 +234,7 @@ pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Option<Affine3A> {
     }
     let quat = Quat::from_xyzw(q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32);
     let norm = quat.length();
-    if !(norm > 1e-6) {
+    if norm.is_nan() || norm <= 1e-6 {
         return None;
     }
     Some(Affine3A::from_rotation_translation(quat / norm, Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32)))

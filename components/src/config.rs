@@ -135,7 +135,7 @@ impl Default for KeyframeConfig {
 impl KeyframeConfig {
     /// Whether frame `index` of a mapping session is held out for evaluation.
     pub fn is_held_out(&self, index: usize) -> bool {
-        self.holdout_every > 0 && (index + 1) % self.holdout_every as usize == 0
+        self.holdout_every > 0 && (index + 1).is_multiple_of(self.holdout_every as usize)
     }
 }
 
@@ -443,16 +443,14 @@ impl Config {
         if self.source.read_ahead == 0 {
             return Err(err("source.read_ahead", "0".into(), "an integer ≥ 1"));
         }
-        if let Some(k) = &self.source.intrinsics {
-            if !k.is_valid() {
+        if let Some(k) = &self.source.intrinsics
+            && !k.is_valid() {
                 return Err(err("source.intrinsics", format!("{k:?}"), "positive size and focal lengths, finite centre"));
             }
-        }
-        if let Some(s) = self.source.depth_scale {
-            if !(s.is_finite() && s > 0.0) {
+        if let Some(s) = self.source.depth_scale
+            && !(s.is_finite() && s > 0.0) {
                 return Err(err("source.depth_scale", s.to_string(), "a finite number > 0"));
             }
-        }
         if !(self.source.tum_max_dt.is_finite() && self.source.tum_max_dt > 0.0) {
             return Err(err("source.tum_max_dt", self.source.tum_max_dt.to_string(), "a finite number > 0"));
         }

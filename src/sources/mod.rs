@@ -104,7 +104,7 @@ pub fn spawn_reader(mut source: Box<dyn FrameSource>, config: &SourceConfig) -> 
             let mut position = 0usize;
             let mut kept = 0usize;
             while let Some(item) = source.next_item() {
-                let keep = position % stride == 0;
+                let keep = position.is_multiple_of(stride);
                 position += 1;
                 let message = match item {
                     Ok(SourceItem::Frame(frame)) => {

@@ -149,7 +149,7 @@ pub fn optimize_map(
     let mut frozen = Vec::with_capacity(n);
     for (row, (entity, mean, scale, rotation, sh0, opacity, moments, is_frozen)) in gaussians.iter().enumerate() {
         entities.push(entity);
-        crate::pack::push_gaussian(&mut params, &mean, &scale, &rotation, &sh0, &opacity);
+        crate::pack::push_gaussian(&mut params, mean, scale, rotation, sh0, opacity);
         frozen.push(is_frozen);
         if let Some(m) = moments {
             unpack_moments(&mut adam, row, m);
