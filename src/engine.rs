@@ -84,6 +84,7 @@ impl Engine {
         world.init_resource::<FrameVoxels>();
         world.init_resource::<InstanceIndex>();
         world.init_resource::<KeyframeState>();
+        world.init_resource::<dgsg_systems::associate::PendingMerges>();
         world.init_resource::<dgsg_systems::evaluate::HeldOutViews>();
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
@@ -92,7 +93,10 @@ impl Engine {
         engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
         engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
         engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
-        engine.add_default_system("associate", Stage::Associate, dgsg_systems::associate::associate_observations);
+        // Association, then the merges it found, before Densify links new Gaussians to instances.
+        engine.add_default_system_with("associate", Stage::Associate, || {
+            (dgsg_systems::associate::associate_observations, dgsg_systems::associate::merge_instances).chain()
+        });
         engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
         engine.add_default_system("relabel", Stage::Densify, dgsg_systems::densify::relabel_observed_gaussians);
         engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
@@ -161,6 +165,23 @@ impl Engine {
     ) -> &mut Self {
         self.entries.retain(|e| e.name.as_deref() != Some(name));
         self.entries.push(SystemEntry { name: Some(name.to_string()), stage, modes: Modes::All, factory: boxed(systems) });
+        self.schedules.clear();
+        self
+    }
+
+    /// `add_default_system` for configurations that are not `Clone` (`.chain()`, `.after(..)`).
+    pub fn add_default_system_with<M, C>(
+        &mut self,
+        name: &str,
+        stage: Stage,
+        factory: impl Fn() -> C + Send + Sync + 'static,
+    ) -> &mut Self
+    where
+        C: IntoScheduleConfigs<ScheduleSystem, M>,
+    {
+        self.entries.retain(|e| e.name.as_deref() != Some(name));
+        let factory: SystemFactory = Box::new(move || factory().into_configs());
+        self.entries.push(SystemEntry { name: Some(name.to_string()), stage, modes: Modes::All, factory });
         self.schedules.clear();
         self
     }

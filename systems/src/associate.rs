@@ -198,6 +198,7 @@ pub fn associate_observations(
     voxel_index: Res<VoxelIndex>,
     mut instance_index: ResMut<InstanceIndex>,
     renderer: Option<Res<SplatRenderer>>,
+    mut merges: ResMut<PendingMerges>,
     mut blocks: Query<&mut VoxelBlock>,
     mut instances: Query<InstanceItem>,
     gaussian_query: Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
@@ -222,7 +223,16 @@ pub fn associate_observations(
         decide(&current.observations, &frame_voxels.of_observation, &lookup, &features, &gaussians, renderer, camera.as_ref(), &config)
     };
     let image_pixels = frame.depth.len() as u32;
-    for ((obs, voxels), (decision, _)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
+    for ((obs, voxels), (decision, terms)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
+        // An observation that two instances both explain above τ shows that they are one object seen in
+        // parts (a first view too partial for its rendered mask to match a later, fuller one).
+        if let Association::Fuse { instance_id, .. } = decision {
+            for (&other, t) in &terms {
+                if other != instance_id && t.total(&config.association) > config.association.tau {
+                    merges.0.push((instance_id.min(other), instance_id.max(other)));
+                }
+            }
+        }
         let (instance_id, score) = match decision {
             Association::Skip => continue,
             Association::Fuse { instance_id, score } => (instance_id, score),
@@ -357,4 +367,71 @@ pub fn pack_instance_gaussians(query: &Query<(&Mean, &LogScale, &Rotation, &Sh0,
         out.rows_of_instance.insert(instance, (start..start + members.len() as u32).collect());
     }
     out
+}
+
+/// Pairs of instance ids (kept, merged into it) that the Associate stage found to be one object.
+#[derive(Resource, Default, Debug)]
+pub struct PendingMerges(pub Vec<(u32, u32)>);
+
+/// Merges the instances of `PendingMerges`: the older (smaller) id keeps the object; the other's
+/// Gaussians, voxel votes, fused feature, detections and views move to it, and it is despawned.
+#[allow(clippy::type_complexity)]
+pub fn merge_instances(
+    mut commands: Commands,
+    mut merges: ResMut<PendingMerges>,
+    mut index: ResMut<InstanceIndex>,
+    mut instances: Query<InstanceItem>,
+    mut labels: Query<&mut OfInstance>,
+    mut blocks: Query<&mut VoxelBlock>,
+) {
+    if merges.0.is_empty() {
+        return;
+    }
+    let mut merged_into: HashMap<u32, u32> = HashMap::new();
+    let resolve = |map: &HashMap<u32, u32>, mut id: u32| {
+        while let Some(&next) = map.get(&id) {
+            id = next;
+        }
+        id
+    };
+    for (keep, gone) in std::mem::take(&mut merges.0) {
+        let (keep, gone) = (resolve(&merged_into, keep), resolve(&merged_into, gone));
+        let (keep, gone) = (keep.min(gone), keep.max(gone));
+        if keep == gone {
+            continue;
+        }
+        let (Some(&keep_entity), Some(&gone_entity)) = (index.entities.get(&keep), index.entities.get(&gone)) else { continue };
+        let Ok([mut kept, mut taken]) = instances.get_many_mut([keep_entity, gone_entity]) else { continue };
+        let gone_feature = std::mem::take(&mut taken.2.feature);
+        let gone_weight = taken.2.weight;
+        fuse_feature(&mut kept.2, &gone_feature, gone_weight);
+        kept.3.0 += taken.3.0;
+        kept.4.0 += taken.4.0;
+        let views = std::mem::take(&mut taken.5.0);
+        kept.5.0.extend(views);
+        for mut label in labels.iter_mut() {
+            if label.0 == gone_entity {
+                label.0 = keep_entity;
+            }
+        }
+        for mut block in blocks.iter_mut() {
+            for voxel in block.voxels.iter_mut() {
+                let Some(g) = voxel.candidate_ids.iter().position(|&id| id == gone) else { continue };
+                let hits = voxel.candidate_hits[g];
+                voxel.candidate_ids[g] = 0;
+                voxel.candidate_hits[g] = 0;
+                match voxel.candidate_ids.iter().position(|&id| id == keep) {
+                    Some(k) => voxel.candidate_hits[k] += hits,
+                    None => {
+                        voxel.candidate_ids[g] = keep;
+                        voxel.candidate_hits[g] = hits;
+                    }
+                }
+            }
+        }
+        commands.entity(gone_entity).despawn();
+        index.entities.remove(&gone);
+        merged_into.insert(gone, keep);
+        tracing::debug!("merged instance {gone} into {keep}");
+    }
 }

@@ -1,0 +1,81 @@
+//! Mapping on the tiny generated scenario with the oracle perception: instance counts against the ground
+//! truth, and segmentation under noise against the noise-free run.
+
+use dgsg::engine::Engine;
+use dgsg::sources::{self, spawn_reader};
+use dgsg_components::instance::{InstanceId, InstanceState};
+use dgsg_components::Config;
+use std::path::{Path, PathBuf};
+
+/// Generates `scenarios/tiny.toml` with its perception noise replaced (all zero when `clean`).
+fn generate(dir: &Path, clean: bool) -> PathBuf {
+    let mut text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/tiny.toml")).unwrap();
+    if clean {
+        for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
+            let start = text.find(&format!("\n{key} = ")).unwrap() + 1;
+            let end = start + text[start..].find('\n').unwrap();
+            text.replace_range(start..end, &format!("{key} = 0"));
+        }
+    }
+    std::fs::create_dir_all(dir).unwrap();
+    let toml = dir.join("tiny.toml");
+    std::fs::write(&toml, text).unwrap();
+    let out = dir.join("seq");
+    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
+    // Keep the mapping session only: these tests are about mapping, not revisits.
+    let mut manifest = dgsg::sources::native::read_manifest(&out).unwrap();
+    manifest.sessions.truncate(1);
+    dgsg::sequence::write_manifest(&out, &manifest).unwrap();
+    out
+}
+
+fn replay_metrics(seq: &Path, config: Config) -> dgsg::metrics::Metrics {
+    let mut engine = Engine::new(config.clone());
+    assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
+    let options = dgsg::run::RunOptions { source: seq.into(), config, rerun: None, out: None, progress: false };
+    dgsg::run::replay(&mut engine, &options).unwrap().metrics
+}
+
+/// Replays the mapping session only.
+fn map(seq: &Path, config: Config) -> Engine {
+    let mut engine = Engine::new(config.clone());
+    assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
+    let session = sources::open(seq, &config.source).unwrap().remove(0);
+    assert_eq!(session.mode, dgsg_components::SessionMode::Mapping);
+    let reader = spawn_reader(session.source, &config.source);
+    engine.attach_feed(reader.feed);
+    engine.run_feed(|_| {}).unwrap();
+    engine
+}
+
+#[test]
+fn noise_free_objects_become_one_instance_each() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate(dir.path(), true);
+    let mut engine = map(&seq, Config::default());
+    let world = &mut engine.world;
+    let live = world.query::<(&InstanceId, &InstanceState)>().iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
+    let scene = dgsg::run::load_scene(&seq).unwrap().unwrap();
+    let mapping = &scene.sessions[0].name;
+    let objects = scene.objects.iter().filter(|o| o.role != dgsg::sequence::GtRole::Structure && o.sessions.contains(mapping)).count();
+    assert_eq!(live, objects);
+}
+
+/// Margin of mIoU between the default-noise and the noise-free run. The tiny scenario's oracle misses 5 % of
+/// detections, splits and merges 5 %, adds false positives and feature noise; measured 0.977 noise-free, 0.943 with the noise.
+const NOISE_MIOU_MARGIN: f64 = 0.10;
+/// Training-view PSNR floor on the tiny scenario (160×120, 10 frames; measured 30.1 dB).
+const TINY_TRAIN_PSNR_DB: f64 = 27.0;
+
+#[test]
+fn default_noise_keeps_segmentation_close_to_the_noise_free_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let clean = replay_metrics(&generate(&dir.path().join("clean"), true), Config::default());
+    let noisy = replay_metrics(&generate(&dir.path().join("noisy"), false), Config::default());
+    let (c, n) = (clean.get_f64("semseg.miou").unwrap(), noisy.get_f64("semseg.miou").unwrap());
+    eprintln!("tiny mIoU: noise-free {c:.3}, default noise {n:.3}; train PSNR {:.2} dB", noisy.get_f64("recon.psnr_train").unwrap());
+    assert!(c > 0.8, "noise-free mIoU {c}");
+    assert!(n >= c - NOISE_MIOU_MARGIN, "default-noise mIoU {n} vs noise-free {c}");
+    assert!(noisy.get_f64("recon.psnr_train").unwrap() > TINY_TRAIN_PSNR_DB);
+    assert!(noisy.get_f64("recon.psnr").is_some(), "held-out frames are evaluated");
+}
