@@ -26,6 +26,10 @@ use std::collections::HashMap;
 /// choice between an opaque core and its soft falloff.
 pub const SILHOUETTE_ALPHA: f32 = 0.5;
 
+/// Two instances merge only when their fused features are at least this similar: same-category features of
+/// the oracle and of CLIP sit above it, different categories below.
+pub const MERGE_MIN_FEATURE_COSINE: f32 = 0.9;
+
 /// The three terms of one (observation, instance) score.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ScoreTerms {
@@ -223,12 +227,19 @@ pub fn associate_observations(
         decide(&current.observations, &frame_voxels.of_observation, &lookup, &features, &gaussians, renderer, camera.as_ref(), &config)
     };
     let image_pixels = frame.depth.len() as u32;
+    let features_by_id: HashMap<u32, Vec<f32>> = instances.iter().map(|(_, id, f, ..)| (id.0, f.feature.clone())).collect();
     for ((obs, voxels), (decision, terms)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
         // An observation that two instances both explain above τ shows that they are one object seen in
-        // parts (a first view too partial for its rendered mask to match a later, fuller one).
+        // parts (a first view too partial for its rendered mask to match a later, fuller one). A detection
+        // that merged two neighbouring objects also scores on both, so the instances must agree
+        // semantically too.
         if let Association::Fuse { instance_id, .. } = decision {
             for (&other, t) in &terms {
-                if other != instance_id && t.total(&config.association) > config.association.tau {
+                let same_kind = || match (features_by_id.get(&instance_id), features_by_id.get(&other)) {
+                    (Some(a), Some(b)) => cosine(a, b) >= MERGE_MIN_FEATURE_COSINE,
+                    _ => false,
+                };
+                if other != instance_id && t.total(&config.association) > config.association.tau && same_kind() {
                     merges.0.push((instance_id.min(other), instance_id.max(other)));
                 }
             }
