@@ -143,7 +143,7 @@ pub fn decide(
     observations: &[Observation],
     voxels_of_observation: &[Vec<IVec3>],
     lookup: &VoxelLookup,
-    features: &HashMap<u32, (Entity, &[f32])>,
+    features: &HashMap<u32, (Entity, Vec<f32>)>,
     gaussians: &InstanceGaussians,
     renderer: &dyn dgsg_components::splat::SplatBackend,
     camera: Option<&SplatCamera>,
@@ -159,8 +159,8 @@ pub fn decide(
             }
             let mut terms = HashMap::new();
             for (id, geo) in geometric_scores(voxels, lookup) {
-                let Some(&(entity, feature)) = features.get(&id) else { continue };
-                let iou = match (camera, gaussians.rows_of_instance.get(&entity)) {
+                let Some((entity, feature)) = features.get(&id) else { continue };
+                let iou = match (camera, gaussians.rows_of_instance.get(entity)) {
                     (Some(camera), Some(rows)) if !rows.is_empty() => renderer
                         .render_subset_alpha(&gaussians.params, rows, camera, &options)
                         .map(|alpha| mask_iou(&alpha, &obs.mask.pixels))
@@ -213,12 +213,13 @@ pub fn associate_observations(
     }
     let camera = frame.world_from_camera.map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
     let gaussians = pack_instance_gaussians(&gaussian_query);
+    // A snapshot: scores and merges use the features as they were at the start of the frame.
+    let features: HashMap<u32, (Entity, Vec<f32>)> =
+        instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.clone()))).collect();
     let decisions = {
         let block_refs: HashMap<Entity, &VoxelBlock> =
             voxel_index.blocks.values().filter_map(|&e| blocks.get(e).ok().map(|b| (e, b))).collect();
         let lookup = VoxelLookup { index: &voxel_index, blocks: block_refs };
-        let features: HashMap<u32, (Entity, &[f32])> =
-            instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.as_slice()))).collect();
         let cpu = crate::splat::CpuSplat;
         let renderer: &dyn dgsg_components::splat::SplatBackend = match renderer.as_deref() {
             Some(r) => r.0.as_ref(),
@@ -227,7 +228,6 @@ pub fn associate_observations(
         decide(&current.observations, &frame_voxels.of_observation, &lookup, &features, &gaussians, renderer, camera.as_ref(), &config)
     };
     let image_pixels = frame.depth.len() as u32;
-    let features_by_id: HashMap<u32, Vec<f32>> = instances.iter().map(|(_, id, f, ..)| (id.0, f.feature.clone())).collect();
     for ((obs, voxels), (decision, terms)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
         // An observation that two instances both explain above τ shows that they are one object seen in
         // parts (a first view too partial for its rendered mask to match a later, fuller one). A detection
@@ -235,8 +235,8 @@ pub fn associate_observations(
         // semantically too.
         if let Association::Fuse { instance_id, .. } = decision {
             for (&other, t) in &terms {
-                let same_kind = || match (features_by_id.get(&instance_id), features_by_id.get(&other)) {
-                    (Some(a), Some(b)) => cosine(a, b) >= MERGE_MIN_FEATURE_COSINE,
+                let same_kind = || match (features.get(&instance_id), features.get(&other)) {
+                    (Some((_, a)), Some((_, b))) => cosine(a, b) >= MERGE_MIN_FEATURE_COSINE,
                     _ => false,
                 };
                 if other != instance_id && t.total(&config.association) > config.association.tau && same_kind() {
