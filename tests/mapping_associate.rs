@@ -189,3 +189,70 @@ fn without_perception_the_map_is_uninstanced() {
     assert!(world.query::<&Mean>().iter(world).count() > 100);
     assert_eq!(world.query::<&OfInstance>().iter(world).count(), 0);
 }
+
+/// A small object (a 0.3 m square 0.1 m in front of) on a large one (a plane at 2 m). In the first three
+/// frames the detector reports both as one object; from then on it separates them. The small object's
+/// voxels then already vote for the large object's instance.
+fn small_on_large(index: usize) -> Frame {
+    let k = Intrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 };
+    let x0 = 0.02 * index as f32;
+    let (mut depth, mut ids, mut color) = (Vec::new(), Vec::new(), Vec::new());
+    for y in 0..H {
+        for x in 0..W {
+            let (rx, ry) = ((x as f32 + 0.5 - k.cx) / k.fx, (y as f32 + 0.5 - k.cy) / k.fy);
+            let (wx, wy) = (x0 + rx * 1.9, ry * 1.9);
+            let small = wx.abs() < 0.15 && wy.abs() < 0.15;
+            depth.push(if small { 1.9 } else { 2.0 });
+            ids.push(if small { 2u16 } else { 1 });
+            color.push(if small { [230, 200, 30] } else { [90, 60, 40] });
+        }
+    }
+    Frame {
+        index,
+        timestamp: index as f64,
+        intrinsics: k,
+        color: Image::from_pixels(W, H, color).unwrap(),
+        depth: Image::from_pixels(W, H, depth).unwrap(),
+        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
+        odometry_world_from_camera: None,
+        gt_instances: Some(Image::from_pixels(W, H, ids).unwrap()),
+    }
+}
+
+/// One merged detection in frames 0–2, two separate ones after. Features are one-hot per object.
+fn merging_then_separating_perception(mut current: ResMut<CurrentFrame>) {
+    let Some(f) = current.frame.as_ref() else { return };
+    let ids = f.gt_instances.clone().unwrap();
+    let groups: Vec<Vec<u16>> = if f.index < 3 { vec![vec![1, 2]] } else { vec![vec![1], vec![2]] };
+    current.observations = groups
+        .into_iter()
+        .map(|group| {
+            let mask = Image::from_pixels(W, H, ids.pixels.iter().map(|v| group.contains(v)).collect()).unwrap();
+            let area = mask.pixels.iter().filter(|m| **m).count() as u32;
+            let mut feature = vec![0.0; 4];
+            feature[group[group.len() - 1] as usize] = 1.0;
+            Observation { bbox: [0, 0, W, H], mask, area, feature, score: 1.0, label: None }
+        })
+        .collect();
+}
+
+/// Detections fused into the instance of the large object (the first instance).
+fn large_instance_detections(lambda: [f32; 3]) -> u32 {
+    let mut config = Config::default();
+    (config.association.lambda_geo, config.association.lambda_iou, config.association.lambda_sem) = (lambda[0], lambda[1], lambda[2]);
+    let mut engine = Engine::new(config);
+    engine.replace_system("perceive", merging_then_separating_perception).unwrap();
+    engine.attach_frames((0..6).map(small_on_large));
+    engine.run_feed(|_| {}).unwrap();
+    let world = &mut engine.world;
+    world.query::<(&InstanceId, &DetectionCount)>().iter(world).find(|(id, _)| id.0 == 1).map(|(_, d)| d.0).unwrap()
+}
+
+#[test]
+fn geometry_alone_merges_a_small_object_into_its_support_and_the_rendered_mask_separates_it() {
+    // Six detections of the large object (three merged, three alone) and three of the small one.
+    // S_geo of the small object against the large instance is ~1, since its voxels were voted for it.
+    assert_eq!(large_instance_detections([1.0, 0.0, 0.0]), 9, "geometry alone merges the small object in");
+    // The large instance's rendered silhouette covers the image; its IoU with the small mask is ~0.05.
+    assert_eq!(large_instance_detections([0.0, 1.0, 0.0]), 6, "the rendered-mask IoU keeps it apart");
+}
