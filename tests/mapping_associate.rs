@@ -2,13 +2,14 @@
 //! ground-truth masks as observations. Each plane must become exactly one instance, by geometry and
 //! semantics together, and by the rendered-mask IoU alone.
 
+mod common;
+
 use bevy_ecs::prelude::*;
 use dgsg::engine::Engine;
 use dgsg_components::gaussian::{Mean, OfInstance};
 use dgsg_components::instance::{DetectionCount, InstanceId};
 use dgsg_components::{Config, CurrentFrame, Frame, Image, Intrinsics, Observation};
 use dgsg_systems::associate::{cosine, fuse_feature, mask_iou, vote};
-use glam::{Affine3A, Vec3};
 
 const W: u32 = 64;
 const H: u32 = 48;
@@ -16,30 +17,14 @@ const H: u32 = 48;
 /// The camera looks along +z from (x0, 0, 0); the plane z = 2 holds object 1 for x < 0 and object 2 for
 /// x ≥ 0 (object 2 sits 0.3 m further back, so the two never share voxels).
 fn frame(index: usize, x0: f32) -> Frame {
-    let k = Intrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 };
-    let mut depth = Vec::new();
-    let mut ids = Vec::new();
-    let mut color = Vec::new();
-    for _ in 0..H {
-        for x in 0..W {
-            let ray_x = (x as f32 + 0.5 - k.cx) / k.fx;
-            // World x of the ray at z = 2.
-            let left = x0 + ray_x * 2.0 < 0.0;
-            depth.push(if left { 2.0 } else { 2.3 });
-            ids.push(if left { 1u16 } else { 2 });
-            color.push(if left { [200, 40, 40] } else { [40, 40, 200] });
-        }
-    }
-    Frame {
-        index,
-        timestamp: index as f64,
-        intrinsics: k,
-        color: Image::from_pixels(W, H, color).unwrap(),
-        depth: Image::from_pixels(W, H, depth).unwrap(),
-        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
-        odometry_world_from_camera: None,
-        gt_instances: Some(Image::from_pixels(W, H, ids).unwrap()),
-    }
+    common::ray_frame(index, intrinsics(), x0, true, |rx, _| {
+        // World x of the ray at z = 2.
+        if x0 + rx * 2.0 < 0.0 { (2.0, 1, [200, 40, 40]) } else { (2.3, 2, [40, 40, 200]) }
+    })
+}
+
+fn intrinsics() -> Intrinsics {
+    Intrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 }
 }
 
 /// Observations straight from the ground-truth ids; the feature is a one-hot of the id.
@@ -194,29 +179,11 @@ fn without_perception_the_map_is_uninstanced() {
 /// frames the detector reports both as one object; from then on it separates them. The small object's
 /// voxels then already vote for the large object's instance.
 fn small_on_large(index: usize) -> Frame {
-    let k = Intrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: W as f32 / 2.0, cy: H as f32 / 2.0 };
     let x0 = 0.02 * index as f32;
-    let (mut depth, mut ids, mut color) = (Vec::new(), Vec::new(), Vec::new());
-    for y in 0..H {
-        for x in 0..W {
-            let (rx, ry) = ((x as f32 + 0.5 - k.cx) / k.fx, (y as f32 + 0.5 - k.cy) / k.fy);
-            let (wx, wy) = (x0 + rx * 1.9, ry * 1.9);
-            let small = wx.abs() < 0.15 && wy.abs() < 0.15;
-            depth.push(if small { 1.9 } else { 2.0 });
-            ids.push(if small { 2u16 } else { 1 });
-            color.push(if small { [230, 200, 30] } else { [90, 60, 40] });
-        }
-    }
-    Frame {
-        index,
-        timestamp: index as f64,
-        intrinsics: k,
-        color: Image::from_pixels(W, H, color).unwrap(),
-        depth: Image::from_pixels(W, H, depth).unwrap(),
-        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
-        odometry_world_from_camera: None,
-        gt_instances: Some(Image::from_pixels(W, H, ids).unwrap()),
-    }
+    common::ray_frame(index, intrinsics(), x0, true, |rx, ry| {
+        let small = (x0 + rx * 1.9).abs() < 0.15 && (ry * 1.9).abs() < 0.15;
+        if small { (1.9, 2, [230, 200, 30]) } else { (2.0, 1, [90, 60, 40]) }
+    })
 }
 
 /// One merged detection in frames 0–2, two separate ones after. Features are one-hot per object.

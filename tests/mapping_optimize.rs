@@ -1,9 +1,11 @@
 //! Optimize: the keyframe policy, and multi-view optimization improving the rendered training views.
 
+mod common;
+
 use dgsg::engine::Engine;
 use dgsg_components::keyframe::{Keyframe, KeyframeState};
 use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
-use dgsg_components::{Config, Frame, Image, Intrinsics};
+use dgsg_components::{Config, Frame, Intrinsics};
 use dgsg_systems::optimize::{is_keyframe, sample_indices};
 use glam::{Affine3A, Quat, Vec3};
 
@@ -16,26 +18,11 @@ fn k() -> Intrinsics {
 
 /// A textured wall at z = 1.5 (a checker of 0.1 m squares), seen from x0.
 fn frame(index: usize, x0: f32) -> Frame {
-    let k = k();
-    let mut color = Vec::new();
-    for y in 0..H {
-        for x in 0..W {
-            let wx = x0 + (x as f32 + 0.5 - k.cx) / k.fx * 1.5;
-            let wy = (y as f32 + 0.5 - k.cy) / k.fy * 1.5;
-            let on = ((wx / 0.1).floor() as i32 + (wy / 0.1).floor() as i32).rem_euclid(2) == 0;
-            color.push(if on { [220, 200, 60] } else { [30, 60, 140] });
-        }
-    }
-    Frame {
-        index,
-        timestamp: index as f64,
-        intrinsics: k,
-        color: Image::from_pixels(W, H, color).unwrap(),
-        depth: Image::filled(W, H, 1.5),
-        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
-        odometry_world_from_camera: None,
-        gt_instances: None,
-    }
+    common::ray_frame(index, k(), x0, false, |rx, ry| {
+        let (wx, wy) = (x0 + rx * 1.5, ry * 1.5);
+        let on = ((wx / 0.1).floor() as i32 + (wy / 0.1).floor() as i32).rem_euclid(2) == 0;
+        (1.5, 0, if on { [220, 200, 60] } else { [30, 60, 140] })
+    })
 }
 
 fn x_of(i: usize) -> f32 {

@@ -68,29 +68,42 @@ impl Aabb {
 
     /// Entry and exit parameters of the ray through the box, when it crosses it in front of the origin.
     pub fn ray_interval(&self, origin: Vec3, direction: Vec3, t_max: f32) -> Option<(f32, f32)> {
-        let mut t0 = RAY_EPSILON;
-        let mut t1 = t_max;
-        for axis in 0..3 {
-            let (o, d, lo, hi) = (origin[axis], direction[axis], self.min[axis], self.max[axis]);
-            if d.abs() < 1e-12 {
-                if o < lo || o > hi {
-                    return None;
-                }
-                continue;
-            }
-            let inv = 1.0 / d;
-            let (mut a, mut b) = ((lo - o) * inv, (hi - o) * inv);
-            if a > b {
-                std::mem::swap(&mut a, &mut b);
-            }
-            t0 = t0.max(a);
-            t1 = t1.min(b);
-            if t0 > t1 {
+        let ((near, _), (far, _)) = slab_interval(self.min, self.max, origin, direction)?;
+        let (t0, t1) = (near.max(RAY_EPSILON), far.min(t_max));
+        (t0 <= t1).then_some((t0, t1))
+    }
+}
+
+/// The slab test: the ray's parameter interval inside the box, unclamped, each end with the axis of the
+/// face it crosses. `None` when the ray misses the box's line.
+fn slab_interval(min: Vec3, max: Vec3, origin: Vec3, direction: Vec3) -> Option<((f32, usize), (f32, usize))> {
+    let mut near = (f32::NEG_INFINITY, 0);
+    let mut far = (f32::INFINITY, 0);
+    for axis in 0..3 {
+        let (o, d, lo, hi) = (origin[axis], direction[axis], min[axis], max[axis]);
+        // A ray parallel to a slab is inside it everywhere or nowhere.
+        if d.abs() < 1e-12 {
+            if o < lo || o > hi {
                 return None;
             }
+            continue;
         }
-        Some((t0, t1))
+        let inv = 1.0 / d;
+        let (mut a, mut b) = ((lo - o) * inv, (hi - o) * inv);
+        if a > b {
+            std::mem::swap(&mut a, &mut b);
+        }
+        if a > near.0 {
+            near = (a, axis);
+        }
+        if b < far.0 {
+            far = (b, axis);
+        }
+        if near.0 > far.0 {
+            return None;
+        }
     }
+    Some((near, far))
 }
 
 impl Primitive {
@@ -152,35 +165,7 @@ impl Primitive {
 }
 
 fn intersect_cuboid(min: Vec3, max: Vec3, origin: Vec3, direction: Vec3, t_max: f32) -> Option<RayHit> {
-    let mut t_near = f32::NEG_INFINITY;
-    let mut t_far = f32::INFINITY;
-    let mut near_axis = 0;
-    let mut far_axis = 0;
-    for axis in 0..3 {
-        let (o, d, lo, hi) = (origin[axis], direction[axis], min[axis], max[axis]);
-        if d.abs() < 1e-12 {
-            if o < lo || o > hi {
-                return None;
-            }
-            continue;
-        }
-        let inv = 1.0 / d;
-        let (mut a, mut b) = ((lo - o) * inv, (hi - o) * inv);
-        if a > b {
-            std::mem::swap(&mut a, &mut b);
-        }
-        if a > t_near {
-            t_near = a;
-            near_axis = axis;
-        }
-        if b < t_far {
-            t_far = b;
-            far_axis = axis;
-        }
-        if t_near > t_far {
-            return None;
-        }
-    }
+    let ((t_near, near_axis), (t_far, far_axis)) = slab_interval(min, max, origin, direction)?;
     let (t, axis, sign) = if t_near > RAY_EPSILON {
         (t_near, near_axis, -direction[near_axis].signum())
     } else if t_far > RAY_EPSILON {

@@ -169,3 +169,37 @@ pub fn replace_line(path: &Path, line: usize, text: &str) {
     lines[line - 1] = text.to_string();
     std::fs::write(path, lines.join("\n") + "\n").unwrap();
 }
+
+/// A frame of an analytic scene seen from (x0, 0, 0) looking along +z: `pixel(rx, ry)` gives, for the ray
+/// through normalized image coordinates (rx, ry), its depth, ground-truth id and colour. Ids are kept
+/// only `with_ids`.
+pub fn ray_frame(
+    index: usize,
+    k: Intrinsics,
+    x0: f32,
+    with_ids: bool,
+    pixel: impl Fn(f32, f32) -> (f32, u16, [u8; 3]),
+) -> dgsg_components::Frame {
+    let (mut depth, mut ids, mut color) = (Vec::new(), Vec::new(), Vec::new());
+    for y in 0..k.height {
+        for x in 0..k.width {
+            let (d, id, c) = pixel((x as f32 + 0.5 - k.cx) / k.fx, (y as f32 + 0.5 - k.cy) / k.fy);
+            depth.push(d);
+            ids.push(id);
+            color.push(c);
+        }
+    }
+    fn image<T>(k: &Intrinsics, pixels: Vec<T>) -> dgsg_components::Image<T> {
+        dgsg_components::Image::from_pixels(k.width, k.height, pixels).unwrap()
+    }
+    dgsg_components::Frame {
+        index,
+        timestamp: index as f64,
+        intrinsics: k,
+        color: image(&k, color),
+        depth: image(&k, depth),
+        world_from_camera: Some(Affine3A::from_translation(Vec3::new(x0, 0.0, 0.0))),
+        odometry_world_from_camera: None,
+        gt_instances: with_ids.then(|| image(&k, ids)),
+    }
+}
