@@ -210,6 +210,8 @@ pub struct PlacementSpec {
     pub level: Option<u32>,
 }
 
+/// The placement keys repeat `PlacementSpec`'s on purpose: serde's `flatten` cannot be combined with
+/// `deny_unknown_fields`, and a typo in a scenario must stay an error that names the key.
 #[derive(Clone, Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ObjectSpec {
