@@ -24,32 +24,29 @@ pub struct DepthProbePlugin;
 impl Plugin for DepthProbePlugin {
     fn build(&self, engine: &mut Engine) {
         engine.insert_resource(DepthProbeLog::default());
-        engine
-            .add_stage_after(None, DEPTH_PROBE, Stage::Integrate)
-            .expect("every mode has an Integrate stage");
+        engine.add_stage_after(None, DEPTH_PROBE, Stage::Integrate).expect("every mode has an Integrate stage");
         engine.add_systems(DEPTH_PROBE, probe_depth);
     }
 }
 
 pub fn probe_depth(current: Res<CurrentFrame>, mut log: ResMut<DepthProbeLog>) {
-    let Some(frame) = current.frame.as_ref() else { return };
-    let (sum, valid) = frame
-        .depth
-        .pixels
-        .iter()
-        .filter(|d| **d > 0.0)
-        .fold((0.0f64, 0usize), |(s, n), &d| (s + d as f64, n + 1));
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
+    let (sum, valid) =
+        frame.depth.pixels.iter().filter(|d| **d > 0.0).fold((0.0f64, 0usize), |(s, n), &d| (s + d as f64, n + 1));
     let mean = if valid > 0 { (sum / valid as f64) as f32 } else { 0.0 };
     log.frames.push((frame.index, mean, valid as f32 / frame.depth.len().max(1) as f32));
 }
 
 #[allow(dead_code)]
 fn main() -> anyhow::Result<()> {
-    let source = std::env::args().nth(1).ok_or_else(|| anyhow::anyhow!("usage: depth_probe_plugin <recording folder>"))?;
+    let source =
+        std::env::args().nth(1).ok_or_else(|| anyhow::anyhow!("usage: depth_probe_plugin <recording folder>"))?;
     let config = Config::default();
     let mut engine = Engine::new(config.clone());
     engine.add_plugin(DepthProbePlugin);
-    let options = RunOptions { source: source.into(), config, rerun: None, out: None, progress: true };
+    let options = RunOptions { source: source.into(), config, rerun: None, out: None, progress: true, renders: false };
     let report = replay(&mut engine, &options)?;
     for (index, mean, valid) in &engine.world.resource::<DepthProbeLog>().frames {
         println!("frame {index:5}: mean depth {mean:.3} m over {:.1} % valid pixels", valid * 100.0);

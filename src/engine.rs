@@ -6,10 +6,10 @@ use bevy_ecs::prelude::*;
 use bevy_ecs::schedule::{MultiThreadedExecutor, ScheduleConfigs};
 use bevy_ecs::system::ScheduleSystem;
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::messages::FrameIngested;
-use dgsg_components::timing::StageTimings;
 use dgsg_components::instance::InstanceIndex;
 use dgsg_components::keyframe::KeyframeState;
+use dgsg_components::messages::FrameIngested;
+use dgsg_components::timing::StageTimings;
 use dgsg_components::voxel::{FrameVoxels, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame, FrameFeed, SessionMode, Stage, StageEdge};
 use std::collections::HashMap;
@@ -86,10 +86,19 @@ impl Engine {
         world.init_resource::<KeyframeState>();
         world.init_resource::<dgsg_systems::associate::PendingMerges>();
         world.init_resource::<dgsg_systems::evaluate::HeldOutViews>();
+        world.init_resource::<dgsg_systems::graph::GraphState>();
+        world.init_resource::<dgsg_components::keyframe::ViewArchive>();
         MessageRegistry::register_message::<FrameIngested>(&mut world);
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
-        let mut engine =
-            Self { world, orders, entries: Vec::new(), schedules: HashMap::new(), mode: SessionMode::Mapping, plugins: Vec::new(), replaced: Default::default() };
+        let mut engine = Self {
+            world,
+            orders,
+            entries: Vec::new(),
+            schedules: HashMap::new(),
+            mode: SessionMode::Mapping,
+            plugins: Vec::new(),
+            replaced: Default::default(),
+        };
         engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
         engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
         engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
@@ -101,8 +110,23 @@ impl Engine {
         engine.add_default_system("relabel", Stage::Densify, dgsg_systems::densify::relabel_observed_gaussians);
         engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
         // After the Optimize stage's pruning has been applied.
-        engine.add_default_system("remove_pruned_instances", Stage::Graph, dgsg_systems::instances::remove_pruned_instances);
+        engine.add_default_system(
+            "remove_pruned_instances",
+            Stage::Graph,
+            dgsg_systems::instances::remove_pruned_instances,
+        );
         engine.add_systems_to(SessionMode::Mapping, Stage::Log, dgsg_systems::evaluate::keep_held_out_view);
+        // Held-out frames never reach the map, so no instance has its best view there.
+        engine.add_systems_to_with(SessionMode::Mapping, Stage::Graph, || {
+            dgsg_systems::graph::archive_view.run_if(dgsg_systems::frame_not_held_out)
+        });
+        engine.add_systems_to(SessionMode::Revisit, Stage::Graph, dgsg_systems::graph::archive_view);
+        engine.add_default_system_with("graph", Stage::Graph, || {
+            dgsg_systems::graph::build_scene_graph
+                .run_if(dgsg_systems::graph::graph_build_due)
+                .after(dgsg_systems::instances::remove_pruned_instances)
+                .after(dgsg_systems::graph::archive_view)
+        });
         engine
     }
 
@@ -128,6 +152,22 @@ impl Engine {
         systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
     ) -> &mut Self {
         self.entries.push(SystemEntry { name: None, stage, modes: Modes::All, factory: boxed(systems) });
+        self.schedules.clear();
+        self
+    }
+
+    /// Adds systems built by `factory` to `stage` of one session mode only.
+    pub fn add_systems_to_with<M, C>(
+        &mut self,
+        mode: SessionMode,
+        stage: Stage,
+        factory: impl Fn() -> C + Send + Sync + 'static,
+    ) -> &mut Self
+    where
+        C: IntoScheduleConfigs<ScheduleSystem, M>,
+    {
+        let factory: SystemFactory = Box::new(move || factory().into_configs());
+        self.entries.push(SystemEntry { name: None, stage, modes: Modes::Only(mode), factory });
         self.schedules.clear();
         self
     }
@@ -164,7 +204,12 @@ impl Engine {
         systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send + Sync + 'static,
     ) -> &mut Self {
         self.entries.retain(|e| e.name.as_deref() != Some(name));
-        self.entries.push(SystemEntry { name: Some(name.to_string()), stage, modes: Modes::All, factory: boxed(systems) });
+        self.entries.push(SystemEntry {
+            name: Some(name.to_string()),
+            stage,
+            modes: Modes::All,
+            factory: boxed(systems),
+        });
         self.schedules.clear();
         self
     }
@@ -232,16 +277,32 @@ impl Engine {
     }
 
     /// Inserts a new stage right after `anchor` in every mode that has `anchor` (or only `mode`).
-    pub fn add_stage_after(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage) -> Result<&mut Self, EngineError> {
+    pub fn add_stage_after(
+        &mut self,
+        mode: Option<SessionMode>,
+        stage: Stage,
+        anchor: Stage,
+    ) -> Result<&mut Self, EngineError> {
         self.insert_stage(mode, stage, anchor, 1)
     }
 
     /// Inserts a new stage right before `anchor` in every mode that has `anchor` (or only `mode`).
-    pub fn add_stage_before(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage) -> Result<&mut Self, EngineError> {
+    pub fn add_stage_before(
+        &mut self,
+        mode: Option<SessionMode>,
+        stage: Stage,
+        anchor: Stage,
+    ) -> Result<&mut Self, EngineError> {
         self.insert_stage(mode, stage, anchor, 0)
     }
 
-    fn insert_stage(&mut self, mode: Option<SessionMode>, stage: Stage, anchor: Stage, offset: usize) -> Result<&mut Self, EngineError> {
+    fn insert_stage(
+        &mut self,
+        mode: Option<SessionMode>,
+        stage: Stage,
+        anchor: Stage,
+        offset: usize,
+    ) -> Result<&mut Self, EngineError> {
         let modes: Vec<SessionMode> = match mode {
             Some(m) => vec![m],
             None => SessionMode::ALL.iter().copied().filter(|m| self.orders[m].contains(&anchor)).collect(),
@@ -255,7 +316,11 @@ impl Engine {
                 return Err(EngineError::DuplicateStage(stage.name().into()));
             }
             if !order.contains(&anchor) {
-                return Err(EngineError::UnknownStage { stage: anchor.name().into(), mode: m.name(), order: order_names(order) });
+                return Err(EngineError::UnknownStage {
+                    stage: anchor.name().into(),
+                    mode: m.name(),
+                    order: order_names(order),
+                });
             }
         }
         for m in modes {
@@ -307,7 +372,10 @@ impl Engine {
             if let Some(&next) = order.get(i + 1) {
                 schedule.configure_sets(StageEdge::Exit(stage).before(StageEdge::Enter(next)));
             }
-            if stage != Stage::Ingest {
+            // The Graph and Log stages also run once when the feed ends, for the session's final graph.
+            if matches!(stage, Stage::Graph | Stage::Log) {
+                schedule.configure_sets(stage.run_if(dgsg_systems::frame_present_or_session_end));
+            } else if stage != Stage::Ingest {
                 schedule.configure_sets(stage.run_if(dgsg_systems::frame_present));
             }
             // Held-out frames of a mapping session are for evaluation only: they never reach the map.

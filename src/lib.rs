@@ -6,15 +6,17 @@
 
 pub mod atomic;
 pub mod engine;
+pub mod graph;
 #[cfg(feature = "rerun")]
 pub mod logging;
-pub mod oracle;
 pub mod metrics;
+pub mod oracle;
 pub mod run;
 pub mod scenario;
 pub mod semseg;
 pub mod sequence;
 pub mod sources;
+pub mod vlm;
 
 pub use dgsg_components as components;
 pub use dgsg_systems as systems;

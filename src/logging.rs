@@ -42,14 +42,18 @@ pub fn install(engine: &mut Engine, sink: &RerunSink, recording_name: &str) -> a
         }
         RerunSink::Spawn => builder.spawn().map_err(|e| anyhow::anyhow!("cannot spawn the Rerun viewer: {e}"))?,
         RerunSink::Connect(url) => {
-            let url = url.clone().unwrap_or_else(|| format!("rerun+http://127.0.0.1:{}/proxy", rerun::DEFAULT_SERVER_PORT));
-            builder.connect_grpc_opts(url.clone()).map_err(|e| anyhow::anyhow!("cannot connect to Rerun at {url}: {e}"))?
+            let url =
+                url.clone().unwrap_or_else(|| format!("rerun+http://127.0.0.1:{}/proxy", rerun::DEFAULT_SERVER_PORT));
+            builder
+                .connect_grpc_opts(url.clone())
+                .map_err(|e| anyhow::anyhow!("cannot connect to Rerun at {url}: {e}"))?
         }
     };
     stream.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     engine.insert_resource(RerunLog { stream });
     engine.add_default_system("log_frame", Stage::Log, log_frame);
     engine.add_default_system("log_map", Stage::Log, log_map);
+    engine.add_default_system("log_graph", Stage::Log, log_graph);
     Ok(())
 }
 
@@ -77,7 +81,9 @@ fn set_time(rec: &RecordingStream, status: &FeedStatus, frame: Option<&Frame>) {
 
 /// Logs the current frame: camera, colour, depth and observations.
 pub fn log_frame(log: Res<RerunLog>, current: Res<CurrentFrame>, status: Res<FeedStatus>) {
-    let Some(frame) = current.frame.as_ref() else { return };
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
     set_time(&log.stream, &status, Some(frame));
     if let Err(e) = log_frame_inner(&log.stream, frame, &current.observations) {
         tracing::warn!("Rerun logging failed on frame {}: {e}", frame.index);
@@ -104,8 +110,12 @@ fn log_frame_inner(rec: &RecordingStream, frame: &Frame, observations: &[Observa
     let depth: Vec<u8> = frame.depth.pixels.iter().flat_map(|d| d.to_le_bytes()).collect();
     rec.log(
         "world/camera/image/depth",
-        &rerun::DepthImage::from_data_type_and_bytes(depth, [frame.depth.width, frame.depth.height], rerun::ChannelDatatype::F32)
-            .with_meter(1.0),
+        &rerun::DepthImage::from_data_type_and_bytes(
+            depth,
+            [frame.depth.width, frame.depth.height],
+            rerun::ChannelDatatype::F32,
+        )
+        .with_meter(1.0),
     )?;
     if !observations.is_empty() {
         log_observations(rec, frame, observations)?;
@@ -192,7 +202,9 @@ pub fn log_map(world: &mut World) {
 pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
     use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0, rgb_from_sh0, sigmoid};
     use dgsg_components::instance::InstanceId;
-    let Some(log) = world.get_resource::<RerunLog>().cloned() else { return Ok(()) };
+    let Some(log) = world.get_resource::<RerunLog>().cloned() else {
+        return Ok(());
+    };
     let config = world.resource::<dgsg_components::Config>().log.clone();
     let rec = &log.stream;
     set_time(rec, world.resource::<FeedStatus>(), world.resource::<CurrentFrame>().frame.as_ref());
@@ -232,7 +244,9 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
     if config.gaussians == "ellipsoids" {
         rec.log(
             "world/map/gaussians",
-            &rerun::Ellipsoids3D::from_centers_and_half_sizes(centers, half_sizes).with_quaternions(quats).with_colors(colors),
+            &rerun::Ellipsoids3D::from_centers_and_half_sizes(centers, half_sizes)
+                .with_quaternions(quats)
+                .with_colors(colors),
         )?;
     } else {
         let radii: Vec<f32> = half_sizes.iter().map(|h| h.iter().copied().fold(0.0, f32::max)).collect();
@@ -243,13 +257,18 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
         .map(|(lo, hi)| ([0, 1, 2].map(|c| 0.5 * (lo[c] + hi[c])), [0, 1, 2].map(|c| 0.5 * (hi[c] - lo[c]))))
         .unzip();
     let labels: Vec<String> = boxes.keys().map(|id| format!("instance {id}")).collect();
-    let box_colors: Vec<rerun::Color> = boxes.keys().map(|&id| {
-        let [r, g, b] = palette_color(id);
-        rerun::Color::from_rgb(r, g, b)
-    }).collect();
+    let box_colors: Vec<rerun::Color> = boxes
+        .keys()
+        .map(|&id| {
+            let [r, g, b] = palette_color(id);
+            rerun::Color::from_rgb(r, g, b)
+        })
+        .collect();
     rec.log(
         "world/map/instances",
-        &rerun::Boxes3D::from_centers_and_half_sizes(box_centers, box_halves).with_labels(labels).with_colors(box_colors),
+        &rerun::Boxes3D::from_centers_and_half_sizes(box_centers, box_halves)
+            .with_labels(labels)
+            .with_colors(box_colors),
     )?;
     if config.render_view {
         log_rendered_view(world, rec)?;
@@ -260,12 +279,79 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
 /// The map rendered at the current camera, beside the input image.
 fn log_rendered_view(world: &mut World, rec: &RecordingStream) -> anyhow::Result<()> {
     use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
-    let Some(frame) = world.resource::<CurrentFrame>().frame.clone() else { return Ok(()) };
-    let Some(world_from_camera) = frame.world_from_camera else { return Ok(()) };
+    let Some(frame) = world.resource::<CurrentFrame>().frame.clone() else {
+        return Ok(());
+    };
+    let Some(world_from_camera) = frame.world_from_camera else {
+        return Ok(());
+    };
     let params = dgsg_systems::pack::pack_gaussians(world);
     let camera = SplatCamera { intrinsics: frame.intrinsics, world_from_camera };
     let out = dgsg_systems::splat::CpuSplat.render(&params, None, &camera, &RenderOptions::default())?.images;
     let rgb: Vec<u8> = out.color.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
     rec.log("world/camera/image/render", &rerun::Image::from_rgb24(rgb, [out.width, out.height]))?;
+    Ok(())
+}
+
+/// Colour of a node's box by role: Assets blue, Standalone green, Ordinary orange.
+fn role_color(role: dgsg_components::graph::Role) -> rerun::Color {
+    use dgsg_components::graph::Role;
+    match role {
+        Role::Asset => rerun::Color::from_rgb(70, 130, 230),
+        Role::Standalone => rerun::Color::from_rgb(60, 180, 90),
+        Role::Ordinary => rerun::Color::from_rgb(240, 150, 40),
+    }
+}
+
+/// Logs the scene graph after each build: node boxes with labels and parent edges in 3D
+/// (`world/graph/*`), and the hierarchy as a graph under `graph` for Rerun's graph view.
+pub fn log_graph(world: &mut World, mut logged_builds: bevy_ecs::system::Local<u32>) {
+    let builds = world.resource::<dgsg_systems::graph::GraphState>().builds;
+    if builds == *logged_builds {
+        return;
+    }
+    *logged_builds = builds;
+    if let Err(e) = log_graph_now(world) {
+        tracing::warn!("Rerun graph logging failed: {e}");
+    }
+}
+
+pub fn log_graph_now(world: &mut World) -> anyhow::Result<()> {
+    let Some(log) = world.get_resource::<RerunLog>().cloned() else {
+        return Ok(());
+    };
+    let rec = &log.stream;
+    set_time(rec, world.resource::<FeedStatus>(), world.resource::<CurrentFrame>().frame.as_ref());
+    let doc = crate::graph::GraphDocument::from_world(world);
+    let centers: Vec<[f32; 3]> = doc.nodes.iter().map(|n| n.center).collect();
+    let halves: Vec<[f32; 3]> = doc.nodes.iter().map(|n| n.size.map(|s| 0.5 * s)).collect();
+    let labels: Vec<String> = doc.nodes.iter().map(|n| format!("#{} {}", n.id, n.category)).collect();
+    let colors: Vec<rerun::Color> = doc.nodes.iter().map(|n| role_color(n.role)).collect();
+    rec.log(
+        "world/graph/nodes",
+        &rerun::Boxes3D::from_centers_and_half_sizes(centers, halves)
+            .with_labels(labels.clone())
+            .with_colors(colors.clone()),
+    )?;
+    let by_id: std::collections::HashMap<u32, [f32; 3]> = doc.nodes.iter().map(|n| (n.id, n.center)).collect();
+    let strips: Vec<Vec<[f32; 3]>> =
+        doc.nodes.iter().filter_map(|n| n.parent.and_then(|p| by_id.get(&p)).map(|&p| vec![n.center, p])).collect();
+    rec.log(
+        "world/graph/edges",
+        &rerun::LineStrips3D::new(strips).with_colors([rerun::Color::from_rgb(200, 200, 200)]),
+    )?;
+    let mut ids: Vec<String> = vec!["root".into()];
+    ids.extend(doc.nodes.iter().map(|n| n.id.to_string()));
+    let mut node_labels = vec!["root".to_string()];
+    node_labels.extend(labels);
+    let mut node_colors = vec![rerun::Color::from_rgb(160, 160, 160)];
+    node_colors.extend(colors);
+    rec.log("graph", &rerun::GraphNodes::new(ids).with_labels(node_labels).with_colors(node_colors))?;
+    let edges: Vec<(String, String)> = doc
+        .nodes
+        .iter()
+        .map(|n| (n.parent.map_or_else(|| "root".to_string(), |p| p.to_string()), n.id.to_string()))
+        .collect();
+    rec.log("graph", &rerun::GraphEdges::new(edges).with_directed_edges())?;
     Ok(())
 }

@@ -36,6 +36,17 @@ enum Command {
         /// The paper's ablation: association without the rendered-mask IoU term (λ2 = 0).
         #[arg(long)]
         ablate_mask_iou: bool,
+        /// With --out: write the held-out views (ground truth | render | error ×4) to OUT/renders/.
+        #[arg(long)]
+        renders: bool,
+    },
+    /// Print the scene graph of a run (its graph.json) as an indented tree.
+    Graph {
+        /// A run folder (`dgsg run ... --out DIR`) or a graph.json.
+        run: PathBuf,
+        /// Print the JSON instead of the tree.
+        #[arg(long)]
+        json: bool,
     },
     /// Print the effective configuration as TOML.
     Config {
@@ -74,7 +85,8 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<Config> {
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
         )
         .with_writer(std::io::stderr)
         .init();
@@ -89,6 +101,15 @@ fn main() -> std::process::ExitCode {
 
 fn run_cli(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
+        Command::Graph { run, json } => {
+            let doc = dgsg::graph::GraphDocument::read(&run)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&doc)?);
+            } else {
+                print!("{}", doc.tree());
+            }
+            Ok(())
+        }
         Command::Config { config } => {
             print!("{}", load_config(config.as_ref())?.to_toml());
             Ok(())
@@ -107,13 +128,15 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou } => {
+        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou, renders } => {
             let mut config = load_config(config.as_ref())?;
             if ablate_mask_iou {
                 config.association.lambda_iou = 0.0;
             }
             if config.perception.backend == "onnx" {
-                anyhow::bail!("perception.backend = \"onnx\" is not available yet in this build; use \"oracle\" or \"none\"");
+                anyhow::bail!(
+                    "perception.backend = \"onnx\" is not available yet in this build; use \"oracle\" or \"none\""
+                );
             }
             // A scenario file replays its generated sequence, rendered once per file content.
             let source = if source.extension().is_some_and(|e| e == "toml") {
@@ -130,7 +153,10 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                     source.display()
                 );
             }
-            let options = RunOptions { source: source.clone(), config, rerun, out: out.clone(), progress: !quiet };
+            dgsg::vlm::install_captioner(&mut engine)
+                .context("setting up the VLM captioner (see [vlm] in the config)")?;
+            let options =
+                RunOptions { source: source.clone(), config, rerun, out: out.clone(), progress: !quiet, renders };
             let report = replay(&mut engine, &options).with_context(|| format!("replaying {}", source.display()))?;
             println!("{}", report.timings.table());
             println!("{}", report.metrics.table());

@@ -1,6 +1,7 @@
 //! End-of-run metrics (`metrics.json`): dotted keys grouped as in the design (`recon.*`, `instances.*`,
 //! `map.*`, `runtime.*`, …). A key keeps its name and meaning once it exists.
 
+use anyhow::Context;
 use dgsg_components::backend::SplatRenderer;
 use dgsg_components::instance::{InstanceId, InstanceState};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages};
@@ -27,6 +28,10 @@ impl Metrics {
         self.0.insert(key.to_string(), value.into());
     }
 
+    pub fn extend(&mut self, other: Metrics) {
+        self.0.extend(other.0);
+    }
+
     pub fn get_f64(&self, key: &str) -> Option<f64> {
         self.0.get(key).and_then(Value::as_f64)
     }
@@ -45,8 +50,16 @@ impl Metrics {
     }
 }
 
-/// Computes every metric the current capabilities support.
-pub fn collect(engine: &mut Engine, report: &RunReport, source: &Path, scene: Option<&SceneGroundTruth>) -> Metrics {
+/// The metrics of the map at the end of the mapping session `session`: reconstruction on its held-out
+/// frames and keyframes, instance count, and segmentation against its labelled ground-truth cloud. With
+/// `renders`, each held-out view is also written there as a PNG.
+pub fn collect_mapping(
+    engine: &mut Engine,
+    session: &str,
+    source: &Path,
+    scene: Option<&SceneGroundTruth>,
+    renders: Option<&Path>,
+) -> anyhow::Result<Metrics> {
     let mut m = Metrics::default();
     let params = pack_gaussians(&mut engine.world);
     let cpu = dgsg_systems::splat::CpuSplat;
@@ -75,24 +88,26 @@ pub fn collect(engine: &mut Engine, report: &RunReport, source: &Path, scene: Op
     if let Some((psnr, _)) = view_metrics(&params, &training, renderer) {
         m.set("recon.psnr_train", psnr);
     }
+    if let Some(dir) = renders {
+        write_renders(dir, &params, &held_out, renderer)?;
+    }
 
     // Instances.
     let mut instances = world.query::<(&InstanceId, &InstanceState)>();
     let live = instances.iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
     m.set("instances.count", live);
     if let Some(scene) = scene {
-        let mapping = report.sessions.first().map(|s| s.name.as_str()).unwrap_or_default();
         let gt = scene
             .objects
             .iter()
-            .filter(|o| o.role != GtRole::Structure && o.sessions.iter().any(|s| s == mapping))
+            .filter(|o| o.role != GtRole::Structure && o.sessions.iter().any(|s| s == session))
             .count();
         m.set("instances.gt_count", gt);
     }
 
     // Semantic segmentation, against the mapping session's labelled ground-truth cloud.
     if let Some(scene) = scene {
-        match semseg_scores(world, report, source, scene) {
+        match semseg_scores(world, session, source, scene) {
             Ok(Some(scores)) => {
                 m.set("semseg.macc", scores.macc);
                 m.set("semseg.miou", scores.miou);
@@ -103,14 +118,133 @@ pub fn collect(engine: &mut Engine, report: &RunReport, source: &Path, scene: Op
             Err(e) => tracing::warn!("semantic segmentation metrics skipped: {e}"),
         }
     }
+    if let Some(scene) = scene {
+        match graph_scores(world, session, source, scene) {
+            Ok(Some(g)) => {
+                m.set("graph.nodes", g.nodes);
+                m.set("graph.matched_nodes", g.matched_nodes);
+                m.set("graph.edges", g.edges);
+                m.set("graph.gt_edges", g.gt_edges);
+                m.set("graph.edge_precision", g.edge_precision);
+                m.set("graph.edge_recall", g.edge_recall);
+                m.set("graph.role_accuracy", g.role_accuracy);
+            }
+            Ok(None) => {}
+            Err(e) => tracing::warn!("scene-graph metrics skipped: {e}"),
+        }
+    }
+    Ok(m)
+}
 
-    // Map size.
+/// The scene graph against the ground truth of a session.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GraphScores {
+    pub nodes: usize,
+    /// Nodes matched to a ground-truth object (not to a wall, floor or ceiling).
+    pub matched_nodes: usize,
+    pub edges: usize,
+    pub gt_edges: usize,
+    /// Predicted edges whose matched child and parent are a ground-truth edge, over predicted edges (1 when
+    /// there are none and the ground truth has none either).
+    pub edge_precision: f64,
+    /// Ground-truth edges some predicted edge matches, over ground-truth edges (1 when there are none).
+    pub edge_recall: f64,
+    /// Matched nodes whose role is their object's, over matched nodes.
+    pub role_accuracy: f64,
+}
+
+/// Each node is matched to the ground-truth object most of its Gaussians lie on (nearest point of the
+/// session's labelled cloud, within the cloud's 10 cm reach); edges and roles are compared through that match.
+pub fn graph_scores(
+    world: &mut bevy_ecs::world::World,
+    session: &str,
+    source: &Path,
+    scene: &SceneGroundTruth,
+) -> anyhow::Result<Option<GraphScores>> {
+    use crate::semseg::PointGrid;
+    use dgsg_components::gaussian::{Mean, OfInstance};
+    use dgsg_components::graph::Role;
+    let Some(points_file) = scene.sessions.iter().find(|s| s.name == session).and_then(|s| s.points.clone()) else {
+        return Ok(None);
+    };
+    let path = source.join(&points_file);
+    let points =
+        crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let grid = PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
+    let mut ids = world.query::<(bevy_ecs::entity::Entity, &InstanceId)>();
+    let id_of: std::collections::HashMap<bevy_ecs::entity::Entity, u32> =
+        ids.iter(world).map(|(e, id)| (e, id.0)).collect();
+    let mut votes: std::collections::HashMap<u32, std::collections::HashMap<u32, u32>> = Default::default();
+    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
+    for (mean, of) in gaussians.iter(world) {
+        let (Some(&instance), Some(nearest)) = (id_of.get(&of.0), grid.nearest(mean.0)) else {
+            continue;
+        };
+        *votes.entry(instance).or_default().entry(points[nearest].instance).or_default() += 1;
+    }
+    // Ties go to the smaller object id, so the match does not depend on hash order.
+    let object_of: std::collections::HashMap<u32, u32> = votes
+        .into_iter()
+        .filter_map(|(instance, v)| {
+            v.into_iter().max_by_key(|&(object, n)| (n, std::cmp::Reverse(object))).map(|(o, _)| (instance, o))
+        })
+        .collect();
+    let objects: std::collections::HashMap<u32, &crate::sequence::GtObject> = scene
+        .objects
+        .iter()
+        .filter(|o| o.role != GtRole::Structure && o.state_in(session).is_some())
+        .map(|o| (o.id, o))
+        .collect();
+    let gt_parent = |object: u32| objects.get(&object).and_then(|o| o.state_in(session)).and_then(|s| s.parent);
+    let doc = crate::graph::GraphDocument::from_world(world);
+    let matched = |node: u32| object_of.get(&node).copied().filter(|o| objects.contains_key(o));
+    let predicted: Vec<(u32, u32)> = doc.nodes.iter().filter_map(|n| n.parent.map(|p| (n.id, p))).collect();
+    let correct = predicted
+        .iter()
+        .filter(|&&(child, parent)| match (matched(child), matched(parent)) {
+            (Some(c), Some(p)) => gt_parent(c) == Some(p),
+            _ => false,
+        })
+        .count();
+    let gt_edges: Vec<(u32, u32)> = objects.keys().filter_map(|&o| gt_parent(o).map(|p| (o, p))).collect();
+    let found = gt_edges
+        .iter()
+        .filter(|&&(c, p)| predicted.iter().any(|&(pc, pp)| matched(pc) == Some(c) && matched(pp) == Some(p)))
+        .count();
+    let ratio = |n: usize, d: usize| if d == 0 { 1.0 } else { n as f64 / d as f64 };
+    let role_of = |r: GtRole| match r {
+        GtRole::Asset => Some(Role::Asset),
+        GtRole::Standalone => Some(Role::Standalone),
+        GtRole::Ordinary => Some(Role::Ordinary),
+        GtRole::Structure => None,
+    };
+    let matched_nodes: Vec<_> = doc.nodes.iter().filter_map(|n| matched(n.id).map(|o| (n, objects[&o]))).collect();
+    let right_roles = matched_nodes.iter().filter(|(n, o)| role_of(o.role) == Some(n.role)).count();
+    Ok(Some(GraphScores {
+        nodes: doc.nodes.len(),
+        matched_nodes: matched_nodes.len(),
+        edges: predicted.len(),
+        gt_edges: gt_edges.len(),
+        edge_precision: if predicted.is_empty() && !gt_edges.is_empty() {
+            0.0
+        } else {
+            ratio(correct, predicted.len())
+        },
+        edge_recall: ratio(found, gt_edges.len()),
+        role_accuracy: ratio(right_roles, matched_nodes.len()),
+    }))
+}
+
+/// The metrics of the whole run, taken at its end: map size and runtime.
+pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
+    let mut m = Metrics::default();
+    let world = &mut engine.world;
+    let gaussians = world.query::<&dgsg_components::gaussian::Mean>().iter(world).count();
     let blocks = world.query::<&VoxelBlock>().iter(world).count();
-    m.set("map.gaussians", params.len());
+    m.set("map.gaussians", gaussians);
     m.set("map.voxel_blocks", blocks);
-    m.set("map.bytes", params.len() * PLY_BYTES_PER_GAUSSIAN);
+    m.set("map.bytes", gaussians * PLY_BYTES_PER_GAUSSIAN);
 
-    // Runtime.
     let t = &report.timings;
     m.set("runtime.fps", t.fps);
     m.set("runtime.frames", t.frames);
@@ -118,6 +252,40 @@ pub fn collect(engine: &mut Engine, report: &RunReport, source: &Path, scene: Op
         m.set(&format!("runtime.{}_ms", s.stage), s.mean_ms);
     }
     m
+}
+
+/// Writes each view as `heldout_<frame>.png`: ground truth, render and the absolute error (×4, so that
+/// small errors show) side by side.
+fn write_renders(
+    dir: &Path,
+    params: &dgsg_components::splat::GaussianParams,
+    views: &[EvalView],
+    renderer: &dyn SplatBackend,
+) -> anyhow::Result<()> {
+    use dgsg_components::splat::RenderOptions;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    for view in views {
+        let (w, h) = (view.color.width, view.color.height);
+        let out = renderer.render(params, None, &view.camera, &RenderOptions::default())?;
+        let mut strip = image::RgbImage::new(3 * w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let i = (y * w + x) as usize;
+                let truth = view.color.pixels[i];
+                let render = out.images.color[i].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8);
+                let error =
+                    std::array::from_fn(|c| ((truth[c] as i32 - render[c] as i32).unsigned_abs() * 4).min(255) as u8);
+                strip.put_pixel(x, y, image::Rgb(truth));
+                strip.put_pixel(w + x, y, image::Rgb(render));
+                strip.put_pixel(2 * w + x, y, image::Rgb(error));
+            }
+        }
+        let path = dir.join(format!("heldout_{:05}.png", view.frame_index));
+        let mut png = std::io::Cursor::new(Vec::new());
+        strip.write_to(&mut png, image::ImageFormat::Png)?;
+        crate::atomic::write_atomic(&path, png.get_ref()).with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
 }
 
 pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
@@ -129,7 +297,7 @@ pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
 /// The segmentation scores, or `None` when the sequence has no ground-truth cloud or no text encoder runs.
 fn semseg_scores(
     world: &mut bevy_ecs::world::World,
-    report: &RunReport,
+    mapping: &str,
     source: &Path,
     scene: &SceneGroundTruth,
 ) -> anyhow::Result<Option<crate::semseg::SegmentationScores>> {
@@ -137,18 +305,20 @@ fn semseg_scores(
     use dgsg_components::backend::TextEncoderBackend;
     use dgsg_components::gaussian::{Mean, OfInstance};
     use dgsg_components::instance::FusedFeature;
-    let Some(mapping) = report.sessions.first().map(|s| s.name.clone()) else { return Ok(None) };
     let Some(points_file) = scene.sessions.iter().find(|s| s.name == mapping).and_then(|s| s.points.clone()) else {
         return Ok(None);
     };
-    let Some(encoder) = world.get_resource::<TextEncoderBackend>() else { return Ok(None) };
+    let Some(encoder) = world.get_resource::<TextEncoderBackend>() else {
+        return Ok(None);
+    };
     let path = source.join(&points_file);
-    let points = crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let points =
+        crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     // Classes: the categories of the session's objects, walls, floor and ceiling excluded.
     let mut classes: Vec<String> = scene
         .objects
         .iter()
-        .filter(|o| o.role != GtRole::Structure && o.sessions.contains(&mapping))
+        .filter(|o| o.role != GtRole::Structure && o.sessions.iter().any(|s| s == mapping))
         .map(|o| o.category.clone())
         .collect();
     classes.sort();
@@ -159,7 +329,8 @@ fn semseg_scores(
         .iter()
         .map(|o| (o.id, if o.role == GtRole::Structure { None } else { classes.iter().position(|c| *c == o.category) }))
         .collect();
-    let labels: Vec<Option<usize>> = points.iter().map(|p| class_of_object.get(&p.instance).copied().flatten()).collect();
+    let labels: Vec<Option<usize>> =
+        points.iter().map(|p| class_of_object.get(&p.instance).copied().flatten()).collect();
     let grid = PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
     let mut instances = world.query::<(bevy_ecs::entity::Entity, &FusedFeature)>();
     let predicted: std::collections::HashMap<bevy_ecs::entity::Entity, usize> =
@@ -167,7 +338,9 @@ fn semseg_scores(
     let mut confusion = Confusion::new(classes.len());
     let mut gaussians = world.query::<(&Mean, &OfInstance)>();
     for (mean, of) in gaussians.iter(world) {
-        let (Some(&pred), Some(nearest)) = (predicted.get(&of.0), grid.nearest(mean.0)) else { continue };
+        let (Some(&pred), Some(nearest)) = (predicted.get(&of.0), grid.nearest(mean.0)) else {
+            continue;
+        };
         if let Some(gt) = labels[nearest] {
             confusion.add(gt, pred);
         }

@@ -48,6 +48,8 @@ pub struct RunOptions {
     pub rerun: Option<RerunSink>,
     pub out: Option<PathBuf>,
     pub progress: bool,
+    /// Write the held-out views (ground truth | render | error) as PNGs into `out/renders/`.
+    pub renders: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -91,13 +93,20 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         anyhow::bail!("this dgsg was built without the `rerun` feature; rebuild with default features to log to Rerun");
     }
     engine.finalize()?;
-    if !engine.world.contains_resource::<dgsg_components::backend::PerceptionBackend>() && !engine.is_replaced("perceive") {
+    if !engine.world.contains_resource::<dgsg_components::backend::PerceptionBackend>()
+        && !engine.is_replaced("perceive")
+    {
         tracing::warn!(
             "no perception backend for {}: mapping without observations gives an uninstanced Gaussian map",
             options.source.display()
         );
     }
     let mut reports = Vec::new();
+    let scene = load_scene(&options.source)?;
+    // Reconstruction, segmentation and instance metrics describe the map the mapping session built,
+    // against that session's ground truth, so they are taken when it ends: a later session changes the
+    // scene (and, before change detection, the map) and would be scored against the wrong truth.
+    let mut session_metrics = None;
     let total: usize = sessions.iter().map(|s| s.source.len()).sum();
     let bar = progress_bar(options.progress, total);
     for session in sessions {
@@ -122,6 +131,17 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             skipped: after.skipped - before.skipped,
             skip_reasons: after.skip_reasons[before.skip_reasons.len()..].to_vec(),
         });
+        if session_metrics.is_none() && reports.len() == 1 && reports[0].mode == SessionMode::Mapping {
+            let renders = options.out.as_ref().filter(|_| options.renders).map(|o| o.join("renders"));
+            let name = reports[0].name.clone();
+            session_metrics = Some(crate::metrics::collect_mapping(
+                engine,
+                &name,
+                &options.source,
+                scene.as_ref(),
+                renders.as_deref(),
+            )?);
+        }
     }
     bar.finish_and_clear();
     #[cfg(feature = "rerun")]
@@ -137,11 +157,14 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         dgsg_version: env!("CARGO_PKG_VERSION"),
         metrics: Default::default(),
     };
-    let scene = load_scene(&options.source)?;
-    report.metrics = crate::metrics::collect(engine, &report, &options.source, scene.as_ref());
+    let mut metrics = session_metrics.unwrap_or_default();
+    metrics.extend(crate::metrics::collect_run(engine, &report));
+    report.metrics = metrics;
     if let Some(out) = &options.out {
         write_run_json(out, &report)?;
-        crate::metrics::write(out, &report.metrics).with_context(|| format!("writing {}", out.join("metrics.json").display()))?;
+        crate::graph::GraphDocument::from_world(&mut engine.world).write(&out.join(crate::graph::GRAPH_FILE))?;
+        crate::metrics::write(out, &report.metrics)
+            .with_context(|| format!("writing {}", out.join("metrics.json").display()))?;
     }
     Ok(report)
 }
@@ -152,7 +175,9 @@ pub fn load_scene(source: &Path) -> anyhow::Result<Option<crate::sequence::Scene
         return Ok(None);
     }
     let manifest = crate::sources::native::read_manifest(source)?;
-    let Some(scene) = manifest.scene else { return Ok(None) };
+    let Some(scene) = manifest.scene else {
+        return Ok(None);
+    };
     let path = source.join(scene);
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let scene = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
@@ -171,9 +196,11 @@ fn progress_bar(enabled: bool, total: usize) -> indicatif::ProgressBar {
     }
     let bar = indicatif::ProgressBar::new(total as u64);
     bar.set_style(
-        indicatif::ProgressStyle::with_template("{spinner} {msg:>10} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}")
-            .expect("static template")
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {msg:>10} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}",
+        )
+        .expect("static template")
+        .progress_chars("=> "),
     );
     bar
 }

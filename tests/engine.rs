@@ -49,7 +49,11 @@ fn replay_native(engine: &mut Engine, n_map: usize, n_revisit: usize) -> dgsg::r
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), n_map, n_revisit);
     let config = engine.config().clone();
-    replay(engine, &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false }).unwrap()
+    replay(
+        engine,
+        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+    )
+    .unwrap()
 }
 
 #[test]
@@ -110,7 +114,10 @@ fn example_plugin_runs_in_its_stage_in_order_once_per_frame() {
     let trace = &engine.world.resource::<Trace>().0;
     assert_eq!(trace.len(), 7 * 3);
     for chunk in trace.chunks(3) {
-        assert_eq!(chunk.iter().map(|(_, s)| *s).collect::<Vec<_>>(), [Stage::Integrate, DEPTH_PROBE, Stage::Associate]);
+        assert_eq!(
+            chunk.iter().map(|(_, s)| *s).collect::<Vec<_>>(),
+            [Stage::Integrate, DEPTH_PROBE, Stage::Associate]
+        );
         assert!(chunk.iter().all(|(i, _)| *i == chunk[0].0));
     }
     // Once per frame, and it measured what the frames hold.
@@ -132,7 +139,9 @@ fn replacing_a_default_system_swaps_its_behaviour() {
     let mut engine = Engine::new(fixture_config());
     assert!(engine.default_system_names().contains(&"perceive".to_string()));
     fn fake_perception(mut current: ResMut<CurrentFrame>) {
-        let Some(frame) = current.frame.as_ref() else { return };
+        let Some(frame) = current.frame.as_ref() else {
+            return;
+        };
         let mask = Image::filled(frame.color.width, frame.color.height, true);
         let area = mask.len() as u32;
         current.observations = vec![Observation {
@@ -179,7 +188,10 @@ fn timings_cover_every_stage_and_frame() {
     let timings = engine.world.resource::<StageTimings>();
     assert_eq!(timings.frames.len(), 6, "the final empty schedule run is not a frame");
     for frame in &timings.frames[..4] {
-        assert_eq!(frame.iter().map(|(n, _)| *n).collect::<Vec<_>>(), SessionMode::Mapping.default_order().iter().map(|s| s.name()).collect::<Vec<_>>());
+        assert_eq!(
+            frame.iter().map(|(n, _)| *n).collect::<Vec<_>>(),
+            SessionMode::Mapping.default_order().iter().map(|s| s.name()).collect::<Vec<_>>()
+        );
     }
     let summary = &report.timings;
     assert_eq!(summary.frames, 6);
@@ -201,9 +213,12 @@ fn a_source_failure_stops_the_run_with_its_message() {
     std::fs::remove_file(dgsg::sequence::frame_paths(&dir.path().join("sessions/map"), 2).depth).unwrap();
     let mut engine = Engine::new(fixture_config());
     let config = engine.config().clone();
-    let err = replay(&mut engine, &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false })
-        .err()
-        .unwrap();
+    let err = replay(
+        &mut engine,
+        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+    )
+    .err()
+    .unwrap();
     let text = format!("{err:#}");
     assert!(text.contains("000002.png") && text.contains("session map"), "{text}");
 }
@@ -215,7 +230,11 @@ fn skipped_frames_are_counted_in_the_report() {
     replace_line(&dir.path().join("sessions/map/poses.txt"), 3, "1 0.033 nan 0 0 0 0 0 1");
     let mut engine = Engine::new(fixture_config());
     let config = engine.config().clone();
-    let report = replay(&mut engine, &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false }).unwrap();
+    let report = replay(
+        &mut engine,
+        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+    )
+    .unwrap();
     assert_eq!((report.frames, report.skipped), (3, 1));
     assert!(report.sessions[0].skip_reasons[0].contains("frame 1"));
 }

@@ -3,15 +3,17 @@
 
 use dgsg::engine::Engine;
 use dgsg::sources::{self, spawn_reader};
-use dgsg_components::instance::{InstanceId, InstanceState};
 use dgsg_components::Config;
+use dgsg_components::instance::{InstanceId, InstanceState};
 use std::path::{Path, PathBuf};
 
 /// Generates `scenarios/tiny.toml` with its perception noise replaced (all zero when `clean`).
 fn generate(dir: &Path, clean: bool) -> PathBuf {
     let mut text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/tiny.toml")).unwrap();
     if clean {
-        for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
+        for key in
+            ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"]
+        {
             let start = text.find(&format!("\n{key} = ")).unwrap() + 1;
             let end = start + text[start..].find('\n').unwrap();
             text.replace_range(start..end, &format!("{key} = 0"));
@@ -32,7 +34,8 @@ fn generate(dir: &Path, clean: bool) -> PathBuf {
 fn replay_metrics(seq: &Path, config: Config) -> dgsg::metrics::Metrics {
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
-    let options = dgsg::run::RunOptions { source: seq.into(), config, rerun: None, out: None, progress: false };
+    let options =
+        dgsg::run::RunOptions { source: seq.into(), config, rerun: None, out: None, progress: false, renders: false };
     dgsg::run::replay(&mut engine, &options).unwrap().metrics
 }
 
@@ -54,10 +57,15 @@ fn noise_free_objects_become_one_instance_each() {
     let seq = generate(dir.path(), true);
     let mut engine = map(&seq, Config::default());
     let world = &mut engine.world;
-    let live = world.query::<(&InstanceId, &InstanceState)>().iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
+    let live =
+        world.query::<(&InstanceId, &InstanceState)>().iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
     let scene = dgsg::run::load_scene(&seq).unwrap().unwrap();
     let mapping = &scene.sessions[0].name;
-    let objects = scene.objects.iter().filter(|o| o.role != dgsg::sequence::GtRole::Structure && o.sessions.contains(mapping)).count();
+    let objects = scene
+        .objects
+        .iter()
+        .filter(|o| o.role != dgsg::sequence::GtRole::Structure && o.sessions.contains(mapping))
+        .count();
     assert_eq!(live, objects);
 }
 
@@ -73,7 +81,10 @@ fn default_noise_keeps_segmentation_close_to_the_noise_free_run() {
     let clean = replay_metrics(&generate(&dir.path().join("clean"), true), Config::default());
     let noisy = replay_metrics(&generate(&dir.path().join("noisy"), false), Config::default());
     let (c, n) = (clean.get_f64("semseg.miou").unwrap(), noisy.get_f64("semseg.miou").unwrap());
-    eprintln!("tiny mIoU: noise-free {c:.3}, default noise {n:.3}; train PSNR {:.2} dB", noisy.get_f64("recon.psnr_train").unwrap());
+    eprintln!(
+        "tiny mIoU: noise-free {c:.3}, default noise {n:.3}; train PSNR {:.2} dB",
+        noisy.get_f64("recon.psnr_train").unwrap()
+    );
     assert!(c > 0.8, "noise-free mIoU {c}");
     assert!(n >= c - NOISE_MIOU_MARGIN, "default-noise mIoU {n} vs noise-free {c}");
     assert!(noisy.get_f64("recon.psnr_train").unwrap() > TINY_TRAIN_PSNR_DB);

@@ -56,7 +56,8 @@ fn back_projection_lands_in_the_analytic_voxels() {
 
 fn run(engine: &mut Engine, dir: &std::path::Path) {
     let config = engine.config().clone();
-    replay(engine, &RunOptions { source: dir.into(), config, rerun: None, out: None, progress: false }).unwrap();
+    replay(engine, &RunOptions { source: dir.into(), config, rerun: None, out: None, progress: false, renders: false })
+        .unwrap();
 }
 
 #[test]
@@ -79,7 +80,8 @@ fn every_observed_voxel_seeds_exactly_one_gaussian() {
             intrinsics: intrinsics(),
             color: color(i, W, H),
             // As stored: millimetres.
-            depth: Image::from_pixels(W, H, depth(i, W, H).iter().map(|d| (d * 1000.0).round() / 1000.0).collect()).unwrap(),
+            depth: Image::from_pixels(W, H, depth(i, W, H).iter().map(|d| (d * 1000.0).round() / 1000.0).collect())
+                .unwrap(),
             world_from_camera: Some(pose(i)),
             odometry_world_from_camera: None,
             gt_instances: None,

@@ -1,5 +1,5 @@
 //! The Log stage's recording: saved, verified by the Rerun CLI, and holding the camera, colour, depth and
-//! observation entities on the `frame` timeline.
+//! observation entities on the `frame` timeline, the map and the scene graph.
 #![cfg(feature = "rerun")]
 
 mod common;
@@ -18,16 +18,16 @@ fn rerun_cli() -> String {
 }
 
 fn cli(args: &[&str]) -> std::process::Output {
-    Command::new(rerun_cli())
-        .args(args)
-        .env("RERUN_ANALYTICS", "false")
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{}` ({e}); run scripts/setup.sh or set DGSG_RERUN_CLI", rerun_cli()))
+    Command::new(rerun_cli()).args(args).env("RERUN_ANALYTICS", "false").output().unwrap_or_else(|e| {
+        panic!("cannot run the Rerun CLI `{}` ({e}); run scripts/setup.sh or set DGSG_RERUN_CLI", rerun_cli())
+    })
 }
 
 /// Two observations per frame: the left and right halves.
 fn halves(mut current: ResMut<CurrentFrame>) {
-    let Some(frame) = current.frame.as_ref() else { return };
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
     let (w, h) = (frame.color.width, frame.color.height);
     current.observations = (0..2u32)
         .map(|side| {
@@ -58,6 +58,7 @@ fn record(path: &Path, config: dgsg_components::Config) {
         rerun: Some(RerunSink::Save(path.to_path_buf())),
         out: None,
         progress: false,
+        renders: false,
     };
     let report = replay(&mut engine, &options).unwrap();
     assert_eq!(report.frames, 6);
@@ -71,7 +72,12 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
     assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
 
     let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
-    assert!(verify.status.success(), "rerun rrd verify failed:\n{}\n{}", String::from_utf8_lossy(&verify.stdout), String::from_utf8_lossy(&verify.stderr));
+    assert!(
+        verify.status.success(),
+        "rerun rrd verify failed:\n{}\n{}",
+        String::from_utf8_lossy(&verify.stdout),
+        String::from_utf8_lossy(&verify.stderr)
+    );
 
     let print = cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
     assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
@@ -85,10 +91,25 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
         "/world/camera/image/render",
         "/world/map/gaussians",
         "/world/map/instances",
+        "/world/graph/nodes",
+        "/world/graph/edges",
     ] {
         assert!(text.lines().any(|l| l.contains(entity)), "entity {entity} not in the recording");
     }
-    for archetype in ["Pinhole", "Transform3D", "Image", "DepthImage", "SegmentationImage", "AnnotationContext", "Boxes2D", "Points3D", "Boxes3D"] {
+    for archetype in [
+        "Pinhole",
+        "Transform3D",
+        "Image",
+        "DepthImage",
+        "SegmentationImage",
+        "AnnotationContext",
+        "Boxes2D",
+        "Points3D",
+        "Boxes3D",
+        "LineStrips3D",
+        "GraphNodes",
+        "GraphEdges",
+    ] {
         assert!(text.contains(archetype), "no {archetype} in the recording");
     }
     assert!(text.contains("index_name: frame"), "no `frame` timeline in the recording");

@@ -241,7 +241,7 @@ fn feature_noise_has_the_configured_strength() {
     let other = encoder.encode("chair").unwrap();
     let mugs: Vec<&Observation> =
         results.iter().flat_map(|(_, o)| o).filter(|o| o.label.as_deref() == Some("mug")).collect();
-    assert!(mugs.iter().all(|o| o.feature.iter().zip(&other).map(|(a, b)| a * b).sum::<f32>() < 0.6));
+    assert!(mugs.iter().all(|o| { o.feature.iter().zip(&other).map(|(a, b)| a * b).sum::<f32>() < 0.6 }));
 }
 
 #[test]
@@ -287,6 +287,10 @@ fn count_observations(
     current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>,
     mut seen: bevy_ecs::system::ResMut<Seen>,
 ) {
+    // The Graph stage also runs once, frameless, at each session's end.
+    if current.frame.is_none() {
+        return;
+    }
     seen.frames += 1;
     seen.observations += current.observations.len();
     seen.labels.extend(current.observations.iter().filter_map(|o| o.label.clone()));
@@ -314,7 +318,8 @@ fn the_engine_perceives_a_generated_sequence_through_the_oracle() {
     engine.insert_resource(Seen::default());
     // Graph runs on every frame (Integrate skips the frames a mapping session holds out).
     engine.add_systems(dgsg_components::Stage::Graph, count_observations);
-    let options = dgsg::run::RunOptions { source: dir.clone(), config, rerun: None, out: None, progress: false };
+    let options =
+        dgsg::run::RunOptions { source: dir.clone(), config, rerun: None, out: None, progress: false, renders: false };
     dgsg::run::replay(&mut engine, &options).unwrap();
     let seen = engine.world.resource::<Seen>();
     assert_eq!(seen.frames, 16);

@@ -1,6 +1,6 @@
 //! Backend traits. Systems call these through resources; the shell decides which implementation runs
-//! (the scenario oracle, ONNX models, a VLM endpoint). Later issues add the Captioner, Reasoner,
-//! CoarseLocalizer and SplatBackend traits here.
+//! (the scenario oracle, ONNX models, a VLM endpoint). Later issues add the Reasoner and CoarseLocalizer
+//! traits here.
 
 use bevy_ecs::resource::Resource;
 
@@ -24,6 +24,44 @@ pub trait TextEncoder: Send + Sync {
     fn dim(&self) -> usize;
     fn encode(&self, text: &str) -> Result<Vec<f32>, BackendError>;
 }
+
+/// What a captioner knows about the node it describes.
+pub struct CaptionRequest<'a> {
+    pub instance_id: u32,
+    /// The category perception gave most often to the instance's detections, when it gave any.
+    pub perceived_category: Option<&'a str>,
+    /// Mean colour of the instance's Gaussians, sRGB in [0, 1].
+    pub mean_color: [f32; 3],
+    /// Box size (x, y, z) in metres.
+    pub size: [f32; 3],
+    /// The best view's captured colour image with everything outside the instance's mask blacked out,
+    /// cropped to the mask's box with a margin; `None` when no view was kept.
+    pub masked_view: Option<&'a crate::image::ColorImage>,
+}
+
+/// A node's caption, category and role.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Description {
+    pub caption: String,
+    pub category: String,
+    pub role: crate::graph::Role,
+    /// Who wrote it (the captioner's name, or "offline (fallback)").
+    pub source: String,
+}
+
+/// Caption, category and role of a scene-graph node (paper Sec. III-D). Implementations must not fail
+/// for an ill-behaved model: a malformed answer falls back to an offline description.
+pub trait Captioner: Send + Sync {
+    fn name(&self) -> &str;
+    /// Whether `describe` looks at `masked_view`; when not, the graph does not decode and mask best views.
+    fn uses_images(&self) -> bool {
+        true
+    }
+    fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError>;
+}
+
+#[derive(Resource)]
+pub struct CaptionerBackend(pub Box<dyn Captioner>);
 
 /// The Perceive stage's backend. Absent: frames carry no observations and the map is uninstanced.
 #[derive(Resource)]

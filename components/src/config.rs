@@ -31,6 +31,7 @@ pub struct Config {
     pub change: ChangeConfig,
     pub refine: RefineConfig,
     pub graph: GraphConfig,
+    pub vlm: VlmConfig,
     pub retrieval: RetrievalConfig,
     pub lookat: LookAtConfig,
     pub source: SourceConfig,
@@ -232,12 +233,71 @@ impl Default for RefineConfig {
 pub struct GraphConfig {
     /// Views nearest the centroid of observing camera centres, among which the best view is chosen.
     pub top_k_views: u32,
-    /// Rebuild the graph every this many frames (and always at the end of a session).
+    /// Rebuild the graph every this many frames (and always at the end of a session); 0: only at the end.
     pub every_frames: u32,
+    /// Who writes captions, categories and roles: "offline" (perception's category, the role lexicon) or
+    /// "vlm" (the OpenAI-compatible endpoint of `[vlm]`, falling back to offline per node on failure).
+    pub captioner: String,
+    /// Instances fused from fewer detections get no node: a one-off false positive or fragment of a noisy
+    /// detector is not an object yet (ConceptGraphs filters its objects the same way).
+    pub min_detections: u32,
+    /// Node boxes span this quantile to its complement of the instance's Gaussian centres per axis, so a
+    /// few stray Gaussians do not inflate them (0: the full extent).
+    pub box_quantile: f32,
+    /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
+    /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
+    /// ("coffee table" → "table"), else it is Ordinary.
+    pub roles: std::collections::BTreeMap<String, String>,
 }
 impl Default for GraphConfig {
     fn default() -> Self {
-        Self { top_k_views: 5, every_frames: 10 }
+        Self {
+            top_k_views: 5,
+            every_frames: 10,
+            captioner: "offline".into(),
+            min_detections: 3,
+            box_quantile: 0.02,
+            roles: Default::default(),
+        }
+    }
+}
+
+/// An OpenAI-compatible chat-completions endpoint (vLLM, Ollama, llama.cpp server, a hosted API), shared by
+/// the captioner and the reasoner.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VlmConfig {
+    /// Base URL up to and including the API version, e.g. "http://127.0.0.1:8000/v1"; requests go to
+    /// `{base_url}/chat/completions`.
+    pub base_url: String,
+    /// The model name the server expects.
+    pub model: String,
+    /// Name of the environment variable holding the API key (sent as a bearer token; never logged). An
+    /// unset variable sends no Authorization header, as local servers expect.
+    pub api_key_env: String,
+    /// Seconds for the whole request (connect, send, wait for and read the answer).
+    pub timeout_s: f32,
+    /// Further attempts after a failed request (timeouts, connection errors, HTTP 429 and 5xx).
+    pub retries: u32,
+    /// Wait before the first retry, doubled for each further one, in milliseconds.
+    pub backoff_ms: u32,
+    /// Largest encoded image (bytes of the PNG before base64) a request may carry.
+    pub max_image_bytes: u32,
+    /// Further attempts when an answer that must be JSON is not, before falling back.
+    pub json_retries: u32,
+}
+impl Default for VlmConfig {
+    fn default() -> Self {
+        Self {
+            base_url: "http://127.0.0.1:8000/v1".into(),
+            model: String::new(),
+            api_key_env: "DGSG_VLM_API_KEY".into(),
+            timeout_s: 60.0,
+            retries: 2,
+            backoff_ms: 500,
+            max_image_bytes: 4 << 20,
+            json_retries: 2,
+        }
     }
 }
 
@@ -273,7 +333,14 @@ pub struct LookAtConfig {
 }
 impl Default for LookAtConfig {
     fn default() -> Self {
-        Self { target_weight: 0.7, min_lift: 0.2, lift_per_radius: 0.35, max_steps: 8, step_back: 1.15, fit_margin: 0.08 }
+        Self {
+            target_weight: 0.7,
+            min_lift: 0.2,
+            lift_per_radius: 0.35,
+            max_steps: 8,
+            step_back: 1.15,
+            fit_margin: 0.08,
+        }
     }
 }
 
@@ -335,15 +402,16 @@ impl Default for LogConfig {
 impl Config {
     /// Parses TOML text; `origin` names the file in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let config: Config =
-            toml::from_str(text).map_err(|e| ConfigError::Parse { path: origin.to_string(), message: e.to_string() })?;
+        let config: Config = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { path: origin.to_string(), message: e.to_string() })?;
         config.validate(origin)?;
         Ok(config)
     }
 
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: origin.clone(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: origin.clone(), source })?;
         Self::from_toml_str(&text, &origin)
     }
 
@@ -435,7 +503,8 @@ impl Config {
         if !self.gaussian.log_scale.is_finite() {
             return Err(err("gaussian.log_scale", self.gaussian.log_scale.to_string(), "a finite number"));
         }
-        for (field, v) in [("keyframe.every_frames", self.keyframe.every_frames), ("source.stride", self.source.stride)] {
+        for (field, v) in [("keyframe.every_frames", self.keyframe.every_frames), ("source.stride", self.source.stride)]
+        {
             if v == 0 {
                 return Err(err(field, v.to_string(), "an integer ≥ 1"));
             }
@@ -444,13 +513,15 @@ impl Config {
             return Err(err("source.read_ahead", "0".into(), "an integer ≥ 1"));
         }
         if let Some(k) = &self.source.intrinsics
-            && !k.is_valid() {
-                return Err(err("source.intrinsics", format!("{k:?}"), "positive size and focal lengths, finite centre"));
-            }
+            && !k.is_valid()
+        {
+            return Err(err("source.intrinsics", format!("{k:?}"), "positive size and focal lengths, finite centre"));
+        }
         if let Some(s) = self.source.depth_scale
-            && !(s.is_finite() && s > 0.0) {
-                return Err(err("source.depth_scale", s.to_string(), "a finite number > 0"));
-            }
+            && !(s.is_finite() && s > 0.0)
+        {
+            return Err(err("source.depth_scale", s.to_string(), "a finite number > 0"));
+        }
         if !(self.source.tum_max_dt.is_finite() && self.source.tum_max_dt > 0.0) {
             return Err(err("source.tum_max_dt", self.source.tum_max_dt.to_string(), "a finite number > 0"));
         }
@@ -460,9 +531,47 @@ impl Config {
         if !["rgb", "instance"].contains(&self.log.color_by.as_str()) {
             return Err(err("log.color_by", format!("\"{}\"", self.log.color_by), "\"rgb\" or \"instance\""));
         }
+        if !["offline", "vlm"].contains(&self.graph.captioner.as_str()) {
+            return Err(err("graph.captioner", format!("\"{}\"", self.graph.captioner), "\"offline\" or \"vlm\""));
+        }
+        if !(self.graph.box_quantile.is_finite() && (0.0..0.5).contains(&self.graph.box_quantile)) {
+            return Err(err("graph.box_quantile", self.graph.box_quantile.to_string(), "a number in [0, 0.5)"));
+        }
+        if self.graph.top_k_views == 0 {
+            return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));
+        }
+        for (category, role) in &self.graph.roles {
+            if crate::graph::Role::from_name(role).is_none() {
+                return Err(err(
+                    &format!("graph.roles.\"{category}\""),
+                    format!("\"{role}\""),
+                    "\"asset\", \"standalone\" or \"ordinary\"",
+                ));
+            }
+        }
+        if self.graph.captioner == "vlm" && self.vlm.model.is_empty() {
+            return Err(err(
+                "vlm.model",
+                "\"\"".into(),
+                "the model name the endpoint serves (graph.captioner = \"vlm\" needs it)",
+            ));
+        }
+        if !(self.vlm.base_url.starts_with("http://") || self.vlm.base_url.starts_with("https://")) {
+            return Err(err("vlm.base_url", format!("\"{}\"", self.vlm.base_url), "an http:// or https:// URL"));
+        }
+        if !(self.vlm.timeout_s.is_finite() && self.vlm.timeout_s > 0.0) {
+            return Err(err("vlm.timeout_s", self.vlm.timeout_s.to_string(), "a finite number > 0"));
+        }
+        if self.vlm.max_image_bytes == 0 {
+            return Err(err("vlm.max_image_bytes", "0".into(), "an integer ≥ 1"));
+        }
         let backends = ["auto", "oracle", "none", "onnx"];
         if !backends.contains(&self.perception.backend.as_str()) {
-            return Err(err("perception.backend", format!("\"{}\"", self.perception.backend), "one of auto, oracle, none, onnx"));
+            return Err(err(
+                "perception.backend",
+                format!("\"{}\"", self.perception.backend),
+                "one of auto, oracle, none, onnx",
+            ));
         }
         Ok(())
     }
@@ -478,15 +587,24 @@ mod tests {
         assert_eq!(c.voxel.size, 0.03);
         assert_eq!((c.association.lambda_geo, c.association.lambda_iou, c.association.lambda_sem), (0.4, 0.4, 0.2));
         assert_eq!(c.association.tau, 0.4);
-        assert_eq!((c.loss.lambda_ssim, c.loss.lambda_depth, c.loss.lambda_normal, c.loss.lambda_scale), (0.2, 0.1, 0.1, 1.0));
+        assert_eq!(
+            (c.loss.lambda_ssim, c.loss.lambda_depth, c.loss.lambda_normal, c.loss.lambda_scale),
+            (0.2, 0.1, 0.1, 1.0)
+        );
         assert_eq!((c.keyframe.every_frames, c.keyframe.window, c.keyframe.iterations), (5, 10, 10));
-        assert_eq!((c.relocalization.iterations, c.relocalization.silhouette, c.relocalization.lambda_depth), (200, 0.98, 0.5));
+        assert_eq!(
+            (c.relocalization.iterations, c.relocalization.silhouette, c.relocalization.lambda_depth),
+            (200, 0.98, 0.5)
+        );
         assert_eq!((c.change.w_geo, c.change.w_app, c.change.w_sem, c.change.threshold), (0.2, 0.4, 0.4, 0.35));
         assert_eq!(c.change.tau_depth, 0.05);
         assert_eq!(c.refine.iterations, 200);
         assert_eq!(c.graph.top_k_views, 5);
         assert_eq!((c.retrieval.max_candidates, c.retrieval.min_score, c.retrieval.margin), (5, 0.2, 0.1));
-        assert_eq!((c.lookat.target_weight, c.lookat.step_back, c.lookat.fit_margin, c.lookat.max_steps), (0.7, 1.15, 0.08, 8));
+        assert_eq!(
+            (c.lookat.target_weight, c.lookat.step_back, c.lookat.fit_margin, c.lookat.max_steps),
+            (0.7, 1.15, 0.08, 8)
+        );
         c.validate("defaults").unwrap();
     }
 

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 /// The paper's three node roles.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
 pub enum Role {
     /// Furniture that holds or supports other objects (table, shelf, cabinet).
     Asset,
@@ -15,6 +16,26 @@ pub enum Role {
     /// Small objects that rest on or in an Asset (mug, book).
     #[default]
     Ordinary,
+}
+
+impl Role {
+    /// "asset", "standalone" or "ordinary", in any case.
+    pub fn from_name(name: &str) -> Option<Role> {
+        match name.trim().to_ascii_lowercase().as_str() {
+            "asset" => Some(Role::Asset),
+            "standalone" => Some(Role::Standalone),
+            "ordinary" => Some(Role::Ordinary),
+            _ => None,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::Asset => "asset",
+            Role::Standalone => "standalone",
+            Role::Ordinary => "ordinary",
+        }
+    }
 }
 
 /// How an Ordinary node relates to its Asset parent.

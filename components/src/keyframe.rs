@@ -29,3 +29,22 @@ pub struct KeyframeState {
     /// Total loss of the last iteration of the last update.
     pub last_loss: f32,
 }
+
+/// A frame kept for the scene graph's best views: its pose, its depth at reduced resolution (to tell
+/// which Gaussians the camera saw) and its colour image compressed (to show a captioner or a reasoner).
+/// Every ingested frame is kept: best views are chosen among all views that observed an instance, not
+/// only keyframes.
+#[derive(Clone, Debug)]
+pub struct ArchivedView {
+    pub world_from_camera: Affine3A,
+    pub intrinsics: Intrinsics,
+    /// Depth sampled every `depth_stride` pixels in x and y (0: invalid).
+    pub depth: DepthImage,
+    pub depth_stride: u32,
+    /// The colour image as JPEG.
+    pub color_jpeg: Vec<u8>,
+}
+
+/// Frame index → archived view.
+#[derive(bevy_ecs::resource::Resource, Clone, Debug, Default)]
+pub struct ViewArchive(pub std::collections::BTreeMap<usize, ArchivedView>);

@@ -47,7 +47,10 @@ impl ScoreTerms {
 /// The decision for one observation.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Association {
-    Fuse { instance_id: u32, score: f32 },
+    Fuse {
+        instance_id: u32,
+        score: f32,
+    },
     New,
     /// Too small or without voxels: ignored.
     Skip,
@@ -120,7 +123,9 @@ impl VoxelLookup<'_> {
 pub fn geometric_scores(voxels: &[IVec3], lookup: &VoxelLookup) -> HashMap<u32, f32> {
     let mut sums: HashMap<u32, f32> = HashMap::new();
     for &v in voxels {
-        let Some(voxel) = lookup.voxel(v) else { continue };
+        let Some(voxel) = lookup.voxel(v) else {
+            continue;
+        };
         for &id in voxel.candidate_ids.iter().filter(|id| **id != 0) {
             *sums.entry(id).or_default() += voxel.probability(id);
         }
@@ -159,7 +164,9 @@ pub fn decide(
             }
             let mut terms = HashMap::new();
             for (id, geo) in geometric_scores(voxels, lookup) {
-                let Some((entity, feature)) = features.get(&id) else { continue };
+                let Some((entity, feature)) = features.get(&id) else {
+                    continue;
+                };
                 let iou = match (camera, gaussians.rows_of_instance.get(entity)) {
                     (Some(camera), Some(rows)) if !rows.is_empty() => renderer
                         .render_subset_alpha(&gaussians.params, rows, camera, &options)
@@ -175,7 +182,9 @@ pub fn decide(
                 // Ties go to the older (smaller) id, so the outcome does not depend on hash order.
                 .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)));
             let decision = match best {
-                Some((instance_id, score)) if score > config.association.tau => Association::Fuse { instance_id, score },
+                Some((instance_id, score)) if score > config.association.tau => {
+                    Association::Fuse { instance_id, score }
+                }
                 _ => Association::New,
             };
             (decision, terms)
@@ -183,14 +192,8 @@ pub fn decide(
         .collect()
 }
 
-type InstanceItem<'a> = (
-    Entity,
-    &'a InstanceId,
-    &'a mut FusedFeature,
-    &'a mut VoxelCount,
-    &'a mut DetectionCount,
-    &'a mut Observations,
-);
+type InstanceItem<'a> =
+    (Entity, &'a InstanceId, &'a mut FusedFeature, &'a mut VoxelCount, &'a mut DetectionCount, &'a mut Observations);
 
 /// The Associate stage's system.
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
@@ -207,11 +210,15 @@ pub fn associate_observations(
     mut instances: Query<InstanceItem>,
     gaussian_query: Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
 ) {
-    let Some(frame) = current.frame.as_ref() else { return };
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
     if current.observations.is_empty() {
         return;
     }
-    let camera = frame.world_from_camera.map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
+    let camera = frame
+        .world_from_camera
+        .map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
     let gaussians = pack_instance_gaussians(&gaussian_query);
     // A snapshot: scores and merges use the features as they were at the start of the frame.
     let features: HashMap<u32, (Entity, Vec<f32>)> =
@@ -225,10 +232,21 @@ pub fn associate_observations(
             Some(r) => r.0.as_ref(),
             None => &cpu,
         };
-        decide(&current.observations, &frame_voxels.of_observation, &lookup, &features, &gaussians, renderer, camera.as_ref(), &config)
+        decide(
+            &current.observations,
+            &frame_voxels.of_observation,
+            &lookup,
+            &features,
+            &gaussians,
+            renderer,
+            camera.as_ref(),
+            &config,
+        )
     };
     let image_pixels = frame.depth.len() as u32;
-    for ((obs, voxels), (decision, terms)) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
+    for ((obs, voxels), (decision, terms)) in
+        current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions)
+    {
         // An observation that two instances both explain above τ shows that they are one object seen in
         // parts (a first view too partial for its rendered mask to match a later, fuller one). A detection
         // that merged two neighbouring objects also scores on both, so the instances must agree
@@ -256,7 +274,7 @@ pub fn associate_observations(
                         FusedFeature { feature: obs.feature.clone(), weight: 1.0 },
                         VoxelCount(0),
                         DetectionCount(1),
-                        Observations(vec![view(frame, obs, image_pixels, 0)]),
+                        Observations(vec![view(frame, obs, image_pixels)]),
                         InstanceState::Live,
                     ))
                     .id();
@@ -267,26 +285,30 @@ pub fn associate_observations(
         let (gained, lost) = apply_votes(&mut blocks, &voxel_index, voxels, instance_id);
         adjust_voxel_counts(&mut instances, &mut commands, &instance_index, instance_id, gained, &lost);
         if score.is_finite() {
-            let Some(&entity) = instance_index.entities.get(&instance_id) else { continue };
-            let Ok((_, _, mut fused, count, mut detections, mut observations)) = instances.get_mut(entity) else { continue };
+            let Some(&entity) = instance_index.entities.get(&instance_id) else {
+                continue;
+            };
+            let Ok((_, _, mut fused, count, mut detections, mut observations)) = instances.get_mut(entity) else {
+                continue;
+            };
             // w = |V_i^t| / V̂ · S: a detection covering more of the instance, and matching it better, moves
             // the fused feature more.
             let w = voxels.len() as f32 / count.0.max(1) as f32 * score;
             fuse_feature(&mut fused, &obs.feature, w);
             detections.0 += 1;
-            let visible = gaussians.rows_of_instance.get(&entity).map_or(0, |rows| rows.len() as u32);
-            observations.0.push(view(frame, obs, image_pixels, visible));
+            observations.0.push(view(frame, obs, image_pixels));
         }
     }
 }
 
-fn view(frame: &dgsg_components::Frame, obs: &Observation, image_pixels: u32, visible_gaussians: u32) -> ViewObservation {
+fn view(frame: &dgsg_components::Frame, obs: &Observation, image_pixels: u32) -> ViewObservation {
     ViewObservation {
         frame_index: frame.index,
         world_from_camera: frame.world_from_camera.unwrap_or_default(),
         mask_pixels: obs.area,
         image_pixels,
-        visible_gaussians,
+        label: obs.label.clone(),
+        mask: dgsg_components::instance::MaskCrop::from_mask(&obs.mask, obs.bbox),
     }
 }
 
@@ -308,7 +330,12 @@ pub fn fuse_feature(fused: &mut FusedFeature, feature: &[f32], w: f32) {
 
 /// Votes `instance_id` into every voxel of `voxels`, block by block. Returns how many voxels it newly
 /// entered and, per evicted instance, how many it left.
-fn apply_votes(blocks: &mut Query<&mut VoxelBlock>, index: &VoxelIndex, voxels: &[IVec3], instance_id: u32) -> (u32, HashMap<u32, u32>) {
+fn apply_votes(
+    blocks: &mut Query<&mut VoxelBlock>,
+    index: &VoxelIndex,
+    voxels: &[IVec3],
+    instance_id: u32,
+) -> (u32, HashMap<u32, u32>) {
     let mut gained = 0;
     let mut lost: HashMap<u32, u32> = HashMap::new();
     let mut by_block: Vec<(IVec3, usize)> = voxels
@@ -346,7 +373,9 @@ fn adjust_voxel_counts(
     lost: &HashMap<u32, u32>,
 ) {
     let mut add = |id: u32, delta: i64| {
-        let Some(&entity) = index.entities.get(&id) else { return };
+        let Some(&entity) = index.entities.get(&id) else {
+            return;
+        };
         match instances.get_mut(entity) {
             Ok((_, _, _, mut count, ..)) => count.0 = (count.0 as i64 + delta).max(0) as u32,
             // Created this frame: its components are not applied yet, so the count goes in with a command.
@@ -362,13 +391,16 @@ fn adjust_voxel_counts(
 }
 
 /// Groups every instanced Gaussian by instance, packed for rendering.
-pub fn pack_instance_gaussians(query: &Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>) -> InstanceGaussians {
+pub fn pack_instance_gaussians(
+    query: &Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
+) -> InstanceGaussians {
     let mut grouped: HashMap<Entity, Vec<usize>> = HashMap::new();
     let rows: Vec<_> = query.iter().collect();
     for (row, (.., of)) in rows.iter().enumerate() {
         grouped.entry(of.0).or_default().push(row);
     }
-    let mut out = InstanceGaussians { params: GaussianParams::with_capacity(rows.len()), rows_of_instance: HashMap::new() };
+    let mut out =
+        InstanceGaussians { params: GaussianParams::with_capacity(rows.len()), rows_of_instance: HashMap::new() };
     for (instance, members) in grouped {
         let start = out.params.len() as u32;
         for &row in &members {
@@ -411,8 +443,12 @@ pub fn merge_instances(
         if keep == gone {
             continue;
         }
-        let (Some(&keep_entity), Some(&gone_entity)) = (index.entities.get(&keep), index.entities.get(&gone)) else { continue };
-        let Ok([mut kept, mut taken]) = instances.get_many_mut([keep_entity, gone_entity]) else { continue };
+        let (Some(&keep_entity), Some(&gone_entity)) = (index.entities.get(&keep), index.entities.get(&gone)) else {
+            continue;
+        };
+        let Ok([mut kept, mut taken]) = instances.get_many_mut([keep_entity, gone_entity]) else {
+            continue;
+        };
         let gone_feature = std::mem::take(&mut taken.2.feature);
         let gone_weight = taken.2.weight;
         fuse_feature(&mut kept.2, &gone_feature, gone_weight);
@@ -427,7 +463,9 @@ pub fn merge_instances(
         }
         for mut block in blocks.iter_mut() {
             for voxel in block.voxels.iter_mut() {
-                let Some(g) = voxel.candidate_ids.iter().position(|&id| id == gone) else { continue };
+                let Some(g) = voxel.candidate_ids.iter().position(|&id| id == gone) else {
+                    continue;
+                };
                 let hits = voxel.candidate_hits[g];
                 voxel.candidate_ids[g] = 0;
                 voxel.candidate_hits[g] = 0;

@@ -6,6 +6,7 @@
 pub mod associate;
 pub mod densify;
 pub mod evaluate;
+pub mod graph;
 pub mod ingest;
 pub mod instances;
 pub mod integrate;
@@ -28,4 +29,13 @@ pub fn frame_not_held_out(
 /// Run condition for every stage after Ingest: a frame is in the loop.
 pub fn frame_present(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>) -> bool {
     current.frame.is_some()
+}
+
+/// Run condition of the Graph and Log stages: a frame is in the loop, or the session's feed just ended
+/// (without an error), which is when the session's final scene graph is built and logged.
+pub fn frame_present_or_session_end(
+    current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>,
+    status: bevy_ecs::system::Res<dgsg_components::frame::FeedStatus>,
+) -> bool {
+    current.frame.is_some() || (status.ended && status.error.is_none())
 }

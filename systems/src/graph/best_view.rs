@@ -1,0 +1,151 @@
+//! Best-view selection (paper Sec. III-D): among the views that observed an instance, the K whose camera
+//! centres are nearest the centroid of all of them; of those, the one with the highest quality
+//! q = |mask| / |image| · |visible Gaussians of the instance| / |Gaussians of the instance|.
+
+use dgsg_components::instance::ViewObservation;
+use dgsg_components::keyframe::ArchivedView;
+use glam::{Affine3A, Vec3};
+
+/// Indices of the (up to) `k` views whose camera centres are nearest the centroid of all camera centres,
+/// nearest first; ties keep the earlier view.
+pub fn nearest_to_centroid(views: &[ViewObservation], k: usize) -> Vec<usize> {
+    if views.is_empty() {
+        return Vec::new();
+    }
+    let centers: Vec<Vec3> = views.iter().map(|v| Vec3::from(v.world_from_camera.translation)).collect();
+    let centroid = centers.iter().copied().sum::<Vec3>() / centers.len() as f32;
+    let mut order: Vec<usize> = (0..views.len()).collect();
+    order.sort_by(|&a, &b| {
+        centers[a].distance_squared(centroid).total_cmp(&centers[b].distance_squared(centroid)).then(a.cmp(&b))
+    });
+    order.truncate(k);
+    order
+}
+
+/// How far behind the observed surface a Gaussian centre may lie and still count as seen. Gaussians sit at
+/// voxel centres (up to half a 3 cm voxel's diagonal off the surface) and the archived depth is sampled
+/// every few pixels, so a fixed 5 cm plus 2 % of the depth for the sensor's depth noise.
+fn visibility_tolerance(depth: f32) -> f32 {
+    0.05 + 0.02 * depth
+}
+
+/// How many of `points` (world) the archived view saw: in front of the camera, inside the image, and not
+/// behind the depth the camera measured there.
+pub fn visible_count(points: &[Vec3], view: &ArchivedView) -> u32 {
+    let k = view.intrinsics;
+    let camera_from_world: Affine3A = view.world_from_camera.inverse();
+    let stride = view.depth_stride.max(1);
+    let mut count = 0;
+    for &p in points {
+        let c = camera_from_world.transform_point3(p);
+        // OpenCV camera: z forward; 1 cm near plane, as the rasterizer's.
+        if c.z <= 0.01 {
+            continue;
+        }
+        let u = k.fx * c.x / c.z + k.cx;
+        let v = k.fy * c.y / c.z + k.cy;
+        if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
+            continue;
+        }
+        let (du, dv) = (
+            (u as u32 / stride).min(view.depth.width.saturating_sub(1)),
+            (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
+        );
+        let measured = if view.depth.is_empty() { 0.0 } else { *view.depth.get(du, dv) };
+        // No measurement there (a hole in the depth): trust the frustum test alone.
+        if measured <= 0.0 || c.z <= measured + visibility_tolerance(measured) {
+            count += 1;
+        }
+    }
+    count
+}
+
+/// The paper's view quality.
+pub fn quality(mask_pixels: u32, image_pixels: u32, visible: u32, total: u32) -> f32 {
+    if image_pixels == 0 || total == 0 {
+        return 0.0;
+    }
+    mask_pixels as f32 / image_pixels as f32 * (visible as f32 / total as f32)
+}
+
+/// The best view of an instance with Gaussian centres `points`, as (index into `views`, quality).
+/// `visible` counts the points a frame saw; `None` (the frame was not archived) counts them all, so such a
+/// view is scored by its mask alone.
+pub fn best_view(
+    views: &[ViewObservation],
+    points: &[Vec3],
+    k: usize,
+    visible: impl Fn(usize) -> Option<u32>,
+) -> Option<(usize, f32)> {
+    let total = points.len() as u32;
+    let mut best: Option<(usize, f32)> = None;
+    for i in nearest_to_centroid(views, k) {
+        let view = &views[i];
+        let seen = visible(view.frame_index).unwrap_or(total);
+        let q = quality(view.mask_pixels, view.image_pixels, seen, total);
+        if best.is_none_or(|(_, b)| q > b) {
+            best = Some((i, q));
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dgsg_components::Intrinsics;
+    use dgsg_components::image::DepthImage;
+    use dgsg_components::instance::MaskCrop;
+
+    fn observation(frame_index: usize, at: Vec3, mask_pixels: u32) -> ViewObservation {
+        ViewObservation {
+            frame_index,
+            world_from_camera: Affine3A::from_translation(at),
+            mask_pixels,
+            image_pixels: 100,
+            label: None,
+            mask: MaskCrop::default(),
+        }
+    }
+
+    #[test]
+    fn only_the_k_views_nearest_the_centroid_compete() {
+        // The far view has the biggest mask but is not among the 2 nearest the centroid (0.8, 0, 0).
+        let views = [
+            observation(0, Vec3::new(0.0, 0.0, 0.0), 10),
+            observation(1, Vec3::new(1.0, 0.0, 0.0), 20),
+            observation(2, Vec3::new(0.5, 0.0, 0.0), 30),
+            observation(3, Vec3::new(2.5, 0.0, 0.0), 90),
+        ];
+        assert_eq!(nearest_to_centroid(&views, 2), vec![1, 2]);
+        let points = [Vec3::ZERO; 4];
+        let (best, q) = best_view(&views, &points, 2, |_| Some(4)).unwrap();
+        assert_eq!(best, 2);
+        assert!((q - 0.3).abs() < 1e-6);
+        // Visibility decides between equal masks.
+        let views = [observation(0, Vec3::X, 50), observation(1, -Vec3::X, 50)];
+        let (best, q) = best_view(&views, &points, 5, |f| Some(if f == 0 { 1 } else { 3 })).unwrap();
+        assert_eq!((best, q), (1, 0.5 * 0.75));
+    }
+
+    #[test]
+    fn occluded_and_out_of_frame_points_are_not_visible() {
+        let intrinsics = Intrinsics { width: 40, height: 40, fx: 40.0, fy: 40.0, cx: 20.0, cy: 20.0 };
+        // A wall 2 m in front of the camera, depth sampled every 4 pixels.
+        let view = ArchivedView {
+            world_from_camera: Affine3A::IDENTITY,
+            intrinsics,
+            depth: DepthImage::filled(10, 10, 2.0),
+            depth_stride: 4,
+            color_jpeg: Vec::new(),
+        };
+        let points = [
+            Vec3::new(0.0, 0.0, 2.0),  // on the wall
+            Vec3::new(0.1, 0.0, 1.5),  // in front of it
+            Vec3::new(0.0, 0.1, 3.0),  // behind it
+            Vec3::new(5.0, 0.0, 2.0),  // outside the image
+            Vec3::new(0.0, 0.0, -1.0), // behind the camera
+        ];
+        assert_eq!(visible_count(&points, &view), 2);
+    }
+}

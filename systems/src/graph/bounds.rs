@@ -1,0 +1,45 @@
+//! Robust boxes of point sets: per-axis quantiles instead of the extremes, so that a few stray Gaussians
+//! (a mislabelled voxel, a floater the optimizer left behind) do not stretch a node's box across the room.
+
+use glam::Vec3;
+
+/// The box spanning the `q` to `1 − q` quantiles of `points` on each axis (`q` = 0: the full extent).
+/// `None` for an empty set.
+pub fn robust_box(points: &[Vec3], q: f32) -> Option<(Vec3, Vec3)> {
+    if points.is_empty() {
+        return None;
+    }
+    let n = points.len();
+    // Nearest-rank quantiles: the bounds are actual coordinates of the set, and q = 0 gives min and max.
+    let lo = ((q.clamp(0.0, 0.5) * n as f32).floor() as usize).min(n - 1);
+    let hi = (n - 1 - lo).max(lo);
+    let mut min = Vec3::ZERO;
+    let mut max = Vec3::ZERO;
+    let mut axis = Vec::with_capacity(n);
+    for a in 0..3 {
+        axis.clear();
+        axis.extend(points.iter().map(|p| p[a]));
+        let (_, &mut low, _) = axis.select_nth_unstable_by(lo, f32::total_cmp);
+        min[a] = low;
+        let (_, &mut high, _) = axis.select_nth_unstable_by(hi, f32::total_cmp);
+        max[a] = high;
+    }
+    Some((min, max))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn full_extent_at_zero_and_outliers_ignored_above() {
+        let mut points: Vec<Vec3> = (0..100).map(|i| Vec3::new(i as f32 / 99.0, 0.0, 1.0)).collect();
+        assert_eq!(robust_box(&points, 0.0), Some((Vec3::new(0.0, 0.0, 1.0), Vec3::new(1.0, 0.0, 1.0))));
+        points.push(Vec3::new(50.0, -30.0, 9.0));
+        let (min, max) = robust_box(&points, 0.02).unwrap();
+        assert!(max.x <= 1.0 && min.y == 0.0 && max.z == 1.0, "{min} {max}");
+        assert!(robust_box(&[], 0.02).is_none());
+        let one = [Vec3::ONE];
+        assert_eq!(robust_box(&one, 0.4), Some((Vec3::ONE, Vec3::ONE)));
+    }
+}

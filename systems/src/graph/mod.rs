@@ -1,0 +1,289 @@
+//! The Graph stage (paper Sec. III-D): scene-graph nodes built from the live instances, their best views,
+//! captions and roles, and the Asset → Ordinary hierarchy. The graph is rebuilt every `graph.every_frames`
+//! frames and at the end of every session; the configured captioner (a VLM, say) runs at session ends, the
+//! offline one for the nodes a periodic build sees first.
+
+pub mod best_view;
+pub mod bounds;
+pub mod hierarchy;
+pub mod masked_view;
+pub mod offline;
+
+use bevy_ecs::prelude::*;
+use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Description};
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::gaussian::{Mean, OfInstance, Sh0, rgb_from_sh0};
+use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
+use dgsg_components::instance::{DetectionCount, InstanceId, InstanceState, Observations};
+use dgsg_components::keyframe::{ArchivedView, ViewArchive};
+use dgsg_components::{Config, CurrentFrame};
+use glam::Vec3;
+use std::collections::HashMap;
+
+use hierarchy::{HierarchyNode, assign_parents, surface_under};
+
+/// Archived depth keeps every 4th pixel in x and y: enough to tell which Gaussians a view saw, at 1/16 of
+/// the memory.
+const ARCHIVE_DEPTH_STRIDE: u32 = 4;
+/// JPEG quality of archived colour images: high enough that a captioner sees what the camera saw.
+const ARCHIVE_JPEG_QUALITY: u8 = 90;
+
+/// A description and what it was made from, so a node is described again only when that changes.
+#[derive(Clone, Debug)]
+struct CachedDescription {
+    best_frame: Option<usize>,
+    by_configured: bool,
+    description: Description,
+}
+
+/// The Graph stage's memory.
+#[derive(Resource, Default, Debug)]
+pub struct GraphState {
+    /// Builds so far (the Log stage logs the graph when this changes).
+    pub builds: u32,
+    /// Value of `FeedStatus::frames` at the last build.
+    pub last_build_frames: usize,
+    descriptions: HashMap<u32, CachedDescription>,
+}
+
+/// Run condition of the graph build: every `graph.every_frames` ingested frames, and at a session's end.
+pub fn graph_build_due(config: Res<Config>, current: Res<CurrentFrame>, status: Res<FeedStatus>) -> bool {
+    if status.ended {
+        return status.error.is_none();
+    }
+    let every = config.graph.every_frames as usize;
+    current.frame.is_some() && every > 0 && status.frames.is_multiple_of(every)
+}
+
+/// Keeps the current frame's pose, reduced depth and compressed colour for best views. Only frames with
+/// observations are kept: no instance can have its best view elsewhere.
+pub fn archive_view(current: Res<CurrentFrame>, mut archive: ResMut<ViewArchive>) {
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
+    let Some(world_from_camera) = frame.world_from_camera else {
+        return;
+    };
+    if current.observations.is_empty() {
+        return;
+    }
+    let stride = ARCHIVE_DEPTH_STRIDE;
+    let (w, h) = (frame.depth.width.div_ceil(stride), frame.depth.height.div_ceil(stride));
+    let mut depth = dgsg_components::image::DepthImage::filled(w, h, 0.0);
+    for y in 0..h {
+        for x in 0..w {
+            // The cell's centre pixel (clamped at the ragged right and bottom edges).
+            let (sx, sy) = (
+                (x * stride + stride / 2).min(frame.depth.width - 1),
+                (y * stride + stride / 2).min(frame.depth.height - 1),
+            );
+            let i = depth.index(x, y);
+            depth.pixels[i] = *frame.depth.get(sx, sy);
+        }
+    }
+    let mut color_jpeg = Vec::new();
+    let bytes: Vec<u8> = frame.color.pixels.iter().flatten().copied().collect();
+    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut color_jpeg, ARCHIVE_JPEG_QUALITY);
+    if let Err(e) = image::ImageEncoder::write_image(
+        encoder,
+        &bytes,
+        frame.color.width,
+        frame.color.height,
+        image::ExtendedColorType::Rgb8,
+    ) {
+        tracing::warn!("frame {}: colour image not archived: {e}", frame.index);
+        color_jpeg.clear();
+    }
+    archive.0.insert(
+        frame.index,
+        ArchivedView { world_from_camera, intrinsics: frame.intrinsics, depth, depth_stride: stride, color_jpeg },
+    );
+}
+
+/// An instance's Gaussians as the graph sees them.
+#[derive(Default)]
+struct InstanceGaussians {
+    centers: Vec<Vec3>,
+    color_sum: Vec3,
+}
+
+/// A node before it is written to the world.
+struct Draft {
+    instance: Entity,
+    id: u32,
+    min: Vec3,
+    max: Vec3,
+    center: Vec3,
+    best_view: Option<BestView>,
+    description: Description,
+}
+
+/// The most frequent detector label of an instance's views (ties: the one seen first).
+fn perceived_category(observations: &Observations) -> Option<String> {
+    let mut counts: Vec<(&str, u32)> = Vec::new();
+    for label in observations.0.iter().filter_map(|o| o.label.as_deref()) {
+        match counts.iter_mut().find(|(l, _)| *l == label) {
+            Some((_, n)) => *n += 1,
+            None => counts.push((label, 1)),
+        }
+    }
+    let max = counts.iter().map(|c| c.1).max()?;
+    counts.into_iter().find(|c| c.1 == max).map(|c| c.0.to_string())
+}
+
+type InstanceItem<'a> = (Entity, &'a InstanceId, &'a InstanceState, &'a DetectionCount, &'a Observations);
+
+/// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
+/// `graph.min_detections` times, their best views and
+/// descriptions, and the hierarchy; nodes of instances that are gone are despawned.
+#[allow(clippy::too_many_arguments)]
+pub fn build_scene_graph(
+    mut commands: Commands,
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    mut state: ResMut<GraphState>,
+    archive: Res<ViewArchive>,
+    captioner: Option<Res<CaptionerBackend>>,
+    instances: Query<InstanceItem>,
+    gaussians: Query<(&Mean, &Sh0, &OfInstance)>,
+    nodes: Query<(Entity, &NodeOf)>,
+) {
+    let final_build = status.ended;
+    let offline = offline::OfflineCaptioner::new(&config.graph);
+    // The configured captioner runs at session ends; periodic builds describe new nodes offline and keep
+    // every other description, so a slow model is asked once per node and session.
+    let configured: Option<&dyn Captioner> = captioner.as_deref().map(|c| c.0.as_ref());
+
+    let mut by_instance: HashMap<Entity, InstanceGaussians> = HashMap::new();
+    for (mean, sh0, of) in &gaussians {
+        if !mean.0.is_finite() {
+            continue;
+        }
+        let entry = by_instance.entry(of.0).or_default();
+        entry.centers.push(mean.0);
+        entry.color_sum += rgb_from_sh0(sh0.0).clamp(Vec3::ZERO, Vec3::ONE);
+    }
+
+    let k = config.graph.top_k_views as usize;
+    let mut drafts: Vec<Draft> = Vec::new();
+    for (entity, id, instance_state, detections, observations) in &instances {
+        if *instance_state != InstanceState::Live || detections.0 < config.graph.min_detections {
+            continue;
+        }
+        let Some(owned) = by_instance.get(&entity) else {
+            continue;
+        };
+        let Some((min, max)) = bounds::robust_box(&owned.centers, config.graph.box_quantile) else {
+            continue;
+        };
+        let best = best_view::best_view(&observations.0, &owned.centers, k, |frame| {
+            archive.0.get(&frame).map(|view| best_view::visible_count(&owned.centers, view))
+        });
+        let best_view = best.map(|(i, quality)| {
+            let view = &observations.0[i];
+            BestView { frame_index: view.frame_index, world_from_camera: view.world_from_camera, quality }
+        });
+        let best_frame = best_view.map(|b| b.frame_index);
+        let use_configured = final_build && configured.is_some();
+        let reuse = state.descriptions.get(&id.0).filter(|c| match configured {
+            // Offline descriptions are cheap: always redone, so they follow the votes of new detections.
+            None => false,
+            // A periodic build with a slow captioner keeps whatever a node has.
+            Some(_) if !final_build => true,
+            // A session end redoes what the configured captioner did not make from this very best view.
+            Some(_) => c.by_configured && c.best_frame == best_frame,
+        });
+        let description = match reuse {
+            Some(c) => c.description.clone(),
+            None => {
+                let perceived = perceived_category(observations);
+                let masked = match (use_configured, best) {
+                    (true, Some((i, _))) if configured.is_some_and(|c| c.uses_images()) => {
+                        let view = &observations.0[i];
+                        archive.0.get(&view.frame_index).and_then(|a| masked_view::masked_view(a, &view.mask))
+                    }
+                    _ => None,
+                };
+                let request = CaptionRequest {
+                    instance_id: id.0,
+                    perceived_category: perceived.as_deref(),
+                    mean_color: (owned.color_sum / owned.centers.len() as f32).to_array(),
+                    size: (max - min).to_array(),
+                    masked_view: masked.as_ref(),
+                };
+                let description = match configured.filter(|_| use_configured) {
+                    Some(c) => c.describe(&request).unwrap_or_else(|e| {
+                        tracing::warn!(
+                            "instance {}: captioner {} failed ({e}); using the offline description",
+                            id.0,
+                            c.name()
+                        );
+                        let mut d = offline.description(&request);
+                        d.source = "offline (fallback)".into();
+                        d
+                    }),
+                    None => offline.description(&request),
+                };
+                state.descriptions.insert(
+                    id.0,
+                    CachedDescription { best_frame, by_configured: use_configured, description: description.clone() },
+                );
+                description
+            }
+        };
+        drafts.push(Draft { instance: entity, id: id.0, min, max, center: (min + max) / 2.0, best_view, description });
+    }
+    // Stable node order (by instance id), so that ties in the hierarchy resolve the same way every run.
+    drafts.sort_by_key(|d| d.id);
+
+    let hierarchy: Vec<HierarchyNode> = drafts
+        .iter()
+        .map(|d| HierarchyNode { role: d.description.role, min: d.min, max: d.max, center: d.center })
+        .collect();
+    let margin = config.voxel.size;
+    let parents = assign_parents(&hierarchy, |asset, child| {
+        let points = &by_instance.get(&drafts[asset].instance)?.centers;
+        let c = &hierarchy[child];
+        surface_under(points, c.min, c.max, c.center.z, margin)
+    });
+
+    // Write the nodes: update the existing ones, spawn the new ones, despawn those of vanished instances.
+    let mut node_of_instance: HashMap<Entity, Entity> = nodes.iter().map(|(n, of)| (of.0, n)).collect();
+    let mut node_entities = Vec::with_capacity(drafts.len());
+    for draft in &drafts {
+        let node = GraphNode {
+            center: draft.center,
+            aabb_min: draft.min,
+            aabb_max: draft.max,
+            category: draft.description.category.clone(),
+            caption: draft.description.caption.clone(),
+            role: draft.description.role,
+            best_view: draft.best_view,
+        };
+        let entity = match node_of_instance.remove(&draft.instance) {
+            Some(entity) => {
+                commands.entity(entity).insert(node);
+                entity
+            }
+            None => commands.spawn((node, NodeOf(draft.instance))).id(),
+        };
+        node_entities.push(entity);
+    }
+    for (entity, parent) in node_entities.iter().zip(&parents) {
+        match parent {
+            Some((p, relation)) => {
+                commands.entity(*entity).insert((GraphParent(node_entities[*p]), ParentRelation(*relation)));
+            }
+            None => {
+                commands.entity(*entity).remove::<(GraphParent, ParentRelation)>();
+            }
+        }
+    }
+    for stale in node_of_instance.into_values() {
+        commands.entity(stale).despawn();
+    }
+    let live: std::collections::HashSet<u32> = drafts.iter().map(|d| d.id).collect();
+    state.descriptions.retain(|id, _| live.contains(id));
+    state.builds += 1;
+    state.last_build_frames = status.frames;
+}

@@ -1,0 +1,99 @@
+//! The scene graph on every committed scenario with noise-free oracle perception and the offline captioner:
+//! roles and hierarchy equal the ground truth, and graph.json round-trips into the tree `dgsg graph` prints.
+
+use dgsg::engine::Engine;
+use dgsg::graph::GraphDocument;
+use dgsg_components::Config;
+use dgsg_components::graph::Role;
+use std::path::{Path, PathBuf};
+
+/// Generates `scenarios/<name>.toml` with every perception noise rate set to zero, mapping session only.
+fn noise_free(name: &str, dir: &Path) -> PathBuf {
+    let mut text =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"))).unwrap();
+    for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
+        let start = text.find(&format!("\n{key} = ")).unwrap_or_else(|| panic!("{name}: no {key}")) + 1;
+        let end = start + text[start..].find('\n').unwrap();
+        text.replace_range(start..end, &format!("{key} = 0"));
+    }
+    let toml = dir.join(format!("{name}.toml"));
+    std::fs::write(&toml, text).unwrap();
+    let out = dir.join("seq");
+    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
+    let mut manifest = dgsg::sources::native::read_manifest(&out).unwrap();
+    manifest.sessions.truncate(1);
+    dgsg::sequence::write_manifest(&out, &manifest).unwrap();
+    out
+}
+
+fn graph_matches_ground_truth(name: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = noise_free(name, dir.path());
+    let config = Config::default();
+    let mut engine = Engine::new(config.clone());
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let out = dir.path().join("run");
+    let options = dgsg::run::RunOptions {
+        source: seq.clone(),
+        config,
+        rerun: None,
+        out: Some(out.clone()),
+        progress: false,
+        renders: false,
+    };
+    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    let m = &report.metrics;
+    let get =
+        |k: &str| m.get_f64(k).unwrap_or_else(|| panic!("{name}: no {k} in {:?}", m.0.keys().collect::<Vec<_>>()));
+    let summary = format!(
+        "{name}: {} nodes ({} matched), {} edges against {} in the ground truth, precision {}, recall {}, roles {}",
+        get("graph.nodes"),
+        get("graph.matched_nodes"),
+        get("graph.edges"),
+        get("graph.gt_edges"),
+        get("graph.edge_precision"),
+        get("graph.edge_recall"),
+        get("graph.role_accuracy")
+    );
+    let doc = GraphDocument::read(&out).unwrap();
+    assert!(get("graph.gt_edges") > 0.0 || name == "tiny", "{summary}");
+    assert_eq!(get("graph.role_accuracy"), 1.0, "{summary}\n{}", doc.tree());
+    assert_eq!(get("graph.edge_precision"), 1.0, "{summary}\n{}", doc.tree());
+    assert_eq!(get("graph.edge_recall"), 1.0, "{summary}\n{}", doc.tree());
+
+    // The document is the world's graph: parents are Assets, children lists mirror parents, every node has
+    // a best view with a positive quality.
+    assert_eq!(doc.nodes.len() as f64, get("graph.nodes"));
+    for node in &doc.nodes {
+        if let Some(p) = node.parent {
+            let parent = doc.nodes.iter().find(|n| n.id == p).unwrap();
+            assert_eq!(parent.role, Role::Asset, "{name}: #{} hangs from a {:?}", node.id, parent.role);
+            assert!(parent.children.contains(&node.id));
+            assert!(node.relation.is_some());
+        }
+        let best = node.best_view.as_ref().unwrap_or_else(|| panic!("{name}: #{} has no best view", node.id));
+        assert!(best.quality > 0.0 && best.quality <= 1.0, "{best:?}");
+    }
+    let tree = doc.tree();
+    assert_eq!(tree.lines().count(), doc.nodes.len() + 1, "{tree}");
+}
+
+#[test]
+fn living_room_graph_matches_ground_truth() {
+    graph_matches_ground_truth("living_room");
+}
+
+#[test]
+fn office_graph_matches_ground_truth() {
+    graph_matches_ground_truth("office");
+}
+
+#[test]
+fn tabletop_graph_matches_ground_truth() {
+    graph_matches_ground_truth("tabletop");
+}
+
+#[test]
+fn tiny_graph_matches_ground_truth() {
+    graph_matches_ground_truth("tiny");
+}

@@ -1,0 +1,515 @@
+//! The VLM client and captioner against a scripted chat-completions server on a loopback socket.
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{TcpListener, TcpStream};
+use std::sync::{Arc, Mutex, Once};
+use std::time::{Duration, Instant};
+
+use base64::Engine as _;
+use dgsg::vlm::{
+    ChatMessage, ChatRole, ContentPart, FALLBACK_SOURCE, VlmCaptioner, VlmClient, VlmError, captioner_from_config,
+};
+use dgsg_components::backend::{BackendError, CaptionRequest, Captioner, Description};
+use dgsg_components::config::VlmConfig;
+use dgsg_components::graph::Role;
+use dgsg_components::image::ColorImage;
+use serde_json::{Value, json};
+
+const KEY_ENV: &str = "DGSG_TEST_VLM_CLIENT_KEY_3F9A";
+const KEY: &str = "sk-test-3f9a-do-not-leak";
+const MODEL: &str = "test-vlm";
+
+/// Sets the key before any test reaches the network: every test calls this first, so no other test
+/// thread is resolving an address (which reads the environment in libc) while the variable is written.
+fn setup() {
+    static SET_KEY: Once = Once::new();
+    SET_KEY.call_once(|| unsafe { std::env::set_var(KEY_ENV, KEY) });
+}
+
+#[derive(Clone, Debug)]
+struct Recorded {
+    method: String,
+    path: String,
+    headers: Vec<(String, String)>,
+    body: Vec<u8>,
+}
+
+impl Recorded {
+    fn header(&self, name: &str) -> Option<&str> {
+        self.headers.iter().find(|(n, _)| n.eq_ignore_ascii_case(name)).map(|(_, v)| v.as_str())
+    }
+
+    fn json(&self) -> Value {
+        serde_json::from_slice(&self.body).expect("the request body is JSON")
+    }
+}
+
+struct Reply {
+    delay: Duration,
+    status: u16,
+    body: String,
+}
+
+fn ok(body: String) -> Reply {
+    Reply { delay: Duration::ZERO, status: 200, body }
+}
+
+fn status(status: u16, body: &str) -> Reply {
+    Reply { delay: Duration::ZERO, status, body: body.into() }
+}
+
+/// A chat-completions answer whose first choice says `content`.
+fn completion(content: &str) -> String {
+    json!({
+        "id": "chatcmpl-test",
+        "object": "chat.completion",
+        "model": MODEL,
+        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
+    })
+    .to_string()
+}
+
+struct Server {
+    base_url: String,
+    requests: Arc<Mutex<Vec<Recorded>>>,
+}
+
+impl Server {
+    /// Answers request `i` (0-based, in arrival order) with `script(i, &request)`, one connection per
+    /// request, each on its own thread so a sleeping answer does not hold up the next attempt.
+    fn start(script: impl Fn(usize, &Recorded) -> Reply + Send + Sync + 'static) -> Server {
+        let listener = TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
+        let base_url = format!("http://{}/v1", listener.local_addr().expect("local address"));
+        let requests = Arc::new(Mutex::new(Vec::new()));
+        let script = Arc::new(script);
+        let recorded = requests.clone();
+        std::thread::spawn(move || {
+            for stream in listener.incoming().flatten() {
+                let (script, recorded) = (script.clone(), recorded.clone());
+                std::thread::spawn(move || serve_one(stream, &*script, &recorded));
+            }
+        });
+        Server { base_url, requests }
+    }
+
+    fn count(&self) -> usize {
+        self.requests.lock().unwrap().len()
+    }
+
+    fn requests(&self) -> Vec<Recorded> {
+        self.requests.lock().unwrap().clone()
+    }
+
+    fn config(&self) -> VlmConfig {
+        VlmConfig {
+            base_url: self.base_url.clone(),
+            model: MODEL.into(),
+            api_key_env: KEY_ENV.into(),
+            timeout_s: 2.0,
+            retries: 2,
+            backoff_ms: 10,
+            max_image_bytes: 1 << 20,
+            json_retries: 2,
+        }
+    }
+}
+
+fn serve_one(stream: TcpStream, script: &dyn Fn(usize, &Recorded) -> Reply, recorded: &Mutex<Vec<Recorded>>) {
+    let Some(request) = read_request(&stream) else {
+        return;
+    };
+    let index = {
+        let mut requests = recorded.lock().unwrap();
+        requests.push(request.clone());
+        requests.len() - 1
+    };
+    let reply = script(index, &request);
+    std::thread::sleep(reply.delay);
+    let head = format!(
+        "HTTP/1.1 {} Scripted\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
+        reply.status,
+        reply.body.len()
+    );
+    let mut stream = stream;
+    // The client may have given up (the timeout test); a failed write is what it should see.
+    let _ = stream.write_all(head.as_bytes()).and_then(|()| stream.write_all(reply.body.as_bytes()));
+}
+
+fn read_request(stream: &TcpStream) -> Option<Recorded> {
+    let mut reader = BufReader::new(stream);
+    let mut line = String::new();
+    reader.read_line(&mut line).ok()?;
+    let mut words = line.split_whitespace();
+    let (method, path) = (words.next()?.to_string(), words.next()?.to_string());
+    let mut headers = Vec::new();
+    loop {
+        line.clear();
+        reader.read_line(&mut line).ok()?;
+        let header = line.trim_end();
+        if header.is_empty() {
+            break;
+        }
+        let (name, value) = header.split_once(':')?;
+        headers.push((name.trim().to_string(), value.trim().to_string()));
+    }
+    let length = headers
+        .iter()
+        .find(|(n, _)| n.eq_ignore_ascii_case("content-length"))
+        .and_then(|(_, v)| v.parse::<usize>().ok())
+        .unwrap_or(0);
+    let mut body = vec![0; length];
+    reader.read_exact(&mut body).ok()?;
+    Some(Recorded { method, path, headers, body })
+}
+
+/// A deterministic image whose pixels differ, so a decoded PNG can be compared pixel by pixel.
+fn test_image(width: u32, height: u32) -> ColorImage {
+    let pixels = (0..width * height)
+        .map(|i| {
+            let h = i.wrapping_mul(2_654_435_761);
+            [(h >> 24) as u8, (h >> 16) as u8, (h >> 8) as u8]
+        })
+        .collect();
+    ColorImage::from_pixels(width, height, pixels).unwrap()
+}
+
+fn image_message(image: ColorImage, text: &str) -> ChatMessage {
+    ChatMessage::new(ChatRole::User, vec![ContentPart::Image(Arc::new(image)), ContentPart::Text(text.into())])
+}
+
+#[test]
+fn success_sends_model_key_and_png_and_returns_the_content() {
+    setup();
+    let server = Server::start(|_, _| ok(completion("a red mug")));
+    let client = VlmClient::new(&server.config()).unwrap();
+    let image = test_image(7, 5);
+    let messages = [ChatMessage::system("You describe objects."), image_message(image.clone(), "Describe it.")];
+
+    assert_eq!(client.chat(&messages).unwrap(), "a red mug");
+
+    let requests = server.requests();
+    assert_eq!(requests.len(), 1);
+    let request = &requests[0];
+    assert_eq!((request.method.as_str(), request.path.as_str()), ("POST", "/v1/chat/completions"));
+    assert_eq!(request.header("authorization"), Some(format!("Bearer {KEY}").as_str()));
+    assert!(request.header("content-type").is_some_and(|v| v.starts_with("application/json")));
+    let body = request.json();
+    assert_eq!(body["model"], MODEL);
+    assert!(body.get("temperature").is_none() && body.get("top_p").is_none(), "decoding must stay the model's: {body}");
+    assert_eq!(body["messages"][0], json!({"role": "system", "content": "You describe objects."}));
+    let user = &body["messages"][1];
+    assert_eq!(user["role"], "user");
+    assert_eq!(user["content"][0]["type"], "image_url");
+    assert_eq!(user["content"][1], json!({"type": "text", "text": "Describe it."}));
+    let url = user["content"][0]["image_url"]["url"].as_str().unwrap();
+    let encoded = url.strip_prefix("data:image/png;base64,").expect("a PNG data URL");
+    let png = base64::engine::general_purpose::STANDARD.decode(encoded).unwrap();
+    let decoded = image::load_from_memory_with_format(&png, image::ImageFormat::Png).unwrap().to_rgb8();
+    assert_eq!(decoded.dimensions(), (7, 5));
+    assert_eq!(decoded.as_raw().as_slice(), image.pixels.as_flattened());
+}
+
+#[test]
+fn no_authorization_header_without_the_key_variable() {
+    setup();
+    let server = Server::start(|_, _| ok(completion("fine")));
+    let config = VlmConfig { api_key_env: "DGSG_TEST_VLM_CLIENT_UNSET_3F9A".into(), ..server.config() };
+    VlmClient::new(&config).unwrap().chat(&[ChatMessage::user("hi")]).unwrap();
+    assert_eq!(server.requests()[0].header("authorization"), None);
+}
+
+#[test]
+fn timeout_is_retried_then_reported_with_the_attempts() {
+    setup();
+    let server = Server::start(|_, _| Reply { delay: Duration::from_secs(2), ..ok(completion("too late")) });
+    let config = VlmConfig { timeout_s: 0.3, retries: 1, ..server.config() };
+    let client = VlmClient::new(&config).unwrap();
+
+    let start = Instant::now();
+    let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
+    let elapsed = start.elapsed();
+
+    assert!(matches!(error, VlmError::Timeout { attempts: 2, .. }), "{error:?}");
+    let message = error.to_string();
+    assert!(message.contains("timeout") && message.contains(&server.base_url), "{message}");
+    // Two attempts of 0.3 s and a 10 ms wait; well under one sleeping answer (2 s).
+    assert!(elapsed >= Duration::from_millis(600) && elapsed < Duration::from_millis(1500), "{elapsed:?}");
+    assert_eq!(server.count(), 2);
+}
+
+#[test]
+fn http_500_then_success_is_retried() {
+    setup();
+    let server =
+        Server::start(|i, _| if i == 0 { status(500, "worker crashed") } else { ok(completion("second try")) });
+    let client = VlmClient::new(&server.config()).unwrap();
+    assert_eq!(client.chat(&[ChatMessage::user("hi")]).unwrap(), "second try");
+    assert_eq!(server.count(), 2);
+}
+
+#[test]
+fn http_429_then_success_is_retried() {
+    setup();
+    let server = Server::start(|i, _| if i == 0 { status(429, "slow down") } else { ok(completion("after the wait")) });
+    let client = VlmClient::new(&server.config()).unwrap();
+    assert_eq!(client.chat(&[ChatMessage::user("hi")]).unwrap(), "after the wait");
+    assert_eq!(server.count(), 2);
+}
+
+#[test]
+fn http_500_forever_names_the_status_and_the_attempts() {
+    setup();
+    let server = Server::start(|_, _| status(500, "{\"error\": {\"message\": \"CUDA out of memory\"}}"));
+    let client = VlmClient::new(&server.config()).unwrap();
+    let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
+    assert!(matches!(error, VlmError::Status { status: 500, attempts: 3, .. }), "{error:?}");
+    let message = error.to_string();
+    assert!(message.contains("HTTP 500") && message.contains("3 attempt"), "{message}");
+    assert!(message.contains("CUDA out of memory") && message.contains("/v1/chat/completions"), "{message}");
+    assert_eq!(server.count(), 3);
+}
+
+#[test]
+fn http_400_is_not_retried_and_an_echoed_key_is_redacted() {
+    setup();
+    let server = Server::start(|_, request| {
+        let echoed = request.header("authorization").unwrap_or("").to_string();
+        status(400, &format!("{{\"error\": \"bad request from {echoed}\"}}"))
+    });
+    let client = VlmClient::new(&server.config()).unwrap();
+    let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
+    assert!(matches!(error, VlmError::Status { status: 400, attempts: 1, .. }), "{error:?}");
+    assert_eq!(server.count(), 1);
+    for shown in [error.to_string(), format!("{error:?}")] {
+        assert!(!shown.contains(KEY) && shown.contains("<redacted>"), "{shown}");
+    }
+}
+
+#[test]
+fn a_body_that_is_not_chat_completions_is_a_clear_error() {
+    setup();
+    let server = Server::start(|i, _| match i {
+        0 => ok(json!({"result": "a red mug"}).to_string()),
+        1 => ok(json!({"choices": []}).to_string()),
+        _ => ok("<html>gateway</html>".into()),
+    });
+    let client = VlmClient::new(&server.config()).unwrap();
+    for expected in ["no \"choices\" array", "\"choices\" is empty", "not JSON"] {
+        let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
+        assert!(matches!(error, VlmError::BadResponse { attempts: 1, .. }), "{error:?}");
+        let message = error.to_string();
+        assert!(message.contains("not a chat-completions response") && message.contains(expected), "{message}");
+    }
+    assert_eq!(server.count(), 3, "a malformed 200 is not retried");
+}
+
+#[test]
+fn an_image_over_max_image_bytes_fails_before_anything_is_sent() {
+    setup();
+    let server = Server::start(|_, _| ok(completion("should not be asked")));
+    let config = VlmConfig { max_image_bytes: 1000, ..server.config() };
+    let client = VlmClient::new(&config).unwrap();
+    let error = client.chat(&[image_message(test_image(64, 64), "Describe it.")]).unwrap_err();
+    match error {
+        VlmError::ImageTooLarge { bytes, limit } => {
+            assert!(limit == 1000 && bytes > 1000, "{bytes} {limit}")
+        }
+        other => panic!("expected ImageTooLarge, got {other:?}"),
+    }
+    assert_eq!(server.count(), 0);
+}
+
+#[test]
+fn debug_output_does_not_contain_the_key() {
+    setup();
+    let client =
+        VlmClient::new(&VlmConfig { model: MODEL.into(), api_key_env: KEY_ENV.into(), ..VlmConfig::default() })
+            .unwrap();
+    let shown = format!("{client:?}");
+    assert!(!shown.contains(KEY) && shown.contains("<redacted>"), "{shown}");
+    let captioner = VlmCaptioner::new(client, 1, Box::new(OfflineStandIn));
+    let shown = format!("{captioner:?}");
+    assert!(!shown.contains(KEY), "{shown}");
+}
+
+/// The fallback: what the offline captioner would say, marked so a test can tell it apart.
+struct OfflineStandIn;
+
+impl Captioner for OfflineStandIn {
+    fn name(&self) -> &str {
+        "offline"
+    }
+
+    fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError> {
+        Ok(Description {
+            caption: "offline caption".into(),
+            category: request.perceived_category.unwrap_or("object").into(),
+            role: Role::Ordinary,
+            source: "offline".into(),
+        })
+    }
+}
+
+fn caption_request(view: Option<&ColorImage>) -> CaptionRequest<'_> {
+    CaptionRequest {
+        instance_id: 42,
+        perceived_category: Some("lamp"),
+        mean_color: [0.9, 0.8, 0.2],
+        size: [0.3, 0.3, 1.6],
+        masked_view: view,
+    }
+}
+
+fn captioner(server: &Server, json_retries: u32) -> VlmCaptioner {
+    VlmCaptioner::new(VlmClient::new(&server.config()).unwrap(), json_retries, Box::new(OfflineStandIn))
+}
+
+const CAPTION: &str = "A tall floor lamp with a brass pole and a cream fabric shade.";
+
+#[test]
+fn prose_then_json_in_the_category_step_succeeds_on_the_reminder() {
+    setup();
+    let server = Server::start(|i, _| match i {
+        0 => ok(completion(CAPTION)),
+        1 => ok(completion("This is a floor lamp, so I would call it standalone.")),
+        _ => ok(completion("```json\n{\"category\": \"floor lamp\", \"role\": \"standalone\"}\n```")),
+    });
+    let view = test_image(16, 12);
+    let description = captioner(&server, 2).describe(&caption_request(Some(&view))).unwrap();
+
+    assert_eq!(
+        description,
+        Description {
+            caption: CAPTION.into(),
+            category: "floor lamp".into(),
+            role: Role::Standalone,
+            source: format!("vlm:{MODEL}"),
+        }
+    );
+    let requests = server.requests();
+    assert_eq!(requests.len(), 3);
+    let caption_content = &requests[0].json()["messages"][1]["content"];
+    assert_eq!(caption_content[0]["type"], "image_url", "the caption request shows the masked view");
+    let category_messages = requests[1].json()["messages"].clone();
+    assert!(category_messages.to_string().contains(CAPTION) && category_messages.to_string().contains("lamp"));
+    // The re-ask carries the unusable reply and a reminder of the format.
+    let retry_messages = requests[2].json()["messages"].clone();
+    let retry = retry_messages.as_array().unwrap();
+    assert_eq!(retry.len(), 4);
+    assert_eq!(retry[2]["role"], "assistant");
+    assert!(retry[3]["content"].as_str().unwrap().contains("\"category\""));
+}
+
+#[test]
+fn malformed_json_every_time_falls_back() {
+    setup();
+    let server = Server::start(|i, _| match i {
+        0 => ok(completion(CAPTION)),
+        _ => ok(completion("{\"category\": \"floor lamp\", \"role\": \"light source\"}")),
+    });
+    let view = test_image(16, 12);
+    let description = captioner(&server, 2).describe(&caption_request(Some(&view))).unwrap();
+    assert_eq!(description.source, FALLBACK_SOURCE);
+    assert_eq!(description.caption, "offline caption");
+    assert_eq!((description.category.as_str(), description.role), ("lamp", Role::Ordinary));
+    assert_eq!(server.count(), 1 + 3, "one caption request, then the category request and two re-asks");
+}
+
+#[test]
+fn a_failed_caption_request_falls_back() {
+    setup();
+    let server = Server::start(|_, _| status(503, "loading model"));
+    let config = VlmConfig { retries: 0, ..server.config() };
+    let captioner = VlmCaptioner::new(VlmClient::new(&config).unwrap(), 2, Box::new(OfflineStandIn));
+    let description = captioner.describe(&caption_request(None)).unwrap();
+    assert_eq!(description.source, FALLBACK_SOURCE);
+    assert_eq!(server.count(), 1);
+}
+
+#[test]
+fn without_a_view_the_caption_is_asked_from_the_measurements() {
+    setup();
+    let server = Server::start(|i, _| match i {
+        0 => ok(completion(CAPTION)),
+        _ => ok(completion("{\"category\": \"floor lamp\", \"role\": \"standalone\"}")),
+    });
+    let description = captioner(&server, 0).describe(&caption_request(None)).unwrap();
+    assert_eq!((description.category.as_str(), description.role), ("floor lamp", Role::Standalone));
+    let caption_body = server.requests()[0].json().to_string();
+    assert!(!caption_body.contains("image_url"), "{caption_body}");
+    assert!(caption_body.contains("lamp") && caption_body.contains("1.60 m"), "{caption_body}");
+}
+
+#[test]
+fn captioner_from_config_follows_graph_captioner() {
+    setup();
+    let mut config = dgsg_components::Config::default();
+    assert_eq!(captioner_from_config(&config, Box::new(OfflineStandIn)).unwrap().name(), "offline");
+    config.graph.captioner = "vlm".into();
+    config.vlm.model = MODEL.into();
+    assert_eq!(captioner_from_config(&config, Box::new(OfflineStandIn)).unwrap().name(), format!("vlm:{MODEL}"));
+}
+
+/// The whole run with `graph.captioner = "vlm"`: the Graph stage asks the endpoint once per node at the
+/// session's end (periodic builds describe new nodes offline), sends the masked best view, and the nodes
+/// carry the model's caption, category and role.
+#[test]
+fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view() {
+    setup();
+    const CAPTION: &str = "A matte object with rounded edges.";
+    let server = Server::start(|_, request| {
+        let body = String::from_utf8_lossy(&request.body);
+        if body.contains("JSON") {
+            ok(completion(r#"{"category": "widget", "role": "standalone"}"#))
+        } else {
+            ok(completion(CAPTION))
+        }
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    dgsg::scenario::write::generate_file(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml"),
+        &seq,
+        false,
+    )
+    .unwrap();
+    let mut manifest = dgsg::sources::native::read_manifest(&seq).unwrap();
+    manifest.sessions.truncate(1);
+    dgsg::sequence::write_manifest(&seq, &manifest).unwrap();
+
+    let mut config = dgsg_components::Config::default();
+    config.graph.captioner = "vlm".into();
+    config.vlm = server.config();
+    // One optimization step per keyframe: this test is about the graph's descriptions, not the map.
+    config.keyframe.iterations = 1;
+    let mut engine = dgsg::Engine::new(config.clone());
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    assert!(dgsg::vlm::install_captioner(&mut engine).unwrap());
+    let out = dir.path().join("run");
+    let options = dgsg::run::RunOptions {
+        source: seq,
+        config,
+        rerun: None,
+        out: Some(out.clone()),
+        progress: false,
+        renders: false,
+    };
+    dgsg::run::replay(&mut engine, &options).unwrap();
+
+    let doc = dgsg::graph::GraphDocument::read(&out).unwrap();
+    assert!(!doc.nodes.is_empty());
+    for node in &doc.nodes {
+        assert_eq!(
+            (node.caption.as_str(), node.category.as_str(), node.role),
+            (CAPTION, "widget", Role::Standalone),
+            "{node:?}"
+        );
+        assert!(node.parent.is_none(), "a Standalone node hangs from the root");
+    }
+    // Two requests per node (caption, then category and role), all at the session's end.
+    let requests = server.requests();
+    assert_eq!(requests.len(), 2 * doc.nodes.len());
+    let with_image =
+        requests.iter().filter(|r| String::from_utf8_lossy(&r.body).contains("data:image/png;base64,")).count();
+    assert_eq!(with_image, doc.nodes.len(), "every caption request carries the masked best view");
+}
