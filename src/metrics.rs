@@ -153,8 +153,9 @@ pub struct GraphScores {
     pub role_accuracy: f64,
 }
 
-/// Each node is matched to the ground-truth object most of its Gaussians lie on (nearest point of the
-/// session's labelled cloud, within the cloud's 10 cm reach); edges and roles are compared through that match.
+/// Each node is matched to the ground-truth object most of its Gaussians inside its box lie on (nearest
+/// point of the session's labelled cloud, within the cloud's 10 cm reach); edges and roles are compared
+/// through that match.
 pub fn graph_scores(
     world: &mut bevy_ecs::world::World,
     session: &str,
@@ -174,12 +175,26 @@ pub fn graph_scores(
     let mut ids = world.query::<(bevy_ecs::entity::Entity, &InstanceId)>();
     let id_of: std::collections::HashMap<bevy_ecs::entity::Entity, u32> =
         ids.iter(world).map(|(e, id)| (e, id.0)).collect();
+    let doc = crate::graph::GraphDocument::from_world(world);
+    // Only a node's Gaussians inside its box (grown by a voxel) vote: the box is the node's claim, and
+    // what an instance holds outside it (a mask's spill onto the floor) is not part of the node.
+    let boxes: std::collections::HashMap<u32, (glam::Vec3, glam::Vec3)> = doc
+        .nodes
+        .iter()
+        .map(|n| {
+            let (c, h) = (glam::Vec3::from(n.center), glam::Vec3::from(n.size) / 2.0 + 0.03);
+            (n.id, (c - h, c + h))
+        })
+        .collect();
     let mut votes: std::collections::HashMap<u32, std::collections::HashMap<u32, u32>> = Default::default();
     let mut gaussians = world.query::<(&Mean, &OfInstance)>();
     for (mean, of) in gaussians.iter(world) {
-        let (Some(&instance), Some(nearest)) = (id_of.get(&of.0), grid.nearest(mean.0)) else {
+        let Some(&instance) = id_of.get(&of.0) else { continue };
+        let Some(&(lo, hi)) = boxes.get(&instance) else { continue };
+        if !(mean.0.cmpge(lo).all() && mean.0.cmple(hi).all()) {
             continue;
-        };
+        }
+        let Some(nearest) = grid.nearest(mean.0) else { continue };
         *votes.entry(instance).or_default().entry(points[nearest].instance).or_default() += 1;
     }
     // Ties go to the smaller object id, so the match does not depend on hash order.
@@ -196,7 +211,6 @@ pub fn graph_scores(
         .map(|o| (o.id, o))
         .collect();
     let gt_parent = |object: u32| objects.get(&object).and_then(|o| o.state_in(session)).and_then(|s| s.parent);
-    let doc = crate::graph::GraphDocument::from_world(world);
     let matched = |node: u32| object_of.get(&node).copied().filter(|o| objects.contains_key(o));
     let predicted: Vec<(u32, u32)> = doc.nodes.iter().filter_map(|n| n.parent.map(|p| (n.id, p))).collect();
     let correct = predicted

@@ -1,4 +1,4 @@
-//! The `dgsg` binary end to end: `run` on a Replica-layout fixture and `config`.
+//! The `dgsg` binary end to end: `run` on a Replica-layout fixture, `config` and `graph`.
 
 mod common;
 
@@ -19,7 +19,15 @@ fn run_prints_stage_timings_and_writes_run_json() {
     std::fs::write(&config, common::fixture_config().to_toml()).unwrap();
     let out = dir.path().join("out");
     let output = dgsg()
-        .args(["run", replica.to_str().unwrap(), "--config", config.to_str().unwrap(), "--out", out.to_str().unwrap(), "--quiet"])
+        .args([
+            "run",
+            replica.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ])
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&output.stdout);
@@ -71,4 +79,61 @@ fn bad_rerun_sinks_are_explained() {
     let output = dgsg().args(["run", ".", "--rerun", "savefile.rrd"]).output().unwrap();
     assert!(!output.status.success());
     assert!(String::from_utf8_lossy(&output.stderr).contains("save:FILE.rrd"));
+}
+
+#[test]
+fn graph_prints_a_runs_scene_graph_as_a_tree_and_names_a_bad_file() {
+    use dgsg::graph::{BestViewRecord, GRAPH_FORMAT, GRAPH_VERSION, GraphDocument, NodeRecord};
+    use dgsg_components::graph::{Relation, Role};
+    let dir = tempfile::tempdir().unwrap();
+    let node = |id: u32, category: &str, role: Role, parent: Option<u32>, children: Vec<u32>| NodeRecord {
+        id,
+        category: category.into(),
+        caption: format!("a {category}"),
+        role,
+        center: [1.0, 2.0, 0.5],
+        size: [0.5, 0.5, 0.5],
+        parent,
+        children,
+        relation: parent.map(|_| Relation::Supported),
+        best_view: Some(BestViewRecord {
+            frame: 4,
+            position: [0.0; 3],
+            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            quality: 0.1,
+        }),
+    };
+    let doc = GraphDocument {
+        format: GRAPH_FORMAT.into(),
+        version: GRAPH_VERSION,
+        nodes: vec![
+            node(1, "table", Role::Asset, None, vec![2]),
+            node(2, "mug", Role::Ordinary, Some(1), vec![]),
+            node(3, "lamp", Role::Standalone, None, vec![]),
+        ],
+    };
+    doc.write(&dir.path().join("graph.json")).unwrap();
+    let output = dgsg().args(["graph", dir.path().to_str().unwrap()]).output().unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines[0], "root (3 nodes)");
+    assert!(lines[1].starts_with("  #1 table [asset]"), "{stdout}");
+    assert!(lines[2].starts_with("    #2 mug [ordinary on parent]"), "{stdout}");
+    assert!(lines[3].starts_with("  #3 lamp [standalone]"), "{stdout}");
+    // --json round-trips.
+    let output = dgsg().args(["graph", dir.path().to_str().unwrap(), "--json"]).output().unwrap();
+    let back: GraphDocument = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(back, doc);
+
+    let bad = dir.path().join("bad.json");
+    std::fs::write(&bad, r#"{"format": "dgsg-scene-graph", "version": 1, "nodes": [{"id": "one"}]}"#).unwrap();
+    let output = dgsg().args(["graph", bad.to_str().unwrap()]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("bad.json") && stderr.contains("id"), "{stderr}");
+    std::fs::write(&bad, r#"{"format": "something-else", "version": 1, "nodes": []}"#).unwrap();
+    let stderr =
+        String::from_utf8_lossy(&dgsg().args(["graph", bad.to_str().unwrap()]).output().unwrap().stderr).to_string();
+    assert!(stderr.contains("format") && stderr.contains("dgsg-scene-graph"), "{stderr}");
 }

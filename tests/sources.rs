@@ -98,7 +98,11 @@ fn scannet_resizes_colour_to_depth_and_reads_intrinsics() {
 fn scannet_skips_inf_poses() {
     let dir = tempfile::tempdir().unwrap();
     write_scannet(dir.path(), 3);
-    std::fs::write(dir.path().join("pose/1.txt"), "-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n").unwrap();
+    std::fs::write(
+        dir.path().join("pose/1.txt"),
+        "-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n-inf -inf -inf -inf\n",
+    )
+    .unwrap();
     let items = read_all(dir.path(), &SourceConfig::default()).unwrap();
     assert!(matches!(&items[1], SourceItem::Skipped { index: 1, reason } if reason.contains("pose/1.txt")));
     assert_eq!(frames(items).len(), 2);
@@ -128,10 +132,10 @@ fn native_reads_sessions_in_order_with_odometry_and_instances() {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), 3, 2);
     let mut sessions = sources::open(dir.path(), &SourceConfig::default()).unwrap();
-    assert_eq!(sessions.iter().map(|s| (s.name.as_str(), s.mode)).collect::<Vec<_>>(), [
-        ("map", SessionMode::Mapping),
-        ("revisit", SessionMode::Revisit)
-    ]);
+    assert_eq!(
+        sessions.iter().map(|s| (s.name.as_str(), s.mode)).collect::<Vec<_>>(),
+        [("map", SessionMode::Mapping), ("revisit", SessionMode::Revisit)]
+    );
     for (s, n) in sessions.iter_mut().zip([3, 2]) {
         let mut count = 0;
         while let Some(item) = s.source.next_item() {
@@ -146,6 +150,19 @@ fn native_reads_sessions_in_order_with_odometry_and_instances() {
         }
         assert_eq!(count, n);
     }
+}
+
+#[test]
+fn source_sessions_selects_sessions_by_name_and_names_the_choices() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 2);
+    let config = SourceConfig { sessions: vec!["revisit".into()], ..SourceConfig::default() };
+    let sessions = sources::open(dir.path(), &config).unwrap();
+    assert_eq!(sessions.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(), ["revisit"]);
+    let config = SourceConfig { sessions: vec!["evening".into()], ..SourceConfig::default() };
+    let Err(e) = sources::open(dir.path(), &config) else { panic!("an unknown session must be an error") };
+    let e = e.to_string();
+    assert!(e.contains("source.sessions") && e.contains("evening") && e.contains("map, revisit"), "{e}");
 }
 
 // ---- bad input ----
@@ -187,7 +204,15 @@ fn truncated_images_are_named() {
 fn wrong_image_sizes_are_named() {
     let dir = tempfile::tempdir().unwrap();
     write_tum(dir.path(), 3);
-    let depth_name = std::fs::read_to_string(dir.path().join("depth.txt")).unwrap().lines().nth(3).unwrap().split_whitespace().nth(1).unwrap().to_string();
+    let depth_name = std::fs::read_to_string(dir.path().join("depth.txt"))
+        .unwrap()
+        .lines()
+        .nth(3)
+        .unwrap()
+        .split_whitespace()
+        .nth(1)
+        .unwrap()
+        .to_string();
     write_depth_png(&dir.path().join(&depth_name), &vec![1.0; 8 * 8], 8, 8, 5000.0);
     let e = error_of(dir.path(), &source_config());
     assert!(e.contains(&depth_name) && e.contains("8×8") && e.contains(&format!("{W}×{H}")), "{e}");
@@ -317,7 +342,8 @@ fn reader_thread_applies_stride_and_limit_and_forwards_skips() {
     config.read_ahead = 1;
     let session = sources::open(dir.path(), &config).unwrap().remove(0);
     let items = drain(spawn_reader(session.source, &config));
-    let kept: Vec<usize> = items.iter().filter_map(|i| if let FeedItem::Frame(f) = i { Some(f.index) } else { None }).collect();
+    let kept: Vec<usize> =
+        items.iter().filter_map(|i| if let FeedItem::Frame(f) = i { Some(f.index) } else { None }).collect();
     assert_eq!(kept, [0, 4, 6]);
     assert!(items.iter().any(|i| matches!(i, FeedItem::Skipped { index: 2, .. })));
 

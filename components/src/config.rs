@@ -241,6 +241,11 @@ pub struct GraphConfig {
     /// Instances fused from fewer detections get no node: a one-off false positive or fragment of a noisy
     /// detector is not an object yet (ConceptGraphs filters its objects the same way).
     pub min_detections: u32,
+    /// A node's geometry (box, centre, best view, supporting surfaces) uses the instance's Gaussians whose
+    /// voxel was inside the instance's masks in at least this share of the frames that saw it, and at least
+    /// `min_voxel_votes` times: voxels a spilled mask or a one-off false positive caught stay out.
+    pub min_vote_share: f32,
+    pub min_voxel_votes: u32,
     /// Node boxes span this quantile to its complement of the instance's Gaussian centres per axis, so a
     /// few stray Gaussians do not inflate them (0: the full extent).
     pub box_quantile: f32,
@@ -256,6 +261,8 @@ impl Default for GraphConfig {
             every_frames: 10,
             captioner: "offline".into(),
             min_detections: 3,
+            min_vote_share: 0.3,
+            min_voxel_votes: 2,
             box_quantile: 0.02,
             roles: Default::default(),
         }
@@ -360,10 +367,20 @@ pub struct SourceConfig {
     pub depth_scale: Option<f32>,
     /// TUM: largest colour–depth timestamp gap accepted, seconds.
     pub tum_max_dt: f64,
+    /// Replay only these sessions, by name, in their recorded order (empty: all of them).
+    pub sessions: Vec<String>,
 }
 impl Default for SourceConfig {
     fn default() -> Self {
-        Self { read_ahead: 8, stride: 1, max_frames: 0, intrinsics: None, depth_scale: None, tum_max_dt: 0.08 }
+        Self {
+            read_ahead: 8,
+            stride: 1,
+            max_frames: 0,
+            intrinsics: None,
+            depth_scale: None,
+            tum_max_dt: 0.08,
+            sessions: Vec::new(),
+        }
     }
 }
 
@@ -536,6 +553,9 @@ impl Config {
         }
         if !(self.graph.box_quantile.is_finite() && (0.0..0.5).contains(&self.graph.box_quantile)) {
             return Err(err("graph.box_quantile", self.graph.box_quantile.to_string(), "a number in [0, 0.5)"));
+        }
+        if !(self.graph.min_vote_share.is_finite() && (0.0..=1.0).contains(&self.graph.min_vote_share)) {
+            return Err(err("graph.min_vote_share", self.graph.min_vote_share.to_string(), "a number in [0, 1]"));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));

@@ -26,6 +26,9 @@ pub struct Voxel {
     pub candidate_hits: [u32; CANDIDATE_SLOTS],
     /// Every observation that hit this voxel, whatever its instance: c(v).
     pub total_hits: u32,
+    /// Mapping frames whose depth landed in this voxel, in a detection's mask or not: with the votes, the
+    /// share of the views that saw the voxel in which it was inside an instance's mask.
+    pub seen: u32,
     /// The Gaussian this voxel seeded, if any (the voxel→Gaussian table).
     pub gaussian: Option<Entity>,
 }

@@ -26,7 +26,9 @@ pub enum SourceError {
     Image { path: PathBuf, message: String },
     #[error("{path}: `{field}` is {found}, expected {expected}")]
     Format { path: PathBuf, field: String, found: String, expected: String },
-    #[error("{path}: not a recognised source layout (expected a dgsg sequence with sequence.json, a Replica folder with results/ and traj.txt, a ScanNet export with color/ depth/ pose/ intrinsic/, or a TUM RGB-D folder with rgb.txt, depth.txt and groundtruth.txt)")]
+    #[error(
+        "{path}: not a recognised source layout (expected a dgsg sequence with sequence.json, a Replica folder with results/ and traj.txt, a ScanNet export with color/ depth/ pose/ intrinsic/, or a TUM RGB-D folder with rgb.txt, depth.txt and groundtruth.txt)"
+    )]
     UnknownLayout { path: PathBuf },
 }
 
@@ -61,6 +63,23 @@ pub struct Session {
 /// Opens whatever layout `path` holds. A native sequence gives one session per recorded session, the
 /// other layouts give a single mapping session.
 pub fn open(path: &Path, config: &SourceConfig) -> Result<Vec<Session>, SourceError> {
+    let sessions = open_all(path, config)?;
+    if config.sessions.is_empty() {
+        return Ok(sessions);
+    }
+    let available: Vec<String> = sessions.iter().map(|s| s.name.clone()).collect();
+    if let Some(unknown) = config.sessions.iter().find(|n| !available.contains(n)) {
+        return Err(SourceError::Format {
+            path: path.to_path_buf(),
+            field: "source.sessions".into(),
+            found: format!("\"{unknown}\""),
+            expected: format!("one of the recording's sessions: {}", available.join(", ")),
+        });
+    }
+    Ok(sessions.into_iter().filter(|s| config.sessions.contains(&s.name)).collect())
+}
+
+fn open_all(path: &Path, config: &SourceConfig) -> Result<Vec<Session>, SourceError> {
     if path.join(crate::sequence::MANIFEST).is_file() {
         return native::open_sessions(path, config);
     }

@@ -1,11 +1,13 @@
 //! Densify: one Gaussian per newly observed voxel, linked to its voxel (the voxel→Gaussian table) and to
-//! the instance the voxel votes for.
+//! the instance the voxel votes for. It also counts, per voxel, the frames that observed it.
 
 use bevy_ecs::prelude::*;
-use dgsg_components::gaussian::{Mean, LogScale, OfInstance, OpacityLogit, Rotation, SeededBy, Sh0, logit, sh0_from_rgb};
+use dgsg_components::Config;
+use dgsg_components::gaussian::{
+    LogScale, Mean, OfInstance, OpacityLogit, Rotation, SeededBy, Sh0, logit, sh0_from_rgb,
+};
 use dgsg_components::instance::InstanceIndex;
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
-use dgsg_components::Config;
 use glam::{Quat, Vec3};
 
 /// The instance id a voxel votes for: the candidate with the most hits (0 when it has none). Ties go to
@@ -53,6 +55,7 @@ pub fn densify_new_voxels(
         };
         let Ok(mut voxels) = blocks.get_mut(block_entity) else { continue };
         let voxel = &mut voxels.voxels[voxel_index];
+        voxel.seen += 1;
         if voxel.gaussian.is_some() {
             continue;
         }

@@ -27,9 +27,43 @@ pub fn robust_box(points: &[Vec3], q: f32) -> Option<(Vec3, Vec3)> {
     Some((min, max))
 }
 
+/// The votes a voxel gave an instance, and the frames that saw the voxel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VoxelSupport {
+    pub votes: u32,
+    pub seen: u32,
+}
+
+/// The points whose voxel was inside the instance's mask in at least `min_share` of the frames that saw it
+/// (and at least `min_votes` times). An object's own voxels are in its mask in nearly every view of them;
+/// the floor behind a chair's legs, caught by a mask that spilled a pixel past the outline, or a patch a
+/// detector's false positive covered once, are in it in a few.
+pub fn consistently_voted(points: &[(Vec3, VoxelSupport)], min_share: f32, min_votes: u32) -> Vec<Vec3> {
+    points
+        .iter()
+        .filter(|(_, s)| s.votes >= min_votes && s.votes as f32 >= min_share * s.seen as f32)
+        .map(|(p, _)| *p)
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn points_outside_the_mask_in_most_views_are_dropped() {
+        let support = |votes, seen| VoxelSupport { votes, seen };
+        // A table in its mask in 18 of 20 views; floor behind it in its mask in 3 of 40 views; a patch a
+        // false positive voted for once.
+        let mut points: Vec<(Vec3, VoxelSupport)> =
+            (0..50).map(|i| (Vec3::new(i as f32 * 0.02, 0.0, 0.7), support(18, 20))).collect();
+        points.extend((0..10).map(|i| (Vec3::new(i as f32 * 0.3, 3.0, 0.0), support(3, 40))));
+        points.push((Vec3::new(5.0, 5.0, 0.0), support(1, 1)));
+        let kept = consistently_voted(&points, 0.3, 2);
+        assert_eq!(kept.len(), 50);
+        assert!(kept.iter().all(|p| p.z == 0.7));
+        assert!(consistently_voted(&[], 0.3, 2).is_empty());
+    }
 
     #[test]
     fn full_extent_at_zero_and_outliers_ignored_above() {

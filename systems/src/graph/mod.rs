@@ -16,6 +16,7 @@ use dgsg_components::gaussian::{Mean, OfInstance, Sh0, rgb_from_sh0};
 use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
 use dgsg_components::instance::{DetectionCount, InstanceId, InstanceState, Observations};
 use dgsg_components::keyframe::{ArchivedView, ViewArchive};
+use dgsg_components::voxel::VoxelBlock;
 use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::HashMap;
@@ -100,11 +101,12 @@ pub fn archive_view(current: Res<CurrentFrame>, mut archive: ResMut<ViewArchive>
     );
 }
 
-/// An instance's Gaussians as the graph sees them.
+/// An instance's Gaussians as the graph sees them: centres with the votes their voxel gave the instance.
 #[derive(Default)]
 struct InstanceGaussians {
-    centers: Vec<Vec3>,
+    voted: Vec<(Vec3, bounds::VoxelSupport)>,
     color_sum: Vec3,
+    count: u32,
 }
 
 /// A node before it is written to the world.
@@ -145,8 +147,9 @@ pub fn build_scene_graph(
     archive: Res<ViewArchive>,
     captioner: Option<Res<CaptionerBackend>>,
     instances: Query<InstanceItem>,
-    gaussians: Query<(&Mean, &Sh0, &OfInstance)>,
+    gaussians: Query<(Entity, &Mean, &Sh0, &OfInstance)>,
     nodes: Query<(Entity, &NodeOf)>,
+    blocks: Query<&VoxelBlock>,
 ) {
     let final_build = status.ended;
     let offline = offline::OfflineCaptioner::new(&config.graph);
@@ -154,15 +157,35 @@ pub fn build_scene_graph(
     // every other description, so a slow model is asked once per node and session.
     let configured: Option<&dyn Captioner> = captioner.as_deref().map(|c| c.0.as_ref());
 
+    // Votes of each Gaussian's voxel for the instance it follows (its voxel's most voted candidate), from
+    // one pass over the voxel blocks.
+    let mut votes_of: HashMap<Entity, bounds::VoxelSupport> = HashMap::new();
+    for block in &blocks {
+        for voxel in block.voxels.iter() {
+            if let Some(g) = voxel.gaussian {
+                let votes = voxel.candidate_hits.iter().copied().max().unwrap_or(0);
+                votes_of.insert(g, bounds::VoxelSupport { votes, seen: voxel.seen });
+            }
+        }
+    }
     let mut by_instance: HashMap<Entity, InstanceGaussians> = HashMap::new();
-    for (mean, sh0, of) in &gaussians {
+    for (gaussian, mean, sh0, of) in &gaussians {
         if !mean.0.is_finite() {
             continue;
         }
         let entry = by_instance.entry(of.0).or_default();
-        entry.centers.push(mean.0);
+        entry
+            .voted
+            .push((mean.0, votes_of.get(&gaussian).copied().unwrap_or(bounds::VoxelSupport { votes: 0, seen: 0 })));
         entry.color_sum += rgb_from_sh0(sh0.0).clamp(Vec3::ZERO, Vec3::ONE);
+        entry.count += 1;
     }
+    let supported: HashMap<Entity, Vec<Vec3>> = by_instance
+        .iter()
+        .map(|(&instance, g)| {
+            (instance, bounds::consistently_voted(&g.voted, config.graph.min_vote_share, config.graph.min_voxel_votes))
+        })
+        .collect();
 
     let k = config.graph.top_k_views as usize;
     let mut drafts: Vec<Draft> = Vec::new();
@@ -170,14 +193,15 @@ pub fn build_scene_graph(
         if *instance_state != InstanceState::Live || detections.0 < config.graph.min_detections {
             continue;
         }
-        let Some(owned) = by_instance.get(&entity) else {
+        let (Some(owned), Some(centers)) = (by_instance.get(&entity), supported.get(&entity)) else {
             continue;
         };
-        let Some((min, max)) = bounds::robust_box(&owned.centers, config.graph.box_quantile) else {
+        // No consistently voted Gaussian: the instance is an accumulation of one-off detections.
+        let Some((min, max)) = bounds::robust_box(centers, config.graph.box_quantile) else {
             continue;
         };
-        let best = best_view::best_view(&observations.0, &owned.centers, k, |frame| {
-            archive.0.get(&frame).map(|view| best_view::visible_count(&owned.centers, view))
+        let best = best_view::best_view(&observations.0, centers, k, |frame| {
+            archive.0.get(&frame).map(|view| best_view::visible_count(centers, view))
         });
         let best_view = best.map(|(i, quality)| {
             let view = &observations.0[i];
@@ -207,7 +231,7 @@ pub fn build_scene_graph(
                 let request = CaptionRequest {
                     instance_id: id.0,
                     perceived_category: perceived.as_deref(),
-                    mean_color: (owned.color_sum / owned.centers.len() as f32).to_array(),
+                    mean_color: (owned.color_sum / owned.count.max(1) as f32).to_array(),
                     size: (max - min).to_array(),
                     masked_view: masked.as_ref(),
                 };
@@ -242,7 +266,7 @@ pub fn build_scene_graph(
         .collect();
     let margin = config.voxel.size;
     let parents = assign_parents(&hierarchy, |asset, child| {
-        let points = &by_instance.get(&drafts[asset].instance)?.centers;
+        let points = supported.get(&drafts[asset].instance)?;
         let c = &hierarchy[child];
         surface_under(points, c.min, c.max, c.center.z, margin)
     });
