@@ -93,9 +93,14 @@ pub fn collect_mapping(
     }
 
     // Instances.
-    let mut instances = world.query::<(&InstanceId, &InstanceState)>();
-    let live = instances.iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
+    let min_detections = world.resource::<dgsg_components::Config>().graph.min_detections;
+    let mut instances = world.query::<(&InstanceId, &InstanceState, &dgsg_components::instance::DetectionCount)>();
+    let live = instances.iter(world).filter(|(_, s, _)| **s == InstanceState::Live).count();
+    let confirmed =
+        instances.iter(world).filter(|(_, s, d)| **s == InstanceState::Live && d.0 >= min_detections).count();
     m.set("instances.count", live);
+    // Hypotheses fused from at least graph.min_detections detections: the ones the scene graph keeps.
+    m.set("instances.confirmed", confirmed);
     if let Some(scene) = scene {
         let gt = scene
             .objects

@@ -238,6 +238,8 @@ pub struct GraphConfig {
     /// Who writes captions, categories and roles: "offline" (perception's category, the role lexicon) or
     /// "vlm" (the OpenAI-compatible endpoint of `[vlm]`, falling back to offline per node on failure).
     pub captioner: String,
+    /// Nodes the configured captioner describes at once (requests in flight to a VLM server).
+    pub caption_concurrency: u32,
     /// Instances fused from fewer detections get no node: a one-off false positive or fragment of a noisy
     /// detector is not an object yet (ConceptGraphs filters its objects the same way).
     pub min_detections: u32,
@@ -260,6 +262,7 @@ impl Default for GraphConfig {
             top_k_views: 5,
             every_frames: 10,
             captioner: "offline".into(),
+            caption_concurrency: 4,
             min_detections: 3,
             min_vote_share: 0.3,
             min_voxel_votes: 2,
@@ -556,6 +559,9 @@ impl Config {
         }
         if !(self.graph.min_vote_share.is_finite() && (0.0..=1.0).contains(&self.graph.min_vote_share)) {
             return Err(err("graph.min_vote_share", self.graph.min_vote_share.to_string(), "a number in [0, 1]"));
+        }
+        if self.graph.caption_concurrency == 0 {
+            return Err(err("graph.caption_concurrency", "0".into(), "an integer ≥ 1"));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));

@@ -9,7 +9,8 @@ use serde_json::Value;
 use super::client::{ChatMessage, ChatRole, ContentPart, VlmClient};
 
 /// What a fallback description's `source` says.
-pub const FALLBACK_SOURCE: &str = "offline (fallback)";
+/// The source of a description that fell back to the offline captioner.
+pub use dgsg_systems::graph::FALLBACK_SOURCE;
 
 const CAPTION_SYSTEM_PROMPT: &str = "\
 You write object descriptions for the scene graph of a 3D-scanned indoor room. \

@@ -133,6 +133,82 @@ fn perceived_category(observations: &Observations) -> Option<String> {
     counts.into_iter().find(|c| c.1 == max).map(|c| c.0.to_string())
 }
 
+/// `Description::source` of a description the offline captioner made because the configured one failed.
+pub const FALLBACK_SOURCE: &str = "offline (fallback)";
+
+/// One node to describe with the configured captioner.
+struct CaptionJob {
+    draft: usize,
+    id: u32,
+    best_frame: Option<usize>,
+    perceived: Option<String>,
+    mean_color: [f32; 3],
+    size: [f32; 3],
+    masked: Option<dgsg_components::image::ColorImage>,
+}
+
+impl CaptionJob {
+    fn request(&self) -> CaptionRequest<'_> {
+        CaptionRequest {
+            instance_id: self.id,
+            perceived_category: self.perceived.as_deref(),
+            mean_color: self.mean_color,
+            size: self.size,
+            masked_view: self.masked.as_ref(),
+        }
+    }
+}
+
+/// Describes `jobs` with `captioner` on up to `concurrency` threads (a VLM server answers several requests
+/// at once, and each takes seconds). A failed or panicking request gets the offline description, marked
+/// as a fallback, with a warning; the results keep the order of `jobs`.
+fn describe_concurrently(
+    captioner: &dyn Captioner,
+    offline: &offline::OfflineCaptioner,
+    jobs: &[CaptionJob],
+    concurrency: usize,
+) -> Vec<Description> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<Description>>> = jobs.iter().map(|_| Default::default()).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..concurrency.clamp(1, jobs.len().max(1)) {
+            scope.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(job) = jobs.get(i) else { break };
+                    let request = job.request();
+                    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| captioner.describe(&request)));
+                    let description = match outcome {
+                        Ok(Ok(d)) => d,
+                        Ok(Err(e)) => {
+                            tracing::warn!("instance {}: captioner {} failed ({e}); using the offline description", job.id, captioner.name());
+                            fallback(offline, &request)
+                        }
+                        Err(_) => {
+                            tracing::warn!("instance {}: captioner {} panicked; using the offline description", job.id, captioner.name());
+                            fallback(offline, &request)
+                        }
+                    };
+                    if let Ok(mut slot) = results[i].lock() {
+                        *slot = Some(description);
+                    }
+                }
+            });
+        }
+    });
+    results
+        .into_iter()
+        .zip(jobs)
+        .map(|(slot, job)| slot.into_inner().ok().flatten().unwrap_or_else(|| fallback(offline, &job.request())))
+        .collect()
+}
+
+fn fallback(offline: &offline::OfflineCaptioner, request: &CaptionRequest) -> Description {
+    let mut d = offline.description(request);
+    d.source = FALLBACK_SOURCE.into();
+    d
+}
+
 type InstanceItem<'a> = (Entity, &'a InstanceId, &'a InstanceState, &'a DetectionCount, &'a Observations);
 
 /// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
@@ -189,6 +265,7 @@ pub fn build_scene_graph(
 
     let k = config.graph.top_k_views as usize;
     let mut drafts: Vec<Draft> = Vec::new();
+    let mut jobs: Vec<CaptionJob> = Vec::new();
     for (entity, id, instance_state, detections, observations) in &instances {
         if *instance_state != InstanceState::Live || detections.0 < config.graph.min_detections {
             continue;
@@ -228,34 +305,36 @@ pub fn build_scene_graph(
                     }
                     _ => None,
                 };
-                let request = CaptionRequest {
-                    instance_id: id.0,
-                    perceived_category: perceived.as_deref(),
+                let job = CaptionJob {
+                    draft: drafts.len(),
+                    id: id.0,
+                    best_frame,
+                    perceived,
                     mean_color: (owned.color_sum / owned.count.max(1) as f32).to_array(),
                     size: (max - min).to_array(),
-                    masked_view: masked.as_ref(),
+                    masked,
                 };
-                let description = match configured.filter(|_| use_configured) {
-                    Some(c) => c.describe(&request).unwrap_or_else(|e| {
-                        tracing::warn!(
-                            "instance {}: captioner {} failed ({e}); using the offline description",
-                            id.0,
-                            c.name()
-                        );
-                        let mut d = offline.description(&request);
-                        d.source = "offline (fallback)".into();
-                        d
-                    }),
-                    None => offline.description(&request),
-                };
-                state.descriptions.insert(
-                    id.0,
-                    CachedDescription { best_frame, by_configured: use_configured, description: description.clone() },
-                );
+                let description = offline.description(&job.request());
+                if use_configured {
+                    // Described below, all at once; the offline description stands in if that fails.
+                    jobs.push(job);
+                } else {
+                    let cached = CachedDescription { best_frame, by_configured: false, description: description.clone() };
+                    state.descriptions.insert(id.0, cached);
+                }
                 description
             }
         };
         drafts.push(Draft { instance: entity, id: id.0, min, max, center: (min + max) / 2.0, best_view, description });
+    }
+    if let Some(captioner) = configured.filter(|_| !jobs.is_empty()) {
+        let described = describe_concurrently(captioner, &offline, &jobs, config.graph.caption_concurrency as usize);
+        for (job, description) in jobs.iter().zip(described) {
+            let by_configured = description.source != FALLBACK_SOURCE;
+            let cached = CachedDescription { best_frame: job.best_frame, by_configured, description: description.clone() };
+            state.descriptions.insert(job.id, cached);
+            drafts[job.draft].description = description;
+        }
     }
     // Stable node order (by instance id), so that ties in the hierarchy resolve the same way every run.
     drafts.sort_by_key(|d| d.id);
@@ -310,4 +389,63 @@ pub fn build_scene_graph(
     state.descriptions.retain(|id, _| live.contains(id));
     state.builds += 1;
     state.last_build_frames = status.frames;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dgsg_components::backend::BackendError;
+    use dgsg_components::config::GraphConfig;
+    use dgsg_components::graph::Role;
+
+    /// Answers instance 2 with an error and panics on instance 3; sleeps a little so that requests overlap.
+    struct Flaky {
+        in_flight: std::sync::atomic::AtomicUsize,
+        most_in_flight: std::sync::atomic::AtomicUsize,
+    }
+
+    impl Captioner for Flaky {
+        fn name(&self) -> &str {
+            "flaky"
+        }
+        fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError> {
+            use std::sync::atomic::Ordering::SeqCst;
+            let now = self.in_flight.fetch_add(1, SeqCst) + 1;
+            self.most_in_flight.fetch_max(now, SeqCst);
+            std::thread::sleep(std::time::Duration::from_millis(20));
+            self.in_flight.fetch_sub(1, SeqCst);
+            match request.instance_id {
+                2 => Err(BackendError::Failed { backend: "flaky".into(), message: "HTTP 500".into() }),
+                3 => panic!("a captioner bug"),
+                id => Ok(Description { caption: format!("node {id}"), category: "thing".into(), role: Role::Asset, source: "flaky".into() }),
+            }
+        }
+    }
+
+    #[test]
+    fn concurrent_descriptions_keep_their_order_and_failures_fall_back() {
+        let jobs: Vec<CaptionJob> = (1..=8)
+            .map(|id| CaptionJob {
+                draft: id as usize - 1,
+                id,
+                best_frame: None,
+                perceived: Some("mug".into()),
+                mean_color: [0.8, 0.1, 0.1],
+                size: [0.1, 0.1, 0.1],
+                masked: None,
+            })
+            .collect();
+        let captioner = Flaky { in_flight: Default::default(), most_in_flight: Default::default() };
+        let offline = offline::OfflineCaptioner::new(&GraphConfig::default());
+        let out = describe_concurrently(&captioner, &offline, &jobs, 4);
+        assert_eq!(out.len(), 8);
+        for (job, d) in jobs.iter().zip(&out) {
+            match job.id {
+                2 | 3 => assert_eq!((d.source.as_str(), d.category.as_str(), d.role), (FALLBACK_SOURCE, "mug", Role::Ordinary)),
+                id => assert_eq!(d.caption, format!("node {id}")),
+            }
+        }
+        let most = captioner.most_in_flight.load(std::sync::atomic::Ordering::SeqCst);
+        assert!((2..=4).contains(&most), "{most} requests were in flight at once");
+    }
 }
