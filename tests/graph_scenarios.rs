@@ -1,34 +1,16 @@
 //! The scene graph on every committed scenario with noise-free oracle perception and the offline captioner:
 //! roles and hierarchy equal the ground truth, and graph.json round-trips into the tree `dgsg graph` prints.
 
+mod common;
+
 use dgsg::engine::Engine;
 use dgsg::graph::GraphDocument;
 use dgsg_components::Config;
 use dgsg_components::graph::Role;
-use std::path::{Path, PathBuf};
-
-/// Generates `scenarios/<name>.toml` with every perception noise rate set to zero, mapping session only.
-fn noise_free(name: &str, dir: &Path) -> PathBuf {
-    let mut text =
-        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"))).unwrap();
-    for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
-        let start = text.find(&format!("\n{key} = ")).unwrap_or_else(|| panic!("{name}: no {key}")) + 1;
-        let end = start + text[start..].find('\n').unwrap();
-        text.replace_range(start..end, &format!("{key} = 0"));
-    }
-    let toml = dir.join(format!("{name}.toml"));
-    std::fs::write(&toml, text).unwrap();
-    let out = dir.join("seq");
-    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
-    let mut manifest = dgsg::sources::native::read_manifest(&out).unwrap();
-    manifest.sessions.truncate(1);
-    dgsg::sequence::write_manifest(&out, &manifest).unwrap();
-    out
-}
 
 fn graph_matches_ground_truth(name: &str) {
     let dir = tempfile::tempdir().unwrap();
-    let seq = noise_free(name, dir.path());
+    let seq = common::generate_mapping_session(name, dir.path(), true);
     let config = Config::default();
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());

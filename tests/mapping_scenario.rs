@@ -1,34 +1,17 @@
 //! Mapping on the tiny generated scenario with the oracle perception: instance counts against the ground
 //! truth, and segmentation under noise against the noise-free run.
 
+mod common;
+
 use dgsg::engine::Engine;
 use dgsg::sources::{self, spawn_reader};
 use dgsg_components::Config;
 use dgsg_components::instance::{InstanceId, InstanceState};
 use std::path::{Path, PathBuf};
 
-/// Generates `scenarios/tiny.toml` with its perception noise replaced (all zero when `clean`).
+/// The tiny scenario's mapping session, noise-free when `clean`.
 fn generate(dir: &Path, clean: bool) -> PathBuf {
-    let mut text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/scenarios/tiny.toml")).unwrap();
-    if clean {
-        for key in
-            ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"]
-        {
-            let start = text.find(&format!("\n{key} = ")).unwrap() + 1;
-            let end = start + text[start..].find('\n').unwrap();
-            text.replace_range(start..end, &format!("{key} = 0"));
-        }
-    }
-    std::fs::create_dir_all(dir).unwrap();
-    let toml = dir.join("tiny.toml");
-    std::fs::write(&toml, text).unwrap();
-    let out = dir.join("seq");
-    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
-    // Keep the mapping session only: these tests are about mapping, not revisits.
-    let mut manifest = dgsg::sources::native::read_manifest(&out).unwrap();
-    manifest.sessions.truncate(1);
-    dgsg::sequence::write_manifest(&out, &manifest).unwrap();
-    out
+    common::generate_mapping_session("tiny", dir, clean)
 }
 
 fn replay_metrics(seq: &Path, config: Config) -> dgsg::metrics::Metrics {

@@ -1,5 +1,7 @@
 //! The VLM client and captioner against a scripted chat-completions server on a loopback socket.
 
+mod common;
+
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream};
 use std::sync::{Arc, Mutex, Once};
@@ -466,16 +468,7 @@ fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view()
         }
     });
     let dir = tempfile::tempdir().unwrap();
-    let seq = dir.path().join("seq");
-    dgsg::scenario::write::generate_file(
-        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml"),
-        &seq,
-        false,
-    )
-    .unwrap();
-    let mut manifest = dgsg::sources::native::read_manifest(&seq).unwrap();
-    manifest.sessions.truncate(1);
-    dgsg::sequence::write_manifest(&seq, &manifest).unwrap();
+    let seq = common::generate_mapping_session("tiny", dir.path(), false);
 
     let mut config = dgsg_components::Config::default();
     config.graph.captioner = "vlm".into();

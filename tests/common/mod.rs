@@ -203,3 +203,26 @@ pub fn ray_frame(
         gt_instances: with_ids.then(|| image(&k, ids)),
     }
 }
+
+/// Generates the committed `scenarios/<name>.toml` into `dir/seq`, mapping session only, with every
+/// perception noise rate set to zero when `noise_free`.
+pub fn generate_mapping_session(name: &str, dir: &Path, noise_free: bool) -> std::path::PathBuf {
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
+    let mut text = std::fs::read_to_string(&file).unwrap();
+    if noise_free {
+        for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
+            let start = text.find(&format!("\n{key} = ")).unwrap_or_else(|| panic!("{name}: no {key}")) + 1;
+            let end = start + text[start..].find('\n').unwrap();
+            text.replace_range(start..end, &format!("{key} = 0"));
+        }
+    }
+    std::fs::create_dir_all(dir).unwrap();
+    let toml = dir.join(format!("{name}.toml"));
+    std::fs::write(&toml, text).unwrap();
+    let out = dir.join("seq");
+    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
+    let mut manifest = dgsg::sources::native::read_manifest(&out).unwrap();
+    manifest.sessions.truncate(1);
+    dgsg::sequence::write_manifest(&out, &manifest).unwrap();
+    out
+}
