@@ -16,7 +16,7 @@ use dgsg_components::gaussian::{Mean, OfInstance, Sh0, rgb_from_sh0};
 use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
 use dgsg_components::instance::{DetectionCount, InstanceId, InstanceState, Observations};
 use dgsg_components::keyframe::{ArchivedView, ViewArchive};
-use dgsg_components::voxel::VoxelBlock;
+use dgsg_components::voxel::{Voxel, VoxelBlock};
 use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::HashMap;
@@ -42,8 +42,6 @@ struct CachedDescription {
 pub struct GraphState {
     /// Builds so far (the Log stage logs the graph when this changes).
     pub builds: u32,
-    /// Value of `FeedStatus::frames` at the last build.
-    pub last_build_frames: usize,
     descriptions: HashMap<u32, CachedDescription>,
 }
 
@@ -233,26 +231,31 @@ pub fn build_scene_graph(
     // every other description, so a slow model is asked once per node and session.
     let configured: Option<&dyn Captioner> = captioner.as_deref().map(|c| c.0.as_ref());
 
-    // Votes of each Gaussian's voxel for the instance it follows (its voxel's most voted candidate), from
-    // one pass over the voxel blocks.
-    let mut votes_of: HashMap<Entity, bounds::VoxelSupport> = HashMap::new();
+    // Each Gaussian's seeding voxel, from one pass over the voxel blocks, for the votes it gave the
+    // Gaussian's instance.
+    let mut voxel_of: HashMap<Entity, Voxel> = HashMap::new();
     for block in &blocks {
         for voxel in block.voxels.iter() {
             if let Some(g) = voxel.gaussian {
-                let votes = voxel.candidate_hits.iter().copied().max().unwrap_or(0);
-                votes_of.insert(g, bounds::VoxelSupport { votes, seen: voxel.seen });
+                voxel_of.insert(g, *voxel);
             }
         }
     }
+    let id_of: HashMap<Entity, u32> = instances.iter().map(|(e, id, ..)| (e, id.0)).collect();
     let mut by_instance: HashMap<Entity, InstanceGaussians> = HashMap::new();
     for (gaussian, mean, sh0, of) in &gaussians {
         if !mean.0.is_finite() {
             continue;
         }
+        let support = match (voxel_of.get(&gaussian), id_of.get(&of.0)) {
+            (Some(voxel), Some(&id)) => {
+                let slot = voxel.candidate_ids.iter().position(|&c| c == id);
+                bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen }
+            }
+            _ => bounds::VoxelSupport { votes: 0, seen: 0 },
+        };
         let entry = by_instance.entry(of.0).or_default();
-        entry
-            .voted
-            .push((mean.0, votes_of.get(&gaussian).copied().unwrap_or(bounds::VoxelSupport { votes: 0, seen: 0 })));
+        entry.voted.push((mean.0, support));
         entry.color_sum += rgb_from_sh0(sh0.0).clamp(Vec3::ZERO, Vec3::ONE);
         entry.count += 1;
     }
@@ -388,7 +391,6 @@ pub fn build_scene_graph(
     let live: std::collections::HashSet<u32> = drafts.iter().map(|d| d.id).collect();
     state.descriptions.retain(|id, _| live.contains(id));
     state.builds += 1;
-    state.last_build_frames = status.frames;
 }
 
 #[cfg(test)]
