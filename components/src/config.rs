@@ -264,7 +264,7 @@ impl Default for GraphConfig {
             captioner: "offline".into(),
             caption_concurrency: 4,
             min_detections: 3,
-            min_vote_share: 0.3,
+            min_vote_share: 0.5,
             min_voxel_votes: 2,
             box_quantile: 0.02,
             roles: Default::default(),
