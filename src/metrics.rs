@@ -7,7 +7,7 @@ use dgsg_components::instance::{InstanceId, InstanceState};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages};
 use dgsg_components::splat::{SplatBackend, SplatCamera};
 use dgsg_components::voxel::VoxelBlock;
-use dgsg_systems::evaluate::{EvalView, HeldOutViews, view_metrics};
+use dgsg_systems::evaluate::{EvalView, HeldOutViews, render_views, score_renders, view_metrics};
 use dgsg_systems::pack::pack_gaussians;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
@@ -80,7 +80,8 @@ pub fn collect_mapping(
         Some(r) => r.0.as_ref(),
         None => &cpu,
     };
-    if let Some((psnr, ssim)) = view_metrics(&params, &held_out, renderer) {
+    let held_out_renders = render_views(&params, &held_out, renderer);
+    if let Some((psnr, ssim)) = score_renders(&held_out_renders, &held_out) {
         m.set("recon.psnr", psnr);
         m.set("recon.ssim", ssim);
     }
@@ -89,7 +90,7 @@ pub fn collect_mapping(
         m.set("recon.psnr_train", psnr);
     }
     if let Some(dir) = renders {
-        write_renders(dir, &params, &held_out, renderer)?;
+        write_renders(dir, &held_out_renders, &held_out)?;
     }
 
     // Instances.
@@ -110,9 +111,17 @@ pub fn collect_mapping(
         m.set("instances.gt_count", gt);
     }
 
-    // Semantic segmentation, against the mapping session's labelled ground-truth cloud.
-    if let Some(scene) = scene {
-        match semseg_scores(world, session, source, scene) {
+    // Segmentation and the graph, against the session's labelled ground-truth cloud (read once for both).
+    let cloud = match scene.map(|scene| GroundTruthCloud::load(scene, session, source)) {
+        Some(Ok(cloud)) => cloud,
+        Some(Err(e)) => {
+            tracing::warn!("segmentation and scene-graph metrics skipped: {e}");
+            None
+        }
+        None => None,
+    };
+    if let (Some(scene), Some(cloud)) = (scene, &cloud) {
+        match semseg_scores(world, session, scene, cloud) {
             Ok(Some(scores)) => {
                 m.set("semseg.macc", scores.macc);
                 m.set("semseg.miou", scores.miou);
@@ -123,8 +132,8 @@ pub fn collect_mapping(
             Err(e) => tracing::warn!("semantic segmentation metrics skipped: {e}"),
         }
     }
-    if let Some(scene) = scene {
-        match graph_scores(world, session, source, scene) {
+    if let (Some(scene), Some(cloud)) = (scene, &cloud) {
+        match graph_scores(world, session, scene, cloud) {
             Ok(Some(g)) => {
                 m.set("graph.nodes", g.nodes);
                 m.set("graph.matched_nodes", g.matched_nodes);
@@ -164,19 +173,12 @@ pub struct GraphScores {
 pub fn graph_scores(
     world: &mut bevy_ecs::world::World,
     session: &str,
-    source: &Path,
     scene: &SceneGroundTruth,
+    cloud: &GroundTruthCloud,
 ) -> anyhow::Result<Option<GraphScores>> {
-    use crate::semseg::PointGrid;
     use dgsg_components::gaussian::{Mean, OfInstance};
     use dgsg_components::graph::Role;
-    let Some(points_file) = scene.sessions.iter().find(|s| s.name == session).and_then(|s| s.points.clone()) else {
-        return Ok(None);
-    };
-    let path = source.join(&points_file);
-    let points =
-        crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let grid = PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
+    let GroundTruthCloud { points, grid } = cloud;
     let mut ids = world.query::<(bevy_ecs::entity::Entity, &InstanceId)>();
     let id_of: std::collections::HashMap<bevy_ecs::entity::Entity, u32> =
         ids.iter(world).map(|(e, id)| (e, id.0)).collect();
@@ -274,28 +276,22 @@ pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
 }
 
 /// Writes each view as `heldout_<frame>.png`: ground truth, render and the absolute error (×4, so that
-/// small errors show) side by side.
-fn write_renders(
-    dir: &Path,
-    params: &dgsg_components::splat::GaussianParams,
-    views: &[EvalView],
-    renderer: &dyn SplatBackend,
-) -> anyhow::Result<()> {
-    use dgsg_components::splat::RenderOptions;
+/// small errors show) side by side. A view whose render failed is left out.
+fn write_renders(dir: &Path, renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    for view in views {
+    for (render, view) in renders.iter().zip(views) {
+        let Some(render) = render else { continue };
         let (w, h) = (view.color.width, view.color.height);
-        let out = renderer.render(params, None, &view.camera, &RenderOptions::default())?;
         let mut strip = image::RgbImage::new(3 * w, h);
         for y in 0..h {
             for x in 0..w {
                 let i = (y * w + x) as usize;
                 let truth = view.color.pixels[i];
-                let render = out.images.color[i].map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8);
+                let shown = render[i].map(|c| (c * 255.0).round() as u8);
                 let error =
-                    std::array::from_fn(|c| ((truth[c] as i32 - render[c] as i32).unsigned_abs() * 4).min(255) as u8);
+                    std::array::from_fn(|c| ((truth[c] as i32 - shown[c] as i32).unsigned_abs() * 4).min(255) as u8);
                 strip.put_pixel(x, y, image::Rgb(truth));
-                strip.put_pixel(w + x, y, image::Rgb(render));
+                strip.put_pixel(w + x, y, image::Rgb(shown));
                 strip.put_pixel(2 * w + x, y, image::Rgb(error));
             }
         }
@@ -305,6 +301,26 @@ fn write_renders(
         crate::atomic::write_atomic(&path, png.get_ref()).with_context(|| format!("writing {}", path.display()))?;
     }
     Ok(())
+}
+
+/// A session's labelled ground-truth cloud with its nearest-point index.
+pub struct GroundTruthCloud {
+    pub points: Vec<crate::scenario::pointcloud::GtPoint>,
+    pub grid: crate::semseg::PointGrid,
+}
+
+impl GroundTruthCloud {
+    /// The cloud of `session`, or `None` when the scene lists none for it.
+    pub fn load(scene: &SceneGroundTruth, session: &str, source: &Path) -> anyhow::Result<Option<Self>> {
+        let Some(file) = scene.sessions.iter().find(|s| s.name == session).and_then(|s| s.points.clone()) else {
+            return Ok(None);
+        };
+        let path = source.join(file);
+        let points =
+            crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let grid = crate::semseg::PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
+        Ok(Some(Self { points, grid }))
+    }
 }
 
 pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
@@ -317,22 +333,17 @@ pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
 fn semseg_scores(
     world: &mut bevy_ecs::world::World,
     mapping: &str,
-    source: &Path,
     scene: &SceneGroundTruth,
+    cloud: &GroundTruthCloud,
 ) -> anyhow::Result<Option<crate::semseg::SegmentationScores>> {
-    use crate::semseg::{Confusion, PointGrid, classify};
+    use crate::semseg::{Confusion, classify};
     use dgsg_components::backend::TextEncoderBackend;
     use dgsg_components::gaussian::{Mean, OfInstance};
     use dgsg_components::instance::FusedFeature;
-    let Some(points_file) = scene.sessions.iter().find(|s| s.name == mapping).and_then(|s| s.points.clone()) else {
-        return Ok(None);
-    };
     let Some(encoder) = world.get_resource::<TextEncoderBackend>() else {
         return Ok(None);
     };
-    let path = source.join(&points_file);
-    let points =
-        crate::scenario::pointcloud::read_ply(&path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let GroundTruthCloud { points, grid } = cloud;
     // Classes: the categories of the session's objects, walls, floor and ceiling excluded.
     let mut classes: Vec<String> = scene
         .objects
@@ -350,7 +361,6 @@ fn semseg_scores(
         .collect();
     let labels: Vec<Option<usize>> =
         points.iter().map(|p| class_of_object.get(&p.instance).copied().flatten()).collect();
-    let grid = PointGrid::new(points.iter().map(|p| glam::Vec3::from(p.position)).collect());
     let mut instances = world.query::<(bevy_ecs::entity::Entity, &FusedFeature)>();
     let predicted: std::collections::HashMap<bevy_ecs::entity::Entity, usize> =
         instances.iter(world).filter_map(|(e, f)| classify(&f.feature, &class_features).map(|c| (e, c))).collect();

@@ -190,7 +190,8 @@ pub fn write_run_json(out: &Path, report: &RunReport) -> anyhow::Result<()> {
     crate::atomic::write_json_atomic(&path, report).with_context(|| format!("writing {}", path.display()))
 }
 
-fn progress_bar(enabled: bool, total: usize) -> indicatif::ProgressBar {
+/// The frame progress bar of `dgsg run` and `dgsg scenario generate` (hidden when not `enabled`).
+pub(crate) fn progress_bar(enabled: bool, total: usize) -> indicatif::ProgressBar {
     if !enabled {
         return indicatif::ProgressBar::hidden();
     }

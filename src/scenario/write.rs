@@ -147,19 +147,7 @@ pub fn write_into(
     let start = Instant::now();
     std::fs::create_dir_all(dir).map_err(|e| write_err(dir, e))?;
     let total_frames: usize = scenario.sessions.iter().map(|s| s.poses.len()).sum();
-    let bar = if progress {
-        let bar = indicatif::ProgressBar::new(total_frames as u64);
-        bar.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{spinner} {msg:>10} [{bar:40}] {pos}/{len} frames {per_sec} eta {eta}",
-            )
-            .expect("static template")
-            .progress_chars("=> "),
-        );
-        bar
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
+    let bar = crate::run::progress_bar(progress, total_frames);
     let mut infos = Vec::new();
     let mut points = 0;
     for session in &scenario.sessions {

@@ -44,21 +44,38 @@ pub fn psnr(rendered: &[[f32; 3]], target: &ColorImage) -> f64 {
     if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() }
 }
 
-/// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).
-pub fn view_metrics(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Option<(f64, f64)> {
+/// The map rendered at each of `views`, clamped to [0, 1] as it would be displayed (`None` where the
+/// renderer failed).
+pub fn render_views(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Vec<Option<Vec<[f32; 3]>>> {
+    views
+        .par_iter()
+        .map(|view| {
+            let out = renderer.render(params, None, &view.camera, &RenderOptions::default()).ok()?;
+            Some(out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect())
+        })
+        .collect()
+}
+
+/// Mean PSNR and SSIM of `renders` against their views (a failed render scores 0); 0 views: `None`.
+pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> Option<(f64, f64)> {
     if views.is_empty() {
         return None;
     }
-    let scores: Vec<(f64, f64)> = views
+    let scores: Vec<(f64, f64)> = renders
         .par_iter()
-        .map(|view| {
-            let Ok(out) = renderer.render(params, None, &view.camera, &RenderOptions::default()) else { return (0.0, 0.0) };
-            let clamped: Vec<[f32; 3]> = out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect();
+        .zip(views)
+        .map(|(render, view)| {
+            let Some(render) = render else { return (0.0, 0.0) };
             let target: Vec<[f32; 3]> = view.color.pixels.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect();
-            let (ssim, _) = crate::loss::ssim::ssim(&clamped, &target, view.color.width, view.color.height, None);
-            (psnr(&clamped, &view.color), ssim as f64)
+            let (ssim, _) = crate::loss::ssim::ssim(render, &target, view.color.width, view.color.height, None);
+            (psnr(render, &view.color), ssim as f64)
         })
         .collect();
     let n = scores.len() as f64;
     Some((scores.iter().map(|s| s.0).sum::<f64>() / n, scores.iter().map(|s| s.1).sum::<f64>() / n))
+}
+
+/// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).
+pub fn view_metrics(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Option<(f64, f64)> {
+    score_renders(&render_views(params, views, renderer), views)
 }

@@ -104,7 +104,6 @@ pub fn archive_view(current: Res<CurrentFrame>, mut archive: ResMut<ViewArchive>
 struct InstanceGaussians {
     voted: Vec<(Vec3, bounds::VoxelSupport)>,
     color_sum: Vec3,
-    count: u32,
 }
 
 /// A node before it is written to the world.
@@ -257,7 +256,6 @@ pub fn build_scene_graph(
         let entry = by_instance.entry(of.0).or_default();
         entry.voted.push((mean.0, support));
         entry.color_sum += rgb_from_sh0(sh0.0).clamp(Vec3::ZERO, Vec3::ONE);
-        entry.count += 1;
     }
     let supported: HashMap<Entity, Vec<Vec3>> = by_instance
         .iter()
@@ -313,7 +311,7 @@ pub fn build_scene_graph(
                     id: id.0,
                     best_frame,
                     perceived,
-                    mean_color: (owned.color_sum / owned.count.max(1) as f32).to_array(),
+                    mean_color: (owned.color_sum / owned.voted.len().max(1) as f32).to_array(),
                     size: (max - min).to_array(),
                     masked,
                 };
