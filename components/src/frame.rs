@@ -49,6 +49,13 @@ impl Intrinsics {
     }
 }
 
+/// `640×480, fx 525, fy 525, cx 319.5, cy 239.5`: what error messages show.
+impl std::fmt::Display for Intrinsics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}×{}, fx {}, fy {}, cx {}, cy {}", self.width, self.height, self.fx, self.fy, self.cx, self.cy)
+    }
+}
+
 /// A posed RGB-D frame.
 #[derive(Clone, Debug)]
 pub struct Frame {

@@ -14,6 +14,7 @@ pub mod keyframe;
 pub mod messages;
 pub mod splat;
 pub mod stage;
+pub mod textfile;
 pub mod timing;
 pub mod voxel;
 
