@@ -43,10 +43,9 @@ pub fn probe_depth(current: Res<CurrentFrame>, mut log: ResMut<DepthProbeLog>) {
 fn main() -> anyhow::Result<()> {
     let source =
         std::env::args().nth(1).ok_or_else(|| anyhow::anyhow!("usage: depth_probe_plugin <recording folder>"))?;
-    let config = Config::default();
-    let mut engine = Engine::new(config.clone());
+    let mut engine = Engine::new(Config::default());
     engine.add_plugin(DepthProbePlugin);
-    let options = RunOptions { source: source.into(), config, rerun: None, out: None, progress: true, renders: false };
+    let options = RunOptions { progress: true, ..RunOptions::new(source) };
     let report = replay(&mut engine, &options)?;
     for (index, mean, valid) in &engine.world.resource::<DepthProbeLog>().frames {
         println!("frame {index:5}: mean depth {mean:.3} m over {:.1} % valid pixels", valid * 100.0);

@@ -448,6 +448,33 @@ impl Engine {
         }
         Ok(frames)
     }
+
+    /// Runs frames until the feed ends or `stop` is set (checked before each frame, so the frame in
+    /// progress completes); calls `on_frame` after each.
+    pub fn run_feed_until(
+        &mut self,
+        stop: &std::sync::atomic::AtomicBool,
+        mut on_frame: impl FnMut(&Engine),
+    ) -> Result<FeedEnd, EngineError> {
+        loop {
+            if stop.load(std::sync::atomic::Ordering::Relaxed) {
+                return Ok(FeedEnd::Stopped);
+            }
+            if !self.step()? {
+                return Ok(FeedEnd::Ended);
+            }
+            on_frame(self);
+        }
+    }
+}
+
+/// How [`Engine::run_feed_until`] returned.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum FeedEnd {
+    /// The feed had no frame left (the session's final step ran).
+    Ended,
+    /// The stop flag was set first.
+    Stopped,
 }
 
 fn order_names(order: &[Stage]) -> String {

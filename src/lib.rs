@@ -6,16 +6,20 @@
 
 pub mod atomic;
 pub mod engine;
+pub mod failpoint;
 pub mod graph;
 #[cfg(feature = "rerun")]
 pub mod logging;
 pub mod metrics;
 pub mod oracle;
+pub mod outputs;
 pub mod run;
 pub mod scenario;
 pub mod semseg;
 pub mod sequence;
 pub mod sources;
+#[cfg(feature = "rerun")]
+pub mod viewer_sink;
 pub mod vlm;
 
 pub use dgsg_components as components;

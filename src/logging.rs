@@ -15,6 +15,7 @@
 //! Glam types are not passed to rerun (it links another glam version): only arrays.
 
 use bevy_ecs::prelude::*;
+use dgsg_components::config::{ColorBy, GaussianGlyph};
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::{CurrentFrame, Frame, Observation, Stage};
 use rerun::RecordingStream;
@@ -30,43 +31,164 @@ pub struct RerunLog {
     pub stream: RecordingStream,
 }
 
-/// Opens the sink and adds the logging system to the Log stage.
-pub fn install(engine: &mut Engine, sink: &RerunSink, recording_name: &str) -> anyhow::Result<()> {
+/// Where the stream goes, kept for closing it.
+#[derive(Resource, Debug)]
+enum RecordingSink {
+    /// Written to `temp` beside `path`, renamed over it when the run ends well.
+    File { temp: std::path::PathBuf, path: std::path::PathBuf },
+    /// A viewer or server, through [`crate::viewer_sink::DetachedViewerSink`].
+    Viewer { url: String, dropped: std::sync::Arc<std::sync::atomic::AtomicU64> },
+}
+
+/// How long to wait for a viewer to accept a connection before the run starts.
+const VIEWER_CONNECT_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// Opens the sink and adds the logging systems to the Log stage. A `save:` recording is written to
+/// `save_path` (the sink's path, or its place inside the staged output folder) through a temporary file
+/// beside it. A viewer that does not answer is an error now, not a hang at the end of the run.
+pub fn install(
+    engine: &mut Engine,
+    sink: &RerunSink,
+    recording_name: &str,
+    save_path: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
     let builder = rerun::RecordingStreamBuilder::new("dgsg").recording_name(recording_name.to_string());
-    let stream = match sink {
-        RerunSink::Save(path) => {
+    let (stream, kept) = match sink {
+        RerunSink::Save(requested) => {
+            let path = save_path.unwrap_or(requested).to_path_buf();
             if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-                std::fs::create_dir_all(parent)?;
+                std::fs::create_dir_all(parent)
+                    .map_err(|e| anyhow::anyhow!("--rerun save:{}: cannot create {}: {e}", requested.display(), parent.display()))?;
             }
-            builder.save(path).map_err(|e| anyhow::anyhow!("cannot write Rerun recording {}: {e}", path.display()))?
+            if path.is_dir() {
+                anyhow::bail!("--rerun save:{}: is a folder; name a .rrd file", requested.display());
+            }
+            crate::atomic::clean_leftovers_logged(&path);
+            let temp = crate::atomic::sibling(&path, crate::atomic::TMP);
+            let stream = builder
+                .save(&temp)
+                .map_err(|e| anyhow::anyhow!("cannot write Rerun recording {}: {e}", temp.display()))?;
+            (stream, RecordingSink::File { temp, path })
         }
-        RerunSink::Spawn => builder.spawn().map_err(|e| anyhow::anyhow!("cannot spawn the Rerun viewer: {e}"))?,
+        RerunSink::Spawn => {
+            let options = rerun::SpawnOptions::default();
+            rerun::spawn(&options).map_err(|e| anyhow::anyhow!("cannot spawn the Rerun viewer: {e}"))?;
+            let url = format!("rerun+http://{}/proxy", options.connect_addr());
+            viewer_stream(builder, &url)?
+        }
         RerunSink::Connect(url) => {
             let url =
                 url.clone().unwrap_or_else(|| format!("rerun+http://127.0.0.1:{}/proxy", rerun::DEFAULT_SERVER_PORT));
-            builder
-                .connect_grpc_opts(url.clone())
-                .map_err(|e| anyhow::anyhow!("cannot connect to Rerun at {url}: {e}"))?
+            probe_viewer(&url, VIEWER_CONNECT_TIMEOUT)?;
+            viewer_stream(builder, &url)?
         }
     };
     stream.log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP())?;
     engine.insert_resource(RerunLog { stream });
+    engine.insert_resource(kept);
     engine.add_default_system("log_frame", Stage::Log, log_frame);
     engine.add_default_system("log_map", Stage::Log, log_map);
     engine.add_default_system("log_graph", Stage::Log, log_graph);
     Ok(())
 }
 
-/// Flushes and closes the recording, so a saved file gets its footer.
-pub fn finish(engine: &mut Engine) -> anyhow::Result<()> {
-    if engine.world.contains_resource::<RerunLog>() {
-        log_map_now(&mut engine.world)?;
+/// A stream to the viewer at `url` that never blocks the run (see [`crate::viewer_sink`]).
+fn viewer_stream(
+    builder: rerun::RecordingStreamBuilder,
+    url: &str,
+) -> anyhow::Result<(RecordingStream, RecordingSink)> {
+    let sink = crate::viewer_sink::DetachedViewerSink::new(url)?;
+    let dropped = sink.dropped_counter();
+    let stream = builder.buffered().map_err(|e| anyhow::anyhow!("cannot start a Rerun recording: {e}"))?;
+    stream.set_sink(Box::new(sink));
+    Ok((stream, RecordingSink::Viewer { url: url.to_string(), dropped }))
+}
+
+/// The host and port of a Rerun gRPC URL (`rerun+http://HOST:PORT/proxy`, `rerun+https://…`,
+/// `rerun://…`); the port defaults to Rerun's.
+pub fn viewer_address(url: &str) -> Option<(String, u16)> {
+    let rest = url.split_once("://")?.1;
+    let authority = rest.split('/').next()?;
+    let authority = authority.rsplit('@').next()?;
+    if let Some(v6) = authority.strip_prefix('[') {
+        let (host, after) = v6.split_once(']')?;
+        let port = after.strip_prefix(':').map(str::parse).transpose().ok()?;
+        return Some((host.to_string(), port.unwrap_or(rerun::DEFAULT_SERVER_PORT)));
     }
-    if let Some(log) = engine.world.remove_resource::<RerunLog>() {
-        log.stream.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the Rerun recording: {e}"))?;
-        log.stream.disconnect();
+    match authority.rsplit_once(':') {
+        Some((host, port)) => Some((host.to_string(), port.parse().ok()?)),
+        None if !authority.is_empty() => Some((authority.to_string(), rerun::DEFAULT_SERVER_PORT)),
+        None => None,
     }
-    Ok(())
+}
+
+/// Fails unless something accepts TCP connections at the viewer's address within `timeout`: Rerun's
+/// client would otherwise retry forever and block the end of the run.
+fn probe_viewer(url: &str, timeout: std::time::Duration) -> anyhow::Result<()> {
+    use std::net::ToSocketAddrs;
+    let Some((host, port)) = viewer_address(url) else {
+        anyhow::bail!("--rerun connect:{url}: expected a URL like rerun+http://127.0.0.1:9876/proxy");
+    };
+    let addresses: Vec<std::net::SocketAddr> = (host.as_str(), port)
+        .to_socket_addrs()
+        .map_err(|e| anyhow::anyhow!("--rerun connect:{url}: cannot resolve {host}: {e}"))?
+        .collect();
+    let mut last = None;
+    for address in &addresses {
+        match std::net::TcpStream::connect_timeout(address, timeout) {
+            Ok(_) => return Ok(()),
+            Err(e) => last = Some(e),
+        }
+    }
+    let why = last.map_or_else(|| "no address".to_string(), |e| e.to_string());
+    anyhow::bail!(
+        "no Rerun viewer answers at {url} ({why}); start one (`rerun`), or save the recording with --rerun save:FILE.rrd"
+    )
+}
+
+/// Closes the recording. A saved one gets its footer and is renamed over its path when `whole` (the run
+/// finished, or was stopped on request); otherwise it is kept beside it as `NAME.incomplete.rrd`, so an
+/// earlier good recording is not replaced by a fragment. A viewer gets at most
+/// [`crate::viewer_sink::FLUSH_TIMEOUT`].
+/// Returns where a saved recording went.
+pub fn finish(engine: &mut Engine, whole: bool) -> anyhow::Result<Option<std::path::PathBuf>> {
+    if engine.world.contains_resource::<RerunLog>()
+        && let Err(e) = log_map_now(&mut engine.world)
+    {
+        tracing::warn!("Rerun map logging failed at the end of the run: {e}");
+    }
+    let sink = engine.world.remove_resource::<RecordingSink>();
+    let Some(log) = engine.world.remove_resource::<RerunLog>() else {
+        return Ok(None);
+    };
+    match sink {
+        Some(RecordingSink::File { temp, path }) => {
+            log.stream.flush_blocking().map_err(|e| anyhow::anyhow!("flushing the Rerun recording: {e}"))?;
+            // Dropping the file sink writes the footer.
+            log.stream.disconnect();
+            drop(log);
+            let destination = if whole { path } else { crate::outputs::incomplete_recording_path(&path) };
+            std::fs::rename(&temp, &destination)
+                .map_err(|e| anyhow::anyhow!("moving the Rerun recording {} to {}: {e}", temp.display(), destination.display()))?;
+            if !whole {
+                tracing::warn!("the incomplete run's recording is kept as {}", destination.display());
+            }
+            Ok(Some(destination))
+        }
+        Some(RecordingSink::Viewer { url, dropped }) => {
+            if let Err(e) = log.stream.flush_with_timeout(crate::viewer_sink::FLUSH_TIMEOUT) {
+                tracing::warn!("the Rerun viewer at {url} did not take the end of the stream ({e}); it may be incomplete");
+            }
+            let dropped = dropped.load(std::sync::atomic::Ordering::Relaxed);
+            if dropped > 0 {
+                tracing::warn!("{dropped} Rerun messages were dropped because the viewer at {url} did not keep up");
+            }
+            // Never blocks: the viewer sink's thread is detached.
+            drop(log);
+            Ok(None)
+        }
+        None => Ok(None),
+    }
 }
 
 /// The `frame` timeline counts frames over all sessions of a run (a revisit's frames follow the mapping
@@ -222,9 +344,9 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
             continue;
         }
         let instance = of.and_then(|o| id_of.get(&o.0)).copied();
-        let color = match (config.color_by.as_str(), instance) {
-            ("instance", Some(id)) => palette_color(id),
-            ("instance", None) => [128, 128, 128],
+        let color = match (config.color_by, instance) {
+            (ColorBy::Instance, Some(id)) => palette_color(id),
+            (ColorBy::Instance, None) => [128, 128, 128],
             _ => rgb_from_sh0(sh0.0).clamp(glam::Vec3::ZERO, glam::Vec3::ONE).to_array().map(|c| (c * 255.0) as u8),
         };
         let p = mean.0.to_array();
@@ -241,7 +363,7 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
         quats.push(rerun::Quaternion::from_xyzw([q.x, q.y, q.z, q.w]));
         colors.push(rerun::Color::from_rgb(color[0], color[1], color[2]));
     }
-    if config.gaussians == "ellipsoids" {
+    if config.gaussians == GaussianGlyph::Ellipsoids {
         rec.log(
             "world/map/gaussians",
             &rerun::Ellipsoids3D::from_centers_and_half_sizes(centers, half_sizes)

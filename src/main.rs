@@ -3,9 +3,12 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use dgsg::engine::Engine;
-use dgsg::run::{RerunSink, RunOptions, replay};
+use dgsg::run::{IncompleteRun, RerunSink, RunOptions, replay};
 use dgsg_components::Config;
+use dgsg_components::config::PerceptionKind;
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(Parser)]
 #[command(name = "dgsg", version, about = "Dynamic 3D Gaussian scene graphs from RGB-D streams (DGSG-Mind)")]
@@ -82,6 +85,9 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<Config> {
     })
 }
 
+/// Exit status of a run stopped by Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention).
+const EXIT_INTERRUPTED: u8 = 130;
+
 fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -94,9 +100,30 @@ fn main() -> std::process::ExitCode {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
-            std::process::ExitCode::FAILURE
+            match e.downcast_ref::<IncompleteRun>() {
+                Some(incomplete) if incomplete.interrupted => std::process::ExitCode::from(EXIT_INTERRUPTED),
+                _ => std::process::ExitCode::FAILURE,
+            }
         }
     }
+}
+
+/// A flag that the first Ctrl-C (or SIGTERM) sets, so the run ends after its current frame and writes
+/// what it computed; a second one ends the process at once.
+fn stop_on_interrupt() -> Arc<AtomicBool> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    let installed = ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            eprintln!("interrupted again: stopping now, the outputs of this run are not written");
+            std::process::exit(i32::from(EXIT_INTERRUPTED));
+        }
+        eprintln!("interrupted: finishing the current frame, then writing what was computed (interrupt again to stop now)");
+    });
+    if let Err(e) = installed {
+        tracing::warn!("Ctrl-C will stop the run without writing its outputs: {e}");
+    }
+    stop
 }
 
 fn run_cli(cli: Cli) -> anyhow::Result<()> {
@@ -129,14 +156,12 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Run { source, config, rerun, out, quiet, ablate_mask_iou, renders } => {
+            if renders && out.is_none() {
+                anyhow::bail!("--renders writes into the output folder: give --out DIR too");
+            }
             let mut config = load_config(config.as_ref())?;
             if ablate_mask_iou {
                 config.association.lambda_iou = 0.0;
-            }
-            if config.perception.backend == "onnx" {
-                anyhow::bail!(
-                    "perception.backend = \"onnx\" is not available yet in this build; use \"oracle\" or \"none\""
-                );
             }
             // A scenario file replays its generated sequence, rendered once per file content.
             let source = if source.extension().is_some_and(|e| e == "toml") {
@@ -145,9 +170,10 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 source
             };
             let mut engine = Engine::new(config.clone());
-            let backend = config.perception.backend.as_str();
-            let oracle = matches!(backend, "auto" | "oracle") && dgsg::oracle::install_oracle(&mut engine, &source)?;
-            if backend == "oracle" && !oracle {
+            let backend = config.perception.backend;
+            let oracle = matches!(backend, PerceptionKind::Auto | PerceptionKind::Oracle)
+                && dgsg::oracle::install_oracle(&mut engine, &source)?;
+            if backend == PerceptionKind::Oracle && !oracle {
                 anyhow::bail!(
                     "perception.backend = \"oracle\" needs a dgsg sequence with ground-truth instance images; {} has none",
                     source.display()
@@ -155,18 +181,42 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             dgsg::vlm::install_captioner(&mut engine)
                 .context("setting up the VLM captioner (see [vlm] in the config)")?;
-            let options =
-                RunOptions { source: source.clone(), config, rerun, out: out.clone(), progress: !quiet, renders };
-            let report = replay(&mut engine, &options).with_context(|| format!("replaying {}", source.display()))?;
-            println!("{}", report.timings.table());
-            println!("{}", report.metrics.table());
-            if report.skipped > 0 {
-                println!("{} frames skipped (see run.json for reasons)", report.skipped);
-            }
-            if let Some(out) = out {
-                println!("wrote {}", out.join("run.json").display());
-            }
+            let options = RunOptions {
+                source: source.clone(),
+                rerun,
+                out: out.clone(),
+                progress: !quiet,
+                renders,
+                stop: Some(stop_on_interrupt()),
+            };
+            let report = match replay(&mut engine, &options) {
+                Ok(report) => report,
+                Err(e) => {
+                    if let Some(incomplete) = e.downcast_ref::<IncompleteRun>() {
+                        print_report(&incomplete.report, out.as_deref());
+                        if let Some(out) = &out {
+                            println!("the outputs in {} hold what was computed, marked incomplete", out.display());
+                        }
+                    }
+                    return Err(e).with_context(|| format!("replaying {}", source.display()));
+                }
+            };
+            print_report(&report, out.as_deref());
             Ok(())
         }
+    }
+}
+
+fn print_report(report: &dgsg::run::RunReport, out: Option<&std::path::Path>) {
+    println!("{}", report.timings.table());
+    println!("{}", report.metrics.table());
+    if report.skipped > 0 {
+        println!("{} frames skipped (see run.json for reasons)", report.skipped);
+    }
+    if let Some(recording) = &report.recording {
+        println!("wrote {recording}");
+    }
+    if let Some(out) = out {
+        println!("wrote {}", out.join(dgsg::outputs::RUN_FILE).display());
     }
 }

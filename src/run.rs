@@ -4,11 +4,14 @@
 use anyhow::Context;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::timing::{StageTimings, TimingSummary};
-use dgsg_components::{Config, SessionMode};
+use dgsg_components::SessionMode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 
-use crate::engine::Engine;
+use crate::engine::{Engine, FeedEnd};
+use crate::outputs::RunOutputs;
 use crate::sources::{self, spawn_reader};
 
 /// Where the Log stage sends its recording.
@@ -42,14 +45,26 @@ impl std::str::FromStr for RerunSink {
     }
 }
 
+/// What `dgsg run` replays and where its outputs go. The configuration is the engine's
+/// ([`Engine::config`]): one source of truth.
+#[derive(Clone, Debug, Default)]
 pub struct RunOptions {
     pub source: PathBuf,
-    pub config: Config,
     pub rerun: Option<RerunSink>,
+    /// The output folder: run.json, metrics.json, graph.json (and renders/), written as one unit.
     pub out: Option<PathBuf>,
     pub progress: bool,
     /// Write the held-out views (ground truth | render | error) as PNGs into `out/renders/`.
     pub renders: bool,
+    /// Set (by a Ctrl-C handler, say) to stop after the current frame and write what was computed.
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+impl RunOptions {
+    /// Replays `source` with no outputs, no Rerun and no progress bar.
+    pub fn new(source: impl Into<PathBuf>) -> Self {
+        Self { source: source.into(), ..Default::default() }
+    }
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -60,12 +75,20 @@ pub struct SessionReport {
     pub frames: usize,
     pub skipped: usize,
     pub skip_reasons: Vec<String>,
+    /// Whether the session's feed ran to its end.
+    pub complete: bool,
 }
 
 /// What `run.json` holds.
 #[derive(Clone, Debug, Serialize)]
 pub struct RunReport {
+    pub format: &'static str,
+    pub version: u32,
     pub source: String,
+    /// Every session ran to its end. When not, `error` says why, and the other outputs hold what was
+    /// computed up to there.
+    pub complete: bool,
+    pub error: Option<String>,
     pub frames: usize,
     pub skipped: usize,
     pub sessions: Vec<SessionReport>,
@@ -73,20 +96,63 @@ pub struct RunReport {
     pub config_hash: String,
     pub plugins: Vec<String>,
     pub dgsg_version: &'static str,
+    /// Where the Rerun recording was saved, when it was.
+    pub recording: Option<String>,
     /// Written to `metrics.json`, not to `run.json`.
     #[serde(skip)]
     pub metrics: crate::metrics::Metrics,
 }
 
+/// `run.json`'s version.
+pub const RUN_VERSION: u32 = 1;
+
+/// A run that stopped before its end (a source error, an interrupt). Its outputs were written, marked
+/// incomplete; `report` is what they hold.
+#[derive(Debug, thiserror::Error)]
+#[error("{error}")]
+pub struct IncompleteRun {
+    pub error: String,
+    pub report: Box<RunReport>,
+    /// Whether the run was stopped on request (`RunOptions::stop`) rather than by an error.
+    pub interrupted: bool,
+}
+
+/// Why a replay stopped early.
+enum Stop {
+    Failed(String),
+    Interrupted,
+}
+
+impl Stop {
+    fn message(&self) -> String {
+        match self {
+            Stop::Failed(e) => e.clone(),
+            Stop::Interrupted => "interrupted: stopped on request before the end of the recording".into(),
+        }
+    }
+}
+
 /// Replays every session of `options.source` through `engine`, which the caller has set up (plug-ins,
 /// backends). Sessions run in their recorded order, each in its own mode's schedule.
+///
+/// Bad input is refused before the replay (the source, the output folder, the recording path). A source
+/// error or a stop request mid-run ends the replay; what was computed up to there is still written, marked
+/// incomplete in run.json, and the call returns an [`IncompleteRun`] error.
 pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunReport> {
     let config = engine.config().clone();
     let sessions = sources::open(&options.source, &config.source)?;
+    if options.renders && options.out.is_none() {
+        anyhow::bail!("--renders writes into the output folder: give --out DIR too");
+    }
+    let outputs = options.out.as_deref().map(RunOutputs::prepare).transpose()?;
+    let recording = match &options.rerun {
+        Some(RerunSink::Save(path)) => Some(recording_path(path, outputs.as_ref())?),
+        _ => None,
+    };
     #[cfg(feature = "rerun")]
     if let Some(sink) = &options.rerun {
         let name = options.source.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        crate::logging::install(engine, sink, &name)?;
+        crate::logging::install(engine, sink, &name, recording.as_deref())?;
     }
     #[cfg(not(feature = "rerun"))]
     if options.rerun.is_some() {
@@ -101,12 +167,17 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             options.source.display()
         );
     }
-    let mut reports = Vec::new();
     let scene = load_scene(&options.source)?;
+    let renders = outputs.as_ref().filter(|_| options.renders).map(|o| o.dir().join(crate::outputs::RENDERS_DIR));
+
+    let mut reports = Vec::new();
     // Reconstruction, segmentation and instance metrics describe the map the mapping session built,
     // against that session's ground truth, so they are taken when it ends: a later session changes the
     // scene (and, before change detection, the map) and would be scored against the wrong truth.
     let mut session_metrics = None;
+    let mut stop = None;
+    let never = AtomicBool::new(false);
+    let stop_flag = options.stop.as_deref().unwrap_or(&never);
     let total: usize = sessions.iter().map(|s| s.source.len()).sum();
     let bar = progress_bar(options.progress, total);
     for session in sessions {
@@ -117,37 +188,56 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         let reader = spawn_reader(session.source, &config.source);
         engine.set_mode(session.mode);
         engine.attach_feed(reader.feed);
-        let result = engine.run_feed(|_| bar.inc(1));
+        let result = engine.run_feed_until(stop_flag, |_| bar.inc(1));
         // Dropping the feed first lets a reader blocked on a full channel see the hang-up and exit.
         engine.world.remove_resource::<dgsg_components::FrameFeed>();
         let _ = reader.handle.join();
-        result.with_context(|| format!("session {} of {}", session.name, options.source.display()))?;
         let after = engine.world.resource::<FeedStatus>().clone();
+        let ended = matches!(result, Ok(FeedEnd::Ended));
         reports.push(SessionReport {
-            name: session.name,
+            name: session.name.clone(),
             mode: session.mode,
             source: describe,
             frames: after.frames - before.frames,
             skipped: after.skipped - before.skipped,
             skip_reasons: after.skip_reasons[before.skip_reasons.len()..].to_vec(),
+            complete: ended,
         });
+        match result {
+            Ok(FeedEnd::Ended) => {}
+            Ok(FeedEnd::Stopped) => stop = Some(Stop::Interrupted),
+            Err(e) => {
+                stop = Some(Stop::Failed(format!("session {} of {}: {e}", session.name, options.source.display())))
+            }
+        }
+        // The mapping metrics are taken when the mapping session ends, or, when it stops early, of what
+        // it mapped.
         if session_metrics.is_none() && reports.len() == 1 && reports[0].mode == SessionMode::Mapping {
-            let renders = options.out.as_ref().filter(|_| options.renders).map(|o| o.join("renders"));
-            let name = reports[0].name.clone();
-            session_metrics = Some(crate::metrics::collect_mapping(
+            match crate::metrics::collect_mapping(
                 engine,
-                &name,
+                &session.name,
                 &options.source,
                 scene.as_ref(),
                 renders.as_deref(),
-            )?);
+            ) {
+                Ok(m) => session_metrics = Some(m),
+                Err(e) => stop = stop.or(Some(Stop::Failed(format!("mapping metrics: {e:#}")))),
+            }
+        }
+        if stop.is_some() {
+            break;
         }
     }
     bar.finish_and_clear();
-    #[cfg(feature = "rerun")]
-    crate::logging::finish(engine)?;
+    if let Some(stop) = &stop {
+        tracing::warn!("the run stopped early ({}); writing what was computed, marked incomplete", stop.message());
+    }
     let mut report = RunReport {
+        format: crate::outputs::RUN_FORMAT,
+        version: RUN_VERSION,
         source: options.source.display().to_string(),
+        complete: stop.is_none(),
+        error: stop.as_ref().map(Stop::message),
         frames: reports.iter().map(|r| r.frames).sum(),
         skipped: reports.iter().map(|r| r.skipped).sum(),
         sessions: reports,
@@ -155,18 +245,82 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         config_hash: config.hash_hex(),
         plugins: engine.plugins().to_vec(),
         dgsg_version: env!("CARGO_PKG_VERSION"),
+        recording: None,
         metrics: Default::default(),
     };
     let mut metrics = session_metrics.unwrap_or_default();
     metrics.extend(crate::metrics::collect_run(engine, &report));
     report.metrics = metrics;
-    if let Some(out) = &options.out {
-        write_run_json(out, &report)?;
-        crate::graph::GraphDocument::from_world(&mut engine.world).write(&out.join(crate::graph::GRAPH_FILE))?;
-        crate::metrics::write(out, &report.metrics)
-            .with_context(|| format!("writing {}", out.join("metrics.json").display()))?;
+    // An interrupt is a deliberate stop: its recording replaces an earlier one, as a finished run's does.
+    // After an error the earlier recording stays and this one is kept beside it.
+    let recording_whole = !matches!(stop, Some(Stop::Failed(_)));
+    report.recording = recording.as_ref().map(|r| {
+        let shown = outputs.as_ref().and_then(|o| unstaged(o, r)).unwrap_or_else(|| r.clone());
+        let shown = if recording_whole { shown } else { crate::outputs::incomplete_recording_path(&shown) };
+        shown.display().to_string()
+    });
+    if let Some(outputs) = &outputs {
+        write_outputs(engine, outputs.dir(), &report)?;
     }
-    Ok(report)
+    // The outputs first, then the recording: a viewer that does not take the stream must not cost them.
+    // A recording saved inside the output folder is part of the unit, so it is closed before the swap.
+    let recording_inside = recording.as_ref().is_some_and(|r| outputs.as_ref().is_some_and(|o| r.starts_with(o.dir())));
+    if recording_inside {
+        finish_logging(engine, recording_whole)?;
+    }
+    if let Some(outputs) = outputs {
+        outputs.commit()?;
+    }
+    if !recording_inside {
+        finish_logging(engine, recording_whole)?;
+    }
+    match stop {
+        None => Ok(report),
+        Some(stop) => {
+            let interrupted = matches!(stop, Stop::Interrupted);
+            Err(IncompleteRun { error: stop.message(), report: Box::new(report), interrupted }.into())
+        }
+    }
+}
+
+#[cfg_attr(not(feature = "rerun"), allow(unused_variables))]
+fn finish_logging(engine: &mut Engine, whole: bool) -> anyhow::Result<()> {
+    #[cfg(feature = "rerun")]
+    crate::logging::finish(engine, whole)?;
+    Ok(())
+}
+
+/// Where a `save:` recording is written: inside the output folder it goes into the staged unit (and must
+/// not take the name of another output), elsewhere where the user said.
+fn recording_path(path: &Path, outputs: Option<&RunOutputs>) -> anyhow::Result<PathBuf> {
+    let Some(outputs) = outputs else { return Ok(path.to_path_buf()) };
+    let Some(staged) = outputs.staged_path(path) else { return Ok(path.to_path_buf()) };
+    let inside = staged.strip_prefix(outputs.dir()).unwrap_or(&staged);
+    let clashes = inside.components().next().is_some_and(|first| {
+        crate::outputs::RUN_ENTRIES.iter().any(|entry| first.as_os_str() == std::ffi::OsStr::new(entry))
+    });
+    if clashes {
+        anyhow::bail!(
+            "--rerun save:{} would overwrite the run output {} in --out {}; save the recording under another name",
+            path.display(),
+            inside.display(),
+            outputs.target().display()
+        );
+    }
+    Ok(staged)
+}
+
+/// A staged path as it will be named once the outputs are committed.
+fn unstaged(outputs: &RunOutputs, path: &Path) -> Option<PathBuf> {
+    path.strip_prefix(outputs.dir()).ok().map(|inside| outputs.target().join(inside))
+}
+
+/// run.json, graph.json and metrics.json into `dir`.
+fn write_outputs(engine: &mut Engine, dir: &Path, report: &RunReport) -> anyhow::Result<()> {
+    write_run_json(dir, report)?;
+    crate::graph::GraphDocument::from_world(&mut engine.world).write(&dir.join(crate::graph::GRAPH_FILE))?;
+    crate::metrics::write(dir, &report.metrics)
+        .with_context(|| format!("writing {}", dir.join(crate::outputs::METRICS_FILE).display()))
 }
 
 /// The ground truth of a native sequence, when it has one.
@@ -186,7 +340,7 @@ pub fn load_scene(source: &Path) -> anyhow::Result<Option<crate::sequence::Scene
 
 pub fn write_run_json(out: &Path, report: &RunReport) -> anyhow::Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("creating output folder {}", out.display()))?;
-    let path = out.join("run.json");
+    let path = out.join(crate::outputs::RUN_FILE);
     crate::atomic::write_json_atomic(&path, report).with_context(|| format!("writing {}", path.display()))
 }
 

@@ -48,10 +48,9 @@ impl Plugin for TraceEveryStage {
 fn replay_native(engine: &mut Engine, n_map: usize, n_revisit: usize) -> dgsg::run::RunReport {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), n_map, n_revisit);
-    let config = engine.config().clone();
     replay(
         engine,
-        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+        &RunOptions::new(dir.path()),
     )
     .unwrap()
 }
@@ -212,10 +211,9 @@ fn a_source_failure_stops_the_run_with_its_message() {
     write_native(dir.path(), 3, 0);
     std::fs::remove_file(dgsg::sequence::frame_paths(&dir.path().join("sessions/map"), 2).depth).unwrap();
     let mut engine = Engine::new(fixture_config());
-    let config = engine.config().clone();
     let err = replay(
         &mut engine,
-        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+        &RunOptions::new(dir.path()),
     )
     .err()
     .unwrap();
@@ -229,10 +227,9 @@ fn skipped_frames_are_counted_in_the_report() {
     write_native(dir.path(), 4, 0);
     replace_line(&dir.path().join("sessions/map/poses.txt"), 3, "1 0.033 nan 0 0 0 0 0 1");
     let mut engine = Engine::new(fixture_config());
-    let config = engine.config().clone();
     let report = replay(
         &mut engine,
-        &RunOptions { source: dir.path().into(), config, rerun: None, out: None, progress: false, renders: false },
+        &RunOptions::new(dir.path()),
     )
     .unwrap();
     assert_eq!((report.frames, report.skipped), (3, 1));

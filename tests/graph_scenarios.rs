@@ -15,14 +15,7 @@ fn graph_matches_ground_truth(name: &str) {
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     let out = dir.path().join("run");
-    let options = dgsg::run::RunOptions {
-        source: seq.clone(),
-        config,
-        rerun: None,
-        out: Some(out.clone()),
-        progress: false,
-        renders: false,
-    };
+    let options = dgsg::run::RunOptions { out: Some(out.clone()), ..dgsg::run::RunOptions::new(seq.clone()) };
     let report = dgsg::run::replay(&mut engine, &options).unwrap();
     let m = &report.metrics;
     let get =

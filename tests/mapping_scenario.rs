@@ -18,7 +18,7 @@ fn replay_metrics(seq: &Path, config: Config) -> dgsg::metrics::Metrics {
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
     let options =
-        dgsg::run::RunOptions { source: seq.into(), config, rerun: None, out: None, progress: false, renders: false };
+        dgsg::run::RunOptions::new(seq);
     dgsg::run::replay(&mut engine, &options).unwrap().metrics
 }
 

@@ -55,8 +55,7 @@ fn back_projection_lands_in_the_analytic_voxels() {
 }
 
 fn run(engine: &mut Engine, dir: &std::path::Path) {
-    let config = engine.config().clone();
-    replay(engine, &RunOptions { source: dir.into(), config, rerun: None, out: None, progress: false, renders: false })
+    replay(engine, &RunOptions::new(dir))
         .unwrap();
 }
 

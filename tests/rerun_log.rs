@@ -51,15 +51,7 @@ fn record(path: &Path, config: dgsg_components::Config) {
     write_native(dir.path(), 4, 2);
     let mut engine = Engine::new(config);
     engine.replace_system("perceive", halves).unwrap();
-    let config = engine.config().clone();
-    let options = RunOptions {
-        source: dir.path().into(),
-        config,
-        rerun: Some(RerunSink::Save(path.to_path_buf())),
-        out: None,
-        progress: false,
-        renders: false,
-    };
+    let options = RunOptions { rerun: Some(RerunSink::Save(path.to_path_buf())), ..RunOptions::new(dir.path()) };
     let report = replay(&mut engine, &options).unwrap();
     assert_eq!(report.frames, 6);
 }
@@ -121,8 +113,8 @@ fn gaussians_can_be_logged_as_ellipsoids_coloured_by_instance() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("ellipsoids.rrd");
     let mut config = fixture_config();
-    config.log.gaussians = "ellipsoids".into();
-    config.log.color_by = "instance".into();
+    config.log.gaussians = dgsg_components::config::GaussianGlyph::Ellipsoids;
+    config.log.color_by = dgsg_components::config::ColorBy::Instance;
     config.log.map_every = 1;
     record(&rrd, config);
     let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);

@@ -319,7 +319,7 @@ fn the_engine_perceives_a_generated_sequence_through_the_oracle() {
     // Graph runs on every frame (Integrate skips the frames a mapping session holds out).
     engine.add_systems(dgsg_components::Stage::Graph, count_observations);
     let options =
-        dgsg::run::RunOptions { source: dir.clone(), config, rerun: None, out: None, progress: false, renders: false };
+        dgsg::run::RunOptions::new(dir.clone());
     dgsg::run::replay(&mut engine, &options).unwrap();
     let seen = engine.world.resource::<Seen>();
     assert_eq!(seen.frames, 16);

@@ -447,7 +447,7 @@ fn captioner_from_config_follows_graph_captioner() {
     setup();
     let mut config = dgsg_components::Config::default();
     assert_eq!(captioner_from_config(&config, Box::new(OfflineStandIn)).unwrap().name(), "offline");
-    config.graph.captioner = "vlm".into();
+    config.graph.captioner = dgsg_components::config::CaptionerKind::Vlm;
     config.vlm.model = MODEL.into();
     assert_eq!(captioner_from_config(&config, Box::new(OfflineStandIn)).unwrap().name(), format!("vlm:{MODEL}"));
 }
@@ -471,7 +471,7 @@ fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view()
     let seq = common::generate_mapping_session("tiny", dir.path(), false);
 
     let mut config = dgsg_components::Config::default();
-    config.graph.captioner = "vlm".into();
+    config.graph.captioner = dgsg_components::config::CaptionerKind::Vlm;
     config.vlm = server.config();
     // One optimization step per keyframe: this test is about the graph's descriptions, not the map.
     config.keyframe.iterations = 1;
@@ -479,14 +479,7 @@ fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view()
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     assert!(dgsg::vlm::install_captioner(&mut engine).unwrap());
     let out = dir.path().join("run");
-    let options = dgsg::run::RunOptions {
-        source: seq,
-        config,
-        rerun: None,
-        out: Some(out.clone()),
-        progress: false,
-        renders: false,
-    };
+    let options = dgsg::run::RunOptions { out: Some(out.clone()), ..dgsg::run::RunOptions::new(seq) };
     dgsg::run::replay(&mut engine, &options).unwrap();
 
     let doc = dgsg::graph::GraphDocument::read(&out).unwrap();

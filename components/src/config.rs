@@ -1,5 +1,7 @@
-//! Every parameter of the paper, with its default, loadable from TOML. Unknown keys are errors that name
-//! the key, so a typo never silently falls back to a default.
+//! The configuration: one typed section per stage, each parameter with its default (the paper's where it
+//! gives one), loadable from TOML. Unknown keys, unknown choices and out-of-range values are errors that
+//! name the key, so a typo never silently falls back to a default. A section appears with the feature that
+//! reads it: nothing here configures code that does not exist.
 
 use bevy_ecs::resource::Resource;
 use serde::{Deserialize, Serialize};
@@ -9,8 +11,9 @@ use crate::frame::Intrinsics;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("cannot read config {path}: {source}")]
-    Read { path: String, source: std::io::Error },
+    // Not `source`: thiserror would make it the error's source and `{:#}` would print it twice.
+    #[error("cannot read config {path}: {error}")]
+    Read { path: String, error: std::io::Error },
     #[error("invalid config {path}: {message}")]
     Parse { path: String, message: String },
     #[error("invalid config {path}: `{field}` is {value}, expected {expected}")]
@@ -27,13 +30,9 @@ pub struct Config {
     pub loss: LossConfig,
     pub keyframe: KeyframeConfig,
     pub optim: OptimConfig,
-    pub relocalization: RelocalizationConfig,
-    pub change: ChangeConfig,
-    pub refine: RefineConfig,
+    pub raster: RasterConfig,
     pub graph: GraphConfig,
     pub vlm: VlmConfig,
-    pub retrieval: RetrievalConfig,
-    pub lookat: LookAtConfig,
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
     pub log: LogConfig,
@@ -174,57 +173,65 @@ impl Default for OptimConfig {
     }
 }
 
-/// Gaussian-based camera relocalization (Sec. III-E).
+/// The rasterizer's numerical constants, for every stage that renders (the reference 3DGS values).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RelocalizationConfig {
-    pub iterations: u32,
-    /// λ8: pixels with rendered alpha above this enter the loss.
-    pub silhouette: f32,
-    /// λ9: weight of the depth term.
-    pub lambda_depth: f32,
-    pub lr_translation: f32,
-    pub lr_rotation: f32,
+pub struct RasterConfig {
+    /// Gaussians nearer than this to the camera are culled, metres.
+    pub near: f32,
+    /// Added to every 2D covariance's diagonal, px²: a pixel-sized low-pass filter.
+    pub blur: f32,
+    /// Alpha below which a Gaussian is skipped at a pixel (and which sets its screen extent).
+    pub alpha_min: f32,
+    /// Alpha is clamped to this, keeping transmittance invertible in the backward pass.
+    pub alpha_max: f32,
+    /// A pixel stops blending when its transmittance would fall below this.
+    pub transmittance_min: f32,
+    /// The EWA Jacobian's screen-space tangent clamp, as a multiple of the field of view's half-tangent.
+    pub frustum_clamp: f32,
 }
-impl Default for RelocalizationConfig {
+impl Default for RasterConfig {
     fn default() -> Self {
-        Self { iterations: 200, silhouette: 0.98, lambda_depth: 0.5, lr_translation: 2e-3, lr_rotation: 2e-3 }
+        let s = crate::splat::RasterSettings::default();
+        Self {
+            near: s.near,
+            blur: s.blur,
+            alpha_min: s.alpha_min,
+            alpha_max: s.alpha_max,
+            transmittance_min: s.transmittance_min,
+            frustum_clamp: s.frustum_clamp,
+        }
     }
 }
 
-/// Dynamic change detection (Sec. III-E).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ChangeConfig {
-    /// An instance is judged only when more than this fraction of its Gaussians is in the frustum.
-    pub visible_fraction: f32,
-    /// τ_d: depth agreement threshold, metres.
-    pub tau_depth: f32,
-    /// λ10
-    pub w_geo: f32,
-    /// λ11
-    pub w_app: f32,
-    /// λ12
-    pub w_sem: f32,
-    /// δ_change: below this similarity the instance is removed.
-    pub threshold: f32,
-}
-impl Default for ChangeConfig {
-    fn default() -> Self {
-        Self { visible_fraction: 0.5, tau_depth: 0.05, w_geo: 0.2, w_app: 0.4, w_sem: 0.4, threshold: 0.35 }
+impl RasterConfig {
+    pub fn settings(&self) -> crate::splat::RasterSettings {
+        crate::splat::RasterSettings {
+            near: self.near,
+            blur: self.blur,
+            alpha_min: self.alpha_min,
+            alpha_max: self.alpha_max,
+            transmittance_min: self.transmittance_min,
+            frustum_clamp: self.frustum_clamp,
+        }
+    }
+
+    /// Render options with these settings and a black background (the loss compares against images whose
+    /// unobserved pixels carry no colour).
+    pub fn options(&self) -> crate::splat::RenderOptions {
+        crate::splat::RenderOptions { background: [0.0; 3], settings: self.settings() }
     }
 }
 
-/// Localized masked refinement after changes.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RefineConfig {
-    pub iterations: u32,
-}
-impl Default for RefineConfig {
-    fn default() -> Self {
-        Self { iterations: 200 }
-    }
+/// Who writes nodes' captions, categories and roles.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum CaptionerKind {
+    /// Perception's category and the role lexicon.
+    #[default]
+    Offline,
+    /// The OpenAI-compatible endpoint of `[vlm]`, falling back to offline per node on failure.
+    Vlm,
 }
 
 /// Hierarchical scene graph (Sec. III-D).
@@ -237,7 +244,7 @@ pub struct GraphConfig {
     pub every_frames: u32,
     /// Who writes captions, categories and roles: "offline" (perception's category, the role lexicon) or
     /// "vlm" (the OpenAI-compatible endpoint of `[vlm]`, falling back to offline per node on failure).
-    pub captioner: String,
+    pub captioner: CaptionerKind,
     /// Nodes the configured captioner describes at once (requests in flight to a VLM server).
     pub caption_concurrency: u32,
     /// Instances fused from fewer detections get no node: a one-off false positive or fragment of a noisy
@@ -254,14 +261,14 @@ pub struct GraphConfig {
     /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
     /// ("coffee table" → "table"), else it is Ordinary.
-    pub roles: std::collections::BTreeMap<String, String>,
+    pub roles: std::collections::BTreeMap<String, crate::graph::Role>,
 }
 impl Default for GraphConfig {
     fn default() -> Self {
         Self {
             top_k_views: 5,
             every_frames: 10,
-            captioner: "offline".into(),
+            captioner: CaptionerKind::Offline,
             caption_concurrency: 4,
             min_detections: 3,
             min_vote_share: 0.5,
@@ -285,8 +292,9 @@ pub struct VlmConfig {
     /// Name of the environment variable holding the API key (sent as a bearer token; never logged). An
     /// unset variable sends no Authorization header, as local servers expect.
     pub api_key_env: String,
-    /// Seconds for the whole request (connect, send, wait for and read the answer).
-    pub timeout_s: f32,
+    /// Seconds for the whole request (connect, send, wait for and read the answer). f64, so that a value
+    /// too large is reported as written rather than as `inf`.
+    pub timeout_s: f64,
     /// Further attempts after a failed request (timeouts, connection errors, HTTP 429 and 5xx).
     pub retries: u32,
     /// Wait before the first retry, doubled for each further one, in milliseconds.
@@ -307,49 +315,6 @@ impl Default for VlmConfig {
             backoff_ms: 500,
             max_image_bytes: 4 << 20,
             json_retries: 2,
-        }
-    }
-}
-
-/// Candidate retrieval of the 3D Gaussian Mind: up to `max_candidates` nodes with
-/// s ≥ max(min_score, s_max − margin).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RetrievalConfig {
-    pub max_candidates: u32,
-    pub min_score: f32,
-    pub margin: f32,
-}
-impl Default for RetrievalConfig {
-    fn default() -> Self {
-        Self { max_candidates: 5, min_score: 0.2, margin: 0.1 }
-    }
-}
-
-/// LookAtFit, the relation-aware RoI view (supplementary algorithm).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct LookAtConfig {
-    /// Look-at point = w·p_T + (1 − w)·mean(anchors).
-    pub target_weight: f32,
-    /// Start above the best view by max(min_lift, lift_per_radius·ρ).
-    pub min_lift: f32,
-    pub lift_per_radius: f32,
-    pub max_steps: u32,
-    /// Each step moves back by this factor.
-    pub step_back: f32,
-    /// Image margin the projected region must stay inside.
-    pub fit_margin: f32,
-}
-impl Default for LookAtConfig {
-    fn default() -> Self {
-        Self {
-            target_weight: 0.7,
-            min_lift: 0.2,
-            lift_per_radius: 0.35,
-            max_steps: 8,
-            step_back: 1.15,
-            fit_margin: 0.08,
         }
     }
 }
@@ -388,16 +353,44 @@ impl Default for SourceConfig {
 }
 
 /// Which perception backend runs in the Perceive stage.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum PerceptionKind {
+    /// The scenario oracle where the source has ground-truth instance images, else none.
+    #[default]
+    Auto,
+    /// The scenario oracle (an error for sources without ground-truth instance images).
+    Oracle,
+    /// No perception: an uninstanced map.
+    None,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct PerceptionConfig {
-    /// "auto" (the oracle where the source has ground-truth instances, else none), "oracle", "none", "onnx".
-    pub backend: String,
+    pub backend: PerceptionKind,
 }
-impl Default for PerceptionConfig {
-    fn default() -> Self {
-        Self { backend: "auto".to_string() }
-    }
+
+/// How the Log stage draws Gaussians.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GaussianGlyph {
+    /// One coloured point per Gaussian.
+    #[default]
+    Points,
+    /// Their 1σ ellipsoids.
+    Ellipsoids,
+}
+
+/// What colours the logged Gaussians.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum ColorBy {
+    /// The Gaussians' own colours.
+    #[default]
+    Rgb,
+    /// A colour per instance.
+    Instance,
 }
 
 /// What the Log stage sends to Rerun besides the frame.
@@ -407,15 +400,15 @@ pub struct LogConfig {
     /// Log the map (Gaussians, instance boxes, the rendered view) every this many frames; 0 never.
     pub map_every: u32,
     /// "points" (one coloured point per Gaussian) or "ellipsoids" (their 1σ shapes).
-    pub gaussians: String,
+    pub gaussians: GaussianGlyph,
     /// "rgb" (the Gaussians' colours) or "instance" (a colour per instance).
-    pub color_by: String,
+    pub color_by: ColorBy,
     /// Render the map at the camera and log it beside the input image.
     pub render_view: bool,
 }
 impl Default for LogConfig {
     fn default() -> Self {
-        Self { map_every: 5, gaussians: "points".into(), color_by: "rgb".into(), render_view: true }
+        Self { map_every: 5, gaussians: GaussianGlyph::Points, color_by: ColorBy::Rgb, render_view: true }
     }
 }
 
@@ -428,10 +421,11 @@ impl Config {
         Ok(config)
     }
 
+    /// Reads a TOML file; a FIFO, a device or a huge file is refused rather than read.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         let origin = path.display().to_string();
-        let text =
-            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: origin.clone(), source })?;
+        let text = crate::textfile::read_text_file(path, crate::textfile::MAX_SETTINGS_BYTES)
+            .map_err(|error| ConfigError::Read { path: origin.clone(), error })?;
         Self::from_toml_str(&text, &origin)
     }
 
@@ -450,7 +444,8 @@ impl Config {
         format!("{h:016x}")
     }
 
-    /// Checks ranges the TOML types cannot express.
+    /// Checks ranges the TOML types cannot express. Numbers are shown as written where Rust would expand
+    /// them (`1e300`, not 301 digits).
     pub fn validate(&self, origin: &str) -> Result<(), ConfigError> {
         let err = |field: &str, value: String, expected: &str| ConfigError::Value {
             path: origin.to_string(),
@@ -458,19 +453,36 @@ impl Config {
             value,
             expected: expected.to_string(),
         };
-        let positive = [
-            ("voxel.size", self.voxel.size),
-            ("voxel.max_depth", self.voxel.max_depth),
-            ("loss.r_allow", self.loss.r_allow),
-            ("keyframe.translation", self.keyframe.translation),
-            ("keyframe.rotation", self.keyframe.rotation),
-            ("lookat.step_back", self.lookat.step_back),
-            ("optim.epsilon", self.optim.epsilon),
-            ("optim.prune_max_scale", self.optim.prune_max_scale),
+        // (field, value, lowest, highest, why the bounds): a value outside is refused with its field.
+        let ranges: [(&str, f32, f32, f32); 17] = [
+            // Finer than 5 mm is below any depth sensor's noise and multiplies the map 200×; coarser than
+            // 50 cm cannot hold a chair.
+            ("voxel.size", self.voxel.size, 0.005, 0.5),
+            // Beyond 100 m no indoor sensor measures.
+            ("voxel.max_depth", self.voxel.max_depth, 0.1, 100.0),
+            // A Gaussian between 0.1 mm and 1 m at birth.
+            ("gaussian.log_scale", self.gaussian.log_scale, (1e-4f32).ln(), 0.0),
+            ("loss.r_allow", self.loss.r_allow, 1.0, 1e6),
+            ("keyframe.translation", self.keyframe.translation, 1e-4, 100.0),
+            ("keyframe.rotation", self.keyframe.rotation, 1e-4, std::f32::consts::PI),
+            // Adam's step is about lr per iteration in the parameter's units (metres, log-metres, logits):
+            // above 1 every step overshoots the whole room.
+            ("optim.lr_mean", self.optim.lr_mean, 0.0, 1.0),
+            ("optim.lr_log_scale", self.optim.lr_log_scale, 0.0, 1.0),
+            ("optim.lr_rotation", self.optim.lr_rotation, 0.0, 1.0),
+            ("optim.lr_sh0", self.optim.lr_sh0, 0.0, 1.0),
+            ("optim.lr_opacity", self.optim.lr_opacity, 0.0, 1.0),
+            // ε only keeps the division finite; above 1e-3 it would dominate the second moment.
+            ("optim.epsilon", self.optim.epsilon, f32::MIN_POSITIVE, 1e-3),
+            ("optim.prune_max_scale", self.optim.prune_max_scale, 1e-3, 100.0),
+            ("optim.prune_opacity", self.optim.prune_opacity, 0.0, 1.0),
+            ("raster.near", self.raster.near, 1e-4, 10.0),
+            ("raster.blur", self.raster.blur, 0.0, 10.0),
+            ("raster.frustum_clamp", self.raster.frustum_clamp, 1.0, 10.0),
         ];
-        for (field, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(err(field, v.to_string(), "a finite number > 0"));
+        for (field, v, lo, hi) in ranges {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(err(field, shown(v), &format!("a number from {} to {}", shown(lo), shown(hi))));
             }
         }
         let non_negative = [
@@ -480,48 +492,37 @@ impl Config {
             ("loss.lambda_depth", self.loss.lambda_depth),
             ("loss.lambda_normal", self.loss.lambda_normal),
             ("loss.lambda_scale", self.loss.lambda_scale),
-            ("change.w_geo", self.change.w_geo),
-            ("change.w_app", self.change.w_app),
-            ("change.w_sem", self.change.w_sem),
-            ("optim.lr_mean", self.optim.lr_mean),
-            ("optim.lr_log_scale", self.optim.lr_log_scale),
-            ("optim.lr_rotation", self.optim.lr_rotation),
-            ("optim.lr_sh0", self.optim.lr_sh0),
-            ("optim.lr_opacity", self.optim.lr_opacity),
-            ("change.tau_depth", self.change.tau_depth),
-            ("retrieval.margin", self.retrieval.margin),
-            ("lookat.min_lift", self.lookat.min_lift),
-            ("lookat.lift_per_radius", self.lookat.lift_per_radius),
         ];
         for (field, v) in non_negative {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(err(field, v.to_string(), "a finite number ≥ 0"));
+            if !(v.is_finite() && (0.0..=1e3).contains(&v)) {
+                return Err(err(field, shown(v), "a number from 0 to 1000"));
             }
         }
         let unit = [
             ("association.tau", self.association.tau),
             ("loss.lambda_ssim", self.loss.lambda_ssim),
-            ("gaussian.opacity", self.gaussian.opacity),
-            ("relocalization.silhouette", self.relocalization.silhouette),
-            ("change.visible_fraction", self.change.visible_fraction),
-            ("change.threshold", self.change.threshold),
-            ("retrieval.min_score", self.retrieval.min_score),
-            ("lookat.target_weight", self.lookat.target_weight),
-            ("lookat.fit_margin", self.lookat.fit_margin),
-            ("optim.beta1", self.optim.beta1),
-            ("optim.beta2", self.optim.beta2),
-            ("optim.prune_opacity", self.optim.prune_opacity),
+            ("graph.min_vote_share", self.graph.min_vote_share),
         ];
         for (field, v) in unit {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
-                return Err(err(field, v.to_string(), "a number in [0, 1]"));
+                return Err(err(field, shown(v), "a number in [0, 1]"));
             }
         }
-        if !(self.gaussian.opacity > 0.0 && self.gaussian.opacity < 1.0) {
-            return Err(err("gaussian.opacity", self.gaussian.opacity.to_string(), "a number in (0, 1)"));
-        }
-        if !self.gaussian.log_scale.is_finite() {
-            return Err(err("gaussian.log_scale", self.gaussian.log_scale.to_string(), "a finite number"));
+        // Open intervals: a moment decay of 1 never forgets (the bias correction divides by 1 − β^t = 0),
+        // an opacity of 0 or 1 has no logit, an alpha clamp of 1 makes transmittance non-invertible.
+        let open_unit = [
+            ("optim.beta1", self.optim.beta1, "a number in [0, 1)", 0.0, false),
+            ("optim.beta2", self.optim.beta2, "a number in [0, 1)", 0.0, false),
+            ("gaussian.opacity", self.gaussian.opacity, "a number in (0, 1)", f32::MIN_POSITIVE, false),
+            ("raster.alpha_max", self.raster.alpha_max, "a number in (0, 1)", f32::MIN_POSITIVE, false),
+            ("raster.alpha_min", self.raster.alpha_min, "a number in (0, raster.alpha_max]", f32::MIN_POSITIVE, true),
+            ("raster.transmittance_min", self.raster.transmittance_min, "a number in [0, 1)", 0.0, false),
+        ];
+        for (field, v, expected, lo, up_to_alpha_max) in open_unit {
+            let hi_ok = if up_to_alpha_max { v <= self.raster.alpha_max } else { v < 1.0 };
+            if !(v.is_finite() && v >= lo && hi_ok) {
+                return Err(err(field, shown(v), expected));
+            }
         }
         for (field, v) in [("keyframe.every_frames", self.keyframe.every_frames), ("source.stride", self.source.stride)]
         {
@@ -529,53 +530,33 @@ impl Config {
                 return Err(err(field, v.to_string(), "an integer ≥ 1"));
             }
         }
-        if self.source.read_ahead == 0 {
-            return Err(err("source.read_ahead", "0".into(), "an integer ≥ 1"));
+        // The read-ahead channel holds decoded frames (about 1 MB each at 320×240, 6 MB at 1200×680).
+        if !(1..=256).contains(&self.source.read_ahead) {
+            return Err(err("source.read_ahead", self.source.read_ahead.to_string(), "an integer from 1 to 256"));
         }
         if let Some(k) = &self.source.intrinsics
             && !k.is_valid()
         {
-            return Err(err("source.intrinsics", format!("{k:?}"), "positive size and focal lengths, finite centre"));
+            return Err(err("source.intrinsics", k.to_string(), "positive size and focal lengths, finite centre"));
         }
         if let Some(s) = self.source.depth_scale
             && !(s.is_finite() && s > 0.0)
         {
-            return Err(err("source.depth_scale", s.to_string(), "a finite number > 0"));
+            return Err(err("source.depth_scale", shown(s), "a finite number > 0"));
         }
-        if !(self.source.tum_max_dt.is_finite() && self.source.tum_max_dt > 0.0) {
-            return Err(err("source.tum_max_dt", self.source.tum_max_dt.to_string(), "a finite number > 0"));
-        }
-        if !["points", "ellipsoids"].contains(&self.log.gaussians.as_str()) {
-            return Err(err("log.gaussians", format!("\"{}\"", self.log.gaussians), "\"points\" or \"ellipsoids\""));
-        }
-        if !["rgb", "instance"].contains(&self.log.color_by.as_str()) {
-            return Err(err("log.color_by", format!("\"{}\"", self.log.color_by), "\"rgb\" or \"instance\""));
-        }
-        if !["offline", "vlm"].contains(&self.graph.captioner.as_str()) {
-            return Err(err("graph.captioner", format!("\"{}\"", self.graph.captioner), "\"offline\" or \"vlm\""));
+        if !(self.source.tum_max_dt.is_finite() && self.source.tum_max_dt > 0.0 && self.source.tum_max_dt <= 10.0) {
+            return Err(err("source.tum_max_dt", shown(self.source.tum_max_dt), "seconds, more than 0 and at most 10"));
         }
         if !(self.graph.box_quantile.is_finite() && (0.0..0.5).contains(&self.graph.box_quantile)) {
-            return Err(err("graph.box_quantile", self.graph.box_quantile.to_string(), "a number in [0, 0.5)"));
+            return Err(err("graph.box_quantile", shown(self.graph.box_quantile), "a number in [0, 0.5)"));
         }
-        if !(self.graph.min_vote_share.is_finite() && (0.0..=1.0).contains(&self.graph.min_vote_share)) {
-            return Err(err("graph.min_vote_share", self.graph.min_vote_share.to_string(), "a number in [0, 1]"));
-        }
-        if self.graph.caption_concurrency == 0 {
-            return Err(err("graph.caption_concurrency", "0".into(), "an integer ≥ 1"));
+        if self.graph.caption_concurrency == 0 || self.graph.caption_concurrency > 64 {
+            return Err(err("graph.caption_concurrency", self.graph.caption_concurrency.to_string(), "an integer from 1 to 64"));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));
         }
-        for (category, role) in &self.graph.roles {
-            if crate::graph::Role::from_name(role).is_none() {
-                return Err(err(
-                    &format!("graph.roles.\"{category}\""),
-                    format!("\"{role}\""),
-                    "\"asset\", \"standalone\" or \"ordinary\"",
-                ));
-            }
-        }
-        if self.graph.captioner == "vlm" && self.vlm.model.is_empty() {
+        if self.graph.captioner == CaptionerKind::Vlm && self.vlm.model.is_empty() {
             return Err(err(
                 "vlm.model",
                 "\"\"".into(),
@@ -585,22 +566,25 @@ impl Config {
         if !(self.vlm.base_url.starts_with("http://") || self.vlm.base_url.starts_with("https://")) {
             return Err(err("vlm.base_url", format!("\"{}\"", self.vlm.base_url), "an http:// or https:// URL"));
         }
-        if !(self.vlm.timeout_s.is_finite() && self.vlm.timeout_s > 0.0) {
-            return Err(err("vlm.timeout_s", self.vlm.timeout_s.to_string(), "a finite number > 0"));
+        // A day: longer than any model takes to answer, short enough that a stalled server is noticed.
+        if !(self.vlm.timeout_s.is_finite() && self.vlm.timeout_s > 0.0 && self.vlm.timeout_s <= 86_400.0) {
+            return Err(err("vlm.timeout_s", shown(self.vlm.timeout_s), "seconds, more than 0 and at most 86400"));
+        }
+        if self.vlm.retries > 100 {
+            return Err(err("vlm.retries", self.vlm.retries.to_string(), "at most 100"));
         }
         if self.vlm.max_image_bytes == 0 {
             return Err(err("vlm.max_image_bytes", "0".into(), "an integer ≥ 1"));
         }
-        let backends = ["auto", "oracle", "none", "onnx"];
-        if !backends.contains(&self.perception.backend.as_str()) {
-            return Err(err(
-                "perception.backend",
-                format!("\"{}\"", self.perception.backend),
-                "one of auto, oracle, none, onnx",
-            ));
-        }
         Ok(())
     }
+}
+
+/// A number as a person wrote it: plain for ordinary magnitudes, in exponent form for very large or small
+/// ones.
+fn shown<T: Into<f64> + std::fmt::Display + std::fmt::LowerExp + Copy>(v: T) -> String {
+    let x: f64 = v.into();
+    if x.is_finite() && x != 0.0 && !(1e-4..1e6).contains(&x.abs()) { format!("{v:e}") } else { v.to_string() }
 }
 
 #[cfg(test)]
@@ -618,19 +602,8 @@ mod tests {
             (0.2, 0.1, 0.1, 1.0)
         );
         assert_eq!((c.keyframe.every_frames, c.keyframe.window, c.keyframe.iterations), (5, 10, 10));
-        assert_eq!(
-            (c.relocalization.iterations, c.relocalization.silhouette, c.relocalization.lambda_depth),
-            (200, 0.98, 0.5)
-        );
-        assert_eq!((c.change.w_geo, c.change.w_app, c.change.w_sem, c.change.threshold), (0.2, 0.4, 0.4, 0.35));
-        assert_eq!(c.change.tau_depth, 0.05);
-        assert_eq!(c.refine.iterations, 200);
         assert_eq!(c.graph.top_k_views, 5);
-        assert_eq!((c.retrieval.max_candidates, c.retrieval.min_score, c.retrieval.margin), (5, 0.2, 0.1));
-        assert_eq!(
-            (c.lookat.target_weight, c.lookat.step_back, c.lookat.fit_margin, c.lookat.max_steps),
-            (0.7, 1.15, 0.08, 8)
-        );
+        assert_eq!(c.raster.settings(), crate::splat::RasterSettings::default());
         c.validate("defaults").unwrap();
     }
 
@@ -665,8 +638,43 @@ mod tests {
         let e = Config::from_toml_str("[voxel]\nsize = -1.0\n", "v.toml").unwrap_err().to_string();
         assert!(e.contains("voxel.size") && e.contains("v.toml"), "{e}");
         let e = Config::from_toml_str("[perception]\nbackend = \"yolo\"\n", "p.toml").unwrap_err().to_string();
-        assert!(e.contains("perception.backend"), "{e}");
+        assert!(e.contains("backend") && e.contains("yolo") && e.contains("oracle"), "{e}");
         let e = Config::from_toml_str("[association]\ntau = \"high\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("tau"), "{e}");
+    }
+
+    #[test]
+    fn meaningless_values_are_refused_with_their_field() {
+        for (toml, field) in [
+            ("[optim]\nbeta1 = 1.0", "optim.beta1"),
+            ("[optim]\nbeta2 = 1.0", "optim.beta2"),
+            ("[voxel]\nsize = 1e9", "voxel.size"),
+            ("[voxel]\nsize = 0.0001", "voxel.size"),
+            ("[optim]\nlr_mean = 1e30", "optim.lr_mean"),
+            ("[optim]\nlr_opacity = nan", "optim.lr_opacity"),
+            ("[raster]\nalpha_max = 1.0", "raster.alpha_max"),
+            ("[raster]\nalpha_min = 0.995", "raster.alpha_min"),
+            ("[source]\nread_ahead = 100000", "source.read_ahead"),
+        ] {
+            let e = Config::from_toml_str(toml, "m.toml").unwrap_err().to_string();
+            assert!(e.contains(field) && e.contains("m.toml"), "{toml}: {e}");
+        }
+        // Too large for f32 (it would read as inf): reported as written.
+        let e = Config::from_toml_str("[vlm]\ntimeout_s = 1e300", "t.toml").unwrap_err().to_string();
+        assert!(e.contains("vlm.timeout_s") && e.contains("1e300") && !e.contains("inf"), "{e}");
+    }
+
+    #[test]
+    fn features_that_do_not_exist_have_no_section() {
+        for section in ["relocalization", "change", "refine", "retrieval", "lookat"] {
+            let e = Config::from_toml_str(&format!("[{section}]\n"), "f.toml").unwrap_err().to_string();
+            assert!(e.contains(section), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_device_or_fifo_is_not_read() {
+        let e = Config::load(Path::new("/dev/zero")).unwrap_err().to_string();
+        assert!(e.contains("/dev/zero") && e.contains("not a regular file"), "{e}");
     }
 }

@@ -10,11 +10,14 @@ use serde::{Deserialize, Serialize};
 #[serde(rename_all = "snake_case")]
 pub enum Role {
     /// Furniture that holds or supports other objects (table, shelf, cabinet).
+    #[serde(alias = "Asset")]
     Asset,
     /// Objects that stand alone (chair, lamp, plant).
+    #[serde(alias = "Standalone")]
     Standalone,
     /// Small objects that rest on or in an Asset (mug, book).
     #[default]
+    #[serde(alias = "Ordinary")]
     Ordinary,
 }
 

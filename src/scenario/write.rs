@@ -245,55 +245,88 @@ fn write_json<T: serde::Serialize>(dir: &Path, name: &str, value: &T) -> Result<
     write_json_atomic(&path, value).map_err(|e| write_err(&path, e))
 }
 
-/// A sibling of `target` for staging or retiring, unique to this process and moment.
-pub fn sibling(target: &Path, tag: &str) -> PathBuf {
-    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "sequence".into());
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
-    target.with_file_name(format!(".{name}.{tag}-{}-{nanos}", std::process::id()))
+pub use crate::atomic::sibling;
+
+/// Top-level entries a generated sequence holds: a folder with anything else is not replaced.
+const SEQUENCE_ENTRIES: [&str; 6] =
+    [sequence::MANIFEST, SCENE_FILE, QUERIES_FILE, crate::oracle::PERCEPTION_FILE, SOURCE_FILE, "sessions"];
+
+/// Why `out` must not be replaced, or `None` when it may be: it is absent, an empty folder, or a dgsg
+/// sequence (its manifest parses with this format's name and a version) holding only what a sequence holds.
+fn refuse_replacing(out: &Path) -> Option<String> {
+    let meta = std::fs::symlink_metadata(out).ok()?;
+    if !meta.is_dir() {
+        return Some("exists and is not a folder".into());
+    }
+    let entries: Vec<String> = match std::fs::read_dir(out) {
+        Ok(d) => d.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect(),
+        Err(e) => return Some(format!("cannot be listed ({e})")),
+    };
+    if entries.is_empty() {
+        return None;
+    }
+    #[derive(serde::Deserialize)]
+    struct FormatOnly {
+        format: String,
+        #[allow(dead_code)]
+        version: u32,
+    }
+    let manifest = out.join(sequence::MANIFEST);
+    let is_sequence = dgsg_components::textfile::read_text_file(&manifest, dgsg_components::textfile::MAX_SETTINGS_BYTES)
+        .ok()
+        .and_then(|text| serde_json::from_str::<FormatOnly>(&text).ok())
+        .is_some_and(|m| m.format == FORMAT_NAME);
+    if !is_sequence {
+        return Some(format!(
+            "is not empty and is not a dgsg sequence (no {} of format \"{FORMAT_NAME}\")",
+            sequence::MANIFEST
+        ));
+    }
+    let foreign: Vec<&str> =
+        entries.iter().map(String::as_str).filter(|e| !SEQUENCE_ENTRIES.contains(e)).take(4).collect();
+    if !foreign.is_empty() {
+        return Some(format!("is a dgsg sequence but also holds {}, which would be lost", foreign.join(", ")));
+    }
+    None
 }
 
-/// Generates `scenario` into `out`. An existing `out` is replaced only when it is a dgsg sequence (has
-/// `sequence.json`) or empty; anything else is refused rather than deleted.
+/// Generates `scenario` into `out`. An existing `out` is replaced, in one step, only when it is an empty
+/// folder or a dgsg sequence holding nothing else; anything else is refused before rendering starts. The
+/// sequence is written into a staging sibling and swapped in ([`crate::atomic::replace_dir`]), so a kill at
+/// any moment leaves the previous sequence or the new one, whole; what a killed run left beside `out` is
+/// cleaned on the next start.
 pub fn generate(
     scenario: &Scenario,
     out: &Path,
     source_text: Option<&str>,
     progress: bool,
 ) -> Result<GenerateReport, ScenarioError> {
-    if out.exists() {
-        let is_sequence = out.join(sequence::MANIFEST).is_file();
-        let is_empty = std::fs::read_dir(out).map(|mut d| d.next().is_none()).unwrap_or(false);
-        if !out.is_dir() || !(is_sequence || is_empty) {
-            return Err(write_err(
-                out,
-                "exists and is not a dgsg sequence folder; refusing to replace it (choose another -o or remove it)",
-            ));
-        }
+    let refuse = |why: String| {
+        write_err(out, format!("{why}; refusing to replace it (choose another -o, or empty or remove it)"))
+    };
+    if let Some(why) = refuse_replacing(out) {
+        return Err(refuse(why));
+    }
+    crate::atomic::clean_leftovers_logged(out);
+    // Cleaning may have restored a sequence that a killed replacement had left absent.
+    if let Some(why) = refuse_replacing(out) {
+        return Err(refuse(why));
     }
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
     }
-    let staging = sibling(out, "partial");
-    let result = write_into(scenario, &staging, source_text, progress);
-    let mut report = match result {
+    let staging = sibling(out, crate::atomic::PARTIAL);
+    let mut report = match write_into(scenario, &staging, source_text, progress) {
         Ok(r) => r,
         Err(e) => {
             let _ = std::fs::remove_dir_all(&staging);
             return Err(e);
         }
     };
-    let retired = sibling(out, "old");
-    if out.exists() {
-        std::fs::rename(out, &retired).map_err(|e| write_err(out, e))?;
-    }
-    if let Err(e) = std::fs::rename(&staging, out) {
-        // Put the previous sequence back rather than leave nothing.
-        let _ = std::fs::rename(&retired, out);
+    crate::failpoint::hit("generate:before_swap");
+    if let Err(e) = crate::atomic::replace_dir(&staging, out) {
         let _ = std::fs::remove_dir_all(&staging);
         return Err(write_err(out, e));
-    }
-    if retired.exists() {
-        std::fs::remove_dir_all(&retired).map_err(|e| write_err(&retired, e))?;
     }
     report.dir = out.to_path_buf();
     Ok(report)

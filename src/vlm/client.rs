@@ -27,7 +27,7 @@ pub enum VlmError {
     #[error("an image of the request encodes to a {bytes}-byte PNG, over vlm.max_image_bytes = {limit}")]
     ImageTooLarge { bytes: usize, limit: usize },
     #[error("POST {url}: timeout: no complete answer within {timeout_s} s, {attempts} attempt(s)")]
-    Timeout { url: String, timeout_s: f32, attempts: u32 },
+    Timeout { url: String, timeout_s: f64, attempts: u32 },
     #[error("POST {url}: HTTP {status} after {attempts} attempt(s): {body_excerpt}")]
     Status { url: String, status: u16, attempts: u32, body_excerpt: String },
     #[error("POST {url}: request failed after {attempts} attempt(s): {message}")]
@@ -96,7 +96,7 @@ pub struct VlmClient {
     api_key_env: String,
     /// Read once at construction so a key rotated in the environment mid-run cannot mix keys in one run.
     api_key: Option<String>,
-    timeout_s: f32,
+    timeout_s: f64,
     retries: u32,
     backoff: Duration,
     max_image_bytes: usize,
@@ -169,7 +169,7 @@ impl VlmClient {
                 problem: "the model name the endpoint serves is needed".into(),
             });
         }
-        let timeout = Duration::try_from_secs_f32(config.timeout_s).ok().filter(|t| !t.is_zero()).ok_or_else(|| {
+        let timeout = Duration::try_from_secs_f64(config.timeout_s).ok().filter(|t| !t.is_zero()).ok_or_else(|| {
             VlmError::Config {
                 field: "vlm.timeout_s",
                 value: config.timeout_s.to_string(),

@@ -56,6 +56,7 @@ pub use captioner::{FALLBACK_SOURCE, VlmCaptioner, parse_category_role};
 pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError};
 
 use dgsg_components::backend::Captioner;
+use dgsg_components::config::CaptionerKind;
 
 /// The captioner `graph.captioner` asks for: the VLM captioner (falling back to `fallback` per node)
 /// for "vlm", `fallback` itself otherwise.
@@ -63,7 +64,7 @@ pub fn captioner_from_config(
     config: &dgsg_components::Config,
     fallback: Box<dyn Captioner>,
 ) -> Result<Box<dyn Captioner>, VlmError> {
-    if config.graph.captioner != "vlm" {
+    if config.graph.captioner != CaptionerKind::Vlm {
         return Ok(fallback);
     }
     let client = VlmClient::new(&config.vlm)?;
@@ -74,7 +75,7 @@ pub fn captioner_from_config(
 /// stage runs by default). Returns whether a VLM captioner was installed.
 pub fn install_captioner(engine: &mut crate::engine::Engine) -> Result<bool, VlmError> {
     let config = engine.config().clone();
-    if config.graph.captioner != "vlm" {
+    if config.graph.captioner != CaptionerKind::Vlm {
         return Ok(false);
     }
     let fallback = Box::new(dgsg_systems::graph::offline::OfflineCaptioner::new(&config.graph));

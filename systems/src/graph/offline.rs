@@ -63,9 +63,8 @@ pub struct RoleLexicon(HashMap<String, Role>);
 impl RoleLexicon {
     pub fn new(config: &GraphConfig) -> Self {
         let mut roles: HashMap<String, Role> = BUILT_IN_ROLES.iter().map(|&(c, r)| (c.to_string(), r)).collect();
-        for (category, role) in &config.roles {
-            // Validated with the config; an invalid name cannot reach here, but Ordinary is the safe reading.
-            roles.insert(normalize(category), Role::from_name(role).unwrap_or(Role::Ordinary));
+        for (category, &role) in &config.roles {
+            roles.insert(normalize(category), role);
         }
         Self(roles)
     }
@@ -171,8 +170,8 @@ mod tests {
         assert_eq!(lexicon.role("desk lamp"), Role::Ordinary);
         assert_eq!(lexicon.role("mug"), Role::Ordinary);
         assert_eq!(lexicon.role("kitchen cabinets"), Role::Asset);
-        config.roles.insert("coat rack".into(), "standalone".into());
-        config.roles.insert("table".into(), "ordinary".into());
+        config.roles.insert("coat rack".into(), Role::Standalone);
+        config.roles.insert("table".into(), Role::Ordinary);
         let lexicon = RoleLexicon::new(&config);
         assert_eq!(lexicon.role("coat rack"), Role::Standalone);
         assert_eq!(lexicon.role("dining table"), Role::Ordinary);
