@@ -5,7 +5,7 @@
 //! logging and the `dgsg` command line.
 
 pub mod atomic;
-pub mod engine;
+pub use dgsg_systems::engine;
 pub mod failpoint;
 pub mod graph;
 #[cfg(feature = "rerun")]

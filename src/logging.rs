@@ -322,8 +322,9 @@ pub fn log_map(world: &mut World) {
 
 /// Logs the map as it is now (also called once at the end of a run).
 pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
-    use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0, rgb_from_sh0, sigmoid};
+    use dgsg_components::gaussian::{rgb_from_sh0, sigmoid};
     use dgsg_components::instance::InstanceId;
+    use dgsg_components::scene::SplatScene;
     let Some(log) = world.get_resource::<RerunLog>().cloned() else {
         return Ok(());
     };
@@ -332,24 +333,25 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
     set_time(rec, world.resource::<FeedStatus>(), world.resource::<CurrentFrame>().frame.as_ref());
     let mut ids = world.query::<(Entity, &InstanceId)>();
     let id_of: std::collections::HashMap<Entity, u32> = ids.iter(world).map(|(e, id)| (e, id.0)).collect();
-    let mut query = world.query::<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, Option<&OfInstance>)>();
+    let scene = world.resource::<SplatScene>();
     let mut centers = Vec::new();
     let mut half_sizes = Vec::new();
     let mut quats = Vec::new();
     let mut colors = Vec::new();
     let mut boxes: std::collections::BTreeMap<u32, ([f32; 3], [f32; 3])> = Default::default();
-    for (mean, scale, rotation, sh0, opacity, of) in query.iter(world) {
+    for row in 0..scene.len() as u32 {
+        let g = scene.gaussian(row);
         // Nearly transparent Gaussians would clutter the view without showing anything the render shows.
-        if sigmoid(opacity.0) < 0.05 || !mean.0.is_finite() {
+        if sigmoid(g.opacity_logit) < 0.05 || !glam::Vec3::from(g.mean).is_finite() {
             continue;
         }
-        let instance = of.and_then(|o| id_of.get(&o.0)).copied();
+        let instance = scene.instance(row).and_then(|o| id_of.get(&o)).copied();
         let color = match (config.color_by, instance) {
             (ColorBy::Instance, Some(id)) => palette_color(id),
             (ColorBy::Instance, None) => [128, 128, 128],
-            _ => rgb_from_sh0(sh0.0).clamp(glam::Vec3::ZERO, glam::Vec3::ONE).to_array().map(|c| (c * 255.0) as u8),
+            _ => rgb_from_sh0(g.sh0.into()).clamp(glam::Vec3::ZERO, glam::Vec3::ONE).to_array().map(|c| (c * 255.0) as u8),
         };
-        let p = mean.0.to_array();
+        let p = g.mean;
         if let Some(id) = instance {
             let b = boxes.entry(id).or_insert((p, p));
             for c in 0..3 {
@@ -358,8 +360,9 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
             }
         }
         centers.push(p);
-        half_sizes.push(scale.0.exp().to_array());
-        let q = rotation.0.normalize();
+        half_sizes.push(g.log_scale.map(f32::exp));
+        let [w, x, y, z] = g.rotation;
+        let q = glam::Quat::from_xyzw(x, y, z, w).normalize();
         quats.push(rerun::Quaternion::from_xyzw([q.x, q.y, q.z, q.w]));
         colors.push(rerun::Color::from_rgb(color[0], color[1], color[2]));
     }
@@ -400,16 +403,18 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
 
 /// The map rendered at the current camera, beside the input image.
 fn log_rendered_view(world: &mut World, rec: &RecordingStream) -> anyhow::Result<()> {
-    use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
-    let Some(frame) = world.resource::<CurrentFrame>().frame.clone() else {
+    use dgsg_components::splat::{SplatCamera, Subset};
+    let Some(frame) = world.resource::<CurrentFrame>().frame.as_ref() else {
         return Ok(());
     };
     let Some(world_from_camera) = frame.world_from_camera else {
         return Ok(());
     };
-    let params = dgsg_systems::pack::pack_gaussians(world);
     let camera = SplatCamera { intrinsics: frame.intrinsics, world_from_camera };
-    let out = dgsg_systems::splat::CpuSplat.render(&params, None, &camera, &RenderOptions::default())?.images;
+    let options = world.resource::<dgsg_components::Config>().raster.options();
+    let scene = world.resource::<dgsg_components::scene::SplatScene>();
+    let renderer = world.resource::<dgsg_components::backend::SplatRenderer>();
+    let out = renderer.0.render(scene, Subset::All, &camera, &options)?.images;
     let rgb: Vec<u8> = out.color.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
     rec.log("world/camera/image/render", &rerun::Image::from_rgb24(rgb, [out.width, out.height]))?;
     Ok(())

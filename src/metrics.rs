@@ -3,12 +3,12 @@
 
 use anyhow::Context;
 use dgsg_components::backend::SplatRenderer;
-use dgsg_components::instance::{InstanceId, InstanceState};
+use dgsg_components::instance::InstanceId;
 use dgsg_components::keyframe::{Keyframe, KeyframeImages};
-use dgsg_components::splat::{SplatBackend, SplatCamera};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::SplatCamera;
 use dgsg_components::voxel::VoxelBlock;
 use dgsg_systems::evaluate::{EvalView, HeldOutViews, render_views, score_renders, view_metrics};
-use dgsg_systems::pack::pack_gaussians;
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -61,8 +61,6 @@ pub fn collect_mapping(
     renders: Option<&Path>,
 ) -> anyhow::Result<Metrics> {
     let mut m = Metrics::default();
-    let params = pack_gaussians(&mut engine.world);
-    let cpu = dgsg_systems::splat::CpuSplat;
     let world = &mut engine.world;
 
     // Reconstruction: held-out frames, and the training keyframes.
@@ -76,17 +74,15 @@ pub fn collect_mapping(
             color: images.color.clone(),
         })
         .collect();
-    let renderer: &dyn SplatBackend = match world.get_resource::<SplatRenderer>() {
-        Some(r) => r.0.as_ref(),
-        None => &cpu,
-    };
-    let held_out_renders = render_views(&params, &held_out, renderer);
+    let options = world.resource::<dgsg_components::Config>().raster.options();
+    let (splats, renderer) = (world.resource::<SplatScene>(), world.resource::<SplatRenderer>().0.as_ref());
+    let held_out_renders = render_views(splats, &held_out, renderer, &options);
     if let Some((psnr, ssim)) = score_renders(&held_out_renders, &held_out) {
         m.set("recon.psnr", psnr);
         m.set("recon.ssim", ssim);
     }
     m.set("recon.heldout_frames", held_out.len());
-    if let Some((psnr, _)) = view_metrics(&params, &training, renderer) {
+    if let Some((psnr, _)) = view_metrics(splats, &training, renderer, &options) {
         m.set("recon.psnr_train", psnr);
     }
     if let Some(dir) = renders {
@@ -95,10 +91,9 @@ pub fn collect_mapping(
 
     // Instances.
     let min_detections = world.resource::<dgsg_components::Config>().graph.min_detections;
-    let mut instances = world.query::<(&InstanceId, &InstanceState, &dgsg_components::instance::DetectionCount)>();
-    let live = instances.iter(world).filter(|(_, s, _)| **s == InstanceState::Live).count();
-    let confirmed =
-        instances.iter(world).filter(|(_, s, d)| **s == InstanceState::Live && d.0 >= min_detections).count();
+    let mut instances = world.query::<(&InstanceId, &dgsg_components::instance::DetectionCount)>();
+    let live = instances.iter(world).count();
+    let confirmed = instances.iter(world).filter(|(_, d)| d.0 >= min_detections).count();
     m.set("instances.count", live);
     // Hypotheses fused from at least graph.min_detections detections: the ones the scene graph keeps.
     m.set("instances.confirmed", confirmed);
@@ -176,7 +171,6 @@ pub fn graph_scores(
     scene: &SceneGroundTruth,
     cloud: &GroundTruthCloud,
 ) -> anyhow::Result<Option<GraphScores>> {
-    use dgsg_components::gaussian::{Mean, OfInstance};
     use dgsg_components::graph::Role;
     let GroundTruthCloud { points, grid } = cloud;
     let mut ids = world.query::<(bevy_ecs::entity::Entity, &InstanceId)>();
@@ -194,14 +188,15 @@ pub fn graph_scores(
         })
         .collect();
     let mut votes: std::collections::HashMap<u32, std::collections::HashMap<u32, u32>> = Default::default();
-    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
-    for (mean, of) in gaussians.iter(world) {
-        let Some(&instance) = id_of.get(&of.0) else { continue };
+    let splats = world.resource::<SplatScene>();
+    for (of, mean) in splats.instances_of_rows().iter().zip(&splats.params().means) {
+        let Some(&instance) = of.as_ref().and_then(|of| id_of.get(of)) else { continue };
         let Some(&(lo, hi)) = boxes.get(&instance) else { continue };
-        if !(mean.0.cmpge(lo).all() && mean.0.cmple(hi).all()) {
+        let mean = glam::Vec3::from(*mean);
+        if !(mean.cmpge(lo).all() && mean.cmple(hi).all()) {
             continue;
         }
-        let Some(nearest) = grid.nearest(mean.0) else { continue };
+        let Some(nearest) = grid.nearest(mean) else { continue };
         *votes.entry(instance).or_default().entry(points[nearest].instance).or_default() += 1;
     }
     // Ties go to the smaller object id, so the match does not depend on hash order.
@@ -260,7 +255,7 @@ pub fn graph_scores(
 pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
     let mut m = Metrics::default();
     let world = &mut engine.world;
-    let gaussians = world.query::<&dgsg_components::gaussian::Mean>().iter(world).count();
+    let gaussians = world.resource::<SplatScene>().len();
     let blocks = world.query::<&VoxelBlock>().iter(world).count();
     m.set("map.gaussians", gaussians);
     m.set("map.voxel_blocks", blocks);
@@ -338,7 +333,6 @@ fn semseg_scores(
 ) -> anyhow::Result<Option<crate::semseg::SegmentationScores>> {
     use crate::semseg::{Confusion, classify};
     use dgsg_components::backend::TextEncoderBackend;
-    use dgsg_components::gaussian::{Mean, OfInstance};
     use dgsg_components::instance::FusedFeature;
     let Some(encoder) = world.get_resource::<TextEncoderBackend>() else {
         return Ok(None);
@@ -365,9 +359,10 @@ fn semseg_scores(
     let predicted: std::collections::HashMap<bevy_ecs::entity::Entity, usize> =
         instances.iter(world).filter_map(|(e, f)| classify(&f.feature, &class_features).map(|c| (e, c))).collect();
     let mut confusion = Confusion::new(classes.len());
-    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
-    for (mean, of) in gaussians.iter(world) {
-        let (Some(&pred), Some(nearest)) = (predicted.get(&of.0), grid.nearest(mean.0)) else {
+    let splats = world.resource::<SplatScene>();
+    for (of, mean) in splats.instances_of_rows().iter().zip(&splats.params().means) {
+        let (Some(&pred), Some(nearest)) = (of.as_ref().and_then(|of| predicted.get(of)), grid.nearest((*mean).into()))
+        else {
             continue;
         };
         if let Some(gt) = labels[nearest] {

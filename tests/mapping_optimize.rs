@@ -4,7 +4,7 @@ mod common;
 
 use dgsg::engine::Engine;
 use dgsg_components::keyframe::{Keyframe, KeyframeState};
-use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera};
+use dgsg_components::splat::{RenderOptions, SplatCamera, Subset};
 use dgsg_components::{Config, Frame, Intrinsics};
 use dgsg_systems::optimize::{is_keyframe, sample_indices};
 use glam::{Affine3A, Quat, Vec3};
@@ -37,14 +37,14 @@ fn run(config: Config, frames: usize) -> Engine {
 }
 
 /// Mean PSNR of the map rendered at the training frames.
-fn training_psnr(engine: &mut Engine, frames: usize) -> f64 {
-    let params = dgsg_systems::pack::pack_gaussians(&mut engine.world);
-    let renderer = dgsg_systems::splat::CpuSplat;
+fn training_psnr(engine: &Engine, frames: usize) -> f64 {
+    let scene = engine.world.resource::<dgsg_components::scene::SplatScene>();
+    let renderer = &engine.world.resource::<dgsg_components::backend::SplatRenderer>().0;
     let mut total = 0.0;
     for i in 0..frames {
         let f = frame(i, x_of(i));
         let camera = SplatCamera { intrinsics: k(), world_from_camera: f.world_from_camera.unwrap() };
-        let out = renderer.render(&params, None, &camera, &RenderOptions::default()).unwrap().images;
+        let out = renderer.render(scene, Subset::All, &camera, &RenderOptions::default()).unwrap().images;
         let mse: f64 = out
             .color
             .iter()
@@ -62,11 +62,11 @@ fn optimization_improves_the_training_views() {
     let frames = 8;
     let mut frozen = Config::default();
     frozen.keyframe.iterations = 0;
-    let mut before = run(frozen, frames);
+    let before = run(frozen, frames);
     let mut config = Config::default();
     config.keyframe.iterations = 30;
-    let mut after = run(config, frames);
-    let (p0, p1) = (training_psnr(&mut before, frames), training_psnr(&mut after, frames));
+    let after = run(config, frames);
+    let (p0, p1) = (training_psnr(&before, frames), training_psnr(&after, frames));
     eprintln!("training-view PSNR: {p0:.2} dB seeded, {p1:.2} dB optimized");
     assert!(p1 > p0 + 1.0, "PSNR {p0:.2} dB before, {p1:.2} dB after optimization");
     let state = after.world.resource::<KeyframeState>();

@@ -6,7 +6,7 @@ mod common;
 use dgsg::engine::Engine;
 use dgsg::sources::{self, spawn_reader};
 use dgsg_components::Config;
-use dgsg_components::instance::{InstanceId, InstanceState};
+use dgsg_components::instance::InstanceId;
 use std::path::{Path, PathBuf};
 
 /// The tiny scenario's mapping session, noise-free when `clean`.
@@ -40,8 +40,7 @@ fn noise_free_objects_become_one_instance_each() {
     let seq = generate(dir.path(), true);
     let mut engine = map(&seq, Config::default());
     let world = &mut engine.world;
-    let live =
-        world.query::<(&InstanceId, &InstanceState)>().iter(world).filter(|(_, s)| **s == InstanceState::Live).count();
+    let live = world.query::<&InstanceId>().iter(world).count();
     let scene = dgsg::run::load_scene(&seq).unwrap().unwrap();
     let mapping = &scene.sessions[0].name;
     let objects = scene

@@ -70,6 +70,28 @@ pub struct PerceptionBackend(pub Box<dyn Perception>);
 #[derive(Resource)]
 pub struct TextEncoderBackend(pub Box<dyn TextEncoder>);
 
-/// The differentiable rasterizer every stage renders with (the CPU reference unless a plug-in swaps it).
+/// The differentiable rasterizer every stage renders with: the engine always holds one (the CPU reference
+/// unless a plug-in, or later `--backend`, inserts another), and no system makes its own.
 #[derive(Resource)]
 pub struct SplatRenderer(pub Box<dyn crate::splat::SplatBackend>);
+
+/// Renders that failed, by the stage that asked: each stage goes on without that render (an IoU of 0, a
+/// skipped optimization step), warns once, and the counts go to run.json.
+#[derive(Resource, Clone, Debug, Default, PartialEq, Eq)]
+pub struct RenderFailures {
+    pub by_stage: std::collections::BTreeMap<String, u64>,
+}
+
+impl RenderFailures {
+    pub fn record(&mut self, stage: &str, renderer: &str, error: &crate::splat::SplatError) {
+        let count = self.by_stage.entry(stage.to_string()).or_default();
+        if *count == 0 {
+            tracing::warn!("{stage}: renderer {renderer} failed ({error}); the stage goes on without that render (further failures are counted in run.json)");
+        }
+        *count += 1;
+    }
+
+    pub fn total(&self) -> u64 {
+        self.by_stage.values().sum()
+    }
+}

@@ -1,4 +1,5 @@
-//! Components of a Gaussian entity. Hot loops pack these into contiguous arrays once per stage.
+//! Components of a Gaussian entity, and the activations between stored and rendered values. Hot loops read the
+//! mirror of these in `SplatScene` (`crate::scene`), never the entities.
 
 use bevy_ecs::component::Component;
 use bevy_ecs::entity::Entity;
@@ -36,18 +37,6 @@ pub struct SeededBy {
     pub block: Entity,
     pub voxel: u16,
 }
-
-/// Adam moments of all parameters, in the order mean(3) log_scale(3) rotation(4) sh0(3) opacity(1).
-#[derive(Component, Clone, Copy, Debug, PartialEq, Default)]
-pub struct AdamMoments {
-    pub first: [f32; 14],
-    pub second: [f32; 14],
-    pub steps: u32,
-}
-
-/// Marks a Gaussian the current refinement may not move (static background during localized refinement).
-#[derive(Component, Clone, Copy, Debug, Default)]
-pub struct Frozen;
 
 #[inline]
 pub fn rgb_from_sh0(sh0: Vec3) -> Vec3 {

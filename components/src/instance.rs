@@ -80,14 +80,6 @@ impl MaskCrop {
 #[derive(Component, Clone, Debug, Default)]
 pub struct Observations(pub Vec<ViewObservation>);
 
-#[derive(Component, Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub enum InstanceState {
-    #[default]
-    Live,
-    /// Removed by change detection; kept until its Gaussians and votes are gone.
-    Removed,
-}
-
 /// Instance id → instance entity, and the next id to hand out.
 #[derive(bevy_ecs::resource::Resource, Debug)]
 pub struct InstanceIndex {

@@ -14,10 +14,12 @@
 
 use std::any::Any;
 
+use bevy_ecs::entity::Entity;
 use glam::{Affine3A, Vec3};
 
 use crate::frame::Intrinsics;
-use crate::gaussian::SH_C0;
+use crate::gaussian::{logit, sh0_from_rgb};
+use crate::scene::SplatScene;
 
 /// Side of the square screen tiles every backend rasterizes, in pixels.
 pub const TILE_SIZE: u32 = 16;
@@ -70,8 +72,17 @@ impl GaussianParams {
         self.means.push(mean.to_array());
         self.log_scales.push(log_scale.to_array());
         self.rotations.push(rotation_wxyz);
-        self.sh0.push(((rgb - Vec3::splat(0.5)) / SH_C0).to_array());
-        self.opacity_logits.push((opacity / (1.0 - opacity)).ln());
+        self.sh0.push(sh0_from_rgb(rgb).to_array());
+        self.opacity_logits.push(logit(opacity));
+    }
+
+    /// Removes Gaussian `i`; the last one takes its place.
+    pub fn swap_remove(&mut self, i: usize) {
+        self.means.swap_remove(i);
+        self.log_scales.swap_remove(i);
+        self.rotations.swap_remove(i);
+        self.sh0.swap_remove(i);
+        self.opacity_logits.swap_remove(i);
     }
 
     /// The Gaussians listed in `indices`, in that order (e.g. a subset, or the kept ones after pruning).
@@ -96,6 +107,67 @@ impl GaussianParams {
     }
 }
 
+/// Values per Gaussian of the parameter groups mean, log-scale, rotation, sh0 and opacity.
+pub const GROUP_WIDTHS: [usize; 5] = [3, 3, 4, 3, 1];
+
+impl GaussianParams {
+    /// The five parameter groups as flat slices, in the order of [`GROUP_WIDTHS`].
+    pub fn groups_mut(&mut self) -> [&mut [f32]; 5] {
+        [
+            self.means.as_flattened_mut(),
+            self.log_scales.as_flattened_mut(),
+            self.rotations.as_flattened_mut(),
+            self.sh0.as_flattened_mut(),
+            &mut self.opacity_logits,
+        ]
+    }
+}
+
+/// Adam moments of every Gaussian (first and second, laid out like the gradients) and per-Gaussian step
+/// counts for the bias correction, so a Gaussian added late is not treated as if optimized since the start.
+/// The update itself is `dgsg_systems::optim::adam`.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GaussianMoments {
+    pub first: GaussianGrads,
+    pub second: GaussianGrads,
+    pub steps: Vec<u32>,
+}
+
+impl GaussianMoments {
+    pub fn new(n: usize) -> Self {
+        Self { first: GaussianGrads::zeros(n), second: GaussianGrads::zeros(n), steps: vec![0; n] }
+    }
+
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    /// State for `count` new Gaussians appended after the existing ones (densification).
+    pub fn append_zeroed(&mut self, count: usize) {
+        self.first.extend_zeroed(count);
+        self.second.extend_zeroed(count);
+        self.steps.extend(std::iter::repeat_n(0, count));
+    }
+
+    /// Keeps the state of the Gaussians listed in `old_from_new`, in that order (pruning, reordering).
+    pub fn gather(&mut self, old_from_new: &[u32]) {
+        self.first = self.first.gather(old_from_new);
+        self.second = self.second.gather(old_from_new);
+        self.steps = old_from_new.iter().map(|&i| self.steps[i as usize]).collect();
+    }
+
+    /// Removes Gaussian `i`'s state; the last one takes its place.
+    pub fn swap_remove(&mut self, i: usize) {
+        self.first.swap_remove(i);
+        self.second.swap_remove(i);
+        self.steps.swap_remove(i);
+    }
+}
+
 /// ∂L/∂(Gaussian parameters), laid out like [`GaussianParams`]. Culled Gaussians have exactly zero gradients.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GaussianGrads {
@@ -108,6 +180,55 @@ pub struct GaussianGrads {
 }
 
 impl GaussianGrads {
+    fn extend_zeroed(&mut self, count: usize) {
+        self.v_means.extend(std::iter::repeat_n([0.0; 3], count));
+        self.v_log_scales.extend(std::iter::repeat_n([0.0; 3], count));
+        self.v_rotations.extend(std::iter::repeat_n([0.0; 4], count));
+        self.v_sh0.extend(std::iter::repeat_n([0.0; 3], count));
+        self.v_opacity_logits.extend(std::iter::repeat_n(0.0, count));
+    }
+
+    fn gather(&self, indices: &[u32]) -> Self {
+        let pick = |i: &u32| *i as usize;
+        Self {
+            v_means: indices.iter().map(|i| self.v_means[pick(i)]).collect(),
+            v_log_scales: indices.iter().map(|i| self.v_log_scales[pick(i)]).collect(),
+            v_rotations: indices.iter().map(|i| self.v_rotations[pick(i)]).collect(),
+            v_sh0: indices.iter().map(|i| self.v_sh0[pick(i)]).collect(),
+            v_opacity_logits: indices.iter().map(|i| self.v_opacity_logits[pick(i)]).collect(),
+        }
+    }
+
+    fn swap_remove(&mut self, i: usize) {
+        self.v_means.swap_remove(i);
+        self.v_log_scales.swap_remove(i);
+        self.v_rotations.swap_remove(i);
+        self.v_sh0.swap_remove(i);
+        self.v_opacity_logits.swap_remove(i);
+    }
+
+    /// The five parameter groups as flat slices, in the order mean, log-scale, rotation, sh0, opacity, with
+    /// the values per Gaussian of each ([`GROUP_WIDTHS`]).
+    pub fn groups(&self) -> [&[f32]; 5] {
+        [
+            self.v_means.as_flattened(),
+            self.v_log_scales.as_flattened(),
+            self.v_rotations.as_flattened(),
+            self.v_sh0.as_flattened(),
+            &self.v_opacity_logits,
+        ]
+    }
+
+    pub fn groups_mut(&mut self) -> [&mut [f32]; 5] {
+        [
+            self.v_means.as_flattened_mut(),
+            self.v_log_scales.as_flattened_mut(),
+            self.v_rotations.as_flattened_mut(),
+            self.v_sh0.as_flattened_mut(),
+            &mut self.v_opacity_logits,
+        ]
+    }
+
     pub fn zeros(n: usize) -> Self {
         Self {
             v_means: vec![[0.0; 3]; n],
@@ -245,7 +366,7 @@ pub struct Rendered {
     pub saved: SavedForward,
 }
 
-#[derive(Debug, thiserror::Error)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SplatError {
     #[error("splat: {what} has {got} entries, expected {expected}")]
     Length { what: &'static str, got: usize, expected: usize },
@@ -261,58 +382,82 @@ pub enum SplatError {
     ForeignSavedState(String),
 }
 
-/// A differentiable Gaussian rasterizer. Implementations must be deterministic: the same inputs give
-/// bit-identical images and gradients.
+/// Which Gaussians of a scene a render draws.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Subset<'a> {
+    All,
+    /// Rows of the scene; duplicates render once and the order does not matter.
+    Rows(&'a [u32]),
+    /// The Gaussians of one instance alone (its rendered mask, say).
+    Instance(Entity),
+}
+
+impl<'a> Subset<'a> {
+    /// The rows to draw, `None` for all of them.
+    pub fn rows(self, scene: &'a SplatScene) -> Option<&'a [u32]> {
+        match self {
+            Subset::All => None,
+            Subset::Rows(rows) => Some(rows),
+            Subset::Instance(instance) => Some(scene.rows_of(instance)),
+        }
+    }
+}
+
+/// A differentiable Gaussian rasterizer working on the [`SplatScene`]. Implementations must be deterministic:
+/// the same inputs give bit-identical images and gradients.
+///
+/// A backend may hold its own copy of the scene (a GPU backend keeps it in device buffers): [`prepare`]
+/// brings that copy up to date, uploading only the rows changed since the generation it holds; the CPU
+/// backend reads the scene's arrays directly and has nothing to prepare. `render` and `backward` are called
+/// with the scene last prepared.
+///
+/// [`prepare`]: SplatBackend::prepare
 pub trait SplatBackend: Send + Sync {
     fn name(&self) -> &str;
 
-    /// Renders the Gaussians of `gaussians` listed in `subset` (all when `None`). Only the listed Gaussians
-    /// are projected; duplicates in the list render once, and the list's order does not matter.
+    /// Brings the backend's copy of `scene` up to date.
+    fn prepare(&self, scene: &SplatScene) -> Result<(), SplatError> {
+        let _ = scene;
+        Ok(())
+    }
+
+    /// Renders the Gaussians of `subset`; only those are projected.
     fn render(
         &self,
-        gaussians: &GaussianParams,
-        subset: Option<&[u32]>,
+        scene: &SplatScene,
+        subset: Subset,
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Rendered, SplatError>;
 
     /// Gradients of a scalar loss given its gradients with respect to the images of `rendered`, which must
-    /// come from this backend's `render` of the same `gaussians`.
-    fn backward(
-        &self,
-        gaussians: &GaussianParams,
-        rendered: &Rendered,
-        v_images: &ImageGrads,
-    ) -> Result<SplatGrads, SplatError>;
+    /// come from this backend's `render` of the same scene; one entry per row of the scene.
+    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError>;
 
-    /// Alpha (1 − T) of the listed Gaussians alone, projecting only those: the rendered mask of an instance.
-    fn render_subset_alpha(
+    /// Alpha (1 − T) of the subset alone: an instance's rendered mask.
+    fn render_alpha(
         &self,
-        gaussians: &GaussianParams,
-        subset: &[u32],
+        scene: &SplatScene,
+        subset: Subset,
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Vec<f32>, SplatError> {
-        Ok(self.render(gaussians, Some(subset), camera, options)?.images.alpha)
+        Ok(self.render(scene, subset, camera, options)?.images.alpha)
     }
 
-    /// Per-pixel label (`label_of_gaussian[i]`, e.g. an instance id) of the Gaussian with the largest weight
-    /// wᵢ at that pixel; `no_label` where none contributed.
+    /// Per-pixel label (`label_of_row[row]`, e.g. an instance id) of the Gaussian with the largest weight wᵢ
+    /// at that pixel; `no_label` where none contributed.
     fn render_labels(
         &self,
-        gaussians: &GaussianParams,
-        label_of_gaussian: &[u32],
+        scene: &SplatScene,
+        label_of_row: &[u32],
         no_label: u32,
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Vec<u32>, SplatError> {
-        if label_of_gaussian.len() != gaussians.len() {
-            return Err(SplatError::Length {
-                what: "label_of_gaussian",
-                got: label_of_gaussian.len(),
-                expected: gaussians.len(),
-            });
+        if label_of_row.len() != scene.len() {
+            return Err(SplatError::Length { what: "label_of_row", got: label_of_row.len(), expected: scene.len() });
         }
-        Ok(self.render(gaussians, None, camera, options)?.images.label_image(label_of_gaussian, no_label))
+        Ok(self.render(scene, Subset::All, camera, options)?.images.label_image(label_of_row, no_label))
     }
 }

@@ -5,7 +5,7 @@ use bevy_ecs::component::Component;
 use bevy_ecs::entity::Entity;
 use bevy_ecs::resource::Resource;
 use glam::IVec3;
-use std::collections::HashMap;
+use std::collections::{BTreeSet, HashMap};
 
 /// Voxels along one edge of a block.
 pub const BLOCK_EDGE: i32 = 8;
@@ -66,10 +66,38 @@ impl VoxelBlock {
     }
 }
 
-/// Block coordinate → block entity.
+/// Block coordinate → block entity, and instance → the blocks it votes in.
 #[derive(Resource, Default, Debug)]
 pub struct VoxelIndex {
     pub blocks: HashMap<IVec3, Entity>,
+    /// The blocks each instance id has voted in, so that merging, removing or measuring an instance visits
+    /// those blocks and not every voxel of the map. A superset: an instance evicted from every voxel of a
+    /// block keeps the block listed (it costs one block's scan). Ordered, so walks are deterministic.
+    blocks_of_instance: HashMap<u32, BTreeSet<Entity>>,
+}
+
+impl VoxelIndex {
+    /// Notes that `instance` voted in `block`.
+    pub fn note_vote(&mut self, instance: u32, block: Entity) {
+        self.blocks_of_instance.entry(instance).or_default().insert(block);
+    }
+
+    /// The blocks `instance` has voted in, in entity order.
+    pub fn blocks_of(&self, instance: u32) -> Vec<Entity> {
+        self.blocks_of_instance.get(&instance).map(|b| b.iter().copied().collect()).unwrap_or_default()
+    }
+
+    /// `gone`'s votes moved to `keep`: its blocks are `keep`'s now.
+    pub fn merge_instance_blocks(&mut self, gone: u32, keep: u32) {
+        if let Some(blocks) = self.blocks_of_instance.remove(&gone) {
+            self.blocks_of_instance.entry(keep).or_default().extend(blocks);
+        }
+    }
+
+    /// `instance`'s votes are gone.
+    pub fn forget_instance(&mut self, instance: u32) {
+        self.blocks_of_instance.remove(&instance);
+    }
 }
 
 /// Block coordinate and voxel index inside it of a global voxel coordinate.

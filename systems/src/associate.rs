@@ -10,12 +10,13 @@
 //! the frame (in parallel), then applied in observation order.
 
 use bevy_ecs::prelude::*;
-use dgsg_components::backend::SplatRenderer;
-use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0};
+use dgsg_components::backend::{RenderFailures, SplatRenderer};
+use dgsg_components::gaussian::OfInstance;
 use dgsg_components::instance::{
-    DetectionCount, FusedFeature, InstanceId, InstanceIndex, InstanceState, Observations, ViewObservation, VoxelCount,
+    DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations, ViewObservation, VoxelCount,
 };
-use dgsg_components::splat::{GaussianParams, RenderOptions, SplatCamera};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::voxel::{CANDIDATE_SLOTS, FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local};
 use dgsg_components::{Config, CurrentFrame, Observation};
 use glam::IVec3;
@@ -134,60 +135,95 @@ pub fn geometric_scores(voxels: &[IVec3], lookup: &VoxelLookup) -> HashMap<u32, 
     sums.into_iter().map(|(id, s)| (id, s / n)).collect()
 }
 
-/// The Gaussians of each instance, packed for rendering: `params` holds every instanced Gaussian, grouped
-/// by instance; `rows_of_instance` gives each instance's rows.
-#[derive(Default)]
-pub struct InstanceGaussians {
-    pub params: GaussianParams,
-    pub rows_of_instance: HashMap<Entity, Vec<u32>>,
+/// What `decide` concluded for one observation.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Decision {
+    pub association: Association,
+    pub terms: HashMap<u32, ScoreTerms>,
+    /// Other instances the observation also explains above τ and whose features agree with the chosen one:
+    /// one object first seen in parts, to merge into one.
+    pub merge_with: Vec<u32>,
+    /// Renders of candidate masks that failed (their IoU counted as 0).
+    pub render_failures: Vec<SplatError>,
 }
 
-/// Scores every observation of the frame and decides what to do with it.
+/// Scores every observation of the frame against the map as it was at the frame's start (in parallel) and
+/// decides what to do with each. `features` are the instances' fused features by id.
 #[allow(clippy::too_many_arguments)]
 pub fn decide(
     observations: &[Observation],
     voxels_of_observation: &[Vec<IVec3>],
     lookup: &VoxelLookup,
-    features: &HashMap<u32, (Entity, Vec<f32>)>,
-    gaussians: &InstanceGaussians,
-    renderer: &dyn dgsg_components::splat::SplatBackend,
+    features: &HashMap<u32, (Entity, &[f32])>,
+    scene: &SplatScene,
+    renderer: &dyn SplatBackend,
     camera: Option<&SplatCamera>,
     config: &Config,
-) -> Vec<(Association, HashMap<u32, ScoreTerms>)> {
-    let options = RenderOptions::default();
+) -> Vec<Decision> {
+    let options = config.raster.options();
     observations
         .par_iter()
         .zip(voxels_of_observation.par_iter())
         .map(|(obs, voxels)| {
+            let mut decision = Decision {
+                association: Association::Skip,
+                terms: HashMap::new(),
+                merge_with: Vec::new(),
+                render_failures: Vec::new(),
+            };
             if obs.area < config.association.min_mask_pixels || voxels.is_empty() {
-                return (Association::Skip, HashMap::new());
+                return decision;
             }
-            let mut terms = HashMap::new();
             for (id, geo) in geometric_scores(voxels, lookup) {
-                let Some((entity, feature)) = features.get(&id) else {
+                let Some(&(entity, feature)) = features.get(&id) else {
                     continue;
                 };
-                let iou = match (camera, gaussians.rows_of_instance.get(entity)) {
-                    (Some(camera), Some(rows)) if !rows.is_empty() => renderer
-                        .render_subset_alpha(&gaussians.params, rows, camera, &options)
-                        .map(|alpha| mask_iou(&alpha, &obs.mask.pixels))
-                        .unwrap_or(0.0),
+                let iou = match camera {
+                    Some(camera) if !scene.rows_of(entity).is_empty() => {
+                        match renderer.render_alpha(scene, Subset::Instance(entity), camera, &options) {
+                            Ok(alpha) => mask_iou(&alpha, &obs.mask.pixels),
+                            Err(e) => {
+                                decision.render_failures.push(e);
+                                0.0
+                            }
+                        }
+                    }
                     _ => 0.0,
                 };
-                terms.insert(id, ScoreTerms { geo, iou, sem: cosine(&obs.feature, feature) });
+                decision.terms.insert(id, ScoreTerms { geo, iou, sem: cosine(&obs.feature, feature) });
             }
-            let best = terms
+            let best = decision
+                .terms
                 .iter()
                 .map(|(&id, t)| (id, t.total(&config.association)))
                 // Ties go to the older (smaller) id, so the outcome does not depend on hash order.
                 .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)));
-            let decision = match best {
+            decision.association = match best {
                 Some((instance_id, score)) if score > config.association.tau => {
                     Association::Fuse { instance_id, score }
                 }
                 _ => Association::New,
             };
-            (decision, terms)
+            // An observation that two instances both explain above τ shows that they are one object seen in
+            // parts (a first view too partial for its rendered mask to match a later, fuller one). A
+            // detection that merged two neighbouring objects also scores on both, so the instances must agree
+            // semantically too.
+            if let Association::Fuse { instance_id, .. } = decision.association {
+                let chosen = features.get(&instance_id).map(|f| f.1);
+                let mut merge_with: Vec<u32> = decision
+                    .terms
+                    .iter()
+                    .filter(|&(&other, t)| {
+                        other != instance_id
+                            && t.total(&config.association) > config.association.tau
+                            && matches!((chosen, features.get(&other)), (Some(a), Some((_, b))) if cosine(a, b) >= MERGE_MIN_FEATURE_COSINE)
+                    })
+                    .map(|(&other, _)| other)
+                    .collect();
+                merge_with.sort_unstable();
+                decision.merge_with = merge_with;
+            }
+            decision
         })
         .collect()
 }
@@ -196,19 +232,20 @@ type InstanceItem<'a> =
     (Entity, &'a InstanceId, &'a mut FusedFeature, &'a mut VoxelCount, &'a mut DetectionCount, &'a mut Observations);
 
 /// The Associate stage's system.
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+#[allow(clippy::too_many_arguments)]
 pub fn associate_observations(
     mut commands: Commands,
     config: Res<Config>,
     current: Res<CurrentFrame>,
     frame_voxels: Res<FrameVoxels>,
-    voxel_index: Res<VoxelIndex>,
+    mut voxel_index: ResMut<VoxelIndex>,
     mut instance_index: ResMut<InstanceIndex>,
-    renderer: Option<Res<SplatRenderer>>,
+    scene: Res<SplatScene>,
+    renderer: Res<SplatRenderer>,
+    mut failures: ResMut<RenderFailures>,
     mut merges: ResMut<PendingMerges>,
     mut blocks: Query<&mut VoxelBlock>,
     mut instances: Query<InstanceItem>,
-    gaussian_query: Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
 ) {
     let Some(frame) = current.frame.as_ref() else {
         return;
@@ -219,52 +256,35 @@ pub fn associate_observations(
     let camera = frame
         .world_from_camera
         .map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
-    let gaussians = pack_instance_gaussians(&gaussian_query);
-    // A snapshot: scores and merges use the features as they were at the start of the frame.
-    let features: HashMap<u32, (Entity, Vec<f32>)> =
-        instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.clone()))).collect();
     let decisions = {
+        // The map as it was at the start of the frame: scores and merges read it, applying changes it.
+        let features: HashMap<u32, (Entity, &[f32])> =
+            instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.as_slice()))).collect();
         let block_refs: HashMap<Entity, &VoxelBlock> =
             voxel_index.blocks.values().filter_map(|&e| blocks.get(e).ok().map(|b| (e, b))).collect();
         let lookup = VoxelLookup { index: &voxel_index, blocks: block_refs };
-        let cpu = crate::splat::CpuSplat;
-        let renderer: &dyn dgsg_components::splat::SplatBackend = match renderer.as_deref() {
-            Some(r) => r.0.as_ref(),
-            None => &cpu,
-        };
         decide(
             &current.observations,
             &frame_voxels.of_observation,
             &lookup,
             &features,
-            &gaussians,
-            renderer,
+            &scene,
+            renderer.0.as_ref(),
             camera.as_ref(),
             &config,
         )
     };
     let image_pixels = frame.depth.len() as u32;
-    for ((obs, voxels), (decision, terms)) in
-        current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions)
-    {
-        // An observation that two instances both explain above τ shows that they are one object seen in
-        // parts (a first view too partial for its rendered mask to match a later, fuller one). A detection
-        // that merged two neighbouring objects also scores on both, so the instances must agree
-        // semantically too.
-        if let Association::Fuse { instance_id, .. } = decision {
-            for (&other, t) in &terms {
-                let same_kind = || match (features.get(&instance_id), features.get(&other)) {
-                    (Some((_, a)), Some((_, b))) => cosine(a, b) >= MERGE_MIN_FEATURE_COSINE,
-                    _ => false,
-                };
-                if other != instance_id && t.total(&config.association) > config.association.tau && same_kind() {
-                    merges.0.push((instance_id.min(other), instance_id.max(other)));
-                }
-            }
+    for ((obs, voxels), decision) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
+        for e in &decision.render_failures {
+            failures.record("associate", renderer.0.name(), e);
         }
-        let (instance_id, score) = match decision {
+        let (instance_id, score) = match decision.association {
             Association::Skip => continue,
-            Association::Fuse { instance_id, score } => (instance_id, score),
+            Association::Fuse { instance_id, score } => {
+                merges.0.extend(decision.merge_with.iter().map(|&other| (instance_id.min(other), instance_id.max(other))));
+                (instance_id, score)
+            }
             Association::New => {
                 let id = instance_index.next_id;
                 instance_index.next_id += 1;
@@ -275,14 +295,13 @@ pub fn associate_observations(
                         VoxelCount(0),
                         DetectionCount(1),
                         Observations(vec![view(frame, obs, image_pixels)]),
-                        InstanceState::Live,
                     ))
                     .id();
                 instance_index.entities.insert(id, entity);
                 (id, f32::NAN)
             }
         };
-        let (gained, lost) = apply_votes(&mut blocks, &voxel_index, voxels, instance_id);
+        let (gained, lost) = apply_votes(&mut blocks, &mut voxel_index, voxels, instance_id);
         adjust_voxel_counts(&mut instances, &mut commands, &instance_index, instance_id, gained, &lost);
         if score.is_finite() {
             let Some(&entity) = instance_index.entities.get(&instance_id) else {
@@ -328,11 +347,11 @@ pub fn fuse_feature(fused: &mut FusedFeature, feature: &[f32], w: f32) {
     fused.weight = total;
 }
 
-/// Votes `instance_id` into every voxel of `voxels`, block by block. Returns how many voxels it newly
-/// entered and, per evicted instance, how many it left.
+/// Votes `instance_id` into every voxel of `voxels`, block by block, and notes the blocks it votes in.
+/// Returns how many voxels it newly entered and, per evicted instance, how many it left.
 fn apply_votes(
     blocks: &mut Query<&mut VoxelBlock>,
-    index: &VoxelIndex,
+    index: &mut VoxelIndex,
     voxels: &[IVec3],
     instance_id: u32,
 ) -> (u32, HashMap<u32, u32>) {
@@ -350,7 +369,10 @@ fn apply_votes(
     while i < by_block.len() {
         let block = by_block[i].0;
         let end = i + by_block[i..].iter().take_while(|(b, _)| *b == block).count();
-        if let Some(mut voxels) = index.blocks.get(&block).and_then(|&e| blocks.get_mut(e).ok()) {
+        if let Some((block_entity, mut voxels)) =
+            index.blocks.get(&block).and_then(|&e| blocks.get_mut(e).ok().map(|v| (e, v)))
+        {
+            index.note_vote(instance_id, block_entity);
             for &(_, local) in &by_block[i..end] {
                 let (g, l) = vote(&mut voxels.voxels[local], instance_id);
                 gained += g.is_some() as u32;
@@ -390,39 +412,46 @@ fn adjust_voxel_counts(
     }
 }
 
-/// Groups every instanced Gaussian by instance, packed for rendering.
-pub fn pack_instance_gaussians(
-    query: &Query<(&Mean, &LogScale, &Rotation, &Sh0, &OpacityLogit, &OfInstance)>,
-) -> InstanceGaussians {
-    let mut grouped: HashMap<Entity, Vec<usize>> = HashMap::new();
-    let rows: Vec<_> = query.iter().collect();
-    for (row, (.., of)) in rows.iter().enumerate() {
-        grouped.entry(of.0).or_default().push(row);
-    }
-    let mut out =
-        InstanceGaussians { params: GaussianParams::with_capacity(rows.len()), rows_of_instance: HashMap::new() };
-    for (instance, members) in grouped {
-        let start = out.params.len() as u32;
-        for &row in &members {
-            let (m, s, r, c, o, _) = rows[row];
-            crate::pack::push_gaussian(&mut out.params, m, s, r, c, o);
-        }
-        out.rows_of_instance.insert(instance, (start..start + members.len() as u32).collect());
-    }
-    out
-}
-
 /// Pairs of instance ids (kept, merged into it) that the Associate stage found to be one object.
 #[derive(Resource, Default, Debug)]
 pub struct PendingMerges(pub Vec<(u32, u32)>);
 
+/// Moves `gone`'s votes to `keep` in the blocks `gone` votes in: its hits join `keep`'s slot, or take over
+/// its own slot where `keep` has none. Returns the voxels only `gone` voted for, which `keep` gains.
+pub fn move_votes(blocks: &mut Query<&mut VoxelBlock>, block_entities: &[Entity], gone: u32, keep: u32) -> u32 {
+    let mut gained = 0;
+    for &entity in block_entities {
+        let Ok(mut block) = blocks.get_mut(entity) else { continue };
+        for voxel in block.voxels.iter_mut() {
+            let Some(g) = voxel.candidate_ids.iter().position(|&id| id == gone) else {
+                continue;
+            };
+            let hits = voxel.candidate_hits[g];
+            voxel.candidate_ids[g] = 0;
+            voxel.candidate_hits[g] = 0;
+            match voxel.candidate_ids.iter().position(|&id| id == keep) {
+                Some(k) => voxel.candidate_hits[k] += hits,
+                None => {
+                    voxel.candidate_ids[g] = keep;
+                    voxel.candidate_hits[g] = hits;
+                    gained += 1;
+                }
+            }
+        }
+    }
+    gained
+}
+
 /// Merges the instances of `PendingMerges`: the older (smaller) id keeps the object; the other's
-/// Gaussians, voxel votes, fused feature, detections and views move to it, and it is despawned.
-#[allow(clippy::type_complexity)]
+/// Gaussians, voxel votes, fused feature, detections and views move to it, and it is despawned. Only the
+/// blocks the merged instance votes in and its own Gaussians are visited.
+#[allow(clippy::too_many_arguments)]
 pub fn merge_instances(
     mut commands: Commands,
     mut merges: ResMut<PendingMerges>,
     mut index: ResMut<InstanceIndex>,
+    mut voxel_index: ResMut<VoxelIndex>,
+    scene: Res<SplatScene>,
     mut instances: Query<InstanceItem>,
     mut labels: Query<&mut OfInstance>,
     mut blocks: Query<&mut VoxelBlock>,
@@ -437,6 +466,7 @@ pub fn merge_instances(
         }
         id
     };
+    let mut despawned: Vec<(u32, Entity)> = Vec::new();
     for (keep, gone) in std::mem::take(&mut merges.0) {
         let (keep, gone) = (resolve(&merged_into, keep), resolve(&merged_into, gone));
         let (keep, gone) = (keep.min(gone), keep.max(gone));
@@ -446,41 +476,34 @@ pub fn merge_instances(
         let (Some(&keep_entity), Some(&gone_entity)) = (index.entities.get(&keep), index.entities.get(&gone)) else {
             continue;
         };
+        let gone_blocks = voxel_index.blocks_of(gone);
+        let gained_voxels = move_votes(&mut blocks, &gone_blocks, gone, keep);
+        voxel_index.merge_instance_blocks(gone, keep);
         let Ok([mut kept, mut taken]) = instances.get_many_mut([keep_entity, gone_entity]) else {
             continue;
         };
         let gone_feature = std::mem::take(&mut taken.2.feature);
         let gone_weight = taken.2.weight;
         fuse_feature(&mut kept.2, &gone_feature, gone_weight);
-        kept.3.0 += taken.3.0;
+        // V̂ counts the voxels the instance holds a slot in; those both held are counted once.
+        kept.3.0 += gained_voxels;
         kept.4.0 += taken.4.0;
         let views = std::mem::take(&mut taken.5.0);
         kept.5.0.extend(views);
-        for mut label in labels.iter_mut() {
-            if label.0 == gone_entity {
-                label.0 = keep_entity;
-            }
-        }
-        for mut block in blocks.iter_mut() {
-            for voxel in block.voxels.iter_mut() {
-                let Some(g) = voxel.candidate_ids.iter().position(|&id| id == gone) else {
-                    continue;
-                };
-                let hits = voxel.candidate_hits[g];
-                voxel.candidate_ids[g] = 0;
-                voxel.candidate_hits[g] = 0;
-                match voxel.candidate_ids.iter().position(|&id| id == keep) {
-                    Some(k) => voxel.candidate_hits[k] += hits,
-                    None => {
-                        voxel.candidate_ids[g] = keep;
-                        voxel.candidate_hits[g] = hits;
-                    }
-                }
-            }
-        }
         commands.entity(gone_entity).despawn();
         index.entities.remove(&gone);
         merged_into.insert(gone, keep);
+        despawned.push((gone, gone_entity));
         tracing::debug!("merged instance {gone} into {keep}");
+    }
+    // Each merged instance's Gaussians go straight to the instance that finally holds the object (the
+    // scene lists them as they were when the frame's merges began).
+    for (gone, gone_entity) in despawned {
+        let Some(&root) = index.entities.get(&resolve(&merged_into, gone)) else { continue };
+        for &row in scene.rows_of(gone_entity) {
+            if let Ok(mut label) = labels.get_mut(scene.entity(row)) {
+                label.0 = root;
+            }
+        }
     }
 }

@@ -3,7 +3,8 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::image::ColorImage;
-use dgsg_components::splat::{GaussianParams, RenderOptions, SplatBackend, SplatCamera};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera, Subset};
 use dgsg_components::{Config, CurrentFrame};
 use rayon::prelude::*;
 
@@ -45,13 +46,21 @@ pub fn psnr(rendered: &[[f32; 3]], target: &ColorImage) -> f64 {
 }
 
 /// The map rendered at each of `views`, clamped to [0, 1] as it would be displayed (`None` where the
-/// renderer failed).
-pub fn render_views(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Vec<Option<Vec<[f32; 3]>>> {
+/// renderer failed, with a warning).
+pub fn render_views(
+    scene: &SplatScene,
+    views: &[EvalView],
+    renderer: &dyn SplatBackend,
+    options: &RenderOptions,
+) -> Vec<Option<Vec<[f32; 3]>>> {
     views
         .par_iter()
-        .map(|view| {
-            let out = renderer.render(params, None, &view.camera, &RenderOptions::default()).ok()?;
-            Some(out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect())
+        .map(|view| match renderer.render(scene, Subset::All, &view.camera, options) {
+            Ok(out) => Some(out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect()),
+            Err(e) => {
+                tracing::warn!("frame {}: renderer {} failed ({e}); the view scores 0", view.frame_index, renderer.name());
+                None
+            }
         })
         .collect()
 }
@@ -76,6 +85,11 @@ pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> O
 }
 
 /// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).
-pub fn view_metrics(params: &GaussianParams, views: &[EvalView], renderer: &dyn SplatBackend) -> Option<(f64, f64)> {
-    score_renders(&render_views(params, views, renderer), views)
+pub fn view_metrics(
+    scene: &SplatScene,
+    views: &[EvalView],
+    renderer: &dyn SplatBackend,
+    options: &RenderOptions,
+) -> Option<(f64, f64)> {
+    score_renders(&render_views(scene, views, renderer, options), views)
 }

@@ -1,9 +1,7 @@
 //! Ingest: the next frame from the read-ahead feed into `CurrentFrame`.
 
-use bevy_ecs::message::MessageWriter;
 use bevy_ecs::system::{Res, ResMut};
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::messages::FrameIngested;
 use dgsg_components::{CurrentFrame, FeedItem, FrameFeed};
 
 /// Reasons of skipped frames kept for the run summary; the count keeps going past this.
@@ -15,7 +13,6 @@ pub fn ingest_frame(
     feed: Option<Res<FrameFeed>>,
     mut current: ResMut<CurrentFrame>,
     mut status: ResMut<FeedStatus>,
-    mut ingested: MessageWriter<FrameIngested>,
 ) {
     current.frame = None;
     current.observations.clear();
@@ -27,7 +24,6 @@ pub fn ingest_frame(
         match feed.receiver.recv() {
             Ok(FeedItem::Frame(frame)) => {
                 status.frames += 1;
-                ingested.write(FrameIngested { index: frame.index });
                 current.frame = Some(*frame);
                 return;
             }

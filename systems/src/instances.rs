@@ -1,24 +1,20 @@
-//! Instance bookkeeping after optimization: an instance whose Gaussians were all pruned is removed, with its
-//! votes in the voxel grid.
+//! Instance bookkeeping after optimization: an instance that had Gaussians and lost them all (pruned, or
+//! taken by the instances their voxels vote for now) is removed, with its votes in the voxel grid.
 
 use bevy_ecs::prelude::*;
-use dgsg_components::gaussian::OfInstance;
 use dgsg_components::instance::{InstanceId, InstanceIndex};
-use dgsg_components::voxel::VoxelBlock;
-use std::collections::{HashMap, HashSet};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 
-/// Marks an instance that has had Gaussians, so that losing them all means they were pruned (an instance
-/// whose voxels were all seeded by others never had any, and is kept for its votes).
-#[derive(Component, Clone, Copy, Debug, Default)]
-pub struct HadGaussians;
-
-/// Removes the votes of `removed` instance ids from every voxel, and their hits from the totals so that
-/// the other candidates' probabilities P_k(v) = c_k(v)/c(v) stay those of the remaining observations.
-pub fn remove_votes(blocks: &mut Query<&mut VoxelBlock>, removed: &HashSet<u32>) {
-    for mut block in blocks.iter_mut() {
+/// Removes the votes of instance `id` from the voxels of the blocks it voted in, and its hits from the
+/// totals, so the other candidates' probabilities P_k(v) = c_k(v)/c(v) stay those of the remaining
+/// observations.
+pub fn remove_votes(blocks: &mut Query<&mut VoxelBlock>, index: &mut VoxelIndex, id: u32) {
+    for entity in index.blocks_of(id) {
+        let Ok(mut block) = blocks.get_mut(entity) else { continue };
         for voxel in block.voxels.iter_mut() {
             for slot in 0..voxel.candidate_ids.len() {
-                if voxel.candidate_ids[slot] != 0 && removed.contains(&voxel.candidate_ids[slot]) {
+                if voxel.candidate_ids[slot] == id {
                     voxel.total_hits = voxel.total_hits.saturating_sub(voxel.candidate_hits[slot]);
                     voxel.candidate_ids[slot] = 0;
                     voxel.candidate_hits[slot] = 0;
@@ -26,35 +22,33 @@ pub fn remove_votes(blocks: &mut Query<&mut VoxelBlock>, removed: &HashSet<u32>)
             }
         }
     }
+    index.forget_instance(id);
 }
 
-pub fn remove_pruned_instances(
+/// Removes the instances the scene reports emptied (an instance whose voxels were all seeded by others never
+/// had Gaussians, and is kept for its votes). Reads the scene, so it runs after the extract.
+pub fn remove_emptied_instances(
     mut commands: Commands,
+    mut scene: ResMut<SplatScene>,
     mut index: ResMut<InstanceIndex>,
-    instances: Query<(Entity, &InstanceId, Has<HadGaussians>)>,
-    labels: Query<&OfInstance>,
+    mut voxel_index: ResMut<VoxelIndex>,
+    instances: Query<&InstanceId>,
     mut blocks: Query<&mut VoxelBlock>,
 ) {
-    let mut counts: HashMap<Entity, u32> = HashMap::new();
-    for label in &labels {
-        *counts.entry(label.0).or_default() += 1;
-    }
-    let mut removed = HashSet::new();
-    for (entity, id, had) in &instances {
-        match (counts.get(&entity).copied().unwrap_or(0), had) {
-            (0, true) => {
-                commands.entity(entity).despawn();
-                index.entities.remove(&id.0);
-                removed.insert(id.0);
-            }
-            (n, false) if n > 0 => {
-                commands.entity(entity).insert(HadGaussians);
-            }
-            _ => {}
+    let emptied = scene.take_emptied();
+    let mut removed = 0;
+    for entity in emptied {
+        // Merged away already, or holding Gaussians again.
+        let Ok(id) = instances.get(entity) else { continue };
+        if !scene.rows_of(entity).is_empty() {
+            continue;
         }
+        commands.entity(entity).despawn();
+        index.entities.remove(&id.0);
+        remove_votes(&mut blocks, &mut voxel_index, id.0);
+        removed += 1;
     }
-    if !removed.is_empty() {
-        tracing::debug!("removed {} instances whose Gaussians were all pruned", removed.len());
-        remove_votes(&mut blocks, &removed);
+    if removed > 0 {
+        tracing::debug!("removed {removed} instances whose Gaussians were all pruned or re-labelled");
     }
 }

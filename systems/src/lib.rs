@@ -1,10 +1,12 @@
 //! Behaviour of the dgsg engine: one module per stage of the frame loop, and the kernels they share.
 //!
 //! Systems read and write the components and resources of `dgsg-components`; they never know which
-//! backend implementation is behind a trait resource.
+//! backend implementation is behind a trait resource. The [`engine::Engine`] schedules them, and the default
+//! pipeline is a set of plug-ins ([`plugins`]).
 
 pub mod associate;
 pub mod densify;
+pub mod engine;
 pub mod evaluate;
 pub mod graph;
 pub mod ingest;
@@ -13,8 +15,9 @@ pub mod integrate;
 pub mod loss;
 pub mod optim;
 pub mod optimize;
-pub mod pack;
 pub mod perceive;
+pub mod plugins;
+pub mod scene;
 pub mod splat;
 pub mod timing;
 

@@ -4,7 +4,8 @@
 mod common;
 
 use common::{Rng, camera, random_scene, world_point};
-use dgsg_components::splat::{
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{Subset, 
     GaussianParams, ImageGrads, NO_GAUSSIAN, RenderOptions, Rendered, SavedForward, SplatBackend, SplatError,
 };
 use dgsg_systems::splat::camera::CameraModel;
@@ -189,8 +190,10 @@ fn subset_mask_equals_the_alpha_of_the_subset_rendered_alone() {
     unique.sort_unstable();
     unique.dedup();
     let backend = CpuSplat;
-    let mask = backend.render_subset_alpha(&params, &subset, &cam, &options()).unwrap();
-    let alone = backend.render(&params.gather(&unique), None, &cam, &options()).unwrap();
+    let scene = SplatScene::from_params(params.clone());
+    let mask = backend.render_alpha(&scene, Subset::Rows(&subset), &cam, &options()).unwrap();
+    let alone_scene = SplatScene::from_params(params.gather(&unique));
+    let alone = backend.render(&alone_scene, Subset::All, &cam, &options()).unwrap();
     assert_eq!(mask, alone.images.alpha);
     assert!(mask.iter().any(|&a| a > 0.3), "the subset must be visible for the test to mean anything");
     // Only the subset was projected.
@@ -216,11 +219,12 @@ fn label_image_carries_the_label_of_the_largest_weight() {
         0.3,
     );
     let labels = [7u32, 9];
-    let image = CpuSplat.render_labels(&params, &labels, 0, &cam, &options()).unwrap();
+    let scene = SplatScene::from_params(params);
+    let image = CpuSplat.render_labels(&scene, &labels, 0, &cam, &options()).unwrap();
     assert_eq!(image[24 * 64 + 16], 7);
     assert_eq!(image[24 * 64 + 50], 9);
     assert_eq!(image[2 * 64 + 2], 0, "nothing reaches the corner");
-    assert!(matches!(CpuSplat.render_labels(&params, &[1], 0, &cam, &options()), Err(SplatError::Length { .. })));
+    assert!(matches!(CpuSplat.render_labels(&scene, &[1], 0, &cam, &options()), Err(SplatError::Length { .. })));
 }
 
 #[test]
@@ -257,11 +261,12 @@ fn bad_calls_are_errors_not_panics() {
     let mut bad_settings = options();
     bad_settings.settings.alpha_max = 1.0;
     assert!(matches!(forward(&params, None, &cam, &bad_settings), Err(SplatError::Settings(_))));
-    let rendered = CpuSplat.render(&params, None, &cam, &options()).unwrap();
-    assert!(matches!(CpuSplat.backward(&params, &rendered, &ImageGrads::zeros(8, 8)), Err(SplatError::Length { .. })));
+    let scene = SplatScene::from_params(params.clone());
+    let rendered = CpuSplat.render(&scene, Subset::All, &cam, &options()).unwrap();
+    assert!(matches!(CpuSplat.backward(&scene, &rendered, &ImageGrads::zeros(8, 8)), Err(SplatError::Length { .. })));
     let foreign = Rendered { images: rendered.images.clone(), saved: SavedForward(Box::new(3u8)) };
     assert!(matches!(
-        CpuSplat.backward(&params, &foreign, &ImageGrads::zeros(32, 32)),
+        CpuSplat.backward(&scene, &foreign, &ImageGrads::zeros(32, 32)),
         Err(SplatError::ForeignSavedState(_))
     ));
 }

@@ -9,7 +9,7 @@ use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCam
 use dgsg_systems::loss::depth::l1_depth;
 use dgsg_systems::loss::l1::l1_color;
 use dgsg_systems::loss::total::{TargetView, total_loss};
-use dgsg_systems::optim::adam::{GaussianAdam, PoseAdam};
+use dgsg_systems::optim::adam::{GaussianMoments, PoseAdam};
 use dgsg_systems::splat::camera::se3_exp;
 use dgsg_systems::splat::{backward, forward};
 use glam::{Affine3A, Vec3};
@@ -46,7 +46,7 @@ fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
         lr_opacity: 2e-2,
         ..Default::default()
     };
-    let mut adam = GaussianAdam::new(params.len());
+    let mut adam = GaussianMoments::new(params.len());
 
     let evaluate = |params: &GaussianParams| {
         let (out, saved) = forward(params, None, &cam, &options).unwrap();
@@ -63,7 +63,7 @@ fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
                 g[k] += s[k];
             }
         }
-        adam.step(&mut params, &grads, &optim, None);
+        dgsg_systems::optim::adam::step(&mut adam, &mut params, &grads, &optim, None);
     }
     let (end_image, _, end_loss) = evaluate(&params);
     let end_psnr = psnr(&end_image.color, &target.color);

@@ -12,11 +12,12 @@ pub mod offline;
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Description};
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::gaussian::{Mean, OfInstance, Sh0, rgb_from_sh0};
+use dgsg_components::gaussian::rgb_from_sh0;
 use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
-use dgsg_components::instance::{DetectionCount, InstanceId, InstanceState, Observations};
+use dgsg_components::instance::{DetectionCount, InstanceId, Observations};
 use dgsg_components::keyframe::{ArchivedView, ViewArchive};
-use dgsg_components::voxel::{Voxel, VoxelBlock};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::HashMap;
@@ -206,7 +207,44 @@ fn fallback(offline: &offline::OfflineCaptioner, request: &CaptionRequest) -> De
     d
 }
 
-type InstanceItem<'a> = (Entity, &'a InstanceId, &'a InstanceState, &'a DetectionCount, &'a Observations);
+type InstanceItem<'a> = (Entity, &'a InstanceId, &'a DetectionCount, &'a Observations);
+
+/// An instance's Gaussians from the scene, each with the votes its seeding voxel gave the instance. Only the
+/// blocks the instance voted in are walked (a Gaussian of the instance was seeded, or re-labelled, by a voxel
+/// that voted for it).
+fn instance_gaussians(
+    instance: Entity,
+    id: u32,
+    scene: &SplatScene,
+    voxel_index: &VoxelIndex,
+    blocks: &Query<&VoxelBlock>,
+) -> InstanceGaussians {
+    let rows = scene.rows_of(instance);
+    let mut support: bevy_ecs::entity::EntityHashMap<bounds::VoxelSupport> = Default::default();
+    for block in voxel_index.blocks_of(id) {
+        let Ok(block) = blocks.get(block) else { continue };
+        for voxel in block.voxels.iter() {
+            let Some(g) = voxel.gaussian else { continue };
+            if scene.row(g).and_then(|r| scene.instance(r)) != Some(instance) {
+                continue;
+            }
+            let slot = voxel.candidate_ids.iter().position(|&c| c == id);
+            support.insert(g, bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen });
+        }
+    }
+    let params = scene.params();
+    let mut out = InstanceGaussians::default();
+    for &row in rows {
+        let mean = Vec3::from(params.means[row as usize]);
+        if !mean.is_finite() {
+            continue;
+        }
+        let s = support.get(&scene.entity(row)).copied().unwrap_or(bounds::VoxelSupport { votes: 0, seen: 0 });
+        out.voted.push((mean, s));
+        out.color_sum += rgb_from_sh0(Vec3::from(params.sh0[row as usize])).clamp(Vec3::ZERO, Vec3::ONE);
+    }
+    out
+}
 
 /// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
 /// `graph.min_detections` times, their best views and
@@ -219,8 +257,9 @@ pub fn build_scene_graph(
     mut state: ResMut<GraphState>,
     archive: Res<ViewArchive>,
     captioner: Option<Res<CaptionerBackend>>,
+    scene: Res<SplatScene>,
+    voxel_index: Res<VoxelIndex>,
     instances: Query<InstanceItem>,
-    gaussians: Query<(Entity, &Mean, &Sh0, &OfInstance)>,
     nodes: Query<(Entity, &NodeOf)>,
     blocks: Query<&VoxelBlock>,
 ) {
@@ -230,33 +269,13 @@ pub fn build_scene_graph(
     // every other description, so a slow model is asked once per node and session.
     let configured: Option<&dyn Captioner> = captioner.as_deref().map(|c| c.0.as_ref());
 
-    // Each Gaussian's seeding voxel, from one pass over the voxel blocks, for the votes it gave the
-    // Gaussian's instance.
-    let mut voxel_of: HashMap<Entity, Voxel> = HashMap::new();
-    for block in &blocks {
-        for voxel in block.voxels.iter() {
-            if let Some(g) = voxel.gaussian {
-                voxel_of.insert(g, *voxel);
-            }
-        }
-    }
-    let id_of: HashMap<Entity, u32> = instances.iter().map(|(e, id, ..)| (e, id.0)).collect();
-    let mut by_instance: HashMap<Entity, InstanceGaussians> = HashMap::new();
-    for (gaussian, mean, sh0, of) in &gaussians {
-        if !mean.0.is_finite() {
-            continue;
-        }
-        let support = match (voxel_of.get(&gaussian), id_of.get(&of.0)) {
-            (Some(voxel), Some(&id)) => {
-                let slot = voxel.candidate_ids.iter().position(|&c| c == id);
-                bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen }
-            }
-            _ => bounds::VoxelSupport { votes: 0, seen: 0 },
-        };
-        let entry = by_instance.entry(of.0).or_default();
-        entry.voted.push((mean.0, support));
-        entry.color_sum += rgb_from_sh0(sh0.0).clamp(Vec3::ZERO, Vec3::ONE);
-    }
+    let confirmed: Vec<_> =
+        instances.iter().filter(|(_, _, detections, _)| detections.0 >= config.graph.min_detections).collect();
+    let by_instance: HashMap<Entity, InstanceGaussians> = confirmed
+        .iter()
+        .map(|&(entity, id, ..)| (entity, instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks)))
+        .filter(|(_, g)| !g.voted.is_empty())
+        .collect();
     let supported: HashMap<Entity, Vec<Vec3>> = by_instance
         .iter()
         .map(|(&instance, g)| {
@@ -267,10 +286,7 @@ pub fn build_scene_graph(
     let k = config.graph.top_k_views as usize;
     let mut drafts: Vec<Draft> = Vec::new();
     let mut jobs: Vec<CaptionJob> = Vec::new();
-    for (entity, id, instance_state, detections, observations) in &instances {
-        if *instance_state != InstanceState::Live || detections.0 < config.graph.min_detections {
-            continue;
-        }
+    for &(entity, id, _, observations) in &confirmed {
         let (Some(owned), Some(centers)) = (by_instance.get(&entity), supported.get(&entity)) else {
             continue;
         };

@@ -7,19 +7,13 @@
 //! the start.
 
 use dgsg_components::config::OptimConfig;
-use dgsg_components::splat::{GaussianGrads, GaussianParams};
+use dgsg_components::splat::{GROUP_WIDTHS, GaussianGrads, GaussianParams};
 use glam::Affine3A;
 use rayon::prelude::*;
 
 use crate::splat::camera::apply_pose_delta;
 
-/// Adam moments of every Gaussian (first and second, laid out like the gradients) and step counts.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct GaussianAdam {
-    pub first: GaussianGrads,
-    pub second: GaussianGrads,
-    pub steps: Vec<u32>,
-}
+pub use dgsg_components::splat::GaussianMoments;
 
 /// Elements per parallel task of the update.
 const ADAM_CHUNK: usize = 8192;
@@ -62,144 +56,56 @@ fn update_group(
         });
 }
 
-impl GaussianAdam {
-    pub fn new(n: usize) -> Self {
-        Self { first: GaussianGrads::zeros(n), second: GaussianGrads::zeros(n), steps: vec![0; n] }
+/// Whether Gaussian `i` takes a step: not frozen, and its gradient finite and not all zero.
+fn takes_step(grads: &GaussianGrads, i: usize, frozen: Option<&[bool]>) -> bool {
+    if frozen.is_some_and(|f| f[i]) {
+        return false;
     }
+    let values = grads.v_means[i]
+        .iter()
+        .chain(&grads.v_log_scales[i])
+        .chain(&grads.v_rotations[i])
+        .chain(&grads.v_sh0[i])
+        .chain(std::iter::once(&grads.v_opacity_logits[i]));
+    let (mut finite, mut nonzero) = (true, false);
+    for v in values {
+        finite &= v.is_finite();
+        nonzero |= *v != 0.0;
+    }
+    finite && nonzero
+}
 
-    pub fn len(&self) -> usize {
-        self.steps.len()
+/// One Adam step. A Gaussian is updated (and its step count advanced) only when its gradient is finite and
+/// not all zero, and it is not `frozen`: Gaussians outside the view keep still instead of coasting on old
+/// momentum, frozen background stays where it is, and a non-finite gradient cannot poison the moments.
+/// Returns which Gaussians moved.
+///
+/// # Panics
+/// When the gradients, `frozen` or the moments do not have one entry per Gaussian.
+pub fn step(
+    moments: &mut GaussianMoments,
+    params: &mut GaussianParams,
+    grads: &GaussianGrads,
+    config: &OptimConfig,
+    frozen: Option<&[bool]>,
+) -> Vec<bool> {
+    let n = params.len();
+    assert!(
+        params.consistent() && grads.len() == n && moments.len() == n,
+        "adam: parameters, gradients and state differ in length"
+    );
+    if let Some(f) = frozen {
+        assert_eq!(f.len(), n, "adam: frozen has {} entries for {n} Gaussians", f.len());
     }
-
-    pub fn is_empty(&self) -> bool {
-        self.steps.is_empty()
+    let active: Vec<bool> = (0..n).into_par_iter().map(|i| takes_step(grads, i, frozen)).collect();
+    moments.steps.par_iter_mut().zip(&active).for_each(|(t, &a)| *t += a as u32);
+    let lrs = [config.lr_mean, config.lr_log_scale, config.lr_rotation, config.lr_sh0, config.lr_opacity];
+    let GaussianMoments { first, second, steps } = moments;
+    let groups = params.groups_mut().into_iter().zip(first.groups_mut()).zip(second.groups_mut()).zip(grads.groups());
+    for ((((p, m), v), g), (k, lr)) in groups.zip(GROUP_WIDTHS.into_iter().zip(lrs)) {
+        update_group(p, m, v, g, steps, &active, k, lr, config);
     }
-
-    /// State for `count` new Gaussians appended after the existing ones (densification).
-    pub fn append_zeroed(&mut self, count: usize) {
-        for moments in [&mut self.first, &mut self.second] {
-            moments.v_means.extend(std::iter::repeat_n([0.0; 3], count));
-            moments.v_log_scales.extend(std::iter::repeat_n([0.0; 3], count));
-            moments.v_rotations.extend(std::iter::repeat_n([0.0; 4], count));
-            moments.v_sh0.extend(std::iter::repeat_n([0.0; 3], count));
-            moments.v_opacity_logits.extend(std::iter::repeat_n(0.0, count));
-        }
-        self.steps.extend(std::iter::repeat_n(0, count));
-    }
-
-    /// Keeps the state of the Gaussians listed in `old_from_new`, in that order (pruning, reordering).
-    pub fn gather(&mut self, old_from_new: &[u32]) {
-        for moments in [&mut self.first, &mut self.second] {
-            let pick = |i: &u32| *i as usize;
-            moments.v_means = old_from_new.iter().map(|i| moments.v_means[pick(i)]).collect();
-            moments.v_log_scales = old_from_new.iter().map(|i| moments.v_log_scales[pick(i)]).collect();
-            moments.v_rotations = old_from_new.iter().map(|i| moments.v_rotations[pick(i)]).collect();
-            moments.v_sh0 = old_from_new.iter().map(|i| moments.v_sh0[pick(i)]).collect();
-            moments.v_opacity_logits = old_from_new.iter().map(|i| moments.v_opacity_logits[pick(i)]).collect();
-        }
-        self.steps = old_from_new.iter().map(|&i| self.steps[i as usize]).collect();
-    }
-
-    /// One Adam step. A Gaussian is updated (and its step count advanced) only when its gradient is finite and
-    /// not all zero, and it is not `frozen`: Gaussians outside the view keep still instead of coasting on old
-    /// momentum, frozen background stays where it is, and a non-finite gradient cannot poison the moments.
-    ///
-    /// # Panics
-    /// When the gradients, `frozen` or this state do not have one entry per Gaussian.
-    pub fn step(
-        &mut self,
-        params: &mut GaussianParams,
-        grads: &GaussianGrads,
-        config: &OptimConfig,
-        frozen: Option<&[bool]>,
-    ) {
-        let n = params.len();
-        assert!(
-            params.consistent() && grads.len() == n && self.len() == n,
-            "adam: parameters, gradients and state differ in length"
-        );
-        if let Some(f) = frozen {
-            assert_eq!(f.len(), n, "adam: frozen has {} entries for {n} Gaussians", f.len());
-        }
-        let active: Vec<bool> = (0..n)
-            .into_par_iter()
-            .map(|i| {
-                if frozen.is_some_and(|f| f[i]) {
-                    return false;
-                }
-                let values = grads.v_means[i]
-                    .iter()
-                    .chain(&grads.v_log_scales[i])
-                    .chain(&grads.v_rotations[i])
-                    .chain(&grads.v_sh0[i])
-                    .chain(std::iter::once(&grads.v_opacity_logits[i]));
-                let (mut finite, mut nonzero) = (true, false);
-                for v in values {
-                    finite &= v.is_finite();
-                    nonzero |= *v != 0.0;
-                }
-                finite && nonzero
-            })
-            .collect();
-        self.steps.par_iter_mut().zip(&active).for_each(|(t, &a)| *t += a as u32);
-        let (m, v) = (&mut self.first, &mut self.second);
-        let steps = &self.steps;
-        update_group(
-            params.means.as_flattened_mut(),
-            m.v_means.as_flattened_mut(),
-            v.v_means.as_flattened_mut(),
-            grads.v_means.as_flattened(),
-            steps,
-            &active,
-            3,
-            config.lr_mean,
-            config,
-        );
-        update_group(
-            params.log_scales.as_flattened_mut(),
-            m.v_log_scales.as_flattened_mut(),
-            v.v_log_scales.as_flattened_mut(),
-            grads.v_log_scales.as_flattened(),
-            steps,
-            &active,
-            3,
-            config.lr_log_scale,
-            config,
-        );
-        update_group(
-            params.rotations.as_flattened_mut(),
-            m.v_rotations.as_flattened_mut(),
-            v.v_rotations.as_flattened_mut(),
-            grads.v_rotations.as_flattened(),
-            steps,
-            &active,
-            4,
-            config.lr_rotation,
-            config,
-        );
-        update_group(
-            params.sh0.as_flattened_mut(),
-            m.v_sh0.as_flattened_mut(),
-            v.v_sh0.as_flattened_mut(),
-            grads.v_sh0.as_flattened(),
-            steps,
-            &active,
-            3,
-            config.lr_sh0,
-            config,
-        );
-        update_group(
-            &mut params.opacity_logits,
-            &mut m.v_opacity_logits,
-            &mut v.v_opacity_logits,
-            &grads.v_opacity_logits,
-            steps,
-            &active,
-            1,
-            config.lr_opacity,
-            config,
-        );
-    }
+    active
 }
 
 /// Adam on the 6-vector pose tangent (translation, rotation; see `splat::camera`), with separate learning rates.
@@ -278,8 +184,8 @@ mod tests {
         g.v_means[0] = [2.0, -0.5, 0.0];
         g.v_opacity_logits[0] = 1.0;
         g.v_sh0[2] = [-4.0, 0.0, 0.0];
-        let mut adam = GaussianAdam::new(3);
-        adam.step(&mut p, &g, &config, None);
+        let mut adam = GaussianMoments::new(3);
+        step(&mut adam, &mut p, &g, &config, None);
         // Bias-corrected first step: Δ = −lr·sign(g) (|g| ≫ ε).
         assert!((p.means[0][0] - (before.means[0][0] - config.lr_mean)).abs() < 1e-6);
         assert!((p.means[0][1] - (before.means[0][1] + config.lr_mean)).abs() < 1e-6);
@@ -299,8 +205,8 @@ mod tests {
         let mut g = GaussianGrads::zeros(2);
         g.v_means[0] = [1.0, 1.0, 1.0];
         g.v_means[1] = [f32::NAN, 1.0, 1.0];
-        let mut adam = GaussianAdam::new(2);
-        adam.step(&mut p, &g, &config, Some(&[true, false]));
+        let mut adam = GaussianMoments::new(2);
+        step(&mut adam, &mut p, &g, &config, Some(&[true, false]));
         assert_eq!(p, before);
         assert_eq!(adam.steps, vec![0, 0]);
         assert!(adam.first.v_means.iter().flatten().all(|v| *v == 0.0));
@@ -310,10 +216,10 @@ mod tests {
     fn appended_gaussians_start_from_zero_and_gather_keeps_state_with_its_gaussian() {
         let config = OptimConfig::default();
         let mut p = params(2);
-        let mut adam = GaussianAdam::new(2);
+        let mut adam = GaussianMoments::new(2);
         let mut g = GaussianGrads::zeros(2);
         g.v_means = vec![[1.0; 3], [2.0; 3]];
-        adam.step(&mut p, &g, &config, None);
+        step(&mut adam, &mut p, &g, &config, None);
         adam.append_zeroed(1);
         assert_eq!(adam.len(), 3);
         assert_eq!(adam.steps, vec![1, 1, 0]);

@@ -4,7 +4,7 @@
 use dgsg_components::config::OptimConfig;
 use dgsg_components::splat::GaussianParams;
 
-use super::adam::GaussianAdam;
+use dgsg_components::splat::GaussianMoments;
 use crate::splat::project::sigmoid;
 
 /// Whether Gaussian `i` stays: opacity ≥ prune_opacity, largest scale ≤ prune_max_scale, and every parameter
@@ -27,14 +27,14 @@ pub fn kept_indices(params: &GaussianParams, config: &OptimConfig) -> Vec<u32> {
 }
 
 /// Keeps the Gaussians listed in `old_from_new` in parameters and optimizer state alike.
-pub fn compact(params: &mut GaussianParams, adam: &mut GaussianAdam, old_from_new: &[u32]) {
+pub fn compact(params: &mut GaussianParams, adam: &mut GaussianMoments, old_from_new: &[u32]) {
     *params = params.gather(old_from_new);
     adam.gather(old_from_new);
 }
 
 /// Prunes in place and returns `old_from_new`, so callers can compact their own per-Gaussian arrays (labels,
 /// entity ids) the same way.
-pub fn prune(params: &mut GaussianParams, adam: &mut GaussianAdam, config: &OptimConfig) -> Vec<u32> {
+pub fn prune(params: &mut GaussianParams, adam: &mut GaussianMoments, config: &OptimConfig) -> Vec<u32> {
     let old_from_new = kept_indices(params, config);
     compact(params, adam, &old_from_new);
     old_from_new
@@ -55,7 +55,7 @@ mod tests {
         p.push(Vec3::ONE, Vec3::new(-3.0, 0.0, -3.0), unit, Vec3::splat(0.5), 0.5); // 1 m > 0.5 m
         p.push(Vec3::new(f32::NAN, 0.0, 0.0), Vec3::splat(-3.0), unit, Vec3::splat(0.5), 0.5); // broken
         p.push(Vec3::splat(2.0), Vec3::splat(-2.0), unit, Vec3::splat(0.5), 0.9); // keep
-        let mut adam = GaussianAdam::new(5);
+        let mut adam = GaussianMoments::new(5);
         adam.steps = vec![10, 11, 12, 13, 14];
         let old_from_new = prune(&mut p, &mut adam, &config);
         assert_eq!(old_from_new, vec![0, 4]);

@@ -34,9 +34,10 @@ pub mod rasterize_backward;
 pub mod reference;
 pub mod sort;
 
+use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
     GaussianParams, ImageGrads, NO_GAUSSIAN, RasterSettings, RenderOptions, RenderOutput, Rendered, SavedForward,
-    SplatBackend, SplatCamera, SplatError, SplatGrads,
+    SplatBackend, SplatCamera, SplatError, SplatGrads, Subset,
 };
 
 use camera::CameraModel;
@@ -259,26 +260,21 @@ impl SplatBackend for CpuSplat {
 
     fn render(
         &self,
-        gaussians: &GaussianParams,
-        subset: Option<&[u32]>,
+        scene: &SplatScene,
+        subset: Subset,
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Rendered, SplatError> {
-        let (images, saved) = forward(gaussians, subset, camera, options)?;
+        let (images, saved) = forward(scene.params(), subset.rows(scene), camera, options)?;
         Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
     }
 
-    fn backward(
-        &self,
-        gaussians: &GaussianParams,
-        rendered: &Rendered,
-        v_images: &ImageGrads,
-    ) -> Result<SplatGrads, SplatError> {
+    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
         let saved = rendered
             .saved
             .0
             .downcast_ref::<CpuForward>()
             .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
-        backward(gaussians, saved, v_images)
+        backward(scene.params(), saved, v_images)
     }
 }

@@ -1,18 +1,28 @@
 //! The engine: one bevy_ecs World, one schedule per session mode built from the same stage sets, and the
-//! plug-in surface experiments use to add or replace systems, resources and stages.
+//! plug-in surface that the default pipeline (`crate::plugins`) and experiments use to add or replace
+//! systems, resources and stages.
 
-use bevy_ecs::message::{MessageRegistry, message_update_system};
+use bevy_ecs::message::message_update_system;
 use bevy_ecs::prelude::*;
 use bevy_ecs::schedule::{MultiThreadedExecutor, ScheduleConfigs};
 use bevy_ecs::system::ScheduleSystem;
+use dgsg_components::backend::{RenderFailures, SplatRenderer};
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::instance::InstanceIndex;
-use dgsg_components::keyframe::KeyframeState;
-use dgsg_components::messages::FrameIngested;
+use dgsg_components::scene::SplatScene;
 use dgsg_components::timing::StageTimings;
-use dgsg_components::voxel::{FrameVoxels, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame, FrameFeed, SessionMode, Stage, StageEdge};
 use std::collections::HashMap;
+
+/// The set of a stage's default system registered under a name, so that other systems can be ordered
+/// after it (`.after(DefaultSystem::named("perceive"))`) and stay ordered after a replacement.
+#[derive(SystemSet, Clone, Debug, PartialEq, Eq, Hash)]
+pub struct DefaultSystem(pub String);
+
+impl DefaultSystem {
+    pub fn named(name: &str) -> Self {
+        Self(name.to_string())
+    }
+}
 
 /// A unit of engine setup: systems, resources, stages. Experiments are plug-ins.
 pub trait Plugin {
@@ -36,7 +46,7 @@ pub enum EngineError {
     Source(String),
 }
 
-/// The stages that change the map from a frame's content.
+/// The stages that change the map from a frame's content: held-out frames skip them.
 const MAPPING_STAGES: [Stage; 4] = [Stage::Integrate, Stage::Associate, Stage::Densify, Stage::Optimize];
 
 type SystemFactory = Box<dyn Fn() -> ScheduleConfigs<ScheduleSystem> + Send + Sync>;
@@ -73,22 +83,25 @@ fn boxed<M>(systems: impl IntoScheduleConfigs<ScheduleSystem, M> + Clone + Send 
 }
 
 impl Engine {
-    /// An engine with the default stage systems and resources, in mapping mode.
+    /// The engine with the default pipeline ([`crate::plugins::DefaultPlugins`]: mapping, evaluation, scene
+    /// graph), in mapping mode: what `dgsg run` replays with.
     pub fn new(config: Config) -> Self {
+        let mut engine = Self::bare(config);
+        engine.add_plugin(crate::plugins::DefaultPlugins);
+        engine
+    }
+
+    /// The engine's core alone: the frame feed (Ingest), perception (Perceive), stage timings, the Gaussian
+    /// scene and its renderer (the CPU reference). Plug-ins add everything else.
+    pub fn bare(config: Config) -> Self {
         let mut world = World::new();
         world.insert_resource(config);
         world.init_resource::<CurrentFrame>();
         world.init_resource::<FeedStatus>();
         world.init_resource::<StageTimings>();
-        world.init_resource::<VoxelIndex>();
-        world.init_resource::<FrameVoxels>();
-        world.init_resource::<InstanceIndex>();
-        world.init_resource::<KeyframeState>();
-        world.init_resource::<dgsg_systems::associate::PendingMerges>();
-        world.init_resource::<dgsg_systems::evaluate::HeldOutViews>();
-        world.init_resource::<dgsg_systems::graph::GraphState>();
-        world.init_resource::<dgsg_components::keyframe::ViewArchive>();
-        MessageRegistry::register_message::<FrameIngested>(&mut world);
+        world.init_resource::<SplatScene>();
+        world.init_resource::<RenderFailures>();
+        world.insert_resource(SplatRenderer(Box::new(crate::splat::CpuSplat)));
         let orders = SessionMode::ALL.iter().map(|&m| (m, m.default_order())).collect();
         let mut engine = Self {
             world,
@@ -99,39 +112,27 @@ impl Engine {
             plugins: Vec::new(),
             replaced: Default::default(),
         };
-        engine.add_default_system("ingest", Stage::Ingest, dgsg_systems::ingest::ingest_frame);
-        engine.add_default_system("perceive", Stage::Perceive, dgsg_systems::perceive::perceive_frame);
-        engine.add_default_system("integrate", Stage::Integrate, dgsg_systems::integrate::integrate_frame);
-        // Association, then the merges it found, before Densify links new Gaussians to instances.
-        engine.add_default_system_with("associate", Stage::Associate, || {
-            (dgsg_systems::associate::associate_observations, dgsg_systems::associate::merge_instances).chain()
-        });
-        engine.add_default_system("densify", Stage::Densify, dgsg_systems::densify::densify_new_voxels);
-        engine.add_default_system("relabel", Stage::Densify, dgsg_systems::densify::relabel_observed_gaussians);
-        engine.add_default_system("optimize", Stage::Optimize, dgsg_systems::optimize::optimize_map);
-        // After the Optimize stage's pruning has been applied.
-        engine.add_default_system(
-            "remove_pruned_instances",
-            Stage::Graph,
-            dgsg_systems::instances::remove_pruned_instances,
-        );
-        engine.add_systems_to(SessionMode::Mapping, Stage::Log, dgsg_systems::evaluate::keep_held_out_view);
-        // Held-out frames never reach the map, so no instance has its best view there.
-        engine.add_systems_to_with(SessionMode::Mapping, Stage::Graph, || {
-            dgsg_systems::graph::archive_view.run_if(dgsg_systems::frame_not_held_out)
-        });
-        engine.add_systems_to(SessionMode::Revisit, Stage::Graph, dgsg_systems::graph::archive_view);
-        engine.add_default_system_with("graph", Stage::Graph, || {
-            dgsg_systems::graph::build_scene_graph
-                .run_if(dgsg_systems::graph::graph_build_due)
-                .after(dgsg_systems::instances::remove_pruned_instances)
-                .after(dgsg_systems::graph::archive_view)
-        });
+        engine.add_default_system("ingest", Stage::Ingest, crate::ingest::ingest_frame);
+        engine.add_default_system("perceive", Stage::Perceive, crate::perceive::perceive_frame);
         engine
     }
 
     pub fn config(&self) -> &Config {
         self.world.resource::<Config>()
+    }
+
+    /// Inserts `resource` unless the world has one (a plug-in's default that an earlier plug-in or the
+    /// shell may have set).
+    pub fn init_resource<R: Resource + FromWorld>(&mut self) -> &mut Self {
+        self.world.init_resource::<R>();
+        self
+    }
+
+    /// Replaces the renderer every stage renders with.
+    pub fn set_renderer(&mut self, backend: impl dgsg_components::splat::SplatBackend + 'static) -> &mut Self {
+        self.world.insert_resource(SplatRenderer(Box::new(backend)));
+        crate::scene::prepare_renderer(&mut self.world);
+        self
     }
 
     pub fn add_plugin(&mut self, plugin: impl Plugin) -> &mut Self {
@@ -374,16 +375,16 @@ impl Engine {
             }
             // The Graph and Log stages also run once when the feed ends, for the session's final graph.
             if matches!(stage, Stage::Graph | Stage::Log) {
-                schedule.configure_sets(stage.run_if(dgsg_systems::frame_present_or_session_end));
+                schedule.configure_sets(stage.run_if(crate::frame_present_or_session_end));
             } else if stage != Stage::Ingest {
-                schedule.configure_sets(stage.run_if(dgsg_systems::frame_present));
+                schedule.configure_sets(stage.run_if(crate::frame_present));
             }
             // Held-out frames of a mapping session are for evaluation only: they never reach the map.
             if mode == SessionMode::Mapping && MAPPING_STAGES.contains(&stage) {
-                schedule.configure_sets(stage.run_if(dgsg_systems::frame_not_held_out));
+                schedule.configure_sets(stage.run_if(crate::frame_not_held_out));
             }
-            schedule.add_systems(dgsg_systems::timing::enter_stage(stage).in_set(StageEdge::Enter(stage)));
-            schedule.add_systems(dgsg_systems::timing::exit_stage(stage).in_set(StageEdge::Exit(stage)));
+            schedule.add_systems(crate::timing::enter_stage(stage).in_set(StageEdge::Enter(stage)));
+            schedule.add_systems(crate::timing::exit_stage(stage).in_set(StageEdge::Exit(stage)));
         }
         // Messages written last frame are readable this frame, then dropped: the standard double buffer.
         if let Some(&first) = order.first() {
@@ -404,7 +405,11 @@ impl Engine {
                 }
                 continue;
             }
-            schedule.add_systems((entry.factory)().in_set(entry.stage));
+            let systems = (entry.factory)().in_set(entry.stage);
+            match &entry.name {
+                Some(name) => schedule.add_systems(systems.in_set(DefaultSystem(name.clone()))),
+                None => schedule.add_systems(systems),
+            };
         }
         Ok(schedule)
     }
@@ -425,6 +430,10 @@ impl Engine {
         self.finalize()?;
         let schedule = self.schedules.get_mut(&self.mode).expect("built by finalize");
         schedule.run(&mut self.world);
+        // Whatever a later stage or a plug-in changed, the scene mirrors the world between frames.
+        crate::scene::sync_splat_scene(&mut self.world);
+        // Removed-component records are kept for two frames, then dropped (without this they would pile up).
+        self.world.clear_trackers();
         let status = self.world.resource::<FeedStatus>();
         if let Some(error) = status.error.clone() {
             return Err(EngineError::Source(error));

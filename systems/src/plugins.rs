@@ -1,0 +1,92 @@
+//! The default pipeline as plug-ins, each registering its systems in the stages they belong to and owning
+//! (initializing) its resources. [`DefaultPlugins`] adds them all; an experiment adds some, or replaces
+//! their systems by name ([`Engine::replace_system`]).
+//!
+//! | plug-in | stages | resources |
+//! | --- | --- | --- |
+//! | [`MappingPlugin`] | Integrate, Associate, Densify, Optimize | voxel grid, instances, keyframes, merges |
+//! | [`EvaluationPlugin`] | Ingest (mapping sessions) | the held-out views |
+//! | [`GraphPlugin`] | Perceive (archiving views), Graph | the view archive, the graph's state |
+
+use bevy_ecs::prelude::*;
+use dgsg_components::instance::InstanceIndex;
+use dgsg_components::keyframe::{KeyframeState, ViewArchive};
+use dgsg_components::voxel::{FrameVoxels, VoxelIndex};
+use dgsg_components::{SessionMode, Stage};
+
+use crate::engine::{DefaultSystem, Engine, Plugin};
+
+/// Instance-aware mapping (paper Sec. III-B, III-C): voxel integration, association, densification and
+/// multi-view optimization with pruning. The Gaussian scene is synchronized after Densify (Optimize renders
+/// the new Gaussians) and after the optimizer's pruning (the removal of emptied instances reads it).
+pub struct MappingPlugin;
+
+impl Plugin for MappingPlugin {
+    fn build(&self, engine: &mut Engine) {
+        engine
+            .init_resource::<VoxelIndex>()
+            .init_resource::<FrameVoxels>()
+            .init_resource::<InstanceIndex>()
+            .init_resource::<KeyframeState>()
+            .init_resource::<crate::associate::PendingMerges>();
+        engine.add_default_system("integrate", Stage::Integrate, crate::integrate::integrate_frame);
+        // Association, then the merges it found, before Densify links new Gaussians to instances.
+        engine.add_default_system_with("associate", Stage::Associate, || {
+            (crate::associate::associate_observations, crate::associate::merge_instances).chain()
+        });
+        engine.add_default_system("densify", Stage::Densify, crate::densify::densify_new_voxels);
+        engine.add_default_system("relabel", Stage::Densify, crate::densify::relabel_observed_gaussians);
+        engine.add_systems_with(Stage::Densify, || {
+            crate::scene::sync_splat_scene.after(DefaultSystem::named("densify")).after(DefaultSystem::named("relabel"))
+        });
+        engine.add_default_system("optimize", Stage::Optimize, crate::optimize::optimize_map);
+        // The optimizer's despawns are flushed and mirrored, then instances left without Gaussians go.
+        engine.add_default_system_with("remove_emptied_instances", Stage::Optimize, || {
+            (crate::scene::sync_splat_scene, crate::instances::remove_emptied_instances)
+                .chain()
+                .after(DefaultSystem::named("optimize"))
+        });
+    }
+}
+
+/// The held-out views of mapping sessions (every `keyframe.holdout_every`-th frame, which the mapping
+/// stages skip), kept for the reconstruction metrics.
+pub struct EvaluationPlugin;
+
+impl Plugin for EvaluationPlugin {
+    fn build(&self, engine: &mut Engine) {
+        engine.init_resource::<crate::evaluate::HeldOutViews>();
+        engine.add_systems_to_with(SessionMode::Mapping, Stage::Ingest, || {
+            crate::evaluate::keep_held_out_view.after(DefaultSystem::named("ingest"))
+        });
+    }
+}
+
+/// The hierarchical scene graph (paper Sec. III-D): views archived as they are perceived, nodes built every
+/// `graph.every_frames` frames and at each session's end.
+pub struct GraphPlugin;
+
+impl Plugin for GraphPlugin {
+    fn build(&self, engine: &mut Engine) {
+        engine.init_resource::<ViewArchive>().init_resource::<crate::graph::GraphState>();
+        // Held-out frames never reach the map, so no instance has its best view there.
+        engine.add_systems_to_with(SessionMode::Mapping, Stage::Perceive, || {
+            crate::graph::archive_view.run_if(crate::frame_not_held_out).after(DefaultSystem::named("perceive"))
+        });
+        engine.add_systems_to_with(SessionMode::Revisit, Stage::Perceive, || {
+            crate::graph::archive_view.after(DefaultSystem::named("perceive"))
+        });
+        engine.add_default_system_with("graph", Stage::Graph, || {
+            crate::graph::build_scene_graph.run_if(crate::graph::graph_build_due)
+        });
+    }
+}
+
+/// Mapping, evaluation and the scene graph: the pipeline `dgsg run` replays with.
+pub struct DefaultPlugins;
+
+impl Plugin for DefaultPlugins {
+    fn build(&self, engine: &mut Engine) {
+        engine.add_plugin(MappingPlugin).add_plugin(EvaluationPlugin).add_plugin(GraphPlugin);
+    }
+}

@@ -1,0 +1,108 @@
+//! The extract step of the Gaussian scene: [`extract_splat_scene`] mirrors the Gaussian entities into
+//! [`SplatScene`] from bevy's change detection, then lets the renderer prepare its copy.
+//!
+//! It runs after every stage that changes Gaussians ([`sync_splat_scene`], placed by the plug-ins that own
+//! those stages) and once more at the end of each frame, always as the same cached system, so each change is
+//! seen once and no removal is missed. Outside a schedule, [`resync_splat_scene`] rebuilds the mirror from
+//! whatever the world holds.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::backend::SplatRenderer;
+use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0};
+use dgsg_components::scene::{GaussianRow, SplatScene};
+
+/// Any of a Gaussian's parameters changed (or it is new).
+pub type GaussianChanged =
+    Or<(Changed<Mean>, Changed<LogScale>, Changed<Rotation>, Changed<Sh0>, Changed<OpacityLogit>)>;
+
+/// The components of a Gaussian entity, as a query reads them.
+pub type GaussianItem<'a> =
+    (Entity, &'a Mean, &'a LogScale, &'a Rotation, &'a Sh0, &'a OpacityLogit, Option<&'a OfInstance>);
+
+/// The row a Gaussian's components give (rotation stored w first, as the rasterizer reads it).
+#[inline]
+pub fn gaussian_row(mean: &Mean, scale: &LogScale, rotation: &Rotation, sh0: &Sh0, opacity: &OpacityLogit) -> GaussianRow {
+    let q = rotation.0;
+    GaussianRow {
+        mean: mean.0.to_array(),
+        log_scale: scale.0.to_array(),
+        rotation: [q.w, q.x, q.y, q.z],
+        sh0: sh0.0.to_array(),
+        opacity_logit: opacity.0,
+    }
+}
+
+/// Mirrors what changed since its last run: despawned Gaussians leave (swap-remove), new and changed ones
+/// are written, re-labelled ones change instance. Unchanged Gaussians are not visited beyond bevy's
+/// change-tick test.
+pub fn extract_splat_scene(
+    mut scene: ResMut<SplatScene>,
+    mut despawned: RemovedComponents<Mean>,
+    mut unlabelled: RemovedComponents<OfInstance>,
+    changed: Query<GaussianItem, GaussianChanged>,
+    relabelled: Query<(Entity, &OfInstance), (Changed<OfInstance>, With<Mean>)>,
+) {
+    // Read first, so that a scene with nothing to do is not marked changed by the `ResMut` access.
+    let gone: Vec<Entity> = despawned.read().collect();
+    let unlabelled: Vec<Entity> = unlabelled.read().collect();
+    if gone.is_empty() && unlabelled.is_empty() && changed.is_empty() && relabelled.is_empty() {
+        return;
+    }
+    for entity in gone {
+        scene.remove(entity);
+    }
+    for entity in unlabelled {
+        scene.set_instance(entity, None);
+    }
+    for (entity, mean, scale, rotation, sh0, opacity, of) in &changed {
+        scene.upsert(entity, gaussian_row(mean, scale, rotation, sh0, opacity), of.map(|o| o.0));
+    }
+    for (entity, of) in &relabelled {
+        scene.set_instance(entity, Some(of.0));
+    }
+}
+
+/// Brings the renderer's copy of the scene up to date.
+pub fn prepare_renderer(world: &mut World) {
+    let (Some(renderer), Some(scene)) = (world.get_resource::<SplatRenderer>(), world.get_resource::<SplatScene>())
+    else {
+        return;
+    };
+    if let Err(e) = renderer.0.prepare(scene) {
+        tracing::warn!("renderer {}: preparing the scene failed: {e}", renderer.0.name());
+    }
+}
+
+/// The extract as one system instance wherever it is placed (so each change is mirrored once), followed by
+/// the renderer's prepare.
+pub fn sync_splat_scene(world: &mut World) {
+    if let Err(e) = world.run_system_cached(extract_splat_scene) {
+        tracing::error!("extracting the Gaussian scene failed: {e}");
+    }
+    prepare_renderer(world);
+}
+
+/// Rebuilds the mirror from the world as it is, for code outside a schedule that changed Gaussians
+/// directly: every Gaussian is written (unchanged rows stay unstamped), and rows whose entity is no longer a
+/// Gaussian are removed. O(Gaussians).
+pub fn resync_splat_scene(world: &mut World) {
+    world.init_resource::<SplatScene>();
+    let mut query = world.query::<GaussianItem>();
+    let rows: Vec<(Entity, GaussianRow, Option<Entity>)> = query
+        .iter(world)
+        .map(|(e, m, s, r, c, o, of)| (e, gaussian_row(m, s, r, c, o), of.map(|o| o.0)))
+        .collect();
+    let alive: bevy_ecs::entity::EntityHashSet = rows.iter().map(|r| r.0).collect();
+    let mut scene = world.resource_mut::<SplatScene>();
+    let stale: Vec<Entity> = scene.entities().iter().copied().filter(|e| !alive.contains(e)).collect();
+    for entity in stale {
+        scene.remove(entity);
+    }
+    for (entity, row, instance) in rows {
+        scene.upsert(entity, row, instance);
+    }
+    drop(scene);
+    // Later extracts see only what changes from here on.
+    let _ = world.run_system_cached(extract_splat_scene);
+    prepare_renderer(world);
+}
