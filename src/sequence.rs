@@ -228,16 +228,19 @@ pub fn write_poses(path: &Path, poses: &[(usize, f64, Affine3A)]) -> std::io::Re
     write_atomic(path, text.as_bytes())
 }
 
-pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Option<Affine3A> {
+/// A pose from a translation and a Hamilton quaternion of any norm, or why it is unusable (non-finite
+/// values, a zero-length quaternion).
+pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Result<Affine3A, String> {
     if !t.iter().chain(q.iter()).all(|v| v.is_finite()) {
-        return None;
+        return Err("non-finite pose (inf or NaN)".into());
     }
     let quat = Quat::from_xyzw(q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32);
     let norm = quat.length();
+    // 1e-6: recorded quaternions are unit length to a few decimals; one this short holds no rotation.
     if norm.is_nan() || norm <= 1e-6 {
-        return None;
+        return Err(format!("zero-length quaternion ({}, {}, {}, {})", q[0], q[1], q[2], q[3]));
     }
-    Some(Affine3A::from_rotation_translation(quat / norm, Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32)))
+    Ok(Affine3A::from_rotation_translation(quat / norm, Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32)))
 }
 
 /// Writes a colour PNG atomically.

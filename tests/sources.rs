@@ -367,3 +367,236 @@ fn reader_thread_reports_a_failing_source() {
         other => panic!("expected a failure, got {other:?}"),
     }
 }
+
+// ---- frames are counted, never dropped (issue 10, point 8) ----
+
+fn skip_reason(item: &SourceItem) -> Option<(usize, &str)> {
+    match item {
+        SourceItem::Skipped { index, reason } => Some((*index, reason.as_str())),
+        SourceItem::Frame(_) => None,
+    }
+}
+
+#[test]
+fn scannet_frames_missing_a_colour_image_are_skipped_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 4);
+    std::fs::remove_file(dir.path().join("color/1.jpg")).unwrap();
+    std::fs::remove_file(dir.path().join("depth/2.png")).unwrap();
+    let items = read_all(dir.path(), &SourceConfig::default()).unwrap();
+    assert_eq!(items.len(), 4, "every frame with a pose is listed");
+    let (index, reason) = skip_reason(&items[1]).expect("frame 1 is skipped");
+    assert!(index == 1 && reason.contains("color/1.jpg"), "{reason}");
+    let (index, reason) = skip_reason(&items[2]).expect("frame 2 is skipped");
+    assert!(index == 2 && reason.contains("depth/2.png"), "{reason}");
+    assert_eq!(frames(items).iter().map(|f| f.index).collect::<Vec<_>>(), [0, 3]);
+}
+
+#[test]
+fn tum_colour_images_without_a_depth_image_in_reach_are_skipped_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    write_tum(dir.path(), 5);
+    // Frame 2's depth image goes; its neighbours' are 28 and 38 ms away, beyond a 10 ms window.
+    let depth_list = dir.path().join("depth.txt");
+    let text = std::fs::read_to_string(&depth_list).unwrap();
+    let kept: Vec<&str> = text.lines().enumerate().filter(|(i, _)| *i != 4).map(|(_, l)| l).collect();
+    std::fs::write(&depth_list, kept.join("\n") + "\n").unwrap();
+    let config = SourceConfig { tum_max_dt: 0.01, ..source_config() };
+    let items = read_all(dir.path(), &config).unwrap();
+    assert_eq!(items.len(), 5, "every colour image is a frame");
+    let (index, reason) = skip_reason(&items[2]).expect("frame 2 is skipped");
+    assert!(index == 2 && reason.contains("no depth image within") && reason.contains("0.01"), "{reason}");
+    assert_eq!(frames(items).iter().map(|f| f.index).collect::<Vec<_>>(), [0, 1, 3, 4]);
+}
+
+#[test]
+fn replica_images_beyond_the_trajectory_are_skipped_for_want_of_a_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 5);
+    let traj = dir.path().join("traj.txt");
+    let text = std::fs::read_to_string(&traj).unwrap();
+    std::fs::write(&traj, text.lines().take(3).collect::<Vec<_>>().join("\n") + "\n").unwrap();
+    let items = read_all(dir.path(), &source_config()).unwrap();
+    assert_eq!(items.len(), 5);
+    for (i, item) in items.iter().enumerate().skip(3) {
+        let (index, reason) = skip_reason(item).expect("no pose, skipped");
+        assert!(index == i && reason.contains("no pose") && reason.contains("traj.txt"), "{reason}");
+    }
+    assert_eq!(frames(items).len(), 3);
+}
+
+#[test]
+fn empty_trajectories_and_lists_are_errors_naming_the_file() {
+    let dir = tempfile::tempdir().unwrap();
+    write_replica(dir.path(), 2);
+    std::fs::write(dir.path().join("traj.txt"), "# no poses\n\n").unwrap();
+    let e = sources::open(dir.path(), &source_config()).err().expect("an empty traj.txt is refused").to_string();
+    assert!(e.contains("traj.txt") && e.contains("no data lines"), "{e}");
+
+    for file in ["rgb.txt", "depth.txt", "groundtruth.txt"] {
+        let dir = tempfile::tempdir().unwrap();
+        write_tum(dir.path(), 2);
+        std::fs::write(dir.path().join(file), "# timestamp filename\n").unwrap();
+        let e = sources::open(dir.path(), &source_config()).err().expect("an empty list is refused").to_string();
+        assert!(e.contains(file) && e.contains("no data lines"), "{file}: {e}");
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 1);
+    for file in ["color/0.jpg", "depth/0.png", "pose/0.txt"] {
+        std::fs::remove_file(dir.path().join(file)).unwrap();
+    }
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("no frames is refused").to_string();
+    assert!(e.contains(&dir.path().display().to_string()) && e.contains("no color/"), "{e}");
+}
+
+// ---- native sequences: poses.txt indices (point 7) ----
+
+#[test]
+fn native_pose_indices_must_be_0_1_2_in_order() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    let poses = dir.path().join("sessions/map/poses.txt");
+    // Line 1 is the header comment; frame 1 is on line 3.
+    let line = std::fs::read_to_string(&poses).unwrap().lines().nth(2).unwrap().to_string();
+    for (index, found) in [("2", "is 2"), ("0", "is 0")] {
+        replace_line(&poses, 3, &line.replacen('1', index, 1));
+        let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+        assert!(e.contains("poses.txt:3") && e.contains(found) && e.contains("expected 1"), "{e}");
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 3);
+    let odometry = dir.path().join("sessions/revisit/odometry.txt");
+    let line = std::fs::read_to_string(&odometry).unwrap().lines().nth(2).unwrap().to_string();
+    replace_line(&odometry, 3, &line.replacen('1', "2", 1));
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+    assert!(e.contains("odometry.txt:3") && e.contains("is 2") && e.contains("expected 1"), "{e}");
+    assert!(e.contains("poses.txt"), "{e}");
+}
+
+#[test]
+fn a_zero_quaternion_is_called_a_zero_length_quaternion() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 3, 0);
+    replace_line(&dir.path().join("sessions/map/poses.txt"), 3, "1 0.033 0 0 0 0 0 0 0");
+    let items = read_all(dir.path(), &SourceConfig::default()).unwrap();
+    let (index, reason) = skip_reason(&items[1]).expect("skipped");
+    assert!(index == 1 && reason.contains("zero-length quaternion") && !reason.contains("non-finite"), "{reason}");
+    assert!(reason.contains("poses.txt:3"), "{reason}");
+}
+
+// ---- native sequences: manifests accepted but meaningless (point 9) ----
+
+fn edit_manifest(dir: &Path, edit: impl FnOnce(&mut dgsg::sequence::SequenceManifest)) {
+    let mut manifest = dgsg::sources::native::read_manifest(dir).unwrap();
+    edit(&mut manifest);
+    dgsg::sequence::write_manifest(dir, &manifest).unwrap();
+}
+
+/// The error opening a two-session native fixture after `edit`.
+fn manifest_error(edit: impl FnOnce(&mut dgsg::sequence::SequenceManifest)) -> String {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 2);
+    edit_manifest(dir.path(), edit);
+    sources::open(dir.path(), &SourceConfig::default()).err().expect("the manifest is refused").to_string()
+}
+
+fn assert_mentions(e: &str, parts: &[&str]) {
+    assert!(e.contains("sequence.json"), "no file in: {e}");
+    for p in parts {
+        assert!(e.contains(p), "`{p}` missing in: {e}");
+    }
+}
+
+#[test]
+fn sessions_are_one_mapping_session_then_revisits_with_distinct_names() {
+    let e = manifest_error(|m| m.sessions.reverse());
+    assert_mentions(&e, &["sessions[0].mode", "\"revisit\"", "\"mapping\""]);
+    let e = manifest_error(|m| m.sessions[1].mode = SessionMode::Mapping);
+    assert_mentions(&e, &["sessions[1].mode", "\"mapping\"", "\"revisit\""]);
+    let e = manifest_error(|m| m.sessions[1].name = "map".into());
+    assert_mentions(&e, &["sessions[1].name", "\"map\"", "sessions[0]"]);
+    let e = manifest_error(|m| m.sessions[0].frames = 0);
+    assert_mentions(&e, &["sessions[0].frames", "at least 1"]);
+}
+
+#[test]
+fn session_folders_and_files_must_stay_inside_the_sequence() {
+    for dir in ["../../..", "/etc", "sessions/../../elsewhere", ""] {
+        let e = manifest_error(|m| m.sessions[1].dir = dir.into());
+        assert_mentions(&e, &["sessions[1].dir", &format!("\"{dir}\"")]);
+    }
+    let e = manifest_error(|m| m.scene = Some("../scene.json".into()));
+    assert_mentions(&e, &["`scene`", "../scene.json"]);
+
+    // A symbolic link out of the folder.
+    let dir = tempfile::tempdir().unwrap();
+    let outside = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 2);
+    std::fs::rename(dir.path().join("sessions/revisit"), outside.path().join("revisit")).unwrap();
+    std::os::unix::fs::symlink(outside.path().join("revisit"), dir.path().join("sessions/revisit")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+    assert_mentions(&e, &["sessions[1].dir", "outside"]);
+}
+
+fn scene_with_objects(ids: &[u32]) -> dgsg::sequence::SceneGroundTruth {
+    let object = |id: u32| dgsg::sequence::GtObject {
+        id,
+        name: format!("object_{id}"),
+        category: "box".into(),
+        role: dgsg::sequence::GtRole::Ordinary,
+        aabb_min: [0.0; 3],
+        aabb_max: [0.1; 3],
+        parent: None,
+        relation: None,
+        sessions: vec!["map".into(), "revisit".into()],
+        shape: None,
+        color: None,
+        size: None,
+        states: vec![],
+    };
+    dgsg::sequence::SceneGroundTruth {
+        room_min: [0.0; 3],
+        room_max: [3.0; 3],
+        objects: ids.iter().map(|&id| object(id)).collect(),
+        sessions: vec![],
+    }
+}
+
+#[test]
+fn changes_must_name_objects_of_the_scene() {
+    let dir = tempfile::tempdir().unwrap();
+    write_native(dir.path(), 2, 2);
+    std::fs::write(dir.path().join("scene.json"), serde_json::to_string(&scene_with_objects(&[1, 2])).unwrap())
+        .unwrap();
+    edit_manifest(dir.path(), |m| {
+        m.scene = Some("scene.json".into());
+        m.sessions[1].changes =
+            vec![dgsg::sequence::SceneChange::Remove { object: 2 }, dgsg::sequence::SceneChange::Remove { object: 99 }];
+    });
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+    assert_mentions(&e, &["sessions[1].changes[1].object", "99", "scene.json"]);
+}
+
+#[test]
+fn corrupt_scene_and_query_files_are_refused_at_open_with_their_position() {
+    for (field, file) in [("scene", "scene.json"), ("queries", "queries.json")] {
+        let dir = tempfile::tempdir().unwrap();
+        write_native(dir.path(), 2, 0);
+        std::fs::write(dir.path().join(file), "{\n  \"objects\": [\n    {\"id\": 1,\n").unwrap();
+        edit_manifest(dir.path(), |m| match field {
+            "scene" => m.scene = Some(file.into()),
+            _ => m.queries = Some(file.into()),
+        });
+        let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+        assert!(e.contains(&format!("{file}:")) && e.contains("line") && e.contains("column"), "{e}");
+    }
+}
+
+#[test]
+fn invalid_intrinsics_are_shown_as_numbers() {
+    let e = manifest_error(|m| m.sessions[0].intrinsics.fx = 0.0);
+    assert_mentions(&e, &["sessions[0].intrinsics", "32×24, fx 0, fy 30"]);
+    assert!(!e.contains("Intrinsics {"), "{e}");
+}

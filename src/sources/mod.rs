@@ -4,6 +4,7 @@
 
 pub mod native;
 pub mod read;
+pub mod recorded;
 pub mod replica;
 pub mod scannet;
 pub mod tum;
@@ -16,10 +17,14 @@ use std::thread::JoinHandle;
 /// What went wrong reading a source. Every variant names the file; parse errors also name the line.
 #[derive(Debug, thiserror::Error)]
 pub enum SourceError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    // The OS error is part of the message and deliberately not the error's `source()`: `{:#}` would print
+    // it a second time ("Is a directory (os error 21): Is a directory (os error 21)").
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
     #[error("{path}: missing {what}")]
     Missing { path: PathBuf, what: String },
+    #[error("{path}: no data lines (only blanks or comments), expected {expected}")]
+    Empty { path: PathBuf, expected: String },
     #[error("{path}:{line}: {message}")]
     Parse { path: PathBuf, line: usize, message: String },
     #[error("{path}: cannot decode image: {message}")]
@@ -87,18 +92,18 @@ fn open_all(path: &Path, config: &SourceConfig) -> Result<Vec<Session>, SourceEr
         Ok(vec![Session { name: name.to_string(), mode: SessionMode::Mapping, source }])
     };
     if path.join("traj.txt").is_file() && path.join("results").is_dir() {
-        return single(Box::new(replica::ReplicaSource::open(path, config)?), "replica");
+        return single(Box::new(replica::open(path, config)?), "replica");
     }
     if path.join("color").is_dir() && path.join("pose").is_dir() {
-        return single(Box::new(scannet::ScanNetSource::open(path, config)?), "scannet");
+        return single(Box::new(scannet::open(path, config)?), "scannet");
     }
     if path.join("rgb.txt").is_file() && path.join("depth.txt").is_file() {
-        return single(Box::new(tum::TumSource::open(path, config)?), "tum");
+        return single(Box::new(tum::open(path, config)?), "tum");
     }
     if !path.exists() {
         return Err(SourceError::Io {
             path: path.to_path_buf(),
-            source: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
+            error: std::io::Error::new(std::io::ErrorKind::NotFound, "no such file or directory"),
         });
     }
     Err(SourceError::UnknownLayout { path: path.to_path_buf() })

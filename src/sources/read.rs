@@ -1,6 +1,7 @@
 //! Helpers the readers share: image decoding with size checks, and pose parsing with finiteness checks.
 
 use dgsg_components::image::{ColorImage, DepthImage, LabelImage};
+use dgsg_components::textfile::read_text_file;
 use dgsg_components::Intrinsics;
 use glam::{Affine3A, Mat3A, Vec3A};
 use std::path::Path;
@@ -12,9 +13,9 @@ fn open_image(path: &Path) -> Result<image::DynamicImage, SourceError> {
         return Err(SourceError::Missing { path: path.to_path_buf(), what: "image file".into() });
     }
     image::ImageReader::open(path)
-        .map_err(|source| SourceError::Io { path: path.to_path_buf(), source })?
+        .map_err(|error| SourceError::Io { path: path.to_path_buf(), error })?
         .with_guessed_format()
-        .map_err(|source| SourceError::Io { path: path.to_path_buf(), source })?
+        .map_err(|error| SourceError::Io { path: path.to_path_buf(), error })?
         .decode()
         .map_err(|e| SourceError::Image { path: path.to_path_buf(), message: e.to_string() })
 }
@@ -91,11 +92,14 @@ pub fn parse_floats(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>,
         .collect()
 }
 
-/// A camera-to-world pose from a row-major 4×4 (the last row is ignored). `None` when it is not finite
+/// A camera-to-world pose from a row-major 4×4 (the last row is ignored), or why it is unusable: not finite,
 /// or its rotation block is not a rotation (such poses are skipped, not fatal).
-pub fn pose_from_row_major(m: &[f64]) -> Option<Affine3A> {
-    if m.len() < 12 || !m[..12].iter().all(|v| v.is_finite()) {
-        return None;
+pub fn pose_from_row_major(m: &[f64]) -> Result<Affine3A, String> {
+    if m.len() < 12 {
+        return Err(format!("{} numbers, expected a 4×4 matrix", m.len()));
+    }
+    if !m[..12].iter().all(|v| v.is_finite()) {
+        return Err("non-finite pose (inf or NaN)".into());
     }
     let col = |c: usize| Vec3A::new(m[c] as f32, m[4 + c] as f32, m[8 + c] as f32);
     let rotation = Mat3A::from_cols(col(0), col(1), col(2));
@@ -103,17 +107,39 @@ pub fn pose_from_row_major(m: &[f64]) -> Option<Affine3A> {
     // Recorded poses carry a few decimals of rounding; 1e-2 tolerates that but rejects scaled or
     // mirrored matrices.
     if (det - 1.0).abs() > 1e-2 {
-        return None;
+        return Err(format!("the rotation block has determinant {det:.4}, not 1 (not a rotation)"));
     }
-    Some(Affine3A::from_mat3_translation(rotation.into(), glam::Vec3::new(m[3] as f32, m[7] as f32, m[11] as f32)))
+    Ok(Affine3A::from_mat3_translation(rotation.into(), glam::Vec3::new(m[3] as f32, m[7] as f32, m[11] as f32)))
 }
 
-/// Reads a text file, naming it on failure.
+/// Largest trajectory or image list read: a TUM ground truth sampled at 100 Hz for an hour is about 30 MB,
+/// so 256 MiB refuses no real recording while bounding what a wrong path (a huge log file) costs.
+pub const MAX_LIST_BYTES: u64 = 256 << 20;
+
+/// Reads a text file, naming it on failure. Only regular files are read (a FIFO would block, a device
+/// never ends), and at most [`MAX_LIST_BYTES`].
 pub fn read_text(path: &Path, what: &str) -> Result<String, SourceError> {
-    if !path.is_file() {
-        return Err(SourceError::Missing { path: path.to_path_buf(), what: what.to_string() });
+    match read_text_file(path, MAX_LIST_BYTES) {
+        Ok(text) => Ok(text),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            Err(SourceError::Missing { path: path.to_path_buf(), what: what.to_string() })
+        }
+        Err(error) => Err(SourceError::Io { path: path.to_path_buf(), error }),
     }
-    std::fs::read_to_string(path).map_err(|source| SourceError::Io { path: path.to_path_buf(), source })
+}
+
+/// The data lines of a list file that must not be empty: an empty trajectory or association file is a
+/// broken recording, not one of zero frames.
+pub fn non_empty_data_lines<'a>(
+    path: &Path,
+    text: &'a str,
+    expected: &str,
+) -> Result<Vec<(usize, &'a str)>, SourceError> {
+    let lines: Vec<(usize, &str)> = data_lines(text).collect();
+    if lines.is_empty() {
+        return Err(SourceError::Empty { path: path.to_path_buf(), expected: expected.to_string() });
+    }
+    Ok(lines)
 }
 
 /// Lines that carry data: trimmed, numbered from 1, skipping blanks and `#` comments.

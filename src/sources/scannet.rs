@@ -1,24 +1,22 @@
 //! ScanNet export (the SensReader layout): `color/<i>.jpg`, `depth/<i>.png` (millimetres), `pose/<i>.txt`
 //! (camera-to-world 4×4; frames whose pose holds `-inf` are skipped), `intrinsic/intrinsic_depth.txt`.
 //! Colour is resized to the depth resolution, which the depth intrinsics describe.
+//!
+//! The frames are every id any of `color/`, `depth/` and `pose/` has a file for; a frame missing one of the
+//! three is skipped (counted, with the reason), so a lost image cannot pass unnoticed.
 
+use dgsg_components::Intrinsics;
 use dgsg_components::config::SourceConfig;
-use dgsg_components::{Frame, Intrinsics};
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
-use super::read::{data_lines, parse_floats, pose_from_row_major, read_color, read_depth, read_text, size_of};
-use super::{FrameSource, SourceError, SourceItem};
+use super::SourceError;
+use super::read::{data_lines, parse_floats, pose_from_row_major, read_text};
+use super::recorded::{Entry, EntryPose, FrameEntry, RecordedSource};
 
 pub const SCANNET_DEPTH_SCALE: f32 = 1000.0;
-
-pub struct ScanNetSource {
-    root: PathBuf,
-    intrinsics: Intrinsics,
-    depth_scale: f32,
-    /// Frame ids in numeric order, with the colour file of each.
-    frames: Vec<(usize, PathBuf)>,
-    next: usize,
-}
+/// ScanNet exports carry no timestamps; the sensor's 30 Hz keeps time monotone for logging.
+const FRAME_RATE: f64 = 30.0;
 
 /// Parses a 4×4 matrix file (four lines of four numbers).
 fn read_matrix(path: &Path, what: &str) -> Result<Vec<f64>, SourceError> {
@@ -45,103 +43,96 @@ fn read_matrix(path: &Path, what: &str) -> Result<Vec<f64>, SourceError> {
     Ok(values)
 }
 
-impl ScanNetSource {
-    pub fn open(root: &Path, config: &SourceConfig) -> Result<Self, SourceError> {
-        let color_dir = root.join("color");
-        let entries =
-            std::fs::read_dir(&color_dir).map_err(|source| SourceError::Io { path: color_dir.clone(), source })?;
-        let mut frames: Vec<(usize, PathBuf)> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter_map(|p| {
-                let id = p.file_stem()?.to_str()?.parse::<usize>().ok()?;
-                let ext = p.extension()?.to_str()?.to_ascii_lowercase();
-                matches!(ext.as_str(), "jpg" | "jpeg" | "png").then_some((id, p))
-            })
-            .collect();
-        frames.sort_by_key(|(id, _)| *id);
-        if frames.is_empty() {
-            return Err(SourceError::Missing { path: color_dir, what: "colour frames named <index>.jpg".into() });
-        }
-        let intrinsics = match config.intrinsics {
-            Some(k) => k,
-            None => {
-                let k_path = root.join("intrinsic").join("intrinsic_depth.txt");
-                let k = read_matrix(&k_path, "depth intrinsics")?;
-                // The depth resolution is not in the intrinsics file; the first depth image gives it.
-                let first_depth = root.join("depth").join(format!("{}.png", frames[0].0));
-                let (width, height) = image::image_dimensions(&first_depth)
-                    .map_err(|e| SourceError::Image { path: first_depth.clone(), message: e.to_string() })?;
-                let intrinsics = Intrinsics {
-                    width,
-                    height,
-                    fx: k[0] as f32,
-                    fy: k[5] as f32,
-                    cx: k[2] as f32,
-                    cy: k[6] as f32,
-                };
-                if !intrinsics.is_valid() {
-                    return Err(SourceError::Format {
-                        path: k_path,
-                        field: "fx, fy".into(),
-                        found: format!("{}, {}", k[0], k[5]),
-                        expected: "finite focal lengths > 0".into(),
-                    });
-                }
-                intrinsics
-            }
-        };
-        Ok(Self {
-            root: root.to_path_buf(),
-            intrinsics,
-            depth_scale: config.depth_scale.unwrap_or(SCANNET_DEPTH_SCALE),
-            frames,
-            next: 0,
-        })
-    }
+/// A frame's pose file: malformed is an error, an unusable pose (`-inf` rows) a skip.
+fn read_pose_file(path: &Path) -> Result<Result<glam::Affine3A, String>, SourceError> {
+    let matrix = read_matrix(path, "pose")?;
+    Ok(pose_from_row_major(&matrix).map_err(|why| format!("{}: {why}", path.display())))
 }
 
-impl FrameSource for ScanNetSource {
-    fn describe(&self) -> String {
-        format!("ScanNet export {}", self.root.display())
+/// The files of `dir` named `<id>.<ext>` with one of `extensions`, by id (the first name in order when an
+/// id has several).
+fn files_by_id(dir: &Path, extensions: &[&str]) -> Result<BTreeMap<usize, PathBuf>, SourceError> {
+    let entries = std::fs::read_dir(dir).map_err(|error| SourceError::Io { path: dir.to_path_buf(), error })?;
+    let mut paths: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    paths.sort();
+    let mut by_id = BTreeMap::new();
+    for path in paths {
+        let id = path.file_stem().and_then(|s| s.to_str()).and_then(|s| s.parse::<usize>().ok());
+        let ext = path.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase);
+        if let (Some(id), Some(ext)) = (id, ext)
+            && extensions.contains(&ext.as_str())
+        {
+            by_id.entry(id).or_insert(path);
+        }
     }
+    Ok(by_id)
+}
 
-    fn len(&self) -> usize {
-        self.frames.len()
+pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, SourceError> {
+    let colors = files_by_id(&root.join("color"), &["jpg", "jpeg", "png"])?;
+    let depths = files_by_id(&root.join("depth"), &["png"])?;
+    let poses = files_by_id(&root.join("pose"), &["txt"])?;
+    let ids: BTreeSet<usize> = colors.keys().chain(depths.keys()).chain(poses.keys()).copied().collect();
+    if ids.is_empty() {
+        return Err(SourceError::Missing {
+            path: root.to_path_buf(),
+            what: "frames: no color/<i>.jpg, depth/<i>.png or pose/<i>.txt".into(),
+        });
     }
+    let intrinsics = match config.intrinsics {
+        Some(k) => k,
+        None => read_intrinsics(root, &depths)?,
+    };
+    let entries = ids
+        .into_iter()
+        .map(|index| {
+            let missing = |what: &str| Entry::Skipped { index, reason: format!("no {what} in {}", root.display()) };
+            match (colors.get(&index), depths.get(&index), poses.get(&index)) {
+                (None, _, _) => missing(&format!("colour image color/{index}.jpg")),
+                (_, None, _) => missing(&format!("depth image depth/{index}.png")),
+                (_, _, None) => missing(&format!("pose file pose/{index}.txt")),
+                (Some(color), Some(depth), Some(pose)) => Entry::Frame(Box::new(FrameEntry {
+                    index,
+                    timestamp: index as f64 / FRAME_RATE,
+                    color: color.clone(),
+                    depth: depth.clone(),
+                    instance: None,
+                    pose: EntryPose::File { path: pose.clone(), read: read_pose_file },
+                    odometry: None,
+                })),
+            }
+        })
+        .collect();
+    Ok(RecordedSource::new(
+        format!("ScanNet export {}", root.display()),
+        intrinsics,
+        config.depth_scale.unwrap_or(SCANNET_DEPTH_SCALE),
+        true,
+        entries,
+    ))
+}
 
-    fn intrinsics(&self) -> Intrinsics {
-        self.intrinsics
+/// The depth camera from `intrinsic/intrinsic_depth.txt`; its resolution, which that file does not hold,
+/// from the first depth image.
+fn read_intrinsics(root: &Path, depths: &BTreeMap<usize, PathBuf>) -> Result<Intrinsics, SourceError> {
+    let k_path = root.join("intrinsic").join("intrinsic_depth.txt");
+    let k = read_matrix(&k_path, "depth intrinsics")?;
+    let Some(first_depth) = depths.values().next() else {
+        return Err(SourceError::Missing {
+            path: root.join("depth"),
+            what: "depth images <i>.png (their size is the camera's resolution)".into(),
+        });
+    };
+    let (width, height) = image::image_dimensions(first_depth)
+        .map_err(|e| SourceError::Image { path: first_depth.clone(), message: e.to_string() })?;
+    let intrinsics = Intrinsics { width, height, fx: k[0] as f32, fy: k[5] as f32, cx: k[2] as f32, cy: k[6] as f32 };
+    if !intrinsics.is_valid() {
+        return Err(SourceError::Format {
+            path: k_path,
+            field: "fx, fy".into(),
+            found: format!("{}, {}", k[0], k[5]),
+            expected: "finite focal lengths > 0".into(),
+        });
     }
-
-    fn next_item(&mut self) -> Option<Result<SourceItem, SourceError>> {
-        let (index, color_path) = self.frames.get(self.next)?.clone();
-        self.next += 1;
-        let pose_path = self.root.join("pose").join(format!("{index}.txt"));
-        let matrix = match read_matrix(&pose_path, "pose") {
-            Ok(m) => m,
-            Err(e) => return Some(Err(e)),
-        };
-        let Some(pose) = pose_from_row_major(&matrix) else {
-            return Some(Ok(SourceItem::Skipped {
-                index,
-                reason: format!("invalid pose (inf or not a rotation) in {}", pose_path.display()),
-            }));
-        };
-        let size = size_of(&self.intrinsics);
-        let frame = (|| {
-            let color = read_color(&color_path, size, true)?;
-            let depth = read_depth(&self.root.join("depth").join(format!("{index}.png")), size, self.depth_scale)?;
-            Ok(Frame {
-                index,
-                timestamp: index as f64 / 30.0,
-                intrinsics: self.intrinsics,
-                color,
-                depth,
-                world_from_camera: Some(pose),
-                odometry_world_from_camera: None,
-                gt_instances: None,
-            })
-        })();
-        Some(frame.map(|f| SourceItem::Frame(Box::new(f))))
-    }
+    Ok(intrinsics)
 }

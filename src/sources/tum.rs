@@ -1,14 +1,18 @@
 //! TUM RGB-D: `rgb.txt` and `depth.txt` (`timestamp filename`), `groundtruth.txt`
 //! (`timestamp tx ty tz qx qy qz qw`), depth / 5000. Each colour image takes the nearest depth image
 //! within `source.tum_max_dt`; its pose is interpolated between the bracketing ground-truth samples.
+//!
+//! Every line of `rgb.txt` is a frame (indexed in file order): one without a depth image or a ground-truth
+//! pose within `tum_max_dt` is skipped (counted, with the reason), not dropped.
 
+use dgsg_components::Intrinsics;
 use dgsg_components::config::SourceConfig;
-use dgsg_components::{Frame, Intrinsics};
 use glam::Affine3A;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use super::read::{data_lines, parse_floats, read_color, read_depth, read_text, size_of};
-use super::{FrameSource, SourceError, SourceItem};
+use super::SourceError;
+use super::read::{non_empty_data_lines, parse_floats, read_text};
+use super::recorded::{Entry, FrameEntry, RecordedSource};
 use crate::sequence::pose_from_parts;
 
 pub const TUM_DEPTH_SCALE: f32 = 5000.0;
@@ -37,7 +41,7 @@ struct Stamped {
 fn read_list(path: &Path) -> Result<Vec<Stamped>, SourceError> {
     let text = read_text(path, "image list")?;
     let mut out = Vec::new();
-    for (line_no, line) in data_lines(&text) {
+    for (line_no, line) in non_empty_data_lines(path, &text, "one `timestamp filename` line per image")? {
         let mut parts = line.split_whitespace();
         let (Some(t), Some(file)) = (parts.next(), parts.next()) else {
             return Err(SourceError::Parse {
@@ -56,11 +60,15 @@ fn read_list(path: &Path) -> Result<Vec<Stamped>, SourceError> {
     Ok(out)
 }
 
-/// Ground-truth samples; non-finite ones are kept as `None` so frames near them are skipped, not fatal.
-fn read_groundtruth(path: &Path) -> Result<Vec<(f64, Option<Affine3A>)>, SourceError> {
+/// A ground-truth sample: its time and pose, or why the pose is unusable (frames near it are then skipped,
+/// not fatal).
+type Sample = (f64, Result<Affine3A, String>);
+
+fn read_groundtruth(path: &Path) -> Result<Vec<Sample>, SourceError> {
     let text = read_text(path, "ground-truth trajectory")?;
     let mut out = Vec::new();
-    for (line_no, line) in data_lines(&text) {
+    let expected = "one `timestamp tx ty tz qx qy qz qw` line per pose";
+    for (line_no, line) in non_empty_data_lines(path, &text, expected)? {
         let v = parse_floats(path, line_no, line)?;
         if v.len() != 8 {
             return Err(SourceError::Parse {
@@ -69,7 +77,16 @@ fn read_groundtruth(path: &Path) -> Result<Vec<(f64, Option<Affine3A>)>, SourceE
                 message: format!("expected 8 fields (timestamp tx ty tz qx qy qz qw), found {}", v.len()),
             });
         }
-        out.push((v[0], pose_from_parts([v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]])));
+        if !v[0].is_finite() {
+            return Err(SourceError::Parse {
+                path: path.to_path_buf(),
+                line: line_no,
+                message: format!("timestamp `{}` is not a finite number", v[0]),
+            });
+        }
+        let pose = pose_from_parts([v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]])
+            .map_err(|why| format!("groundtruth.txt:{line_no}: {why}"));
+        out.push((v[0], pose));
     }
     out.sort_by(|a, b| a.0.total_cmp(&b.0));
     Ok(out)
@@ -84,108 +101,65 @@ fn nearest(sorted_t: &[f64], t: f64) -> Option<usize> {
         .min_by(|&a, &b| (sorted_t[a] - t).abs().total_cmp(&(sorted_t[b] - t).abs()))
 }
 
-struct Pairing {
-    t: f64,
-    color: PathBuf,
-    depth: PathBuf,
-    pose: Result<Affine3A, String>,
-}
-
-pub struct TumSource {
-    root: PathBuf,
-    intrinsics: Intrinsics,
-    depth_scale: f32,
-    pairs: Vec<Pairing>,
-    next: usize,
-}
-
-impl TumSource {
-    pub fn open(root: &Path, config: &SourceConfig) -> Result<Self, SourceError> {
-        let colors = read_list(&root.join("rgb.txt"))?;
-        let mut depths = read_list(&root.join("depth.txt"))?;
-        depths.sort_by(|a, b| a.t.total_cmp(&b.t));
-        let depth_t: Vec<f64> = depths.iter().map(|d| d.t).collect();
-        let gt = read_groundtruth(&root.join("groundtruth.txt"))?;
-        let gt_t: Vec<f64> = gt.iter().map(|g| g.0).collect();
-        let max_dt = config.tum_max_dt;
-        let mut pairs = Vec::new();
-        for c in &colors {
-            let Some(d) = nearest(&depth_t, c.t).filter(|&d| (depth_t[d] - c.t).abs() <= max_dt) else {
-                continue; // an unpaired colour image is not a frame of the sequence
-            };
-            pairs.push(Pairing {
-                t: c.t,
-                color: root.join(&c.file),
-                depth: root.join(&depths[d].file),
-                pose: interpolate_pose(&gt, &gt_t, c.t, max_dt),
-            });
-        }
-        Ok(Self {
-            root: root.to_path_buf(),
-            intrinsics: config.intrinsics.unwrap_or_else(|| tum_intrinsics(root)),
-            depth_scale: config.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
-            pairs,
-            next: 0,
+pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, SourceError> {
+    let colors = read_list(&root.join("rgb.txt"))?;
+    let mut depths = read_list(&root.join("depth.txt"))?;
+    depths.sort_by(|a, b| a.t.total_cmp(&b.t));
+    let depth_t: Vec<f64> = depths.iter().map(|d| d.t).collect();
+    let gt = read_groundtruth(&root.join("groundtruth.txt"))?;
+    let gt_t: Vec<f64> = gt.iter().map(|g| g.0).collect();
+    let max_dt = config.tum_max_dt;
+    let entries = colors
+        .iter()
+        .enumerate()
+        .map(|(index, c)| {
+            // A list is never empty here, so there is a nearest depth image.
+            let d = nearest(&depth_t, c.t).unwrap_or(0);
+            let dt = (depth_t[d] - c.t).abs();
+            if dt > max_dt {
+                let reason = format!(
+                    "colour image {} at t = {:.6}: no depth image within source.tum_max_dt = {max_dt} s (the nearest is {dt:.3} s away)",
+                    c.file, c.t
+                );
+                return Entry::Skipped { index, reason };
+            }
+            match interpolate_pose(&gt, &gt_t, c.t, max_dt) {
+                Ok(pose) => {
+                    Entry::Frame(Box::new(FrameEntry::posed(index, c.t, root.join(&c.file), root.join(&depths[d].file), pose)))
+                }
+                Err(reason) => Entry::Skipped { index, reason },
+            }
         })
-    }
+        .collect();
+    Ok(RecordedSource::new(
+        format!("TUM RGB-D {}", root.display()),
+        config.intrinsics.unwrap_or_else(|| tum_intrinsics(root)),
+        config.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
+        false,
+        entries,
+    ))
 }
 
 /// Pose at `t` by linear interpolation of translation and slerp of rotation between the bracketing
 /// samples, each within `max_dt` of `t`.
-fn interpolate_pose(gt: &[(f64, Option<Affine3A>)], gt_t: &[f64], t: f64, max_dt: f64) -> Result<Affine3A, String> {
+fn interpolate_pose(gt: &[Sample], gt_t: &[f64], t: f64, max_dt: f64) -> Result<Affine3A, String> {
     let i = gt_t.partition_point(|&s| s < t);
     let after = gt.get(i);
     let before = i.checked_sub(1).and_then(|j| gt.get(j));
-    let near = |s: &&(f64, Option<Affine3A>)| (s.0 - t).abs() <= max_dt;
+    let near = |s: &&Sample| (s.0 - t).abs() <= max_dt;
     match (before.filter(near), after.filter(near)) {
-        // A non-finite sample next to the frame poisons it: interpolating past it, or falling back to
+        // An unusable sample next to the frame poisons it: interpolating past it, or falling back to
         // the other side, would hand out a pose the recording does not support.
-        (Some((_, None)), _) | (_, Some((_, None))) => Err("non-finite ground-truth pose".into()),
-        (Some((t0, Some(p0))), Some((t1, Some(p1)))) if t1 > t0 => {
+        (Some((_, Err(why))), _) | (_, Some((_, Err(why)))) => {
+            Err(format!("ground-truth pose next to t = {t:.6} is unusable ({why})"))
+        }
+        (Some((t0, Ok(p0))), Some((t1, Ok(p1)))) if t1 > t0 => {
             let w = ((t - t0) / (t1 - t0)) as f32;
             let (_, r0, x0) = p0.to_scale_rotation_translation();
             let (_, r1, x1) = p1.to_scale_rotation_translation();
             Ok(Affine3A::from_rotation_translation(r0.slerp(r1, w), x0.lerp(x1, w)))
         }
-        (Some((_, Some(p))), _) | (_, Some((_, Some(p)))) => Ok(*p),
-        (None, None) => Err(format!("no ground-truth pose within {max_dt} s")),
-    }
-}
-
-impl FrameSource for TumSource {
-    fn describe(&self) -> String {
-        format!("TUM RGB-D {}", self.root.display())
-    }
-
-    fn len(&self) -> usize {
-        self.pairs.len()
-    }
-
-    fn intrinsics(&self) -> Intrinsics {
-        self.intrinsics
-    }
-
-    fn next_item(&mut self) -> Option<Result<SourceItem, SourceError>> {
-        let index = self.next;
-        let pair = self.pairs.get(index)?;
-        self.next += 1;
-        let pose = match &pair.pose {
-            Ok(p) => *p,
-            Err(reason) => return Some(Ok(SourceItem::Skipped { index, reason: reason.clone() })),
-        };
-        let size = size_of(&self.intrinsics);
-        let frame = (|| {
-            Ok(Frame {
-                index,
-                timestamp: pair.t,
-                intrinsics: self.intrinsics,
-                color: read_color(&pair.color, size, false)?,
-                depth: read_depth(&pair.depth, size, self.depth_scale)?,
-                world_from_camera: Some(pose),
-                odometry_world_from_camera: None,
-                gt_instances: None,
-            })
-        })();
-        Some(frame.map(|f| SourceItem::Frame(Box::new(f))))
+        (Some((_, Ok(p))), _) | (_, Some((_, Ok(p)))) => Ok(*p),
+        (None, None) => Err(format!("no ground-truth pose within source.tum_max_dt = {max_dt} s of t = {t:.6}")),
     }
 }
