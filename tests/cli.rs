@@ -137,3 +137,25 @@ fn graph_prints_a_runs_scene_graph_as_a_tree_and_names_a_bad_file() {
         String::from_utf8_lossy(&dgsg().args(["graph", bad.to_str().unwrap()]).output().unwrap().stderr).to_string();
     assert!(stderr.contains("format") && stderr.contains("dgsg-scene-graph"), "{stderr}");
 }
+
+#[test]
+fn os_errors_are_reported_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("no-such-recording");
+    let output = dgsg().args(["run", missing.to_str().unwrap(), "--quiet"]).output().unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr).to_lowercase();
+    assert!(stderr.contains("no-such-recording"), "{stderr}");
+    assert_eq!(stderr.matches("no such file or directory").count(), 1, "{stderr}");
+
+    // A folder where the scenario file should be: the OS says "Is a directory", once.
+    let folder = dir.path().join("room.toml");
+    std::fs::create_dir(&folder).unwrap();
+    let out = dir.path().join("seq");
+    let output =
+        dgsg().args(["scenario", "generate", folder.to_str().unwrap(), "-o", out.to_str().unwrap()]).output().unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr).to_lowercase();
+    assert!(stderr.contains("room.toml"), "{stderr}");
+    assert_eq!(stderr.matches("is a directory").count(), 1, "{stderr}");
+}

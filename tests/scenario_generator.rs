@@ -287,3 +287,28 @@ fn the_cache_is_keyed_by_content() {
     assert_eq!(names.len(), 2, "{names:?}");
     assert!(names.iter().all(|n| n.starts_with("room-")));
 }
+
+#[test]
+fn a_damaged_cache_entry_is_generated_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("scenarios");
+    let file = tmp.path().join("room.toml");
+    std::fs::write(&file, std::fs::read_to_string(tiny()).unwrap()).unwrap();
+    let dir = scenario::cache::ensure_generated_in(&file, &root).unwrap();
+    let lost = dgsg::sequence::frame_paths(&dir.join("sessions/revisit"), 3).depth;
+    let original = std::fs::read(&lost).unwrap();
+    std::fs::remove_file(&lost).unwrap();
+    assert_eq!(scenario::cache::ensure_generated_in(&file, &root).unwrap(), dir);
+    assert_eq!(std::fs::read(&lost).unwrap(), original, "the lost frame is back, as generated");
+
+    // A manifest cut short is damage too.
+    let manifest = dir.join("sequence.json");
+    let text = std::fs::read_to_string(&manifest).unwrap();
+    std::fs::write(&manifest, &text[..text.len() / 2]).unwrap();
+    assert_eq!(scenario::cache::ensure_generated_in(&file, &root).unwrap(), dir);
+    assert_eq!(std::fs::read_to_string(&manifest).unwrap(), text);
+    dgsg::sources::native::check_complete(&dir).unwrap();
+    let names: Vec<String> =
+        std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(names.len(), 1, "no staging or retired folder is left: {names:?}");
+}

@@ -265,3 +265,51 @@ fn a_walk_stays_in_the_free_room_turns_smoothly_and_is_seeded() {
     assert_eq!(walk(3).sessions[1].poses, *poses);
     assert_ne!(walk(4).sessions[1].poses, *poses);
 }
+
+#[test]
+fn infinite_and_nan_numbers_are_refused_with_their_field_path() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml");
+    let tiny = std::fs::read_to_string(path).unwrap();
+    let cases = [
+        ("look_at = [1.5, 1.6, 0.6]", "look_at = [nan, 1.6, 0.6]", "mapping.trajectory.look_at[0]"),
+        ("center = [1.5, 1.5]\nradius = 0.9", "center = [1.5, inf]\nradius = 0.9", "trajectory.center[1]"),
+        ("position = [2.5, 2.4]", "position = [-inf, 2.4]", "object[6] (box).position[0]"),
+        ("offset = [-0.25, 0.05]", "offset = [-0.25, nan]", "object[1] (mug_1).offset[1]"),
+        ("position = [2.4, 0.6]", "position = [2.4, inf]", "revisit[0] (revisit).change[1].position[1]"),
+        ("offset = [0.2, 0.1]", "offset = [nan, 0.1]", "change[2].add.offset[0]"),
+        ("offset = [0.2, -0.1, 0.0]", "offset = [0.2, -0.1, inf]", "revisit[0] (revisit).odometry.offset[2]"),
+        ("fov_y_deg = 60", "fov_y_deg = 60\nfx = inf", "camera.fx"),
+        ("miss_rate = 0.05", "miss_rate = nan", "perception.miss_rate"),
+    ];
+    for (from, to, field) in cases {
+        assert!(tiny.contains(from), "{from}");
+        let e = error_of(&tiny.replacen(from, to, 1));
+        assert_names(&e, &[field, "expected a finite number"]);
+    }
+}
+
+/// Runs `f` on a thread and gives its result, or `None` when it has not returned within 10 s (it blocked).
+fn within_10_s<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> Option<T> {
+    let (sender, receiver) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = sender.send(f());
+    });
+    receiver.recv_timeout(std::time::Duration::from_secs(10)).ok()
+}
+
+#[test]
+fn a_fifo_given_as_a_scenario_fails_at_once_instead_of_blocking() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("scenario.toml");
+    let made = std::process::Command::new("mkfifo").arg(&fifo).status().unwrap();
+    assert!(made.success());
+    let file = fifo.clone();
+    let loaded = within_10_s(move || scenario::load(&file).err().map(|e| format!("{:#}", anyhow::Error::new(e))));
+    let e = loaded.expect("scenario::load blocked on a FIFO").expect("a FIFO is no scenario");
+    assert!(e.contains("scenario.toml") && e.contains("FIFO"), "{e}");
+    let (file, root) = (fifo.clone(), dir.path().join("cache"));
+    let cached =
+        within_10_s(move || scenario::cache::ensure_generated_in(&file, &root).err().map(|e| format!("{e:#}")));
+    let e = cached.expect("the scenario cache blocked on a FIFO").expect("a FIFO is no scenario");
+    assert!(e.contains("scenario.toml") && e.contains("FIFO"), "{e}");
+}

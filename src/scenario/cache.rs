@@ -40,8 +40,9 @@ pub fn ensure_generated(toml_path: &Path) -> anyhow::Result<PathBuf> {
 
 /// As [`ensure_generated`], with the cache in `root`.
 pub fn ensure_generated_in(toml_path: &Path, root: &Path) -> anyhow::Result<PathBuf> {
-    let text =
-        std::fs::read_to_string(toml_path).with_context(|| format!("reading scenario {}", toml_path.display()))?;
+    // Bounded and regular files only: a FIFO or a device named like a scenario must not block or read forever.
+    let text = dgsg_components::textfile::read_text_file(toml_path, dgsg_components::textfile::MAX_SETTINGS_BYTES)
+        .with_context(|| format!("reading scenario {}", toml_path.display()))?;
     let stem: String = toml_path
         .file_stem()
         .map(|s| {
@@ -53,8 +54,21 @@ pub fn ensure_generated_in(toml_path: &Path, root: &Path) -> anyhow::Result<Path
         .unwrap_or_else(|| "scenario".into());
     let dir = root.join(format!("{stem}-{}", content_hash(&text)));
     if dir.join(crate::sequence::MANIFEST).is_file() {
-        tracing::info!("scenario {} is cached in {}", toml_path.display(), dir.display());
-        return Ok(dir);
+        // A cache folder can be damaged after the fact (a disk filled up, a file deleted by hand): check it
+        // opens and holds every frame before replaying it, and make it again when it does not.
+        match crate::sources::native::check_complete(&dir) {
+            Ok(()) => {
+                tracing::info!("scenario {} is cached in {}", toml_path.display(), dir.display());
+                return Ok(dir);
+            }
+            Err(damage) => {
+                tracing::warn!("the cached scenario {} is damaged ({damage}); generating it again", dir.display());
+                let scenario = super::from_toml_str(&text, &toml_path.display().to_string())?;
+                // Into a staging folder that replaces the damaged one only when complete.
+                super::write::generate(&scenario, &dir, Some(&text), true)?;
+                return Ok(dir);
+            }
+        }
     }
     let scenario = super::from_toml_str(&text, &toml_path.display().to_string())?;
     std::fs::create_dir_all(root).with_context(|| format!("creating the scenario cache {}", root.display()))?;

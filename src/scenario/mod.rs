@@ -39,7 +39,9 @@ pub const GENERATOR_REVISION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {
-    #[error("cannot read scenario {path}: {source}")]
+    // The OS error is the error's `source()`, so it is not repeated in the message: `{:#}` prints the
+    // chain ("cannot read scenario x.toml: is a directory, not a regular file") once.
+    #[error("cannot read scenario {path}")]
     Read { path: String, source: std::io::Error },
     #[error("invalid scenario {path}: {message}")]
     Parse { path: String, message: String },
@@ -82,18 +84,49 @@ pub struct SessionPlan {
 pub const FRAME_RATE: f64 = 30.0;
 const SESSION_GAP_S: f64 = 3600.0;
 
-/// Reads and checks a scenario file.
+/// Reads and checks a scenario file. Only a regular file of at most
+/// [`MAX_SETTINGS_BYTES`](dgsg_components::textfile::MAX_SETTINGS_BYTES) is read, so a FIFO or a device
+/// given by mistake fails at once instead of blocking or reading without end.
 pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
     let origin = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| ScenarioError::Read { path: origin.clone(), source })?;
+    let text = dgsg_components::textfile::read_text_file(path, dgsg_components::textfile::MAX_SETTINGS_BYTES)
+        .map_err(|source| ScenarioError::Read { path: origin.clone(), source })?;
     from_toml_str(&text, &origin)
 }
 
 /// Parses and checks scenario text; `origin` names the file in errors.
 pub fn from_toml_str(text: &str, origin: &str) -> Result<Scenario, ScenarioError> {
-    let spec: ScenarioSpec =
-        toml::from_str(text).map_err(|e| ScenarioError::Parse { path: origin.to_string(), message: e.to_string() })?;
+    let parse_error = |e: toml::de::Error| ScenarioError::Parse { path: origin.to_string(), message: e.to_string() };
+    let spec: ScenarioSpec = toml::from_str(text).map_err(parse_error)?;
+    let table: toml::Table = text.parse().map_err(parse_error)?;
+    if let Some((field, value)) = first_non_finite(&toml::Value::Table(table), String::new()) {
+        return Err(invalid(
+            origin,
+            &field,
+            format!("is {value}, expected a finite number (no length, angle, colour or rate is infinite or NaN)"),
+        ));
+    }
     build(&spec, origin)
+}
+
+/// The first `inf` or `nan` anywhere in the file, with its field path (`mapping.trajectory.look_at[0]`,
+/// `object[2] (mug).position[1]`). TOML can write both, the spec's `f32` fields accept them, and none of
+/// the generator's numbers has a meaning for them, so one check over the whole file covers every field,
+/// including those added later.
+fn first_non_finite(value: &toml::Value, path: String) -> Option<(String, f64)> {
+    match value {
+        toml::Value::Float(f) if !f.is_finite() => Some((path, *f)),
+        toml::Value::Array(items) => items.iter().enumerate().find_map(|(i, item)| {
+            // Tables of an array are named like the checks name them: `object[3] (mug_1)`.
+            let name = item.get("name").and_then(toml::Value::as_str).map(|n| format!(" ({n})")).unwrap_or_default();
+            first_non_finite(item, format!("{path}[{i}]{name}"))
+        }),
+        toml::Value::Table(table) => table.iter().find_map(|(key, item)| {
+            let path = if path.is_empty() { key.clone() } else { format!("{path}.{key}") };
+            first_non_finite(item, path)
+        }),
+        _ => None,
+    }
 }
 
 fn invalid(origin: &str, field: &str, message: impl Into<String>) -> ScenarioError {
@@ -124,7 +157,7 @@ fn intrinsics_of(spec: &spec::CameraSpec, origin: &str) -> Result<Intrinsics, Sc
         cy: spec.cy.unwrap_or(0.5 * spec.height as f32),
     };
     if !k.is_valid() {
-        return Err(invalid(origin, "camera", format!("{k:?} has non-positive or non-finite focal lengths")));
+        return Err(invalid(origin, "camera", format!("{k} has non-positive or non-finite focal lengths")));
     }
     Ok(k)
 }
