@@ -506,3 +506,94 @@ fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view()
         requests.iter().filter(|r| String::from_utf8_lossy(&r.body).contains("data:image/png;base64,")).count();
     assert_eq!(with_image, doc.nodes.len(), "every caption request carries the masked best view");
 }
+
+/// A request whose perceived category tells the scripted server how to behave ("fast" or "stalled").
+fn request_for(id: u32, behaviour: &'static str) -> CaptionRequest<'static> {
+    CaptionRequest {
+        instance_id: id,
+        perceived_category: Some(behaviour),
+        mean_color: [0.5; 3],
+        size: [0.2; 3],
+        masked_view: None,
+    }
+}
+
+#[test]
+fn a_stalled_endpoint_is_cut_off_at_the_pass_deadline_and_the_rest_fall_back() {
+    setup();
+    // Nodes 1 and 2 are answered at once; every request about a "stalled" node is accepted and never
+    // answered in time (the server sleeps far longer than the deadline).
+    let server = Server::start(|_, request| {
+        let body = String::from_utf8_lossy(&request.body);
+        if body.contains("stalled") {
+            Reply { delay: Duration::from_secs(30), ..ok(completion("too late")) }
+        } else if body.contains("JSON") {
+            ok(completion(r#"{"category": "widget", "role": "ordinary"}"#))
+        } else {
+            ok(completion(CAPTION))
+        }
+    });
+    // Per-request timeouts and retries that alone would hold each stalled node for 3 × 60 s.
+    let config = VlmConfig { timeout_s: 60.0, retries: 2, ..server.config() };
+    let captioner = VlmCaptioner::new(VlmClient::new(&config).unwrap(), 2, Box::new(OfflineStandIn));
+    let offline = dgsg_systems::graph::offline::OfflineCaptioner::new(&dgsg_components::config::GraphConfig::default());
+    let requests: Vec<CaptionRequest> =
+        (1..=7).map(|id| request_for(id, if id <= 2 { "fast" } else { "stalled" })).collect();
+    let deadline = Duration::from_millis(1500);
+
+    let start = Instant::now();
+    let described = dgsg_systems::graph::describe_concurrently(&captioner, &offline, &requests, 2, deadline);
+    let elapsed = start.elapsed();
+
+    // The deadline, plus the moment a cut request takes to notice: far from the minutes of the retries.
+    assert!(elapsed >= deadline && elapsed < deadline + Duration::from_millis(1000), "{elapsed:?}");
+    assert_eq!(described.len(), 7);
+    for (request, description) in requests.iter().zip(&described) {
+        let expected = if request.instance_id <= 2 { format!("vlm:{MODEL}") } else { FALLBACK_SOURCE.to_string() };
+        assert_eq!(description.source, expected, "node {}", request.instance_id);
+    }
+    // Two stalled nodes were in flight when the deadline came; the other three never started.
+    let stalled = server.requests().iter().filter(|r| String::from_utf8_lossy(&r.body).contains("stalled")).count();
+    assert_eq!(stalled, 2, "one caption request per worker, none retried past the deadline");
+}
+
+#[test]
+fn credentials_in_the_base_url_are_redacted_everywhere_it_is_shown() {
+    setup();
+    let server = Server::start(|_, request| {
+        let echoed = request.header("authorization").unwrap_or("").to_string();
+        status(500, &format!("{{\"error\": \"who is {echoed}?\"}}"))
+    });
+    let with_credentials = server.base_url.replace("http://", "http://robot:s3cret-pw@");
+    // No API key: an Authorization header of our own would stop ureq from sending the URL's credentials.
+    let config = VlmConfig {
+        base_url: with_credentials,
+        retries: 0,
+        api_key_env: "DGSG_TEST_VLM_CLIENT_UNSET_3F9A".into(),
+        ..server.config()
+    };
+    let client = VlmClient::new(&config).unwrap();
+    let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
+    // ureq sends URL credentials as HTTP Basic authentication: the server did see them.
+    let sent = server.requests()[0].header("authorization").unwrap_or("").to_string();
+    assert!(sent.starts_with("Basic "), "{sent}");
+    let encoded = sent.trim_start_matches("Basic ").to_string();
+    for shown in [error.to_string(), format!("{error:?}"), format!("{client:?}"), client.url().to_string()] {
+        assert!(!shown.contains("s3cret-pw") && !shown.contains("robot:") && !shown.contains(&encoded), "{shown}");
+        assert!(shown.contains("<redacted>@127.0.0.1"), "{shown}");
+    }
+    let bad = VlmConfig { base_url: "ftp://robot:s3cret-pw@example.org/v1".into(), ..server.config() };
+    let shown = VlmClient::new(&bad).unwrap_err().to_string();
+    assert!(!shown.contains("s3cret-pw") && shown.contains("ftp://<redacted>@example.org/v1"), "{shown}");
+}
+
+#[test]
+fn the_caption_deadline_must_be_a_positive_number_of_seconds() {
+    let default = dgsg_components::Config::default();
+    assert!(default.graph.caption_deadline_s > 0.0);
+    for value in ["0", "-1", "nan", "inf"] {
+        let text = format!("[graph]\ncaption_deadline_s = {value}\n");
+        let e = dgsg_components::Config::from_toml_str(&text, "c.toml").unwrap_err().to_string();
+        assert!(e.contains("graph.caption_deadline_s") && e.contains("> 0"), "{value}: {e}");
+    }
+}

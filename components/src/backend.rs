@@ -58,6 +58,18 @@ pub trait Captioner: Send + Sync {
         true
     }
     fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError>;
+    /// As [`describe`](Self::describe), answering by `deadline` (the end of the Graph stage's captioning
+    /// pass): a captioner that waits on something slow, such as a server, bounds its waits by it and fails
+    /// once it has passed, so the pass can end on time. The default ignores it, which suits captioners that
+    /// answer at once.
+    fn describe_until(
+        &self,
+        request: &CaptionRequest,
+        deadline: std::time::Instant,
+    ) -> Result<Description, BackendError> {
+        let _ = deadline;
+        self.describe(request)
+    }
 }
 
 #[derive(Resource)]

@@ -240,6 +240,12 @@ pub struct GraphConfig {
     pub captioner: String,
     /// Nodes the configured captioner describes at once (requests in flight to a VLM server).
     pub caption_concurrency: u32,
+    /// Seconds the configured captioner gets for all nodes of one session end; nodes it has not described
+    /// by then keep their offline description (marked as a fallback), so a stalled server cannot hold a run
+    /// for `retries` × `timeout_s` per node. 300 s: a healthy 7B VLM answers a request in a few seconds, so
+    /// `caption_concurrency` = 4 describes about a hundred nodes (two requests each) well within it, while a
+    /// stalled server costs five minutes per session end instead of about six per node.
+    pub caption_deadline_s: f32,
     /// Instances fused from fewer detections get no node: a one-off false positive or fragment of a noisy
     /// detector is not an object yet (ConceptGraphs filters its objects the same way).
     pub min_detections: u32,
@@ -263,6 +269,7 @@ impl Default for GraphConfig {
             every_frames: 10,
             captioner: "offline".into(),
             caption_concurrency: 4,
+            caption_deadline_s: 300.0,
             min_detections: 3,
             min_vote_share: 0.5,
             min_voxel_votes: 2,
@@ -562,6 +569,13 @@ impl Config {
         }
         if self.graph.caption_concurrency == 0 {
             return Err(err("graph.caption_concurrency", "0".into(), "an integer ≥ 1"));
+        }
+        if !(self.graph.caption_deadline_s.is_finite() && self.graph.caption_deadline_s > 0.0) {
+            return Err(err(
+                "graph.caption_deadline_s",
+                self.graph.caption_deadline_s.to_string(),
+                "a finite number of seconds > 0",
+            ));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));

@@ -1,6 +1,7 @@
 //! The VLM captioner: a caption from the masked best view, then a category and role as JSON.
 
 use std::sync::Arc;
+use std::time::Instant;
 
 use dgsg_components::backend::{BackendError, CaptionRequest, Captioner, Description};
 use dgsg_components::graph::Role;
@@ -67,7 +68,7 @@ impl VlmCaptioner {
         VlmCaptioner { client, json_retries, fallback, name }
     }
 
-    fn caption(&self, request: &CaptionRequest) -> Result<String, String> {
+    fn caption(&self, request: &CaptionRequest, deadline: Option<Instant>) -> Result<String, String> {
         let messages = match request.masked_view {
             Some(view) => vec![
                 ChatMessage::system(CAPTION_SYSTEM_PROMPT),
@@ -83,7 +84,8 @@ impl VlmCaptioner {
                 vec![ChatMessage::system(CAPTION_TEXT_ONLY_SYSTEM_PROMPT), ChatMessage::user(measurements(request))]
             }
         };
-        let answer = self.client.chat(&messages).map_err(|e| format!("the caption request failed: {e}"))?;
+        let answer =
+            self.client.chat_until(&messages, deadline).map_err(|e| format!("the caption request failed: {e}"))?;
         let caption = answer.split_whitespace().collect::<Vec<_>>().join(" ");
         if caption.is_empty() {
             return Err("the caption answer was empty".into());
@@ -91,7 +93,12 @@ impl VlmCaptioner {
         Ok(caption)
     }
 
-    fn category_and_role(&self, request: &CaptionRequest, caption: &str) -> Result<(String, Role), String> {
+    fn category_and_role(
+        &self,
+        request: &CaptionRequest,
+        caption: &str,
+        deadline: Option<Instant>,
+    ) -> Result<(String, Role), String> {
         let hint = match request.perceived_category {
             Some(category) => format!(
                 "Perception labelled it \"{category}\"; use that as a hint only, it may be wrong or too generic."
@@ -105,7 +112,10 @@ impl VlmCaptioner {
         let attempts = self.json_retries.saturating_add(1);
         let mut attempt = 1;
         loop {
-            let answer = self.client.chat(&messages).map_err(|e| format!("the category/role request failed: {e}"))?;
+            let answer = self
+                .client
+                .chat_until(&messages, deadline)
+                .map_err(|e| format!("the category/role request failed: {e}"))?;
             let problem = match parse_category_role(&answer) {
                 Ok(parsed) => return Ok(parsed),
                 Err(problem) => problem,
@@ -149,12 +159,31 @@ impl Captioner for VlmCaptioner {
     }
 
     fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError> {
-        let caption = match self.caption(request) {
-            Ok(caption) => caption,
-            Err(why) => return self.fall_back(request, &why),
-        };
-        match self.category_and_role(request, &caption) {
-            Ok((category, role)) => Ok(Description { caption, category, role, source: self.name.clone() }),
+        self.describe_within(request, None)
+    }
+
+    fn describe_until(&self, request: &CaptionRequest, deadline: Instant) -> Result<Description, BackendError> {
+        self.describe_within(request, Some(deadline))
+    }
+}
+
+impl VlmCaptioner {
+    /// Both requests, bounded by `deadline`. A failure once the deadline has passed is the pass's, not this
+    /// node's: it is returned as an error for the pass to count (one warning for all such nodes), not
+    /// warned about here.
+    fn describe_within(
+        &self,
+        request: &CaptionRequest,
+        deadline: Option<Instant>,
+    ) -> Result<Description, BackendError> {
+        let described = self
+            .caption(request, deadline)
+            .and_then(|caption| self.category_and_role(request, &caption, deadline).map(|cr| (caption, cr)));
+        match described {
+            Ok((caption, (category, role))) => Ok(Description { caption, category, role, source: self.name.clone() }),
+            Err(why) if deadline.is_some_and(|d| Instant::now() >= d) => {
+                Err(BackendError::Failed { backend: self.name.clone(), message: format!("deadline passed: {why}") })
+            }
             Err(why) => self.fall_back(request, &why),
         }
     }

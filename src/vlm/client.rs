@@ -2,7 +2,7 @@
 
 use std::fmt;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use base64::Engine as _;
 use dgsg_components::config::VlmConfig;
@@ -28,6 +28,8 @@ pub enum VlmError {
     ImageTooLarge { bytes: usize, limit: usize },
     #[error("POST {url}: timeout: no complete answer within {timeout_s} s, {attempts} attempt(s)")]
     Timeout { url: String, timeout_s: f32, attempts: u32 },
+    #[error("POST {url}: the captioning pass's deadline passed after {attempts} attempt(s), without an answer")]
+    DeadlinePassed { url: String, attempts: u32 },
     #[error("POST {url}: HTTP {status} after {attempts} attempt(s): {body_excerpt}")]
     Status { url: String, status: u16, attempts: u32, body_excerpt: String },
     #[error("POST {url}: request failed after {attempts} attempt(s): {message}")]
@@ -91,11 +93,17 @@ impl ChatMessage {
 /// and the connection pool is internal.
 pub struct VlmClient {
     agent: ureq::Agent,
+    /// Where requests go, credentials included.
+    endpoint: String,
+    /// `endpoint` with any credentials in it (`http://user:password@host/`) replaced: the URL every message
+    /// shows.
     url: String,
     model: String,
     api_key_env: String,
     /// Read once at construction so a key rotated in the environment mid-run cannot mix keys in one run.
     api_key: Option<String>,
+    /// The key and the URL's credentials, in every form a server might echo them, removed from messages.
+    secrets: Vec<String>,
     timeout_s: f32,
     retries: u32,
     backoff: Duration,
@@ -158,7 +166,7 @@ impl VlmClient {
         if !(base.starts_with("http://") || base.starts_with("https://")) {
             return Err(VlmError::Config {
                 field: "vlm.base_url",
-                value: format!("\"{}\"", config.base_url),
+                value: format!("\"{}\"", redact_userinfo(&config.base_url)),
                 problem: "an http:// or https:// URL is needed".into(),
             });
         }
@@ -194,12 +202,22 @@ impl VlmClient {
             .user_agent(concat!("dgsg/", env!("CARGO_PKG_VERSION")))
             .build()
             .into();
+        let url = format!("{base}/chat/completions");
+        let mut secrets: Vec<String> = api_key.iter().cloned().collect();
+        if let Some(userinfo) = userinfo(&url) {
+            // ureq sends URL credentials as HTTP Basic authentication, so the encoded form may come back too.
+            let basic = if userinfo.contains(':') { userinfo.to_owned() } else { format!("{userinfo}:") };
+            secrets.push(base64::engine::general_purpose::STANDARD.encode(basic));
+            secrets.push(userinfo.to_owned());
+        }
         Ok(VlmClient {
             agent,
-            url: format!("{base}/chat/completions"),
+            url: redact_userinfo(&url),
+            endpoint: url,
             model: config.model.clone(),
             api_key_env: config.api_key_env.clone(),
             api_key,
+            secrets,
             timeout_s: config.timeout_s,
             retries: config.retries,
             backoff: Duration::from_millis(config.backoff_ms.into()),
@@ -207,7 +225,7 @@ impl VlmClient {
         })
     }
 
-    /// The full URL requests go to.
+    /// The full URL requests go to, any credentials in it replaced by `<redacted>` (this is for messages).
     pub fn url(&self) -> &str {
         &self.url
     }
@@ -219,18 +237,35 @@ impl VlmClient {
     /// Sends one chat-completions request and returns the first choice's `message.content`. Images are
     /// encoded (and checked against `max_image_bytes`) before anything is sent.
     pub fn chat(&self, messages: &[ChatMessage]) -> Result<String, VlmError> {
+        self.chat_until(messages, None)
+    }
+
+    /// As [`chat`](Self::chat), giving up at `deadline`: each attempt's timeout is cut to the time left and
+    /// no retry waits past it, so the call returns by the deadline (plus the time a timeout takes to fire)
+    /// with [`VlmError::DeadlinePassed`].
+    pub fn chat_until(&self, messages: &[ChatMessage], deadline: Option<Instant>) -> Result<String, VlmError> {
         let body = self.request_body(messages)?;
         let attempts = self.retries.saturating_add(1);
         let mut attempt = 1;
         loop {
-            let failure = match self.post_once(&body) {
+            let left = deadline.map(|d| d.saturating_duration_since(Instant::now()));
+            if left.is_some_and(|l| l.is_zero()) {
+                return Err(VlmError::DeadlinePassed { url: self.url.clone(), attempts: attempt - 1 });
+            }
+            let failure = match self.post_once(&body, left) {
                 Ok(text) => return self.parse_response(&text, attempt),
                 Err(failure) => failure,
             };
+            if deadline.is_some_and(|d| Instant::now() >= d) {
+                return Err(VlmError::DeadlinePassed { url: self.url.clone(), attempts: attempt });
+            }
             if attempt >= attempts || !failure.is_retryable() {
                 return Err(self.final_error(failure, attempt));
             }
             let wait = self.backoff_before_retry(attempt);
+            if deadline.is_some_and(|d| Instant::now() + wait >= d) {
+                return Err(VlmError::DeadlinePassed { url: self.url.clone(), attempts: attempt });
+            }
             tracing::debug!(url = %self.url, attempt, of = attempts, wait_ms = wait.as_millis() as u64,
                 "VLM request failed ({}), retrying", failure.describe());
             std::thread::sleep(wait);
@@ -297,8 +332,12 @@ impl VlmClient {
         Ok(url)
     }
 
-    fn post_once(&self, body: &[u8]) -> Result<String, AttemptFailure> {
-        let mut request = self.agent.post(&self.url).header("Content-Type", "application/json");
+    /// One attempt, within `timeout_s` or the `left` time, whichever is shorter.
+    fn post_once(&self, body: &[u8], left: Option<Duration>) -> Result<String, AttemptFailure> {
+        let mut request = self.agent.post(&self.endpoint).header("Content-Type", "application/json");
+        if let Some(left) = left.filter(|&l| l < Duration::from_secs_f32(self.timeout_s)) {
+            request = request.config().timeout_global(Some(left)).build();
+        }
         if let Some(key) = &self.api_key {
             request = request.header("Authorization", format!("Bearer {key}"));
         }
@@ -397,10 +436,22 @@ impl VlmClient {
     }
 
     fn redact(&self, text: &str) -> String {
-        match &self.api_key {
-            Some(key) => text.replace(key.as_str(), "<redacted>"),
-            None => text.to_owned(),
-        }
+        self.secrets.iter().fold(text.to_owned(), |text, secret| text.replace(secret.as_str(), "<redacted>"))
+    }
+}
+
+/// The `user:password` of an `http://user:password@host/…` URL.
+fn userinfo(url: &str) -> Option<&str> {
+    let after_scheme = url.split_once("://")?.1;
+    let authority = after_scheme.split(['/', '?', '#']).next()?;
+    authority.rsplit_once('@').map(|(userinfo, _)| userinfo)
+}
+
+/// `url` with the credentials of its authority replaced: `http://<redacted>@host/v1`.
+pub fn redact_userinfo(url: &str) -> String {
+    match userinfo(url) {
+        Some(userinfo) => url.replacen(&format!("{userinfo}@"), "<redacted>@", 1),
+        None => url.to_owned(),
     }
 }
 

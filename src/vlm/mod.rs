@@ -36,7 +36,9 @@
 //! (`DGSG_VLM_API_KEY` by default) and sent as `Authorization: Bearer <key>`. An unset or empty
 //! variable sends no Authorization header (local servers need none). The key never enters a log
 //! line, an error or `Debug` output: `Debug` is written by hand and prints `<redacted>`, and body
-//! excerpts and server messages have the key replaced in case a server echoes it.
+//! excerpts and server messages have the key replaced in case a server echoes it. Credentials in
+//! `base_url` (`http://user:password@host/v1`, sent as HTTP Basic authentication) are treated the same
+//! way: every URL shown reads `http://<redacted>@host/v1`.
 //!
 //! # Captioner
 //!
@@ -48,12 +50,19 @@
 //! more times. When the endpoint fails (after the client's retries) or no usable JSON comes, the
 //! node gets the fallback captioner's description with `source` = "offline (fallback)" and a warning
 //! naming the instance and the reason.
+//!
+//! # Deadline
+//!
+//! The Graph stage describes a session's nodes in one pass bounded by `graph.caption_deadline_s`
+//! ([`VlmClient::chat_until`] cuts each attempt's timeout to the time left and waits for no retry past
+//! it). Nodes not described by then keep their offline description, marked as a fallback, with one
+//! warning naming how many.
 
 mod captioner;
 mod client;
 
 pub use captioner::{FALLBACK_SOURCE, VlmCaptioner, parse_category_role};
-pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError};
+pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError, redact_userinfo};
 
 use dgsg_components::backend::Captioner;
 
@@ -79,7 +88,8 @@ pub fn install_captioner(engine: &mut crate::engine::Engine) -> Result<bool, Vlm
     }
     let fallback = Box::new(dgsg_systems::graph::offline::OfflineCaptioner::new(&config.graph));
     let captioner = captioner_from_config(&config, fallback)?;
-    tracing::info!("captions, categories and roles from {} at {}", captioner.name(), config.vlm.base_url);
+    let url = client::redact_userinfo(&config.vlm.base_url);
+    tracing::info!("captions, categories and roles from {} at {url}", captioner.name());
     engine.insert_resource(dgsg_components::backend::CaptionerBackend(captioner));
     Ok(true)
 }

@@ -156,36 +156,35 @@ impl CaptionJob {
     }
 }
 
-/// Describes `jobs` with `captioner` on up to `concurrency` threads (a VLM server answers several requests
-/// at once, and each takes seconds). A failed or panicking request gets the offline description, marked
-/// as a fallback, with a warning; the results keep the order of `jobs`.
-fn describe_concurrently(
+/// Describes the nodes of `requests` with `captioner` on up to `concurrency` threads (a VLM server answers
+/// several requests at once, and each takes seconds), within `deadline` for the whole pass. A failed or
+/// panicking request gets the offline description, marked as a fallback, with a warning; nodes not
+/// described by the deadline get it too, with one warning naming how many. The results keep the order of
+/// `requests`.
+///
+/// The deadline is kept by not starting a node after it and by handing it to
+/// [`Captioner::describe_until`], which bounds each request by the time left. The threads are scoped, not
+/// detached: the captioner is borrowed from the world, which a detached thread stuck in a request could
+/// outlive, and a bounded request leaves nothing running against the server once the pass returns.
+pub fn describe_concurrently(
     captioner: &dyn Captioner,
     offline: &offline::OfflineCaptioner,
-    jobs: &[CaptionJob],
+    requests: &[CaptionRequest],
     concurrency: usize,
+    deadline: std::time::Duration,
 ) -> Vec<Description> {
+    let started = std::time::Instant::now();
+    // A deadline beyond what an `Instant` can hold is no deadline; a year stands in for it.
+    let deadline = started.checked_add(deadline).unwrap_or(started + std::time::Duration::from_secs(365 * 86_400));
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<Description>>> = jobs.iter().map(|_| Default::default()).collect();
+    let results: Vec<std::sync::Mutex<Option<Description>>> = requests.iter().map(|_| Default::default()).collect();
     std::thread::scope(|scope| {
-        for _ in 0..concurrency.clamp(1, jobs.len().max(1)) {
+        for _ in 0..concurrency.clamp(1, requests.len().max(1)) {
             scope.spawn(|| {
-                loop {
+                while std::time::Instant::now() < deadline {
                     let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                    let Some(job) = jobs.get(i) else { break };
-                    let request = job.request();
-                    let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| captioner.describe(&request)));
-                    let description = match outcome {
-                        Ok(Ok(d)) => d,
-                        Ok(Err(e)) => {
-                            tracing::warn!("instance {}: captioner {} failed ({e}); using the offline description", job.id, captioner.name());
-                            fallback(offline, &request)
-                        }
-                        Err(_) => {
-                            tracing::warn!("instance {}: captioner {} panicked; using the offline description", job.id, captioner.name());
-                            fallback(offline, &request)
-                        }
-                    };
+                    let Some(request) = requests.get(i) else { break };
+                    let Some(description) = describe_one(captioner, offline, request, deadline) else { continue };
                     if let Ok(mut slot) = results[i].lock() {
                         *slot = Some(description);
                     }
@@ -193,11 +192,51 @@ fn describe_concurrently(
             });
         }
     });
-    results
+    let mut late = 0;
+    let described: Vec<Description> = results
         .into_iter()
-        .zip(jobs)
-        .map(|(slot, job)| slot.into_inner().ok().flatten().unwrap_or_else(|| fallback(offline, &job.request())))
-        .collect()
+        .zip(requests)
+        .map(|(slot, request)| {
+            slot.into_inner().ok().flatten().unwrap_or_else(|| {
+                late += 1;
+                fallback(offline, request)
+            })
+        })
+        .collect();
+    if late > 0 {
+        tracing::warn!(
+            "captioner {}: the pass's deadline (graph.caption_deadline_s) passed after {:.1} s with {late} of {} nodes not described; they keep their offline description",
+            captioner.name(),
+            started.elapsed().as_secs_f64(),
+            requests.len()
+        );
+    }
+    described
+}
+
+/// One node's description; `None` when the captioner failed because the deadline passed (the pass counts
+/// those and warns once).
+fn describe_one(
+    captioner: &dyn Captioner,
+    offline: &offline::OfflineCaptioner,
+    request: &CaptionRequest,
+    deadline: std::time::Instant,
+) -> Option<Description> {
+    let outcome =
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| captioner.describe_until(request, deadline)));
+    let id = request.instance_id;
+    match outcome {
+        Ok(Ok(d)) => Some(d),
+        Ok(Err(_)) if std::time::Instant::now() >= deadline => None,
+        Ok(Err(e)) => {
+            tracing::warn!("instance {id}: captioner {} failed ({e}); using the offline description", captioner.name());
+            Some(fallback(offline, request))
+        }
+        Err(_) => {
+            tracing::warn!("instance {id}: captioner {} panicked; using the offline description", captioner.name());
+            Some(fallback(offline, request))
+        }
+    }
 }
 
 fn fallback(offline: &offline::OfflineCaptioner, request: &CaptionRequest) -> Description {
@@ -329,7 +368,12 @@ pub fn build_scene_graph(
         drafts.push(Draft { instance: entity, id: id.0, min, max, center: (min + max) / 2.0, best_view, description });
     }
     if let Some(captioner) = configured.filter(|_| !jobs.is_empty()) {
-        let described = describe_concurrently(captioner, &offline, &jobs, config.graph.caption_concurrency as usize);
+        let requests: Vec<CaptionRequest> = jobs.iter().map(CaptionJob::request).collect();
+        // Validated finite and > 0; a value too large for a `Duration` is as good as none.
+        let deadline =
+            std::time::Duration::try_from_secs_f32(config.graph.caption_deadline_s).unwrap_or(std::time::Duration::MAX);
+        let concurrency = config.graph.caption_concurrency as usize;
+        let described = describe_concurrently(captioner, &offline, &requests, concurrency, deadline);
         for (job, description) in jobs.iter().zip(described) {
             let by_configured = description.source != FALLBACK_SOURCE;
             let cached = CachedDescription { best_frame: job.best_frame, by_configured, description: description.clone() };
@@ -422,6 +466,58 @@ mod tests {
         }
     }
 
+    /// Takes 200 ms a node, and stops waiting at the deadline as a captioner of a slow server does.
+    struct Slow;
+
+    impl Captioner for Slow {
+        fn name(&self) -> &str {
+            "slow"
+        }
+        fn describe(&self, request: &CaptionRequest) -> Result<Description, BackendError> {
+            self.describe_until(request, std::time::Instant::now() + std::time::Duration::from_secs(3600))
+        }
+        fn describe_until(
+            &self,
+            request: &CaptionRequest,
+            deadline: std::time::Instant,
+        ) -> Result<Description, BackendError> {
+            let answered = std::time::Instant::now() + std::time::Duration::from_millis(200);
+            std::thread::sleep(answered.min(deadline).saturating_duration_since(std::time::Instant::now()));
+            if std::time::Instant::now() >= deadline {
+                return Err(BackendError::Failed { backend: "slow".into(), message: "deadline".into() });
+            }
+            Ok(Description {
+                caption: format!("node {}", request.instance_id),
+                category: "thing".into(),
+                role: Role::Asset,
+                source: "slow".into(),
+            })
+        }
+    }
+
+    #[test]
+    fn nodes_not_described_by_the_deadline_keep_the_offline_description() {
+        let requests: Vec<CaptionRequest> = (1..=10)
+            .map(|id| CaptionRequest {
+                instance_id: id,
+                perceived_category: Some("mug"),
+                mean_color: [0.5; 3],
+                size: [0.1; 3],
+                masked_view: None,
+            })
+            .collect();
+        let offline = offline::OfflineCaptioner::new(&GraphConfig::default());
+        let start = std::time::Instant::now();
+        let out = describe_concurrently(&Slow, &offline, &requests, 2, std::time::Duration::from_millis(500));
+        let elapsed = start.elapsed();
+        assert_eq!(out.len(), 10);
+        // Two rounds of two fit in 500 ms; the third round is cut, the rest never start.
+        let described = out.iter().filter(|d| d.source == "slow").count();
+        assert!((2..=4).contains(&described), "{described} described");
+        assert!(out[described..].iter().all(|d| d.source == FALLBACK_SOURCE && d.category == "mug"));
+        assert!(elapsed < std::time::Duration::from_millis(1500), "{elapsed:?}");
+    }
+
     #[test]
     fn concurrent_descriptions_keep_their_order_and_failures_fall_back() {
         let jobs: Vec<CaptionJob> = (1..=8)
@@ -437,7 +533,8 @@ mod tests {
             .collect();
         let captioner = Flaky { in_flight: Default::default(), most_in_flight: Default::default() };
         let offline = offline::OfflineCaptioner::new(&GraphConfig::default());
-        let out = describe_concurrently(&captioner, &offline, &jobs, 4);
+        let requests: Vec<CaptionRequest> = jobs.iter().map(CaptionJob::request).collect();
+        let out = describe_concurrently(&captioner, &offline, &requests, 4, std::time::Duration::from_secs(60));
         assert_eq!(out.len(), 8);
         for (job, d) in jobs.iter().zip(&out) {
             match job.id {
