@@ -28,6 +28,14 @@ impl Metrics {
         self.0.insert(key.to_string(), value.into());
     }
 
+    /// Sets `key` when the metric has data; a ratio with nothing to count is left out rather than written
+    /// as a perfect or a zero score.
+    pub fn set_some(&mut self, key: &str, value: Option<impl Into<Value>>) {
+        if let Some(value) = value {
+            self.set(key, value);
+        }
+    }
+
     pub fn extend(&mut self, other: Metrics) {
         self.0.extend(other.0);
     }
@@ -122,32 +130,41 @@ pub fn collect_mapping(
     };
     if let (Some(scene), Some(cloud)) = (scene, &cloud) {
         match semseg_scores(world, session, scene, cloud) {
-            Ok(Some(scores)) => {
-                m.set("semseg.macc", scores.macc);
-                m.set("semseg.miou", scores.miou);
-                m.set("semseg.fmiou", scores.fmiou);
-                m.set("semseg.primitives", scores.matched);
-            }
+            Ok(Some(scores)) => set_semseg(&mut m, &scores),
             Ok(None) => {}
             Err(e) => tracing::warn!("semantic segmentation metrics skipped: {e}"),
         }
     }
     if let (Some(scene), Some(cloud)) = (scene, &cloud) {
         match graph_scores(world, session, scene, cloud) {
-            Ok(Some(g)) => {
-                m.set("graph.nodes", g.nodes);
-                m.set("graph.matched_nodes", g.matched_nodes);
-                m.set("graph.edges", g.edges);
-                m.set("graph.gt_edges", g.gt_edges);
-                m.set("graph.edge_precision", g.edge_precision);
-                m.set("graph.edge_recall", g.edge_recall);
-                m.set("graph.role_accuracy", g.role_accuracy);
-            }
+            Ok(Some(g)) => set_graph(&mut m, &g),
             Ok(None) => {}
             Err(e) => tracing::warn!("scene-graph metrics skipped: {e}"),
         }
     }
     Ok(m)
+}
+
+/// Segmentation scores as metrics. Without a single matched primitive every class ratio is 0/0: the
+/// scores are left out (no data), not written as zeros.
+fn set_semseg(m: &mut Metrics, scores: &crate::semseg::SegmentationScores) {
+    if scores.matched > 0 {
+        m.set("semseg.macc", scores.macc);
+        m.set("semseg.miou", scores.miou);
+        m.set("semseg.fmiou", scores.fmiou);
+    }
+    m.set("semseg.primitives", scores.matched);
+}
+
+/// Graph scores as metrics; a ratio without data is left out.
+fn set_graph(m: &mut Metrics, g: &GraphScores) {
+    m.set("graph.nodes", g.nodes);
+    m.set("graph.matched_nodes", g.matched_nodes);
+    m.set("graph.edges", g.edges);
+    m.set("graph.gt_edges", g.gt_edges);
+    m.set_some("graph.edge_precision", g.edge_precision);
+    m.set_some("graph.edge_recall", g.edge_recall);
+    m.set_some("graph.role_accuracy", g.role_accuracy);
 }
 
 /// The scene graph against the ground truth of a session.
@@ -158,13 +175,14 @@ pub struct GraphScores {
     pub matched_nodes: usize,
     pub edges: usize,
     pub gt_edges: usize,
-    /// Predicted edges whose matched child and parent are a ground-truth edge, over predicted edges (1 when
-    /// there are none and the ground truth has none either).
-    pub edge_precision: f64,
-    /// Ground-truth edges some predicted edge matches, over ground-truth edges (1 when there are none).
-    pub edge_recall: f64,
-    /// Matched nodes whose role is their object's, over matched nodes.
-    pub role_accuracy: f64,
+    /// Predicted edges whose matched child and parent are a ground-truth edge, over predicted edges; `None`
+    /// without predicted edges (0/0 is no measurement).
+    pub edge_precision: Option<f64>,
+    /// Ground-truth edges some predicted edge matches, over ground-truth edges; `None` when the ground truth
+    /// has none.
+    pub edge_recall: Option<f64>,
+    /// Matched nodes whose role is their object's, over matched nodes; `None` without matched nodes.
+    pub role_accuracy: Option<f64>,
 }
 
 /// Each node is matched to the ground-truth object most of its Gaussians inside its box lie on (nearest
@@ -232,7 +250,7 @@ pub fn graph_scores(
         .iter()
         .filter(|&&(c, p)| predicted.iter().any(|&(pc, pp)| matched(pc) == Some(c) && matched(pp) == Some(p)))
         .count();
-    let ratio = |n: usize, d: usize| if d == 0 { 1.0 } else { n as f64 / d as f64 };
+    let ratio = |n: usize, d: usize| (d > 0).then(|| n as f64 / d as f64);
     let role_of = |r: GtRole| match r {
         GtRole::Asset => Some(Role::Asset),
         GtRole::Standalone => Some(Role::Standalone),
@@ -246,11 +264,7 @@ pub fn graph_scores(
         matched_nodes: matched_nodes.len(),
         edges: predicted.len(),
         gt_edges: gt_edges.len(),
-        edge_precision: if predicted.is_empty() && !gt_edges.is_empty() {
-            0.0
-        } else {
-            ratio(correct, predicted.len())
-        },
+        edge_precision: ratio(correct, predicted.len()),
         edge_recall: ratio(found, gt_edges.len()),
         role_accuracy: ratio(right_roles, matched_nodes.len()),
     }))
@@ -375,4 +389,60 @@ fn semseg_scores(
         }
     }
     Ok(Some(confusion.scores()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sequence::GtObject;
+
+    fn object(id: u32, role: GtRole, parent: Option<u32>) -> GtObject {
+        GtObject {
+            id,
+            name: format!("object_{id}"),
+            category: "thing".into(),
+            role,
+            aabb_min: [0.0; 3],
+            aabb_max: [0.5; 3],
+            parent,
+            relation: parent.map(|_| "on".into()),
+            sessions: vec!["map".into()],
+            shape: None,
+            color: None,
+            size: None,
+            states: vec![],
+        }
+    }
+
+    #[test]
+    fn ratios_without_data_are_left_out_not_perfect() {
+        // A session with a table and a mug on it, and a map without a single graph node.
+        let scene = SceneGroundTruth {
+            room_min: [0.0; 3],
+            room_max: [3.0; 3],
+            objects: vec![object(1, GtRole::Asset, None), object(2, GtRole::Ordinary, Some(1))],
+            sessions: vec![],
+        };
+        let points = vec![crate::scenario::pointcloud::GtPoint { position: [0.2; 3], instance: 1 }];
+        let cloud = GroundTruthCloud { grid: crate::semseg::PointGrid::new(vec![glam::Vec3::splat(0.2)]), points };
+        let mut world = bevy_ecs::world::World::new();
+        let g = graph_scores(&mut world, "map", &scene, &cloud).unwrap().unwrap();
+        assert_eq!((g.nodes, g.matched_nodes, g.edges, g.gt_edges), (0, 0, 0, 1));
+        assert_eq!(g.role_accuracy, None, "no matched node: no role accuracy");
+        assert_eq!(g.edge_precision, None, "no predicted edge: no precision");
+        assert_eq!(g.edge_recall, Some(0.0), "one ground-truth edge, not found: a real zero");
+        let mut m = Metrics::default();
+        set_graph(&mut m, &g);
+        assert!(!m.0.contains_key("graph.role_accuracy") && !m.0.contains_key("graph.edge_precision"), "{m:?}");
+        assert_eq!((m.get_f64("graph.edge_recall"), m.get_f64("graph.nodes")), (Some(0.0), Some(0.0)));
+
+        // Nothing in the ground truth either: recall has no data.
+        let empty = SceneGroundTruth { objects: vec![], ..scene };
+        let g = graph_scores(&mut world, "map", &empty, &cloud).unwrap().unwrap();
+        assert_eq!(g.edge_recall, None);
+
+        let mut m = Metrics::default();
+        set_semseg(&mut m, &crate::semseg::SegmentationScores { macc: 0.0, miou: 0.0, fmiou: 0.0, matched: 0 });
+        assert_eq!(m.0.keys().collect::<Vec<_>>(), ["semseg.primitives"], "no primitive: no class scores");
+    }
 }
