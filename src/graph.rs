@@ -1,6 +1,6 @@
 //! The scene graph as a document: `graph.json` (node id, category, caption, role, centre, size, parent,
 //! children, relation, best-view pose) — the form a reasoner sends to a VLM — and its indented tree for
-//! `dgsg graph`.
+//! `dgsg graph`, streamed in O(nodes) memory with parent cycles reported.
 
 use anyhow::Context;
 use bevy_ecs::entity::Entity;
@@ -9,6 +9,7 @@ use dgsg_components::graph::{GraphNode, GraphParent, NodeOf, ParentRelation, Rel
 use dgsg_components::instance::InstanceId;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
 use std::path::Path;
 
 pub const GRAPH_FILE: &str = "graph.json";
@@ -116,37 +117,186 @@ impl GraphDocument {
         Ok(doc)
     }
 
-    /// The graph as an indented tree under its root, one node per line.
+    /// The graph as an indented tree under its root, one node per line (see [`write_tree`](Self::write_tree)).
     pub fn tree(&self) -> String {
-        let by_id: HashMap<u32, &NodeRecord> = self.nodes.iter().map(|n| (n.id, n)).collect();
-        let mut out = format!("root ({} nodes)\n", self.nodes.len());
-        // A parent missing from the document (a hand-edited file) leaves its children at the root.
-        let roots: Vec<&NodeRecord> =
-            self.nodes.iter().filter(|n| n.parent.is_none_or(|p| !by_id.contains_key(&p))).collect();
-        let mut stack: Vec<(&NodeRecord, usize)> = roots.into_iter().rev().map(|n| (n, 1)).collect();
-        let mut seen = std::collections::HashSet::new();
-        while let Some((node, depth)) = stack.pop() {
-            if !seen.insert(node.id) {
-                continue; // a cycle in a hand-edited file
-            }
-            let relation = match node.relation {
-                Some(Relation::Supported) => " on parent",
-                Some(Relation::Contained) => " in parent",
-                None => "",
-            };
-            let [cx, cy, cz] = node.center;
-            out.push_str(&format!(
-                "{}#{} {} [{}{relation}] at ({cx:.2}, {cy:.2}, {cz:.2}): {}\n",
-                "  ".repeat(depth),
-                node.id,
-                node.category,
-                node.role.name(),
-                node.caption
-            ));
-            let mut children: Vec<&NodeRecord> = node.children.iter().filter_map(|c| by_id.get(c).copied()).collect();
-            children.sort_by_key(|c| c.id);
-            stack.extend(children.into_iter().rev().map(|c| (c, depth + 1)));
+        let mut out = Vec::new();
+        // Writing to a `Vec` cannot fail, and every line is built from `str`s.
+        let _ = self.write_tree(&mut out);
+        String::from_utf8_lossy(&out).into_owned()
+    }
+
+    /// Writes the graph as an indented tree under its root, one node per line, depth first, following each
+    /// node's `parent` (a parent missing from the document, as in a hand-edited file, leaves its children at
+    /// the root). Memory is O(nodes) whatever the depth: an explicit stack, and indentation capped at
+    /// [`MAX_INDENT_DEPTH`] levels, deeper lines showing their depth as a number. Nodes no parent chain leads
+    /// from the root to (a parent cycle, and what hangs below one) follow in a section of their own, and the
+    /// report names the cycles.
+    pub fn write_tree(&self, out: &mut dyn Write) -> std::io::Result<TreeReport> {
+        let forest = Forest::new(&self.nodes);
+        writeln!(out, "root ({} nodes)", self.nodes.len())?;
+        let mut reached = vec![false; self.nodes.len()];
+        for &root in &forest.roots {
+            self.write_subtree(out, &forest, root, &mut reached)?;
         }
-        out
+        let cycles = forest.cycles(&reached);
+        if cycles.is_empty() {
+            return Ok(TreeReport::default());
+        }
+        let in_cycles: usize = cycles.iter().map(Vec::len).sum();
+        let outside = reached.iter().filter(|r| !**r).count();
+        writeln!(
+            out,
+            "not under the root ({outside} nodes): {} parent cycle(s), and {} nodes below them",
+            cycles.len(),
+            outside - in_cycles
+        )?;
+        let mut report = TreeReport { cycles: Vec::new(), outside };
+        for cycle in cycles {
+            let ids: Vec<u32> = cycle.iter().map(|&i| self.nodes[i].id).collect();
+            let chain: Vec<String> = ids.iter().chain(ids.first()).map(|id| format!("#{id}")).collect();
+            writeln!(out, "  parent cycle {} (each node's parent is the next)", chain.join(" → "))?;
+            self.write_subtree(out, &forest, cycle[0], &mut reached)?;
+            report.cycles.push(ids);
+        }
+        Ok(report)
+    }
+
+    /// The nodes under `start` (itself included, at depth 1), each at most once.
+    fn write_subtree(
+        &self,
+        out: &mut dyn Write,
+        forest: &Forest,
+        start: usize,
+        reached: &mut [bool],
+    ) -> std::io::Result<()> {
+        let mut stack = vec![(start, 1usize)];
+        while let Some((i, depth)) = stack.pop() {
+            if std::mem::replace(&mut reached[i], true) {
+                continue; // the way back into a parent cycle
+            }
+            write_node_line(out, &self.nodes[i], depth)?;
+            stack.extend(forest.children[i].iter().rev().map(|&c| (c, depth + 1)));
+        }
+        Ok(())
+    }
+}
+
+/// `dgsg graph`: the tree on standard output, streamed. A document with parent cycles is printed whole (the
+/// cycles in a section of their own) and is then an error naming them, so scripts notice a damaged file. A
+/// closed pipe (`dgsg graph run | head`) ends the output quietly.
+pub fn print_tree(doc: &GraphDocument, file: &Path) -> anyhow::Result<()> {
+    let stdout = std::io::stdout();
+    let mut out = std::io::BufWriter::new(stdout.lock());
+    let written = doc.write_tree(&mut out).and_then(|report| out.flush().map(|()| report));
+    let report = match written {
+        Ok(report) => report,
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+        Err(e) => return Err(e).context("writing the tree to standard output"),
+    };
+    if report.cycles.is_empty() {
+        return Ok(());
+    }
+    let cycles: Vec<String> =
+        report.cycles.iter().map(|ids| ids.iter().map(|id| format!("#{id}")).collect::<Vec<_>>().join(" → ")).collect();
+    anyhow::bail!(
+        "{}: the parents of {} nodes form {} cycle(s) ({}), so {} nodes are not under the root; they are printed after the tree",
+        file.display(),
+        report.cycles.iter().map(Vec::len).sum::<usize>(),
+        cycles.len(),
+        cycles.join("; "),
+        report.outside
+    )
+}
+
+/// Indentation is shown for at most this many levels (two spaces each): deeper lines carry their depth as
+/// a number instead, so a long parent chain prints in lines of bounded length. 64 levels are far deeper
+/// than any room (floor, furniture, shelf, box, object) while still fitting a terminal.
+pub const MAX_INDENT_DEPTH: usize = 64;
+
+/// What [`GraphDocument::write_tree`] could not place under the root.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct TreeReport {
+    /// Each parent cycle's node ids, in parent order from the node listed first in the document.
+    pub cycles: Vec<Vec<u32>>,
+    /// Nodes not under the root: those of the cycles and those below them.
+    pub outside: usize,
+}
+
+fn write_node_line(out: &mut dyn Write, node: &NodeRecord, depth: usize) -> std::io::Result<()> {
+    const INDENT: [u8; 2 * MAX_INDENT_DEPTH] = [b' '; 2 * MAX_INDENT_DEPTH];
+    out.write_all(&INDENT[..2 * depth.min(MAX_INDENT_DEPTH)])?;
+    if depth > MAX_INDENT_DEPTH {
+        write!(out, "[depth {depth}] ")?;
+    }
+    let relation = match node.relation {
+        Some(Relation::Supported) => " on parent",
+        Some(Relation::Contained) => " in parent",
+        None => "",
+    };
+    let [cx, cy, cz] = node.center;
+    writeln!(
+        out,
+        "#{} {} [{}{relation}] at ({cx:.2}, {cy:.2}, {cz:.2}): {}",
+        node.id,
+        node.category,
+        node.role.name(),
+        node.caption
+    )
+}
+
+/// The parent links of a document as child lists, by position in `nodes`.
+struct Forest {
+    /// Nodes without a parent in the document, by id.
+    roots: Vec<usize>,
+    /// Each node's children, by id.
+    children: Vec<Vec<usize>>,
+    /// Each node's parent, when the document has it.
+    parent: Vec<Option<usize>>,
+}
+
+impl Forest {
+    fn new(nodes: &[NodeRecord]) -> Self {
+        let position: HashMap<u32, usize> = nodes.iter().enumerate().map(|(i, n)| (n.id, i)).collect();
+        let parent: Vec<Option<usize>> =
+            nodes.iter().map(|n| n.parent.and_then(|p| position.get(&p).copied())).collect();
+        let mut children = vec![Vec::new(); nodes.len()];
+        let mut roots = Vec::new();
+        for (i, p) in parent.iter().enumerate() {
+            match p {
+                Some(p) => children[*p].push(i),
+                None => roots.push(i),
+            }
+        }
+        let by_id = |list: &mut Vec<usize>| list.sort_by_key(|&i| (nodes[i].id, i));
+        by_id(&mut roots);
+        children.iter_mut().for_each(by_id);
+        Self { roots, children, parent }
+    }
+
+    /// The parent cycles among the nodes not `reached` from the roots (every such node's parent chain
+    /// ends in one), each as positions in parent order.
+    fn cycles(&self, reached: &[bool]) -> Vec<Vec<usize>> {
+        // 0: not looked at, 1: on the chain being followed, 2: done.
+        let mut state: Vec<u8> = reached.iter().map(|&r| if r { 2 } else { 0 }).collect();
+        let mut cycles = Vec::new();
+        for start in 0..state.len() {
+            let mut chain = Vec::new();
+            let mut at = Some(start);
+            while let Some(i) = at.filter(|&i| state[i] == 0) {
+                state[i] = 1;
+                chain.push(i);
+                at = self.parent[i];
+            }
+            if let Some(i) = at.filter(|&i| state[i] == 1) {
+                let from = chain.iter().position(|&c| c == i).unwrap_or(0);
+                let mut cycle = chain[from..].to_vec();
+                // From the node listed first, so the report does not depend on where the search entered.
+                let first = cycle.iter().enumerate().min_by_key(|(_, i)| **i).map_or(0, |(k, _)| k);
+                cycle.rotate_left(first);
+                cycles.push(cycle);
+            }
+            chain.iter().for_each(|&i| state[i] = 2);
+        }
+        cycles
     }
 }

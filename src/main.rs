@@ -106,7 +106,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             if json {
                 println!("{}", serde_json::to_string_pretty(&doc)?);
             } else {
-                print!("{}", doc.tree());
+                dgsg::graph::print_tree(&doc, &run)?;
             }
             Ok(())
         }
