@@ -312,6 +312,17 @@ pub fn generate(
     if let Some(why) = refuse_replacing(out) {
         return Err(refuse(why));
     }
+    replace_with_generated(scenario, out, source_text, progress)
+}
+
+/// Generates `scenario` into a staging sibling of `out` and swaps it in, whatever `out` holds: for folders
+/// dgsg owns outright (the scenario cache); [`generate`] checks first.
+pub fn replace_with_generated(
+    scenario: &Scenario,
+    out: &Path,
+    source_text: Option<&str>,
+    progress: bool,
+) -> Result<GenerateReport, ScenarioError> {
     if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent).map_err(|e| write_err(parent, e))?;
     }
@@ -334,8 +345,8 @@ pub fn generate(
 
 /// Loads a scenario file and generates it into `out`, keeping a copy of the file.
 pub fn generate_file(toml: &Path, out: &Path, progress: bool) -> Result<GenerateReport, ScenarioError> {
-    let text = std::fs::read_to_string(toml)
-        .map_err(|source| ScenarioError::Read { path: toml.display().to_string(), source })?;
+    let text = dgsg_components::textfile::read_text_file(toml, dgsg_components::textfile::MAX_SETTINGS_BYTES)
+        .map_err(|error| ScenarioError::Read { path: toml.display().to_string(), error })?;
     let scenario = super::from_toml_str(&text, &toml.display().to_string())?;
     generate(&scenario, out, Some(&text), progress)
 }
