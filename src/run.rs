@@ -333,7 +333,7 @@ pub fn load_scene(source: &Path) -> anyhow::Result<Option<crate::sequence::Scene
         return Ok(None);
     };
     let path = source.join(scene);
-    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES).with_context(|| format!("reading {}", path.display()))?;
     let scene = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     Ok(Some(scene))
 }

@@ -6,7 +6,7 @@ mod common;
 
 use bevy_ecs::prelude::*;
 use dgsg::engine::Engine;
-use dgsg_components::gaussian::{Mean, OfInstance};
+use dgsg_components::gaussian::{Gaussian, OfInstance};
 use dgsg_components::instance::{DetectionCount, InstanceId};
 use dgsg_components::{Config, CurrentFrame, Frame, Image, Intrinsics, Observation};
 use dgsg_systems::associate::{cosine, fuse_feature, mask_iou, vote};
@@ -58,11 +58,11 @@ fn check_two_instances(engine: &mut Engine, frames: u32) {
     assert_eq!(found.len(), 2, "{found:?}");
     assert!(found.iter().all(|(_, _, detections)| *detections == frames), "{found:?}");
     // Every Gaussian belongs to the instance of the plane it sits on.
-    let mut gaussians = world.query::<(&Mean, &OfInstance)>();
+    let mut gaussians = world.query::<(&Gaussian, &OfInstance)>();
     let mut instance_of_plane = [None, None];
     let mut count = 0;
     for (mean, of) in gaussians.iter(world) {
-        let plane = if mean.0.z < 2.15 { 0 } else { 1 };
+        let plane = if mean.mean.z < 2.15 { 0 } else { 1 };
         assert_eq!(*instance_of_plane[plane].get_or_insert(of.0), of.0);
         count += 1;
     }
@@ -134,18 +134,17 @@ fn scoring_helpers_are_exact_on_small_cases() {
 
 #[test]
 fn an_instance_whose_gaussians_are_all_pruned_is_removed_with_its_votes() {
-    use dgsg_components::gaussian::OpacityLogit;
     use dgsg_components::instance::InstanceIndex;
     use dgsg_components::voxel::VoxelBlock;
     let mut engine = run(Config::default(), 3);
     // Make every Gaussian of one instance transparent; the next keyframe update prunes them.
     let victim = {
         let world = &mut engine.world;
-        let mut q = world.query::<(&OfInstance, &mut OpacityLogit)>();
+        let mut q = world.query::<(&OfInstance, &mut Gaussian)>();
         let victim = q.iter(world).next().unwrap().0.0;
         for (of, mut opacity) in q.iter_mut(world) {
             if of.0 == victim {
-                opacity.0 = -20.0;
+                opacity.opacity_logit = -20.0;
             }
         }
         victim
@@ -171,7 +170,7 @@ fn without_perception_the_map_is_uninstanced() {
     engine.run_feed(|_| {}).unwrap();
     let world = &mut engine.world;
     assert_eq!(world.query::<&InstanceId>().iter(world).count(), 0);
-    assert!(world.query::<&Mean>().iter(world).count() > 100);
+    assert!(world.query::<&Gaussian>().iter(world).count() > 100);
     assert_eq!(world.query::<&OfInstance>().iter(world).count(), 0);
 }
 

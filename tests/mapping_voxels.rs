@@ -6,7 +6,7 @@ mod common;
 use common::*;
 use dgsg::engine::Engine;
 use dgsg::run::{RunOptions, replay};
-use dgsg_components::gaussian::{Mean, SeededBy, Sh0, rgb_from_sh0};
+use dgsg_components::gaussian::{Gaussian, SeededBy, rgb_from_sh0};
 use dgsg_components::voxel::{BlockCoord, VoxelBlock, VoxelIndex, block_and_local, voxel_of};
 use dgsg_components::{Frame, Image, Intrinsics};
 use dgsg_systems::integrate::{mask_voxels, voxel_per_pixel};
@@ -88,8 +88,8 @@ fn every_observed_voxel_seeds_exactly_one_gaussian() {
         expected.extend(voxel_per_pixel(&frame, voxel_size, 10.0).into_iter().flatten());
     }
     let world = &mut engine.world;
-    let mut means = world.query::<(bevy_ecs::entity::Entity, &Mean, &SeededBy, &Sh0)>();
-    let gaussians: Vec<_> = means.iter(world).map(|(e, m, s, c)| (e, m.0, *s, c.0)).collect();
+    let mut means = world.query::<(bevy_ecs::entity::Entity, &Gaussian, &SeededBy)>();
+    let gaussians: Vec<_> = means.iter(world).map(|(e, g, s)| (e, g.mean, *s, g.sh0)).collect();
     assert_eq!(gaussians.len(), expected.len(), "one Gaussian per voxel");
     let mut blocks = world.query::<(&BlockCoord, &VoxelBlock)>();
     let index = world.resource::<VoxelIndex>();
@@ -113,7 +113,7 @@ fn revisiting_the_same_surface_adds_no_gaussians() {
     write_native(dir.path(), 3, 0);
     let mut engine = Engine::new(fixture_config());
     run(&mut engine, dir.path());
-    let count = |engine: &mut Engine| engine.world.query::<&Mean>().iter(&engine.world).count();
+    let count = |engine: &mut Engine| engine.world.query::<&Gaussian>().iter(&engine.world).count();
     let first = count(&mut engine);
     run(&mut engine, dir.path());
     assert_eq!(count(&mut engine), first);

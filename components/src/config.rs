@@ -288,7 +288,7 @@ impl Default for GraphConfig {
 
 /// An OpenAI-compatible chat-completions endpoint (vLLM, Ollama, llama.cpp server, a hosted API), shared by
 /// the captioner and the reasoner.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VlmConfig {
     /// Base URL up to and including the API version, e.g. "http://127.0.0.1:8000/v1"; requests go to
@@ -311,6 +311,37 @@ pub struct VlmConfig {
     /// Further attempts when an answer that must be JSON is not, before falling back.
     pub json_retries: u32,
 }
+/// Written by hand: credentials in `base_url` (`http://user:password@host/v1`) never reach a log line.
+impl std::fmt::Debug for VlmConfig {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("VlmConfig")
+            .field("base_url", &url_without_credentials(&self.base_url))
+            .field("model", &self.model)
+            .field("api_key_env", &self.api_key_env)
+            .field("timeout_s", &self.timeout_s)
+            .field("retries", &self.retries)
+            .field("backoff_ms", &self.backoff_ms)
+            .field("max_image_bytes", &self.max_image_bytes)
+            .field("json_retries", &self.json_retries)
+            .finish()
+    }
+}
+
+/// The `user:password` of an `http://user:password@host/…` URL.
+pub fn url_credentials(url: &str) -> Option<&str> {
+    let after_scheme = url.split_once("://")?.1;
+    let authority = after_scheme.split(['/', '?', '#']).next()?;
+    authority.rsplit_once('@').map(|(userinfo, _)| userinfo)
+}
+
+/// `url` with the credentials of its authority replaced: `http://<redacted>@host/v1`.
+pub fn url_without_credentials(url: &str) -> String {
+    match url_credentials(url) {
+        Some(userinfo) => url.replacen(&format!("{userinfo}@"), "<redacted>@", 1),
+        None => url.to_owned(),
+    }
+}
+
 impl Default for VlmConfig {
     fn default() -> Self {
         Self {
@@ -684,6 +715,16 @@ mod tests {
             let e = Config::from_toml_str(&format!("[{section}]\n"), "f.toml").unwrap_err().to_string();
             assert!(e.contains(section), "{e}");
         }
+    }
+
+    #[test]
+    fn credentials_in_the_vlm_url_never_show_in_debug_output() {
+        let mut c = Config::default();
+        c.vlm.base_url = "https://alice:s3cret@llm.example.org:8443/v1".into();
+        let shown = format!("{c:?}");
+        assert!(!shown.contains("s3cret") && !shown.contains("alice"), "{shown}");
+        assert!(shown.contains("https://<redacted>@llm.example.org:8443/v1"), "{shown}");
+        assert_eq!(url_without_credentials("http://127.0.0.1:8000/v1"), "http://127.0.0.1:8000/v1");
     }
 
     #[test]

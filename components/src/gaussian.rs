@@ -8,24 +8,55 @@ use glam::{Quat, Vec3};
 /// SH degree-0 basis constant Y_0^0 = 1 / (2 sqrt(pi)); rgb = 0.5 + SH_C0 * sh0.
 pub const SH_C0: f32 = 0.282_094_8;
 
+/// A Gaussian's parameters, stored before activation: the mean (metres, world), the natural log of the
+/// per-axis standard deviations (metres), the rotation (renderers normalize, so a drifting norm changes
+/// nothing), the degree-0 spherical-harmonic colour coefficient and the opacity before the sigmoid.
+///
+/// One component, not five: every writer (densification, the optimizer's write-back) writes them together,
+/// and one change tick per Gaussian is what the scene's extract tests (the cost of a sync with nothing
+/// changed is one tick read per Gaussian instead of five).
 #[derive(Component, Clone, Copy, Debug, PartialEq)]
-pub struct Mean(pub Vec3);
+pub struct Gaussian {
+    pub mean: Vec3,
+    pub log_scale: Vec3,
+    pub rotation: Quat,
+    pub sh0: Vec3,
+    pub opacity_logit: f32,
+}
 
-/// Natural log of the per-axis standard deviations, in metres.
-#[derive(Component, Clone, Copy, Debug, PartialEq)]
-pub struct LogScale(pub Vec3);
+impl Gaussian {
+    /// sRGB colour, not clamped.
+    pub fn rgb(&self) -> Vec3 {
+        rgb_from_sh0(self.sh0)
+    }
 
-/// Unit quaternion; renderers normalize, so a drifting norm changes nothing.
-#[derive(Component, Clone, Copy, Debug, PartialEq)]
-pub struct Rotation(pub Quat);
+    pub fn opacity(&self) -> f32 {
+        sigmoid(self.opacity_logit)
+    }
 
-/// Degree-0 spherical-harmonic colour coefficient.
-#[derive(Component, Clone, Copy, Debug, PartialEq)]
-pub struct Sh0(pub Vec3);
+    /// The row the rasterizer stores (rotation w first).
+    pub fn row(&self) -> crate::scene::GaussianRow {
+        let q = self.rotation;
+        crate::scene::GaussianRow {
+            mean: self.mean.to_array(),
+            log_scale: self.log_scale.to_array(),
+            rotation: [q.w, q.x, q.y, q.z],
+            sh0: self.sh0.to_array(),
+            opacity_logit: self.opacity_logit,
+        }
+    }
 
-/// Opacity before the sigmoid.
-#[derive(Component, Clone, Copy, Debug, PartialEq)]
-pub struct OpacityLogit(pub f32);
+    pub fn from_row(row: &crate::scene::GaussianRow) -> Self {
+        let [w, x, y, z] = row.rotation;
+        Self {
+            mean: Vec3::from(row.mean),
+            log_scale: Vec3::from(row.log_scale),
+            rotation: Quat::from_xyzw(x, y, z, w),
+            sh0: Vec3::from(row.sh0),
+            opacity_logit: row.opacity_logit,
+        }
+    }
+}
 
 /// The instance this Gaussian belongs to; its semantic label follows the instance.
 #[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]

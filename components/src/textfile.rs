@@ -9,6 +9,10 @@ use std::path::Path;
 /// generated ones while bounding what a mistaken path can cost.
 pub const MAX_SETTINGS_BYTES: u64 = 16 << 20;
 
+/// Largest data document read whole (a scene's ground truth, a scene graph): far above what a room holds
+/// (a 100 000-node graph is about 30 MB), low enough that a wrong path cannot exhaust memory.
+pub const MAX_DOCUMENT_BYTES: u64 = 1 << 30;
+
 /// The whole text of the regular file at `path` (symbolic links followed), refusing anything else and any
 /// file over `max_bytes`. Errors read as the reason alone ("is a FIFO, not a regular file"), for the caller
 /// to prefix with the path.

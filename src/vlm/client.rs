@@ -440,20 +440,8 @@ impl VlmClient {
     }
 }
 
-/// The `user:password` of an `http://user:password@host/…` URL.
-fn userinfo(url: &str) -> Option<&str> {
-    let after_scheme = url.split_once("://")?.1;
-    let authority = after_scheme.split(['/', '?', '#']).next()?;
-    authority.rsplit_once('@').map(|(userinfo, _)| userinfo)
-}
-
-/// `url` with the credentials of its authority replaced: `http://<redacted>@host/v1`.
-pub fn redact_userinfo(url: &str) -> String {
-    match userinfo(url) {
-        Some(userinfo) => url.replacen(&format!("{userinfo}@"), "<redacted>@", 1),
-        None => url.to_owned(),
-    }
-}
+use dgsg_components::config::url_credentials as userinfo;
+pub use dgsg_components::config::url_without_credentials as redact_userinfo;
 
 fn read_api_key(env: &str) -> Result<Option<String>, VlmError> {
     if env.is_empty() {

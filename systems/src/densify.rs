@@ -4,7 +4,7 @@
 use bevy_ecs::prelude::*;
 use dgsg_components::Config;
 use dgsg_components::gaussian::{
-    LogScale, Mean, OfInstance, OpacityLogit, Rotation, SeededBy, Sh0, logit, sh0_from_rgb,
+    Gaussian, OfInstance, SeededBy, logit, sh0_from_rgb,
 };
 use dgsg_components::instance::InstanceIndex;
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
@@ -60,11 +60,13 @@ pub fn densify_new_voxels(
             continue;
         }
         let mut gaussian = commands.spawn((
-            Mean(voxel_center(observed.voxel, config.voxel.size)),
-            LogScale(log_scale),
-            Rotation(Quat::IDENTITY),
-            Sh0(sh0_from_rgb(Vec3::from(observed.rgb))),
-            OpacityLogit(opacity_logit),
+            Gaussian {
+                mean: voxel_center(observed.voxel, config.voxel.size),
+                log_scale,
+                rotation: Quat::IDENTITY,
+                sh0: sh0_from_rgb(Vec3::from(observed.rgb)),
+                opacity_logit,
+            },
             SeededBy { block: block_entity, voxel: voxel_index as u16 },
         ));
         if let Some(&instance) = instances.entities.get(&voted_instance(voxel)) {

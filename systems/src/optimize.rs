@@ -9,14 +9,14 @@
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{RenderFailures, SplatRenderer};
 use dgsg_components::config::KeyframeConfig;
-use dgsg_components::gaussian::{LogScale, Mean, OpacityLogit, Rotation, Sh0};
+use dgsg_components::gaussian::Gaussian;
 use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages, KeyframeState};
 use dgsg_components::rng::SplitMix64;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::{Config, CurrentFrame, Intrinsics};
-use glam::{Affine3A, Quat, Vec3};
+use glam::{Affine3A, Quat};
 
 use crate::loss::total::{TargetView, total_loss};
 use crate::optim::adam;
@@ -124,8 +124,6 @@ pub fn optimize_views(
     out
 }
 
-type GaussianParamsMut<'a> = (&'a mut Mean, &'a mut LogScale, &'a mut Rotation, &'a mut Sh0, &'a mut OpacityLogit);
-
 /// The Optimize stage's system: on a keyframe, multi-view Adam on the scene, then pruning (despawns, which
 /// the extract mirrors) and the write-back of the rows that moved.
 #[allow(clippy::too_many_arguments)]
@@ -138,7 +136,7 @@ pub fn optimize_map(
     renderer: Res<SplatRenderer>,
     mut failures: ResMut<RenderFailures>,
     keyframes: Query<(&Keyframe, &KeyframeImages)>,
-    mut gaussians: Query<GaussianParamsMut>,
+    mut gaussians: Query<&mut Gaussian>,
 ) {
     let Some(frame) = current.frame.as_ref() else { return };
     let Some(pose) = frame.world_from_camera else { return };
@@ -181,15 +179,8 @@ pub fn optimize_map(
         if !moved {
             continue;
         }
-        let Ok((mut mean, mut scale, mut rotation, mut sh0, mut opacity)) = gaussians.get_mut(entity) else {
-            continue;
-        };
-        let g = scene.gaussian(row as u32);
-        mean.0 = Vec3::from(g.mean);
-        scale.0 = Vec3::from(g.log_scale);
-        let [w, x, y, z] = g.rotation;
-        rotation.0 = Quat::from_xyzw(x, y, z, w);
-        sh0.0 = Vec3::from(g.sh0);
-        opacity.0 = g.opacity_logit;
+        if let Ok(mut gaussian) = gaussians.get_mut(entity) {
+            *gaussian = Gaussian::from_row(&scene.gaussian(row as u32));
+        }
     }
 }

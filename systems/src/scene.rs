@@ -8,44 +8,28 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::SplatRenderer;
-use dgsg_components::gaussian::{LogScale, Mean, OfInstance, OpacityLogit, Rotation, Sh0};
+use dgsg_components::gaussian::{Gaussian, OfInstance};
 use dgsg_components::scene::{GaussianRow, SplatScene};
 
-/// Any of a Gaussian's parameters changed (or it is new).
-pub type GaussianChanged =
-    Or<(Changed<Mean>, Changed<LogScale>, Changed<Rotation>, Changed<Sh0>, Changed<OpacityLogit>)>;
+/// A Gaussian changed (or is new), or moved to another instance.
+pub type GaussianChanged = Or<(Changed<Gaussian>, Changed<OfInstance>)>;
 
 /// The components of a Gaussian entity, as a query reads them.
-pub type GaussianItem<'a> =
-    (Entity, &'a Mean, &'a LogScale, &'a Rotation, &'a Sh0, &'a OpacityLogit, Option<&'a OfInstance>);
-
-/// The row a Gaussian's components give (rotation stored w first, as the rasterizer reads it).
-#[inline]
-pub fn gaussian_row(mean: &Mean, scale: &LogScale, rotation: &Rotation, sh0: &Sh0, opacity: &OpacityLogit) -> GaussianRow {
-    let q = rotation.0;
-    GaussianRow {
-        mean: mean.0.to_array(),
-        log_scale: scale.0.to_array(),
-        rotation: [q.w, q.x, q.y, q.z],
-        sh0: sh0.0.to_array(),
-        opacity_logit: opacity.0,
-    }
-}
+pub type GaussianItem<'a> = (Entity, &'a Gaussian, Option<&'a OfInstance>);
 
 /// Mirrors what changed since its last run: despawned Gaussians leave (swap-remove), new and changed ones
 /// are written, re-labelled ones change instance. Unchanged Gaussians are not visited beyond bevy's
 /// change-tick test.
 pub fn extract_splat_scene(
     mut scene: ResMut<SplatScene>,
-    mut despawned: RemovedComponents<Mean>,
+    mut despawned: RemovedComponents<Gaussian>,
     mut unlabelled: RemovedComponents<OfInstance>,
     changed: Query<GaussianItem, GaussianChanged>,
-    relabelled: Query<(Entity, &OfInstance), (Changed<OfInstance>, With<Mean>)>,
 ) {
     // Read first, so that a scene with nothing to do is not marked changed by the `ResMut` access.
     let gone: Vec<Entity> = despawned.read().collect();
     let unlabelled: Vec<Entity> = unlabelled.read().collect();
-    if gone.is_empty() && unlabelled.is_empty() && changed.is_empty() && relabelled.is_empty() {
+    if gone.is_empty() && unlabelled.is_empty() && changed.is_empty() {
         return;
     }
     for entity in gone {
@@ -54,11 +38,8 @@ pub fn extract_splat_scene(
     for entity in unlabelled {
         scene.set_instance(entity, None);
     }
-    for (entity, mean, scale, rotation, sh0, opacity, of) in &changed {
-        scene.upsert(entity, gaussian_row(mean, scale, rotation, sh0, opacity), of.map(|o| o.0));
-    }
-    for (entity, of) in &relabelled {
-        scene.set_instance(entity, Some(of.0));
+    for (entity, gaussian, of) in &changed {
+        scene.upsert(entity, gaussian.row(), of.map(|o| o.0));
     }
 }
 
@@ -88,10 +69,8 @@ pub fn sync_splat_scene(world: &mut World) {
 pub fn resync_splat_scene(world: &mut World) {
     world.init_resource::<SplatScene>();
     let mut query = world.query::<GaussianItem>();
-    let rows: Vec<(Entity, GaussianRow, Option<Entity>)> = query
-        .iter(world)
-        .map(|(e, m, s, r, c, o, of)| (e, gaussian_row(m, s, r, c, o), of.map(|o| o.0)))
-        .collect();
+    let rows: Vec<(Entity, GaussianRow, Option<Entity>)> =
+        query.iter(world).map(|(e, g, of)| (e, g.row(), of.map(|o| o.0))).collect();
     let alive: bevy_ecs::entity::EntityHashSet = rows.iter().map(|r| r.0).collect();
     let mut scene = world.resource_mut::<SplatScene>();
     let stale: Vec<Entity> = scene.entities().iter().copied().filter(|e| !alive.contains(e)).collect();
