@@ -23,34 +23,11 @@ fn cli(args: &[&str]) -> std::process::Output {
     })
 }
 
-/// Two observations per frame: the left and right halves.
-fn halves(mut current: ResMut<CurrentFrame>) {
-    let Some(frame) = current.frame.as_ref() else {
-        return;
-    };
-    let (w, h) = (frame.color.width, frame.color.height);
-    current.observations = (0..2u32)
-        .map(|side| {
-            let pixels = (0..w * h).map(|p| (p % w < w / 2) == (side == 0)).collect();
-            let mask = Image::from_pixels(w, h, pixels).unwrap();
-            let area = mask.pixels.iter().filter(|m| **m).count() as u32;
-            Observation {
-                bbox: [side * w / 2, 0, (side + 1) * w / 2, h],
-                mask,
-                area,
-                feature: vec![1.0, 0.0],
-                score: 0.9,
-                label: Some(["chair", "table"][side as usize].into()),
-            }
-        })
-        .collect();
-}
-
 fn record(path: &Path, config: dgsg_components::Config) {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), 4, 2);
     let mut engine = Engine::new(config);
-    engine.replace_system("perceive", halves).unwrap();
+    engine.replace_system("perceive", common::halves).unwrap();
     let options = RunOptions { rerun: Some(RerunSink::Save(path.to_path_buf())), ..RunOptions::new(dir.path()) };
     let report = replay(&mut engine, &options).unwrap();
     assert_eq!(report.frames, 6);

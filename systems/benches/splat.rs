@@ -17,53 +17,38 @@ use std::time::Duration;
 
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 use dgsg_components::frame::Intrinsics;
+use dgsg_components::rng::SplitMix64;
 use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
 use dgsg_systems::splat::{backward, forward};
 use glam::{Affine3A, Quat, Vec3};
-
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
-    }
-
-    fn range(&mut self, lo: f32, hi: f32) -> f32 {
-        lo + (hi - lo) * self.next()
-    }
-}
 
 /// Normalized camera (width 1): the scene is defined in angles and metres, not pixels.
 const FOCAL_PER_WIDTH: f32 = 0.8;
 
 fn scene(n: usize) -> GaussianParams {
-    let mut rng = SplitMix(0x5eed);
+    let mut rng = SplitMix64::new(0x5eed);
     let aspect = 0.75;
     let mut p = GaussianParams::with_capacity(n);
     for _ in 0..n {
-        let z = rng.range(2.0, 6.0);
+        let z = rng.range_f32(2.0, 6.0);
         // Tangents of the widened frustum: half width 0.5·1.2 over focal 0.8.
-        let x = rng.range(-0.6, 0.6) / FOCAL_PER_WIDTH * z;
-        let y = rng.range(-0.6, 0.6) * aspect / FOCAL_PER_WIDTH * z;
+        let x = rng.range_f32(-0.6, 0.6) / FOCAL_PER_WIDTH * z;
+        let y = rng.range_f32(-0.6, 0.6) * aspect / FOCAL_PER_WIDTH * z;
         let log_scale = Vec3::new(
-            rng.range(0.01f32.ln(), 0.04f32.ln()),
-            rng.range(0.01f32.ln(), 0.04f32.ln()),
-            rng.range(0.01f32.ln(), 0.04f32.ln()),
+            rng.range_f32(0.01f32.ln(), 0.04f32.ln()),
+            rng.range_f32(0.01f32.ln(), 0.04f32.ln()),
+            rng.range_f32(0.01f32.ln(), 0.04f32.ln()),
         );
         // Uniform rotation (Shoemake).
-        let (u1, u2, u3) = (rng.next(), rng.range(0.0, std::f32::consts::TAU), rng.range(0.0, std::f32::consts::TAU));
+        let (u1, u2, u3) = (rng.next_f32(), rng.range_f32(0.0, std::f32::consts::TAU), rng.range_f32(0.0, std::f32::consts::TAU));
         let q = Quat::from_xyzw(
             (1.0 - u1).sqrt() * u2.sin(),
             (1.0 - u1).sqrt() * u2.cos(),
             u1.sqrt() * u3.sin(),
             u1.sqrt() * u3.cos(),
         );
-        let rgb = Vec3::new(rng.next(), rng.next(), rng.next());
-        p.push(Vec3::new(x, y, z), log_scale, [q.w, q.x, q.y, q.z], rgb, rng.range(0.2, 0.9));
+        let rgb = Vec3::new(rng.next_f32(), rng.next_f32(), rng.next_f32());
+        p.push(Vec3::new(x, y, z), log_scale, [q.w, q.x, q.y, q.z], rgb, rng.range_f32(0.2, 0.9));
     }
     p
 }
@@ -77,11 +62,11 @@ fn camera(width: u32, height: u32) -> SplatCamera {
 }
 
 fn gradient_images(width: u32, height: u32) -> ImageGrads {
-    let mut rng = SplitMix(7);
+    let mut rng = SplitMix64::new(7);
     let n = (width * height) as usize;
     ImageGrads {
-        v_color: (0..n).map(|_| [rng.range(-1.0, 1.0), rng.range(-1.0, 1.0), rng.range(-1.0, 1.0)]).collect(),
-        v_depth: (0..n).map(|_| rng.range(-1.0, 1.0)).collect(),
+        v_color: (0..n).map(|_| [rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0)]).collect(),
+        v_depth: (0..n).map(|_| rng.range_f32(-1.0, 1.0)).collect(),
         v_alpha: vec![0.0; n],
     }
 }

@@ -226,3 +226,26 @@ pub fn generate_mapping_session(name: &str, dir: &Path, noise_free: bool) -> std
     dgsg::sequence::write_manifest(&out, &manifest).unwrap();
     out
 }
+
+/// A perception stand-in: two observations per frame, the left and right halves of the image.
+pub fn halves(mut current: bevy_ecs::system::ResMut<dgsg_components::CurrentFrame>) {
+    let Some(frame) = current.frame.as_ref() else {
+        return;
+    };
+    let (w, h) = (frame.color.width, frame.color.height);
+    current.observations = (0..2u32)
+        .map(|side| {
+            let pixels = (0..w * h).map(|p| (p % w < w / 2) == (side == 0)).collect();
+            let mask = dgsg_components::Image::from_pixels(w, h, pixels).unwrap();
+            let area = mask.pixels.iter().filter(|m| **m).count() as u32;
+            dgsg_components::Observation {
+                bbox: [side * w / 2, 0, (side + 1) * w / 2, h],
+                mask,
+                area,
+                feature: vec![1.0, 0.0],
+                score: 0.9,
+                label: Some(["chair", "table"][side as usize].into()),
+            }
+        })
+        .collect();
+}

@@ -17,13 +17,10 @@ const ROUND_MAGIC: f32 = 12_582_912.0;
 // highest degree first; the last is 0.5 in f32).
 const POLY: [f32; 6] = [1.987_569_2e-4, 1.398_2e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 0.5];
 
-/// e^x for x ≤ 0, relative error below 3e-7 down to x = −87; inputs below −87 (and NaN) return 0 —
-/// the rasterizer only asks for exp of non-positive powers, and anything under e^−87 is far below alpha_min.
+/// e^x = e^r · 2^k with k = round(x / ln2) and |r| ≤ ln2/2, for x in [−87, 88], where 2^k is a normal
+/// float. The shared core of the scalar functions, and what each lane of [`exp_nonpositive_lanes`] computes.
 #[inline(always)]
-pub fn exp_nonpositive(x: f32) -> f32 {
-    // NaN compares false and becomes −87, then the final select gives 0 for it as for the underflow range.
-    let in_range = x >= -87.0;
-    let x = if in_range { x.min(0.0) } else { -87.0 };
+fn exp_in_range(x: f32) -> f32 {
     let k = (x * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
     let r = x - k * LN2_HI - k * LN2_LO;
     let mut p = POLY[0];
@@ -31,9 +28,18 @@ pub fn exp_nonpositive(x: f32) -> f32 {
         p = p * r + c;
     }
     let er = p * (r * r) + r + 1.0;
-    // 2^k by building the exponent bits; k ∈ [−126, 0] here, so the result is a normal float.
-    let two_k = f32::from_bits(((k as i32 + 127) as u32) << 23);
-    if in_range { er * two_k } else { 0.0 }
+    er * f32::from_bits(((k as i32 + 127) as u32) << 23)
+}
+
+/// e^x for x ≤ 0, relative error below 3e-7 down to x = −87; inputs below −87 (and NaN) return 0 —
+/// the rasterizer only asks for exp of non-positive powers, and anything under e^−87 is far below alpha_min.
+#[inline(always)]
+pub fn exp_nonpositive(x: f32) -> f32 {
+    // NaN compares false and becomes −87, then the final select gives 0 for it as for the underflow range.
+    let in_range = x >= -87.0;
+    let x = if in_range { x.min(0.0) } else { -87.0 };
+    let e = exp_in_range(x);
+    if in_range { e } else { 0.0 }
 }
 
 /// e^x for any x, with the same polynomial: relative error below 3e-7 on [−87, 88]; 0 below −87, +∞ above 88
@@ -50,15 +56,7 @@ pub fn exp_fast(x: f32) -> f32 {
     if x < -87.0 {
         return 0.0;
     }
-    let k = (x * LOG2_E + ROUND_MAGIC) - ROUND_MAGIC;
-    let r = x - k * LN2_HI - k * LN2_LO;
-    let mut p = POLY[0];
-    for c in &POLY[1..] {
-        p = p * r + c;
-    }
-    let er = p * (r * r) + r + 1.0;
-    // k ∈ [−126, 127] here: a normal power of two.
-    er * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    exp_in_range(x)
 }
 
 /// [`exp_nonpositive`] on a vector: the same operations in the same order, so each lane is bit-identical to

@@ -325,430 +325,263 @@ mod x86 {
         kernel.run::<F16>()
     }
 
-    macro_rules! float_ops {
-        ($t:ident, $add:ident, $sub:ident, $mul:ident, $div:ident) => {
-            impl Add for $t {
-                type Output = $t;
+    /// One lane type of `$n` lanes from the intrinsics of its instruction set: `$F` floats, `$M` masks, `$U`
+    /// integers. Each operation is given as the expression on the raw vectors (`a`, `b` the operands, `m` a
+    /// mask); the macro wraps them, so the three instruction sets differ only in the intrinsics they name.
+    macro_rules! x86_lanes {
+        (
+            $F:ident($fv:ty), $M:ident($mv:ty), $U:ident($uv:ty), $n:literal,
+            float: [add $add:ident, sub $sub:ident, mul $mul:ident, div $div:ident, splat $splat:ident,
+                load $load:ident, store $store:ident, min $min:ident, to_int $to_int:ident],
+            compare: |$ca:ident, $cb:ident| [le $le:expr, lt $lt:expr, ge $ge:expr, gt $gt:expr],
+            select: |$sm:ident, $sa:ident, $sb:ident| $select:expr,
+            mask: |$ma:ident, $mb:ident| [and $and:expr, and_not $and_not:expr, or $or:expr, count $count:expr,
+                any $any:expr],
+            int: [splat $isplat:ident, load $iload:ident, store $istore:ident, add $iadd:ident, shl23 $ishl:ident,
+                as_float $as_float:ident],
+            int_ops: |$ia:ident, $ib:ident, $im:ident| [lt $ilt:expr, select $iselect:expr, from_mask $from_mask:expr,
+                to_mask $to_mask:expr]
+        ) => {
+            #[derive(Clone, Copy)]
+            pub struct $F($fv);
+            #[derive(Clone, Copy)]
+            pub struct $M($mv);
+            #[derive(Clone, Copy)]
+            pub struct $U($uv);
+
+            impl Add for $F {
+                type Output = $F;
                 #[inline(always)]
-                fn add(self, o: $t) -> $t {
-                    unsafe { $t($add(self.0, o.0)) }
+                fn add(self, o: $F) -> $F {
+                    unsafe { $F($add(self.0, o.0)) }
                 }
             }
-            impl Sub for $t {
-                type Output = $t;
+            impl Sub for $F {
+                type Output = $F;
                 #[inline(always)]
-                fn sub(self, o: $t) -> $t {
-                    unsafe { $t($sub(self.0, o.0)) }
+                fn sub(self, o: $F) -> $F {
+                    unsafe { $F($sub(self.0, o.0)) }
                 }
             }
-            impl Mul for $t {
-                type Output = $t;
+            impl Mul for $F {
+                type Output = $F;
                 #[inline(always)]
-                fn mul(self, o: $t) -> $t {
-                    unsafe { $t($mul(self.0, o.0)) }
+                fn mul(self, o: $F) -> $F {
+                    unsafe { $F($mul(self.0, o.0)) }
                 }
             }
-            impl Div for $t {
-                type Output = $t;
+            impl Div for $F {
+                type Output = $F;
                 #[inline(always)]
-                fn div(self, o: $t) -> $t {
-                    unsafe { $t($div(self.0, o.0)) }
+                fn div(self, o: $F) -> $F {
+                    unsafe { $F($div(self.0, o.0)) }
+                }
+            }
+
+            impl Lanes for $F {
+                const N: usize = $n;
+                type Mask = $M;
+                type Int = $U;
+                #[inline(always)]
+                fn splat(v: f32) -> Self {
+                    unsafe { $F($splat(v)) }
+                }
+                #[inline(always)]
+                fn load(s: &[f32]) -> Self {
+                    let s = &s[..$n];
+                    unsafe { $F($load(s.as_ptr())) }
+                }
+                #[inline(always)]
+                fn store(self, s: &mut [f32]) {
+                    let s = &mut s[..$n];
+                    unsafe { $store(s.as_mut_ptr(), self.0) }
+                }
+                #[inline(always)]
+                fn min(self, o: Self) -> Self {
+                    unsafe { $F($min(self.0, o.0)) }
+                }
+                #[inline(always)]
+                fn le(self, o: Self) -> $M {
+                    let ($ca, $cb) = (self.0, o.0);
+                    unsafe { $M($le) }
+                }
+                #[inline(always)]
+                fn lt(self, o: Self) -> $M {
+                    let ($ca, $cb) = (self.0, o.0);
+                    unsafe { $M($lt) }
+                }
+                #[inline(always)]
+                fn ge(self, o: Self) -> $M {
+                    let ($ca, $cb) = (self.0, o.0);
+                    unsafe { $M($ge) }
+                }
+                #[inline(always)]
+                fn gt(self, o: Self) -> $M {
+                    let ($ca, $cb) = (self.0, o.0);
+                    unsafe { $M($gt) }
+                }
+                #[inline(always)]
+                fn select(m: $M, a: Self, b: Self) -> Self {
+                    let ($sm, $sa, $sb) = (m.0, a.0, b.0);
+                    unsafe { $F($select) }
+                }
+                #[inline(always)]
+                fn to_int(self) -> $U {
+                    unsafe { $U($to_int(self.0)) }
+                }
+            }
+
+            #[allow(unused_unsafe)]
+            impl LaneMask for $M {
+                #[inline(always)]
+                fn and(self, o: Self) -> Self {
+                    let ($ma, $mb) = (self.0, o.0);
+                    unsafe { $M($and) }
+                }
+                #[inline(always)]
+                fn and_not(self, o: Self) -> Self {
+                    let ($ma, $mb) = (self.0, o.0);
+                    unsafe { $M($and_not) }
+                }
+                #[inline(always)]
+                fn or(self, o: Self) -> Self {
+                    let ($ma, $mb) = (self.0, o.0);
+                    unsafe { $M($or) }
+                }
+                #[inline(always)]
+                fn count(self) -> u32 {
+                    let ($ma, _) = (self.0, ());
+                    unsafe { $count }
+                }
+                #[inline(always)]
+                fn any(self) -> bool {
+                    let ($ma, _) = (self.0, ());
+                    unsafe { $any }
+                }
+            }
+
+            impl LaneInt for $U {
+                type Mask = $M;
+                type Float = $F;
+                #[inline(always)]
+                fn splat(v: u32) -> Self {
+                    unsafe { $U($isplat(v as i32)) }
+                }
+                #[inline(always)]
+                fn load(s: &[u32]) -> Self {
+                    let s = &s[..$n];
+                    unsafe { $U($iload(s.as_ptr().cast())) }
+                }
+                #[inline(always)]
+                fn store(self, s: &mut [u32]) {
+                    let s = &mut s[..$n];
+                    unsafe { $istore(s.as_mut_ptr().cast(), self.0) }
+                }
+                #[inline(always)]
+                fn add(self, o: Self) -> Self {
+                    unsafe { $U($iadd(self.0, o.0)) }
+                }
+                #[inline(always)]
+                fn shl23(self) -> Self {
+                    unsafe { $U($ishl::<23>(self.0)) }
+                }
+                #[inline(always)]
+                fn bits_as_float(self) -> $F {
+                    unsafe { $F($as_float(self.0)) }
+                }
+                #[inline(always)]
+                fn lt(self, o: Self) -> $M {
+                    let ($ia, $ib) = (self.0, o.0);
+                    unsafe { $M($ilt) }
+                }
+                #[inline(always)]
+                fn select(m: $M, a: Self, b: Self) -> Self {
+                    let ($im, $ia, $ib) = (m.0, a.0, b.0);
+                    unsafe { $U($iselect) }
+                }
+                #[inline(always)]
+                fn from_mask(m: $M) -> Self {
+                    let $im = m.0;
+                    unsafe { $U($from_mask) }
+                }
+                #[inline(always)]
+                fn to_mask(self) -> $M {
+                    let $ia = self.0;
+                    unsafe { $M($to_mask) }
                 }
             }
         };
     }
 
-    // ---- SSE2: 4 lanes ----
+    x86_lanes!(
+        F4(__m128), M4(__m128), U4(__m128i), 4,
+        float: [add _mm_add_ps, sub _mm_sub_ps, mul _mm_mul_ps, div _mm_div_ps, splat _mm_set1_ps,
+            load _mm_loadu_ps, store _mm_storeu_ps, min _mm_min_ps, to_int _mm_cvttps_epi32],
+        compare: |a, b| [le _mm_cmple_ps(a, b), lt _mm_cmplt_ps(a, b), ge _mm_cmpge_ps(a, b), gt _mm_cmpgt_ps(a, b)],
+        select: |m, a, b| _mm_or_ps(_mm_and_ps(m, a), _mm_andnot_ps(m, b)),
+        mask: |a, b| [and _mm_and_ps(a, b), and_not _mm_andnot_ps(b, a), or _mm_or_ps(a, b),
+            count (_mm_movemask_ps(a) as u32).count_ones(), any _mm_movemask_ps(a) != 0],
+        int: [splat _mm_set1_epi32, load _mm_loadu_si128, store _mm_storeu_si128, add _mm_add_epi32,
+            shl23 _mm_slli_epi32, as_float _mm_castsi128_ps],
+        int_ops: |a, b, m| [
+            lt _mm_castsi128_ps(_mm_cmplt_epi32(a, b)),
+            select {
+                let m = _mm_castps_si128(m);
+                _mm_or_si128(_mm_and_si128(m, a), _mm_andnot_si128(m, b))
+            },
+            from_mask _mm_castps_si128(m),
+            to_mask _mm_castsi128_ps(_mm_xor_si128(_mm_cmpeq_epi32(a, _mm_setzero_si128()), _mm_set1_epi32(-1)))
+        ]
+    );
 
-    #[derive(Clone, Copy)]
-    pub struct F4(__m128);
-    #[derive(Clone, Copy)]
-    pub struct M4(__m128);
-    #[derive(Clone, Copy)]
-    pub struct U4(__m128i);
-    float_ops!(F4, _mm_add_ps, _mm_sub_ps, _mm_mul_ps, _mm_div_ps);
-
-    impl Lanes for F4 {
-        const N: usize = 4;
-        type Mask = M4;
-        type Int = U4;
-        #[inline(always)]
-        fn splat(v: f32) -> Self {
-            unsafe { F4(_mm_set1_ps(v)) }
-        }
-        #[inline(always)]
-        fn load(s: &[f32]) -> Self {
-            let s = &s[..4];
-            unsafe { F4(_mm_loadu_ps(s.as_ptr())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [f32]) {
-            let s = &mut s[..4];
-            unsafe { _mm_storeu_ps(s.as_mut_ptr(), self.0) }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe { F4(_mm_min_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> M4 {
-            unsafe { M4(_mm_cmple_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M4 {
-            unsafe { M4(_mm_cmplt_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn ge(self, o: Self) -> M4 {
-            unsafe { M4(_mm_cmpge_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> M4 {
-            unsafe { M4(_mm_cmpgt_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn select(m: M4, a: Self, b: Self) -> Self {
-            unsafe { F4(_mm_or_ps(_mm_and_ps(m.0, a.0), _mm_andnot_ps(m.0, b.0))) }
-        }
-        #[inline(always)]
-        fn to_int(self) -> U4 {
-            unsafe { U4(_mm_cvttps_epi32(self.0)) }
-        }
-    }
-
-    impl LaneMask for M4 {
-        #[inline(always)]
-        fn and(self, o: Self) -> Self {
-            unsafe { M4(_mm_and_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn and_not(self, o: Self) -> Self {
-            unsafe { M4(_mm_andnot_ps(o.0, self.0)) }
-        }
-        #[inline(always)]
-        fn or(self, o: Self) -> Self {
-            unsafe { M4(_mm_or_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn count(self) -> u32 {
-            unsafe { (_mm_movemask_ps(self.0) as u32).count_ones() }
-        }
-        #[inline(always)]
-        fn any(self) -> bool {
-            unsafe { _mm_movemask_ps(self.0) != 0 }
-        }
-    }
-
-    impl LaneInt for U4 {
-        type Mask = M4;
-        type Float = F4;
-        #[inline(always)]
-        fn splat(v: u32) -> Self {
-            unsafe { U4(_mm_set1_epi32(v as i32)) }
-        }
-        #[inline(always)]
-        fn load(s: &[u32]) -> Self {
-            let s = &s[..4];
-            unsafe { U4(_mm_loadu_si128(s.as_ptr().cast())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [u32]) {
-            let s = &mut s[..4];
-            unsafe { _mm_storeu_si128(s.as_mut_ptr().cast(), self.0) }
-        }
-        #[inline(always)]
-        fn add(self, o: Self) -> Self {
-            unsafe { U4(_mm_add_epi32(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn shl23(self) -> Self {
-            unsafe { U4(_mm_slli_epi32::<23>(self.0)) }
-        }
-        #[inline(always)]
-        fn bits_as_float(self) -> F4 {
-            unsafe { F4(_mm_castsi128_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M4 {
-            unsafe { M4(_mm_castsi128_ps(_mm_cmplt_epi32(self.0, o.0))) }
-        }
-        #[inline(always)]
-        fn select(m: M4, a: Self, b: Self) -> Self {
-            unsafe {
-                let m = _mm_castps_si128(m.0);
-                U4(_mm_or_si128(_mm_and_si128(m, a.0), _mm_andnot_si128(m, b.0)))
+    x86_lanes!(
+        F8(__m256), M8(__m256), U8(__m256i), 8,
+        float: [add _mm256_add_ps, sub _mm256_sub_ps, mul _mm256_mul_ps, div _mm256_div_ps, splat _mm256_set1_ps,
+            load _mm256_loadu_ps, store _mm256_storeu_ps, min _mm256_min_ps, to_int _mm256_cvttps_epi32],
+        compare: |a, b| [
+            le _mm256_cmp_ps::<_CMP_LE_OQ>(a, b),
+            lt _mm256_cmp_ps::<_CMP_LT_OQ>(a, b),
+            ge _mm256_cmp_ps::<_CMP_GE_OQ>(a, b),
+            gt _mm256_cmp_ps::<_CMP_GT_OQ>(a, b)
+        ],
+        select: |m, a, b| _mm256_blendv_ps(b, a, m),
+        mask: |a, b| [and _mm256_and_ps(a, b), and_not _mm256_andnot_ps(b, a), or _mm256_or_ps(a, b),
+            count (_mm256_movemask_ps(a) as u32).count_ones(), any _mm256_movemask_ps(a) != 0],
+        int: [splat _mm256_set1_epi32, load _mm256_loadu_si256, store _mm256_storeu_si256, add _mm256_add_epi32,
+            shl23 _mm256_slli_epi32, as_float _mm256_castsi256_ps],
+        int_ops: |a, b, m| [
+            lt _mm256_castsi256_ps(_mm256_cmpgt_epi32(b, a)),
+            select _mm256_blendv_epi8(b, a, _mm256_castps_si256(m)),
+            from_mask _mm256_castps_si256(m),
+            to_mask {
+                let zero = _mm256_cmpeq_epi32(a, _mm256_setzero_si256());
+                _mm256_castsi256_ps(_mm256_xor_si256(zero, _mm256_set1_epi32(-1)))
             }
-        }
-        #[inline(always)]
-        fn from_mask(m: M4) -> Self {
-            unsafe { U4(_mm_castps_si128(m.0)) }
-        }
-        #[inline(always)]
-        fn to_mask(self) -> M4 {
-            unsafe {
-                M4(_mm_castsi128_ps(_mm_xor_si128(_mm_cmpeq_epi32(self.0, _mm_setzero_si128()), _mm_set1_epi32(-1))))
-            }
-        }
-    }
+        ]
+    );
 
-    // ---- AVX2: 8 lanes ----
-
-    #[derive(Clone, Copy)]
-    pub struct F8(__m256);
-    #[derive(Clone, Copy)]
-    pub struct M8(__m256);
-    #[derive(Clone, Copy)]
-    pub struct U8(__m256i);
-    float_ops!(F8, _mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps, _mm256_div_ps);
-
-    impl Lanes for F8 {
-        const N: usize = 8;
-        type Mask = M8;
-        type Int = U8;
-        #[inline(always)]
-        fn splat(v: f32) -> Self {
-            unsafe { F8(_mm256_set1_ps(v)) }
-        }
-        #[inline(always)]
-        fn load(s: &[f32]) -> Self {
-            let s = &s[..8];
-            unsafe { F8(_mm256_loadu_ps(s.as_ptr())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [f32]) {
-            let s = &mut s[..8];
-            unsafe { _mm256_storeu_ps(s.as_mut_ptr(), self.0) }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe { F8(_mm256_min_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> M8 {
-            unsafe { M8(_mm256_cmp_ps::<_CMP_LE_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M8 {
-            unsafe { M8(_mm256_cmp_ps::<_CMP_LT_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn ge(self, o: Self) -> M8 {
-            unsafe { M8(_mm256_cmp_ps::<_CMP_GE_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> M8 {
-            unsafe { M8(_mm256_cmp_ps::<_CMP_GT_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn select(m: M8, a: Self, b: Self) -> Self {
-            unsafe { F8(_mm256_blendv_ps(b.0, a.0, m.0)) }
-        }
-        #[inline(always)]
-        fn to_int(self) -> U8 {
-            unsafe { U8(_mm256_cvttps_epi32(self.0)) }
-        }
-    }
-
-    impl LaneMask for M8 {
-        #[inline(always)]
-        fn and(self, o: Self) -> Self {
-            unsafe { M8(_mm256_and_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn and_not(self, o: Self) -> Self {
-            unsafe { M8(_mm256_andnot_ps(o.0, self.0)) }
-        }
-        #[inline(always)]
-        fn or(self, o: Self) -> Self {
-            unsafe { M8(_mm256_or_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn count(self) -> u32 {
-            unsafe { (_mm256_movemask_ps(self.0) as u32).count_ones() }
-        }
-        #[inline(always)]
-        fn any(self) -> bool {
-            unsafe { _mm256_movemask_ps(self.0) != 0 }
-        }
-    }
-
-    impl LaneInt for U8 {
-        type Mask = M8;
-        type Float = F8;
-        #[inline(always)]
-        fn splat(v: u32) -> Self {
-            unsafe { U8(_mm256_set1_epi32(v as i32)) }
-        }
-        #[inline(always)]
-        fn load(s: &[u32]) -> Self {
-            let s = &s[..8];
-            unsafe { U8(_mm256_loadu_si256(s.as_ptr().cast())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [u32]) {
-            let s = &mut s[..8];
-            unsafe { _mm256_storeu_si256(s.as_mut_ptr().cast(), self.0) }
-        }
-        #[inline(always)]
-        fn add(self, o: Self) -> Self {
-            unsafe { U8(_mm256_add_epi32(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn shl23(self) -> Self {
-            unsafe { U8(_mm256_slli_epi32::<23>(self.0)) }
-        }
-        #[inline(always)]
-        fn bits_as_float(self) -> F8 {
-            unsafe { F8(_mm256_castsi256_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M8 {
-            unsafe { M8(_mm256_castsi256_ps(_mm256_cmpgt_epi32(o.0, self.0))) }
-        }
-        #[inline(always)]
-        fn select(m: M8, a: Self, b: Self) -> Self {
-            unsafe { U8(_mm256_blendv_epi8(b.0, a.0, _mm256_castps_si256(m.0))) }
-        }
-        #[inline(always)]
-        fn from_mask(m: M8) -> Self {
-            unsafe { U8(_mm256_castps_si256(m.0)) }
-        }
-        #[inline(always)]
-        fn to_mask(self) -> M8 {
-            unsafe {
-                let zero = _mm256_cmpeq_epi32(self.0, _mm256_setzero_si256());
-                M8(_mm256_castsi256_ps(_mm256_xor_si256(zero, _mm256_set1_epi32(-1))))
-            }
-        }
-    }
-
-    // ---- AVX-512F: 16 lanes ----
-
-    #[derive(Clone, Copy)]
-    pub struct F16(__m512);
-    #[derive(Clone, Copy)]
-    pub struct M16(__mmask16);
-    #[derive(Clone, Copy)]
-    pub struct U16(__m512i);
-    float_ops!(F16, _mm512_add_ps, _mm512_sub_ps, _mm512_mul_ps, _mm512_div_ps);
-
-    impl Lanes for F16 {
-        const N: usize = 16;
-        type Mask = M16;
-        type Int = U16;
-        #[inline(always)]
-        fn splat(v: f32) -> Self {
-            unsafe { F16(_mm512_set1_ps(v)) }
-        }
-        #[inline(always)]
-        fn load(s: &[f32]) -> Self {
-            let s = &s[..16];
-            unsafe { F16(_mm512_loadu_ps(s.as_ptr())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [f32]) {
-            let s = &mut s[..16];
-            unsafe { _mm512_storeu_ps(s.as_mut_ptr(), self.0) }
-        }
-        #[inline(always)]
-        fn min(self, o: Self) -> Self {
-            unsafe { F16(_mm512_min_ps(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn le(self, o: Self) -> M16 {
-            unsafe { M16(_mm512_cmp_ps_mask::<_CMP_LE_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M16 {
-            unsafe { M16(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn ge(self, o: Self) -> M16 {
-            unsafe { M16(_mm512_cmp_ps_mask::<_CMP_GE_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn gt(self, o: Self) -> M16 {
-            unsafe { M16(_mm512_cmp_ps_mask::<_CMP_GT_OQ>(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn select(m: M16, a: Self, b: Self) -> Self {
-            unsafe { F16(_mm512_mask_blend_ps(m.0, b.0, a.0)) }
-        }
-        #[inline(always)]
-        fn to_int(self) -> U16 {
-            unsafe { U16(_mm512_cvttps_epi32(self.0)) }
-        }
-    }
-
-    impl LaneMask for M16 {
-        #[inline(always)]
-        fn and(self, o: Self) -> Self {
-            M16(self.0 & o.0)
-        }
-        #[inline(always)]
-        fn and_not(self, o: Self) -> Self {
-            M16(self.0 & !o.0)
-        }
-        #[inline(always)]
-        fn or(self, o: Self) -> Self {
-            M16(self.0 | o.0)
-        }
-        #[inline(always)]
-        fn count(self) -> u32 {
-            self.0.count_ones()
-        }
-        #[inline(always)]
-        fn any(self) -> bool {
-            self.0 != 0
-        }
-    }
-
-    impl LaneInt for U16 {
-        type Mask = M16;
-        type Float = F16;
-        #[inline(always)]
-        fn splat(v: u32) -> Self {
-            unsafe { U16(_mm512_set1_epi32(v as i32)) }
-        }
-        #[inline(always)]
-        fn load(s: &[u32]) -> Self {
-            let s = &s[..16];
-            unsafe { U16(_mm512_loadu_si512(s.as_ptr().cast())) }
-        }
-        #[inline(always)]
-        fn store(self, s: &mut [u32]) {
-            let s = &mut s[..16];
-            unsafe { _mm512_storeu_si512(s.as_mut_ptr().cast(), self.0) }
-        }
-        #[inline(always)]
-        fn add(self, o: Self) -> Self {
-            unsafe { U16(_mm512_add_epi32(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn shl23(self) -> Self {
-            unsafe { U16(_mm512_slli_epi32::<23>(self.0)) }
-        }
-        #[inline(always)]
-        fn bits_as_float(self) -> F16 {
-            unsafe { F16(_mm512_castsi512_ps(self.0)) }
-        }
-        #[inline(always)]
-        fn lt(self, o: Self) -> M16 {
-            unsafe { M16(_mm512_cmplt_epi32_mask(self.0, o.0)) }
-        }
-        #[inline(always)]
-        fn select(m: M16, a: Self, b: Self) -> Self {
-            unsafe { U16(_mm512_mask_blend_epi32(m.0, b.0, a.0)) }
-        }
-        #[inline(always)]
-        fn from_mask(m: M16) -> Self {
-            unsafe { U16(_mm512_maskz_set1_epi32(m.0, -1)) }
-        }
-        #[inline(always)]
-        fn to_mask(self) -> M16 {
-            unsafe { M16(_mm512_test_epi32_mask(self.0, self.0)) }
-        }
-    }
+    x86_lanes!(
+        F16(__m512), M16(__mmask16), U16(__m512i), 16,
+        float: [add _mm512_add_ps, sub _mm512_sub_ps, mul _mm512_mul_ps, div _mm512_div_ps, splat _mm512_set1_ps,
+            load _mm512_loadu_ps, store _mm512_storeu_ps, min _mm512_min_ps, to_int _mm512_cvttps_epi32],
+        compare: |a, b| [
+            le _mm512_cmp_ps_mask::<_CMP_LE_OQ>(a, b),
+            lt _mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b),
+            ge _mm512_cmp_ps_mask::<_CMP_GE_OQ>(a, b),
+            gt _mm512_cmp_ps_mask::<_CMP_GT_OQ>(a, b)
+        ],
+        select: |m, a, b| _mm512_mask_blend_ps(m, b, a),
+        // AVX-512 masks are plain 16-bit integers.
+        mask: |a, b| [and a & b, and_not a & !b, or a | b, count a.count_ones(), any a != 0],
+        int: [splat _mm512_set1_epi32, load _mm512_loadu_si512, store _mm512_storeu_si512, add _mm512_add_epi32,
+            shl23 _mm512_slli_epi32, as_float _mm512_castsi512_ps],
+        int_ops: |a, b, m| [
+            lt _mm512_cmplt_epi32_mask(a, b),
+            select _mm512_mask_blend_epi32(m, b, a),
+            from_mask _mm512_maskz_set1_epi32(m, -1),
+            to_mask _mm512_test_epi32_mask(a, a)
+        ]
+    );
 }
 
 #[cfg(test)]

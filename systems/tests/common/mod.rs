@@ -2,32 +2,28 @@
 #![allow(dead_code)]
 
 use dgsg_components::frame::Intrinsics;
+use dgsg_components::rng::SplitMix64;
 use dgsg_components::splat::{GaussianParams, RasterSettings, RenderOptions, SplatCamera};
 use glam::{Affine3A, EulerRot, Quat, Vec3};
 
-/// SplitMix64: small, seeded, reproducible everywhere.
-pub struct Rng(u64);
+/// The project's SplitMix64 with the draws these tests use.
+pub struct Rng(SplitMix64);
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
-        Self(seed)
+        Self(SplitMix64::new(seed))
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [lo, hi).
     pub fn uniform(&mut self, lo: f32, hi: f32) -> f32 {
-        let u = (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32;
-        lo + (hi - lo) * u
+        self.0.range_f32(lo, hi)
     }
 
-    /// Standard normal (Box–Muller).
+    /// Standard normal (Box–Muller, in f32 from the draws above, as these tests' scenes were made).
     pub fn normal(&mut self) -> f32 {
         let u1 = self.uniform(1e-7, 1.0);
         let u2 = self.uniform(0.0, 1.0);
