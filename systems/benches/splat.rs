@@ -105,5 +105,27 @@ fn rasterizer(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, rasterizer);
+/// The Associate stage's render: one instance's mask at 320×240, the Gaussians of a 10⁵-Gaussian scene whose
+/// means project into a window of about 64×64 pixels (an object seen from a few metres), some 2 % of them.
+fn subset_mask(c: &mut Criterion) {
+    let options = RenderOptions::default();
+    let mut group = c.benchmark_group("splat_cpu");
+    group.sampling_mode(SamplingMode::Flat).sample_size(20).warm_up_time(Duration::from_millis(500));
+    let params = scene(100_000);
+    let cam = camera(320, 240);
+    // x/z and y/z within ±0.08: ±26 px about the centre at fx = 256.
+    let subset: Vec<u32> = (0..params.len() as u32)
+        .filter(|&i| {
+            let [x, y, z] = params.means[i as usize];
+            (x / z).abs() < 0.08 && (y / z).abs() < 0.08
+        })
+        .collect();
+    eprintln!("instance mask: {} Gaussians", subset.len());
+    group.bench_function("subset_alpha/320x240/64px_window_of_100000", |b| {
+        b.iter(|| black_box(forward(black_box(&params), Some(&subset), &cam, &options).unwrap().0.alpha))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, rasterizer, subset_mask);
 criterion_main!(benches);

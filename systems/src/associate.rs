@@ -174,12 +174,17 @@ pub fn decide(
             if obs.area < config.association.min_mask_pixels || voxels.is_empty() {
                 return decision;
             }
+            let weights = &config.association;
             for (id, geo) in geometric_scores(voxels, lookup) {
                 let Some(&(entity, feature)) = features.get(&id) else {
                     continue;
                 };
+                let sem = cosine(&obs.feature, feature);
+                // A candidate that could not pass τ even with a perfect mask match can neither be chosen nor
+                // merged: its mask is not rendered (it is most of the stage's time), and its IoU counts as 0.
+                let could_pass = weights.lambda_geo * geo + weights.lambda_iou + weights.lambda_sem * sem > weights.tau;
                 let iou = match camera {
-                    Some(camera) if !scene.rows_of(entity).is_empty() => {
+                    Some(camera) if could_pass && !scene.rows_of(entity).is_empty() => {
                         match renderer.render_alpha(scene, Subset::Instance(entity), camera, &options) {
                             Ok(alpha) => mask_iou(&alpha, &obs.mask.pixels),
                             Err(e) => {
@@ -190,7 +195,7 @@ pub fn decide(
                     }
                     _ => 0.0,
                 };
-                decision.terms.insert(id, ScoreTerms { geo, iou, sem: cosine(&obs.feature, feature) });
+                decision.terms.insert(id, ScoreTerms { geo, iou, sem });
             }
             let best = decision
                 .terms

@@ -314,3 +314,25 @@ fn every_simd_level_gives_bit_identical_images_and_gradients() {
         }
     }
 }
+
+#[test]
+fn reused_buffers_change_nothing() {
+    // The backend's buffers keep the size of the largest render they served: a small render after a large
+    // one (and its backward pass) must see none of the large one's data.
+    let mut rng = Rng::new(60);
+    let cam = camera(64, 48);
+    let small = random_scene(&mut rng, &cam, 50, [1.0, 3.0], [0.05, 0.2]);
+    let large = random_scene(&mut rng, &cam, 5000, [0.5, 6.0], [0.01, 0.3]);
+    let v = random_weights(64 * 48, &mut rng);
+    let run = |params: &GaussianParams, subset: Option<&[u32]>| {
+        let (out, saved) = forward(params, subset, &cam, &options()).unwrap();
+        let grads = backward(params, &saved, &v).unwrap();
+        (out, grads)
+    };
+    let first = run(&small, None);
+    let first_subset = run(&small, Some(&[3, 1, 40]));
+    run(&large, None);
+    run(&large, Some(&(0..4000).collect::<Vec<u32>>()));
+    assert_eq!(run(&small, None), first);
+    assert_eq!(run(&small, Some(&[3, 1, 40])), first_subset);
+}

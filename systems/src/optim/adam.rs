@@ -40,18 +40,22 @@ fn update_group(
         .zip(grads.par_chunks(chunk))
         .enumerate()
         .for_each(|(c, (((p, m), v), g))| {
-            for i in 0..p.len() {
-                let gaussian = c * ADAM_CHUNK + i / k;
+            for (j, values) in (0..p.len()).step_by(k).enumerate() {
+                let gaussian = c * ADAM_CHUNK + j;
                 if !active[gaussian] {
                     continue;
                 }
+                // Bias correction with this Gaussian's own step count, once for its k values (`powi` is a
+                // libm call).
                 let t = steps[gaussian] as i32;
-                m[i] = b1 * m[i] + (1.0 - b1) * g[i];
-                v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
-                // Bias correction with this Gaussian's own step count.
-                let m_hat = m[i] / (1.0 - b1.powi(t));
-                let v_hat = v[i] / (1.0 - b2.powi(t));
-                p[i] -= lr * m_hat / (v_hat.sqrt() + eps);
+                let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+                for i in values..values + k {
+                    m[i] = b1 * m[i] + (1.0 - b1) * g[i];
+                    v[i] = b2 * v[i] + (1.0 - b2) * g[i] * g[i];
+                    let m_hat = m[i] / c1;
+                    let v_hat = v[i] / c2;
+                    p[i] -= lr * m_hat / (v_hat.sqrt() + eps);
+                }
             }
         });
 }

@@ -33,6 +33,7 @@ pub mod rasterize;
 pub mod rasterize_backward;
 pub mod reference;
 pub mod sort;
+pub mod workspace;
 
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
@@ -44,7 +45,7 @@ use camera::CameraModel;
 pub use lanes::SimdLevel;
 use project::Projected;
 use project_backward::IsectLookup;
-use sort::tiles::{TileGrid, TileSorted};
+use sort::tiles::{Intersections, TileGrid, TileSorted};
 
 /// The CPU (rayon) backend.
 #[derive(Clone, Copy, Debug, Default)]
@@ -61,7 +62,8 @@ pub struct RenderStats {
     pub evaluations: u64,
 }
 
-/// What the CPU forward pass keeps for its backward pass.
+/// What the CPU forward pass keeps for its backward pass. Its buffers go back to the backend's pool
+/// ([`workspace`]) when it is dropped.
 #[derive(Clone, Debug)]
 pub struct CpuForward {
     pub camera: SplatCamera,
@@ -79,6 +81,44 @@ pub struct CpuForward {
     pub contrib_end: Vec<u32>,
     pub stats: RenderStats,
     pub simd: SimdLevel,
+    /// The forward pass's scratch buffers, kept to return them to the pool with the rest.
+    spare: Spare,
+}
+
+/// The buffers of a [`workspace::Workspace`] that the saved state does not read.
+#[derive(Clone, Debug, Default)]
+struct Spare {
+    chunks: Vec<Projected>,
+    candidates: Vec<u32>,
+    depth_keys: Vec<u64>,
+    compact_from_rank: Vec<u32>,
+    tiles_by_rank: Vec<[u32; 4]>,
+    isect_tiles: Vec<u32>,
+    isect_compact: Vec<u32>,
+    tile_cursor: Vec<u32>,
+}
+
+impl Drop for CpuForward {
+    fn drop(&mut self) {
+        let spare = std::mem::take(&mut self.spare);
+        workspace::give(workspace::Workspace {
+            chunks: spare.chunks,
+            projected: std::mem::take(&mut self.projected),
+            candidates: spare.candidates,
+            depth_keys: spare.depth_keys,
+            compact_from_rank: spare.compact_from_rank,
+            rank_of_compact: std::mem::take(&mut self.rank_of_compact),
+            tiles_by_rank: spare.tiles_by_rank,
+            isects: Intersections {
+                tile_of_isect: spare.isect_tiles,
+                compact_of_isect: spare.isect_compact,
+                offsets: std::mem::take(&mut self.isect_offsets),
+            },
+            tile_cursor: spare.tile_cursor,
+            sorted: std::mem::take(&mut self.sorted),
+            ranges: std::mem::take(&mut self.ranges),
+        });
+    }
 }
 
 fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
@@ -142,35 +182,46 @@ pub fn forward_with(
     if !camera.intrinsics.is_valid() {
         return Err(SplatError::Intrinsics(camera.intrinsics));
     }
+    let workspace::Workspace {
+        mut chunks,
+        mut projected,
+        mut candidates,
+        mut depth_keys,
+        mut compact_from_rank,
+        mut rank_of_compact,
+        mut tiles_by_rank,
+        mut isects,
+        mut tile_cursor,
+        mut sorted,
+        mut ranges,
+    } = workspace::take();
     // Sorted and unique, so the compact order is ascending global order (the backward pass relies on it) and a
     // Gaussian listed twice renders once.
-    let candidates = subset.map(|list| {
-        let mut list = list.to_vec();
-        list.sort_unstable();
-        list.dedup();
-        list
-    });
-    if let Some(&last) = candidates.as_ref().and_then(|c| c.last())
-        && last as usize >= params.len()
-    {
-        return Err(SplatError::SubsetIndex { index: last, len: params.len() });
+    if let Some(list) = subset {
+        candidates.clear();
+        candidates.extend_from_slice(list);
+        candidates.sort_unstable();
+        candidates.dedup();
+        if let Some(&last) = candidates.last()
+            && last as usize >= params.len()
+        {
+            return Err(SplatError::SubsetIndex { index: last, len: params.len() });
+        }
     }
     let settings = &options.settings;
     let model = CameraModel::new(camera, settings);
     let grid = TileGrid::new(camera.intrinsics.width, camera.intrinsics.height);
 
-    let projected = project::project(params, candidates.as_deref(), &model, settings);
-    let compact_from_rank = sort::depth::depth_order(&projected.depth);
-    let rank_of_compact = sort::depth::invert_order(&compact_from_rank);
-    let isects = sort::tiles::tile_intersections(|c| projected.rect[c], &compact_from_rank, &grid);
+    project::project_into(params, subset.map(|_| &candidates[..]), &model, settings, &mut chunks, &mut projected);
+    sort::depth::depth_order_into(&projected.depth, &mut depth_keys, &mut compact_from_rank);
+    sort::depth::invert_order_into(&compact_from_rank, &mut rank_of_compact);
+    sort::tiles::tile_intersections_into(|c| projected.rect[c], &compact_from_rank, &grid, &mut tiles_by_rank, &mut isects);
     // Positions in the sorted list are u32 (half the memory of usize, for lists of millions).
     if isects.tile_of_isect.len() > u32::MAX as usize {
         return Err(SplatError::TooManyIntersections(isects.tile_of_isect.len()));
     }
-    let mut sorted = sort::tiles::sort_by_tile(&isects, grid.count());
-    let ranges = sort::tiles::tile_ranges(&sorted.tile_of_isect, grid.count());
-    // Only the ranges are needed from here on.
-    sorted.tile_of_isect = Vec::new();
+    sort::tiles::sort_by_tile_into(&isects, grid.count(), &mut tile_cursor, &mut sorted);
+    sort::tiles::tile_ranges_into(&sorted.tile_of_isect, grid.count(), &mut ranges);
     let mut images = rasterize::rasterize(&projected, &sorted, &ranges, &grid, options.background, settings, simd);
 
     let dominant = images
@@ -191,6 +242,7 @@ pub fn forward_with(
         intersections: sorted.compact_of_isect.len(),
         evaluations: images.evaluations,
     };
+    let Intersections { tile_of_isect: isect_tiles, compact_of_isect: isect_compact, offsets: isect_offsets } = isects;
     let saved = CpuForward {
         camera: *camera,
         options: *options,
@@ -199,13 +251,23 @@ pub fn forward_with(
         gaussian_count: params.len(),
         projected,
         rank_of_compact,
-        isect_offsets: isects.offsets,
+        isect_offsets,
         sorted,
         ranges,
         final_transmittance: images.final_transmittance,
         contrib_end: images.contrib_end,
         stats,
         simd,
+        spare: Spare {
+            chunks,
+            candidates,
+            depth_keys,
+            compact_from_rank,
+            tiles_by_rank,
+            isect_tiles,
+            isect_compact,
+            tile_cursor,
+        },
     };
     Ok((output, saved))
 }
@@ -249,6 +311,7 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
     };
     let (gaussians, camera_grad) =
         project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup);
+    workspace::give_isect_grads(isect_grads);
     let v_pose = camera::pose_gradient(&camera_grad, &saved.model);
     Ok(SplatGrads { gaussians, v_pose })
 }

@@ -58,15 +58,6 @@ impl Projected {
         self.global_from_compact.is_empty()
     }
 
-    fn with_capacity(n: usize) -> Self {
-        Self {
-            global_from_compact: Vec::with_capacity(n),
-            splats: Vec::with_capacity(n),
-            depth: Vec::with_capacity(n),
-            rect: Vec::with_capacity(n),
-        }
-    }
-
     fn push(&mut self, global: u32, s: Splat2d) {
         self.global_from_compact.push(global);
         self.depth.push(s.depth);
@@ -74,11 +65,27 @@ impl Projected {
         self.splats.push(s);
     }
 
-    fn append(&mut self, mut other: Projected) {
+    /// Moves `other`'s splats to the end; `other` keeps its buffers for the next use.
+    fn append(&mut self, other: &mut Projected) {
         self.global_from_compact.append(&mut other.global_from_compact);
         self.splats.append(&mut other.splats);
         self.depth.append(&mut other.depth);
         self.rect.append(&mut other.rect);
+    }
+
+    /// Empties it, keeping its buffers.
+    pub fn clear(&mut self) {
+        self.global_from_compact.clear();
+        self.splats.clear();
+        self.depth.clear();
+        self.rect.clear();
+    }
+
+    fn reserve(&mut self, n: usize) {
+        self.global_from_compact.reserve(n);
+        self.splats.reserve(n);
+        self.depth.reserve(n);
+        self.rect.reserve(n);
     }
 }
 
@@ -277,36 +284,48 @@ pub fn project(
     camera: &CameraModel,
     settings: &RasterSettings,
 ) -> Projected {
-    let project_range = |globals: &mut dyn Iterator<Item = u32>| {
-        // Sized for all of the chunk up front: growing records of 64 bytes by doubling copies them repeatedly.
-        let mut out = Projected::with_capacity(PROJECT_CHUNK);
-        for g in globals {
-            if let Some(s) = project_gaussian(params, g as usize, camera, settings) {
-                out.push(g, s);
-            }
-        }
-        out
-    };
-    // Chunks are collected in order, so the compact order is ascending global index whatever the thread count.
-    let chunks: Vec<Projected> = match candidates {
-        Some(list) => list.par_chunks(PROJECT_CHUNK).map(|c| project_range(&mut c.iter().copied())).collect(),
-        None => {
-            let n = params.len();
-            (0..n.div_ceil(PROJECT_CHUNK))
-                .into_par_iter()
-                .map(|c| {
-                    let start = c * PROJECT_CHUNK;
-                    let end = (start + PROJECT_CHUNK).min(n);
-                    project_range(&mut (start as u32..end as u32))
-                })
-                .collect()
-        }
-    };
-    let mut out = Projected::with_capacity(chunks.iter().map(Projected::len).sum());
-    for c in chunks {
-        out.append(c);
-    }
+    let mut out = Projected::default();
+    project_into(params, candidates, camera, settings, &mut Vec::new(), &mut out);
     out
+}
+
+/// [`project`] into `out`, through one buffer per parallel chunk in `chunks`: both keep their memory for
+/// the next call (the CPU backend's workspace).
+pub fn project_into(
+    params: &GaussianParams,
+    candidates: Option<&[u32]>,
+    camera: &CameraModel,
+    settings: &RasterSettings,
+    chunks: &mut Vec<Projected>,
+    out: &mut Projected,
+) {
+    let items = candidates.map_or(params.len(), <[u32]>::len);
+    let n_chunks = items.div_ceil(PROJECT_CHUNK);
+    if chunks.len() < n_chunks {
+        chunks.resize_with(n_chunks, Projected::default);
+    }
+    // Chunks are filled in parallel and joined in order, so the compact order is ascending global index
+    // whatever the thread count.
+    chunks[..n_chunks].par_iter_mut().enumerate().for_each(|(c, chunk)| {
+        chunk.clear();
+        // Sized for all of the chunk up front: growing records of 64 bytes by doubling copies them repeatedly.
+        chunk.reserve(PROJECT_CHUNK);
+        let (start, end) = (c * PROJECT_CHUNK, ((c + 1) * PROJECT_CHUNK).min(items));
+        let mut push = |g: u32| {
+            if let Some(s) = project_gaussian(params, g as usize, camera, settings) {
+                chunk.push(g, s);
+            }
+        };
+        match candidates {
+            Some(list) => list[start..end].iter().for_each(|&g| push(g)),
+            None => (start as u32..end as u32).for_each(push),
+        }
+    });
+    out.clear();
+    out.reserve(chunks[..n_chunks].iter().map(Projected::len).sum());
+    for chunk in &mut chunks[..n_chunks] {
+        out.append(chunk);
+    }
 }
 
 #[cfg(test)]

@@ -145,20 +145,23 @@ pub fn rasterize(
     settings: &RasterSettings,
     simd: SimdLevel,
 ) -> ForwardImages {
-    let tiles: Vec<Box<TileOut>> = (0..grid.count())
+    // A tile no Gaussian touches keeps the initial images below (background, T = 1, no contributor), exactly
+    // what blending nothing gives (0 + 1·background), so it is not blended at all: a subset render (an
+    // instance's mask) touches few tiles.
+    let tiles: Vec<Option<Box<TileOut>>> = (0..grid.count())
         .into_par_iter()
         .map(|tile| {
             let range = ranges[tile];
             let list = &sorted.compact_of_isect[range[0] as usize..range[1] as usize];
             // Dispatched per tile: the kernel must be compiled inside the function that enables the lanes'
             // instruction set, and a rayon closure would not inherit it.
-            simd.dispatch(ForwardTile { projected, list, grid, tile, settings })
+            (!list.is_empty()).then(|| simd.dispatch(ForwardTile { projected, list, grid, tile, settings }))
         })
         .collect();
 
     let n = grid.width as usize * grid.height as usize;
     let mut out = ForwardImages {
-        color: vec![[0.0; 3]; n],
+        color: vec![background; n],
         depth: vec![0.0; n],
         final_transmittance: vec![1.0; n],
         contrib_end: vec![0; n],
@@ -166,6 +169,7 @@ pub fn rasterize(
         evaluations: 0,
     };
     for (tile, t) in tiles.iter().enumerate() {
+        let Some(t) = t else { continue };
         let [ox, oy] = grid.origin(tile);
         out.evaluations += t.evaluations;
         for r in 0..T {

@@ -48,7 +48,8 @@ pub fn rasterize_backward(
     settings: &RasterSettings,
     simd: SimdLevel,
 ) -> Vec<IsectGrad> {
-    let mut grads = vec![[0.0f32; 10]; sorted.compact_of_isect.len()];
+    // Zeroed, from the backend's pool (see `workspace`); the caller gives it back after the reduction.
+    let mut grads = super::workspace::take_isect_grads(sorted.compact_of_isect.len());
     let alpha_terms = background != [0.0; 3] || v_images.v_alpha.iter().any(|&v| v != 0.0);
     // Split the buffer into the tiles' own slices (tiles are contiguous and in order in the sorted list).
     let mut jobs = Vec::with_capacity(grid.count());

@@ -9,10 +9,18 @@ use rayon::prelude::*;
 /// patterns, so one 64-bit key (depth bits, index) sorts them with a parallel unstable sort — the index in the
 /// low bits makes it stable and deterministic.
 pub fn depth_order(depths: &[f32]) -> Vec<u32> {
-    let mut keys: Vec<u64> =
-        depths.par_iter().enumerate().map(|(i, d)| (u64::from(d.to_bits()) << 32) | i as u64).collect();
+    let mut out = Vec::new();
+    depth_order_into(depths, &mut Vec::new(), &mut out);
+    out
+}
+
+/// [`depth_order`] into `out`, with `keys` as the sort buffer; both keep their memory.
+pub fn depth_order_into(depths: &[f32], keys: &mut Vec<u64>, out: &mut Vec<u32>) {
+    keys.clear();
+    keys.par_extend(depths.par_iter().enumerate().map(|(i, d)| (u64::from(d.to_bits()) << 32) | i as u64));
     keys.par_sort_unstable();
-    keys.into_par_iter().map(|k| k as u32).collect()
+    out.clear();
+    out.par_extend(keys.par_iter().map(|&k| k as u32));
 }
 
 /// The plain reference: a stable comparison sort.
@@ -24,11 +32,18 @@ pub fn depth_order_reference(depths: &[f32]) -> Vec<u32> {
 
 /// `rank_of_compact[compact_from_rank[r]] = r`.
 pub fn invert_order(compact_from_rank: &[u32]) -> Vec<u32> {
-    let mut rank_of_compact = vec![0u32; compact_from_rank.len()];
+    let mut out = Vec::new();
+    invert_order_into(compact_from_rank, &mut out);
+    out
+}
+
+/// [`invert_order`] into `rank_of_compact`, keeping its memory.
+pub fn invert_order_into(compact_from_rank: &[u32], rank_of_compact: &mut Vec<u32>) {
+    rank_of_compact.clear();
+    rank_of_compact.resize(compact_from_rank.len(), 0);
     for (rank, &c) in compact_from_rank.iter().enumerate() {
         rank_of_compact[c as usize] = rank as u32;
     }
-    rank_of_compact
 }
 
 #[cfg(test)]

@@ -54,32 +54,51 @@ pub fn tile_intersections(
     compact_from_rank: &[u32],
     grid: &TileGrid,
 ) -> Intersections {
+    let mut out = Intersections::default();
+    tile_intersections_into(rect_of, compact_from_rank, grid, &mut Vec::new(), &mut out);
+    out
+}
+
+/// [`tile_intersections`] into `out`, with `tiles_by_rank` as scratch; both keep their memory.
+pub fn tile_intersections_into(
+    rect_of: impl Fn(usize) -> [u32; 4] + Sync,
+    compact_from_rank: &[u32],
+    grid: &TileGrid,
+    tiles_by_rank: &mut Vec<[u32; 4]>,
+    out: &mut Intersections,
+) {
     let n = compact_from_rank.len();
     // The tile rectangles in depth order, gathered once in parallel: the reads are random (compact order is
     // not depth order) but independent, and everything after reads them in sequence.
-    let tiles_by_rank: Vec<[u32; 4]> =
-        compact_from_rank.par_iter().with_min_len(4096).map(|&c| grid.tiles_of_rect(rect_of(c as usize))).collect();
-    let mut offsets = Vec::with_capacity(n + 1);
+    tiles_by_rank.clear();
+    tiles_by_rank
+        .par_extend(compact_from_rank.par_iter().with_min_len(4096).map(|&c| grid.tiles_of_rect(rect_of(c as usize))));
+    let offsets = &mut out.offsets;
+    offsets.clear();
+    offsets.reserve(n + 1);
     let mut total = 0usize;
     offsets.push(0);
-    for &[tx0, ty0, tx1, ty1] in &tiles_by_rank {
+    for &[tx0, ty0, tx1, ty1] in tiles_by_rank.iter() {
         total += (tx1 - tx0) as usize * (ty1 - ty0) as usize;
         offsets.push(total);
     }
-    let mut tile_of_isect = vec![0u32; total];
-    let mut compact_of_isect = vec![0u32; total];
+    out.tile_of_isect.clear();
+    out.tile_of_isect.resize(total, 0);
+    out.compact_of_isect.clear();
+    out.compact_of_isect.resize(total, 0);
     // Each chunk of ranks owns the contiguous slice its intersections go to, so the fill is parallel and safe.
     let mut jobs = Vec::with_capacity(n.div_ceil(EMIT_CHUNK));
-    let (mut tiles_rest, mut compact_rest) = (&mut tile_of_isect[..], &mut compact_of_isect[..]);
+    let (mut tiles_rest, mut compact_rest) = (&mut out.tile_of_isect[..], &mut out.compact_of_isect[..]);
     for start in (0..n).step_by(EMIT_CHUNK) {
         let end = (start + EMIT_CHUNK).min(n);
-        let len = offsets[end] - offsets[start];
+        let len = out.offsets[end] - out.offsets[start];
         let (t, tr) = std::mem::take(&mut tiles_rest).split_at_mut(len);
         let (c, cr) = std::mem::take(&mut compact_rest).split_at_mut(len);
         tiles_rest = tr;
         compact_rest = cr;
         jobs.push((start..end, t, c));
     }
+    let tiles_by_rank = &tiles_by_rank[..];
     jobs.into_par_iter().for_each(|(ranks, tiles, compacts)| {
         let mut at = 0;
         for r in ranks {
@@ -94,7 +113,6 @@ pub fn tile_intersections(
             }
         }
     });
-    Intersections { tile_of_isect, compact_of_isect, offsets }
 }
 
 /// Intersections grouped by tile, depth order kept inside each tile.
@@ -110,25 +128,33 @@ pub struct TileSorted {
 /// Stage 4: stable sort by tile. A counting sort: tile ids are dense and few (hundreds to thousands), so it is
 /// one histogram and one scatter, O(n), and stable by construction.
 pub fn sort_by_tile(isects: &Intersections, tile_count: usize) -> TileSorted {
+    let mut out = TileSorted::default();
+    sort_by_tile_into(isects, tile_count, &mut Vec::new(), &mut out);
+    out
+}
+
+/// [`sort_by_tile`] into `out`, with `cursor` as scratch; both keep their memory.
+pub fn sort_by_tile_into(isects: &Intersections, tile_count: usize, cursor: &mut Vec<u32>, out: &mut TileSorted) {
     let n = isects.tile_of_isect.len();
-    let mut cursor = vec![0u32; tile_count + 1];
+    cursor.clear();
+    cursor.resize(tile_count + 1, 0);
     for &t in &isects.tile_of_isect {
         cursor[t as usize + 1] += 1;
     }
     for i in 1..cursor.len() {
         cursor[i] += cursor[i - 1];
     }
-    let mut tile_of_isect = vec![0u32; n];
-    let mut compact_of_isect = vec![0u32; n];
-    let mut sorted_from_unsorted = vec![0u32; n];
+    for buffer in [&mut out.tile_of_isect, &mut out.compact_of_isect, &mut out.sorted_from_unsorted] {
+        buffer.clear();
+        buffer.resize(n, 0);
+    }
     for (u, (&t, &c)) in isects.tile_of_isect.iter().zip(&isects.compact_of_isect).enumerate() {
         let s = cursor[t as usize];
         cursor[t as usize] = s + 1;
-        tile_of_isect[s as usize] = t;
-        compact_of_isect[s as usize] = c;
-        sorted_from_unsorted[u] = s;
+        out.tile_of_isect[s as usize] = t;
+        out.compact_of_isect[s as usize] = c;
+        out.sorted_from_unsorted[u] = s;
     }
-    TileSorted { tile_of_isect, compact_of_isect, sorted_from_unsorted }
 }
 
 /// The plain reference: a stable comparison sort of (tile, position) pairs.
@@ -149,7 +175,15 @@ pub fn sort_by_tile_reference(isects: &Intersections) -> TileSorted {
 
 /// Stage 5: `ranges[tile] = [start, end)` in the tile-sorted list; empty tiles get an empty range.
 pub fn tile_ranges(sorted_tiles: &[u32], tile_count: usize) -> Vec<[u32; 2]> {
-    let mut ranges = vec![[0u32; 2]; tile_count];
+    let mut ranges = Vec::new();
+    tile_ranges_into(sorted_tiles, tile_count, &mut ranges);
+    ranges
+}
+
+/// [`tile_ranges`] into `ranges`, keeping its memory.
+pub fn tile_ranges_into(sorted_tiles: &[u32], tile_count: usize, ranges: &mut Vec<[u32; 2]>) {
+    ranges.clear();
+    ranges.resize(tile_count, [0u32; 2]);
     // A tile starts where the previous intersection has another tile and ends where the next one does.
     for (i, &t) in sorted_tiles.iter().enumerate() {
         if i == 0 || sorted_tiles[i - 1] != t {
@@ -159,7 +193,6 @@ pub fn tile_ranges(sorted_tiles: &[u32], tile_count: usize) -> Vec<[u32; 2]> {
             ranges[t as usize][1] = i as u32 + 1;
         }
     }
-    ranges
 }
 
 /// The plain reference: binary search for each tile.
