@@ -98,6 +98,8 @@ pub struct RunReport {
     pub dgsg_version: &'static str,
     /// Where the Rerun recording was saved, when it was.
     pub recording: Option<String>,
+    /// Renders that failed, by the stage that asked (each went on without that render, with a warning).
+    pub render_failures: std::collections::BTreeMap<String, u64>,
     /// Written to `metrics.json`, not to `run.json`.
     #[serde(skip)]
     pub metrics: crate::metrics::Metrics,
@@ -246,6 +248,11 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         plugins: engine.plugins().to_vec(),
         dgsg_version: env!("CARGO_PKG_VERSION"),
         recording: None,
+        render_failures: engine
+            .world
+            .get_resource::<dgsg_components::backend::RenderFailures>()
+            .map(|f| f.by_stage.clone())
+            .unwrap_or_default(),
         metrics: Default::default(),
     };
     let mut metrics = session_metrics.unwrap_or_default();

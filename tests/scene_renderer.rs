@@ -167,3 +167,47 @@ fn a_plugin_renderer_is_the_one_every_stage_renders_with() {
     dgsg::logging::log_map_now(&mut engine.world).unwrap();
     assert_eq!(count(&calls.full_renders) - before, 1, "logging");
 }
+
+/// Fails every instance-mask render; everything else goes to the CPU renderer.
+struct MaskFailingRenderer;
+
+impl SplatBackend for MaskFailingRenderer {
+    fn name(&self) -> &str {
+        "mask-failing"
+    }
+
+    fn render(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Rendered, SplatError> {
+        match subset {
+            Subset::Instance(_) => Err(SplatError::Settings("the test's renderer refuses masks".into())),
+            _ => dgsg_systems::splat::CpuSplat.render(scene, subset, camera, options),
+        }
+    }
+
+    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+        dgsg_systems::splat::CpuSplat.backward(scene, rendered, v_images)
+    }
+}
+
+#[test]
+fn failed_renders_are_counted_in_run_json_and_the_run_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    common::write_native_frames(&seq, &(0..8).map(wall_frame).collect::<Vec<_>>());
+    let mut engine = Engine::new(dgsg_components::Config::default());
+    engine.replace_system("perceive", halves).unwrap();
+    engine.set_renderer(MaskFailingRenderer);
+    let out = dir.path().join("out");
+    let options = dgsg::run::RunOptions { out: Some(out.clone()), ..dgsg::run::RunOptions::new(&seq) };
+    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    assert_eq!(report.frames, 8, "the run went on");
+    let run: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("run.json")).unwrap()).unwrap();
+    let failed = run["render_failures"]["associate"].as_u64().unwrap_or(0);
+    assert!(failed > 0, "{run}");
+    assert!(run["render_failures"].get("optimize").is_none(), "the optimizer's renders did not fail");
+}

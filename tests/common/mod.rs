@@ -249,3 +249,35 @@ pub fn halves(mut current: bevy_ecs::system::ResMut<dgsg_components::CurrentFram
         })
         .collect();
 }
+
+/// A native sequence of one mapping session holding `frames` as they are (their poses, colour and depth).
+pub fn write_native_frames(dir: &Path, frames: &[dgsg_components::Frame]) {
+    let session_dir = dir.join("sessions").join("map");
+    let mut poses = Vec::new();
+    for (i, frame) in frames.iter().enumerate() {
+        let paths = sequence::frame_paths(&session_dir, i);
+        sequence::write_color_png(&paths.color, &frame.color).unwrap();
+        write_depth_png(&paths.depth, &frame.depth.pixels, frame.depth.width, frame.depth.height, 1000.0);
+        poses.push((i, i as f64 / 30.0, frame.world_from_camera.unwrap()));
+    }
+    sequence::write_poses(&session_dir.join("poses.txt"), &poses).unwrap();
+    let manifest = SequenceManifest {
+        format: sequence::FORMAT_NAME.into(),
+        version: sequence::FORMAT_VERSION,
+        name: "frames".into(),
+        depth_scale: 1000.0,
+        sessions: vec![SessionInfo {
+            name: "map".into(),
+            mode: SessionMode::Mapping,
+            dir: "sessions/map".into(),
+            intrinsics: frames[0].intrinsics,
+            frames: frames.len(),
+            has_instances: false,
+            has_odometry: false,
+            changes: vec![],
+        }],
+        scene: None,
+        queries: None,
+    };
+    sequence::write_manifest(dir, &manifest).unwrap();
+}
