@@ -353,11 +353,9 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
         };
         let p = g.mean;
         if let Some(id) = instance {
-            let b = boxes.entry(id).or_insert((p, p));
-            for c in 0..3 {
-                b.0[c] = b.0[c].min(p[c]);
-                b.1[c] = b.1[c].max(p[c]);
-            }
+            let (lo, hi) = boxes.entry(id).or_insert((p, p));
+            *lo = std::array::from_fn(|c| lo[c].min(p[c]));
+            *hi = std::array::from_fn(|c| hi[c].max(p[c]));
         }
         centers.push(p);
         half_sizes.push(g.log_scale.map(f32::exp));

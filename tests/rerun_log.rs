@@ -4,11 +4,9 @@
 
 mod common;
 
-use bevy_ecs::prelude::*;
 use common::*;
 use dgsg::engine::Engine;
 use dgsg::run::{RerunSink, RunOptions, replay};
-use dgsg_components::{CurrentFrame, Image, Observation};
 use std::path::Path;
 use std::process::Command;
 

@@ -38,8 +38,8 @@ pub fn observed_voxels(frame: &Frame, voxels: &[Option<IVec3>]) -> Vec<ObservedV
     for (voxel, rgb) in voxels.iter().zip(&frame.color.pixels) {
         let Some(voxel) = voxel else { continue };
         let entry = acc.entry(*voxel).or_insert(([0.0; 3], 0));
-        for c in 0..3 {
-            entry.0[c] += rgb[c] as f32 / 255.0;
+        for (sum, &channel) in entry.0.iter_mut().zip(rgb) {
+            *sum += channel as f32 / 255.0;
         }
         entry.1 += 1;
     }

@@ -80,7 +80,6 @@ pub fn resync_splat_scene(world: &mut World) {
     for (entity, row, instance) in rows {
         scene.upsert(entity, row, instance);
     }
-    drop(scene);
     // Later extracts see only what changes from here on.
     let _ = world.run_system_cached(extract_splat_scene);
     prepare_renderer(world);

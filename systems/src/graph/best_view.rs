@@ -42,7 +42,7 @@ pub fn visible_count(points: &[Vec3], view: &ArchivedView) -> u32 {
         if c.z <= 0.01 {
             continue;
         }
-        let [u, v] = k.project(c.into());
+        let [u, v] = k.project(c);
         if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
             continue;
         }
