@@ -106,7 +106,8 @@ impl GraphDocument {
     /// Reads a `graph.json`, or the one in a run folder.
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let file = if path.is_dir() { path.join(GRAPH_FILE) } else { path.to_path_buf() };
-        let text = dgsg_components::textfile::read_text_file(&file, dgsg_components::textfile::MAX_DOCUMENT_BYTES).with_context(|| format!("reading {}", file.display()))?;
+        let text = dgsg_components::textfile::read_text_file(&file, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+            .with_context(|| format!("reading {}", file.display()))?;
         let doc: GraphDocument = serde_json::from_str(&text).with_context(|| format!("parsing {}", file.display()))?;
         if doc.format != GRAPH_FORMAT {
             anyhow::bail!("{}: `format` is \"{}\", expected \"{GRAPH_FORMAT}\"", file.display(), doc.format);

@@ -57,8 +57,9 @@ pub fn install(
         RerunSink::Save(requested) => {
             let path = save_path.unwrap_or(requested).to_path_buf();
             if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-                std::fs::create_dir_all(parent)
-                    .map_err(|e| anyhow::anyhow!("--rerun save:{}: cannot create {}: {e}", requested.display(), parent.display()))?;
+                std::fs::create_dir_all(parent).map_err(|e| {
+                    anyhow::anyhow!("--rerun save:{}: cannot create {}: {e}", requested.display(), parent.display())
+                })?;
             }
             if path.is_dir() {
                 anyhow::bail!("--rerun save:{}: is a folder; name a .rrd file", requested.display());
@@ -168,8 +169,9 @@ pub fn finish(engine: &mut Engine, whole: bool) -> anyhow::Result<Option<std::pa
             log.stream.disconnect();
             drop(log);
             let destination = if whole { path } else { crate::outputs::incomplete_recording_path(&path) };
-            std::fs::rename(&temp, &destination)
-                .map_err(|e| anyhow::anyhow!("moving the Rerun recording {} to {}: {e}", temp.display(), destination.display()))?;
+            std::fs::rename(&temp, &destination).map_err(|e| {
+                anyhow::anyhow!("moving the Rerun recording {} to {}: {e}", temp.display(), destination.display())
+            })?;
             if !whole {
                 tracing::warn!("the incomplete run's recording is kept as {}", destination.display());
             }
@@ -177,7 +179,9 @@ pub fn finish(engine: &mut Engine, whole: bool) -> anyhow::Result<Option<std::pa
         }
         Some(RecordingSink::Viewer { url, dropped }) => {
             if let Err(e) = log.stream.flush_with_timeout(crate::viewer_sink::FLUSH_TIMEOUT) {
-                tracing::warn!("the Rerun viewer at {url} did not take the end of the stream ({e}); it may be incomplete");
+                tracing::warn!(
+                    "the Rerun viewer at {url} did not take the end of the stream ({e}); it may be incomplete"
+                );
             }
             let dropped = dropped.load(std::sync::atomic::Ordering::Relaxed);
             if dropped > 0 {
@@ -349,7 +353,10 @@ pub fn log_map_now(world: &mut World) -> anyhow::Result<()> {
         let color = match (config.color_by, instance) {
             (ColorBy::Instance, Some(id)) => palette_color(id),
             (ColorBy::Instance, None) => [128, 128, 128],
-            _ => rgb_from_sh0(g.sh0.into()).clamp(glam::Vec3::ZERO, glam::Vec3::ONE).to_array().map(|c| (c * 255.0) as u8),
+            _ => rgb_from_sh0(g.sh0.into())
+                .clamp(glam::Vec3::ZERO, glam::Vec3::ONE)
+                .to_array()
+                .map(|c| (c * 255.0) as u8),
         };
         let p = g.mean;
         if let Some(id) = instance {

@@ -118,7 +118,9 @@ fn stop_on_interrupt() -> Arc<AtomicBool> {
             eprintln!("interrupted again: stopping now, the outputs of this run are not written");
             std::process::exit(i32::from(EXIT_INTERRUPTED));
         }
-        eprintln!("interrupted: finishing the current frame, then writing what was computed (interrupt again to stop now)");
+        eprintln!(
+            "interrupted: finishing the current frame, then writing what was computed (interrupt again to stop now)"
+        );
     });
     if let Err(e) = installed {
         tracing::warn!("Ctrl-C will stop the run without writing its outputs: {e}");

@@ -569,8 +569,9 @@ pub fn try_oracle_for_sequence(dir: &Path) -> anyhow::Result<Option<OraclePercep
     }
     let perception_path = dir.join(PERCEPTION_FILE);
     let noise = if perception_path.is_file() {
-        let text = dgsg_components::textfile::read_text_file(&perception_path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
-            .with_context(|| format!("reading {}", perception_path.display()))?;
+        let text =
+            dgsg_components::textfile::read_text_file(&perception_path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+                .with_context(|| format!("reading {}", perception_path.display()))?;
         let noise: OracleNoise =
             serde_json::from_str(&text).with_context(|| format!("parsing {}", perception_path.display()))?;
         noise.validate("perception").map_err(|m| anyhow::anyhow!("{}: {m}", perception_path.display()))?;
@@ -581,7 +582,8 @@ pub fn try_oracle_for_sequence(dir: &Path) -> anyhow::Result<Option<OraclePercep
     let oracle = match &manifest.scene {
         Some(scene) => {
             let path = dir.join(scene);
-            let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES).with_context(|| format!("reading {}", path.display()))?;
+            let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+                .with_context(|| format!("reading {}", path.display()))?;
             let scene: SceneGroundTruth =
                 serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
             OraclePerception::from_scene(noise, &scene)

@@ -34,8 +34,9 @@ impl RunOutputs {
         atomic::clean_leftovers_logged(target);
         check_replaceable(target)?;
         if let Some(parent) = target.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(parent)
-                .with_context(|| format!("--out {}: cannot create the folder {}", target.display(), parent.display()))?;
+            std::fs::create_dir_all(parent).with_context(|| {
+                format!("--out {}: cannot create the folder {}", target.display(), parent.display())
+            })?;
         }
         let staging = atomic::sibling(target, atomic::PARTIAL);
         std::fs::create_dir(&staging).with_context(|| {
@@ -63,8 +64,9 @@ impl RunOutputs {
     /// Swaps the staged folder in place of the target.
     pub fn commit(mut self) -> anyhow::Result<()> {
         crate::failpoint::hit("outputs:before_commit");
-        atomic::replace_dir(&self.staging, &self.target)
-            .with_context(|| format!("moving the outputs from {} into {}", self.staging.display(), self.target.display()))?;
+        atomic::replace_dir(&self.staging, &self.target).with_context(|| {
+            format!("moving the outputs from {} into {}", self.staging.display(), self.target.display())
+        })?;
         self.committed = true;
         Ok(())
     }
@@ -107,16 +109,18 @@ fn check_replaceable(target: &Path) -> anyhow::Result<()> {
     if entries.is_empty() {
         return Ok(());
     }
-    let foreign: Vec<&String> = entries
-        .iter()
-        .filter(|name| !RUN_ENTRIES.contains(&name.as_str()) && !name.ends_with(".rrd"))
-        .collect();
+    let foreign: Vec<&String> =
+        entries.iter().filter(|name| !RUN_ENTRIES.contains(&name.as_str()) && !name.ends_with(".rrd")).collect();
     let run_json = target.join(RUN_FILE);
     let is_run = entries.iter().any(|e| e == RUN_FILE) && looks_like_run_json(&run_json);
     if !is_run || !foreign.is_empty() {
         let shown: Vec<&str> = foreign.iter().take(3).map(|s| s.as_str()).collect();
         let what = if is_run {
-            format!("holds files that are no run output ({}{})", shown.join(", "), if foreign.len() > 3 { ", …" } else { "" })
+            format!(
+                "holds files that are no run output ({}{})",
+                shown.join(", "),
+                if foreign.len() > 3 { ", …" } else { "" }
+            )
         } else {
             "is not empty and is not the output folder of an earlier dgsg run (it has no dgsg run.json)".to_string()
         };

@@ -2,9 +2,9 @@
 //! `run.json`.
 
 use anyhow::Context;
+use dgsg_components::SessionMode;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::timing::{StageTimings, TimingSummary};
-use dgsg_components::SessionMode;
 use serde::Serialize;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -340,7 +340,8 @@ pub fn load_scene(source: &Path) -> anyhow::Result<Option<crate::sequence::Scene
         return Ok(None);
     };
     let path = source.join(scene);
-    let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES).with_context(|| format!("reading {}", path.display()))?;
+    let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+        .with_context(|| format!("reading {}", path.display()))?;
     let scene = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
     Ok(Some(scene))
 }

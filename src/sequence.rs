@@ -1,8 +1,8 @@
 //! The native recorded-sequence format (docs/FORMATS.md): what the scenario generator writes and the
 //! native reader replays. Types here are the files' schemas; `write_*` helpers write them atomically.
 
-use dgsg_components::frame::Intrinsics;
 use dgsg_components::SessionMode;
+use dgsg_components::frame::Intrinsics;
 use glam::{Affine3A, Quat, Vec3};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};

@@ -48,11 +48,7 @@ impl Plugin for TraceEveryStage {
 fn replay_native(engine: &mut Engine, n_map: usize, n_revisit: usize) -> dgsg::run::RunReport {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), n_map, n_revisit);
-    replay(
-        engine,
-        &RunOptions::new(dir.path()),
-    )
-    .unwrap()
+    replay(engine, &RunOptions::new(dir.path())).unwrap()
 }
 
 #[test]
@@ -211,12 +207,7 @@ fn a_source_failure_stops_the_run_with_its_message() {
     write_native(dir.path(), 3, 0);
     std::fs::remove_file(dgsg::sequence::frame_paths(&dir.path().join("sessions/map"), 2).depth).unwrap();
     let mut engine = Engine::new(fixture_config());
-    let err = replay(
-        &mut engine,
-        &RunOptions::new(dir.path()),
-    )
-    .err()
-    .unwrap();
+    let err = replay(&mut engine, &RunOptions::new(dir.path())).err().unwrap();
     let text = format!("{err:#}");
     assert!(text.contains("000002.png") && text.contains("session map"), "{text}");
 }
@@ -227,11 +218,7 @@ fn skipped_frames_are_counted_in_the_report() {
     write_native(dir.path(), 4, 0);
     replace_line(&dir.path().join("sessions/map/poses.txt"), 3, "1 0.033 nan 0 0 0 0 0 1");
     let mut engine = Engine::new(fixture_config());
-    let report = replay(
-        &mut engine,
-        &RunOptions::new(dir.path()),
-    )
-    .unwrap();
+    let report = replay(&mut engine, &RunOptions::new(dir.path())).unwrap();
     assert_eq!((report.frames, report.skipped), (3, 1));
     assert!(report.sessions[0].skip_reasons[0].contains("frame 1"));
 }

@@ -205,7 +205,8 @@ fn merging_then_separating_perception(mut current: ResMut<CurrentFrame>) {
 /// Detections fused into the instance of the large object (the first instance).
 fn large_instance_detections(lambda: [f32; 3]) -> u32 {
     let mut config = Config::default();
-    (config.association.lambda_geo, config.association.lambda_iou, config.association.lambda_sem) = (lambda[0], lambda[1], lambda[2]);
+    (config.association.lambda_geo, config.association.lambda_iou, config.association.lambda_sem) =
+        (lambda[0], lambda[1], lambda[2]);
     let mut engine = Engine::new(config);
     engine.replace_system("perceive", merging_then_separating_perception).unwrap();
     engine.attach_frames((0..6).map(small_on_large));

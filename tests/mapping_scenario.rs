@@ -17,8 +17,7 @@ fn generate(dir: &Path, clean: bool) -> PathBuf {
 fn replay_metrics(seq: &Path, config: Config) -> dgsg::metrics::Metrics {
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
-    let options =
-        dgsg::run::RunOptions::new(seq);
+    let options = dgsg::run::RunOptions::new(seq);
     dgsg::run::replay(&mut engine, &options).unwrap().metrics
 }
 

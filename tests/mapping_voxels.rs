@@ -55,8 +55,7 @@ fn back_projection_lands_in_the_analytic_voxels() {
 }
 
 fn run(engine: &mut Engine, dir: &std::path::Path) {
-    replay(engine, &RunOptions::new(dir))
-        .unwrap();
+    replay(engine, &RunOptions::new(dir)).unwrap();
 }
 
 #[test]

@@ -40,8 +40,7 @@ fn run(source: &Path, config: &Path, extra: &[&str]) -> Output {
 }
 
 fn json(path: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display())))
-        .unwrap()
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))).unwrap()
 }
 
 /// Nothing beside `target` that a run or generation uses for staging, retiring or temporary files.
@@ -59,7 +58,8 @@ fn generate_refuses_a_folder_that_only_looks_like_a_sequence() {
     std::fs::create_dir(&d).unwrap();
     std::fs::write(d.join("sequence.json"), "{}").unwrap();
     std::fs::write(d.join("important.txt"), "keep").unwrap();
-    let output = dgsg().args(["scenario", "generate", tiny_scenario().to_str().unwrap(), "-o"]).arg(&d).output().unwrap();
+    let output =
+        dgsg().args(["scenario", "generate", tiny_scenario().to_str().unwrap(), "-o"]).arg(&d).output().unwrap();
     assert!(!output.status.success(), "{}", text(&output));
     assert!(text(&output).contains("not a dgsg sequence"), "{}", text(&output));
     assert_eq!(std::fs::read_to_string(d.join("important.txt")).unwrap(), "keep");
@@ -73,7 +73,8 @@ fn generate_refuses_a_sequence_that_holds_other_files_and_replaces_a_clean_one()
     let seq = dir.path().join("seq");
     write_native(&seq, 2, 0);
     std::fs::write(seq.join("notes.txt"), "mine").unwrap();
-    let output = dgsg().args(["scenario", "generate", tiny_scenario().to_str().unwrap(), "-o"]).arg(&seq).output().unwrap();
+    let output =
+        dgsg().args(["scenario", "generate", tiny_scenario().to_str().unwrap(), "-o"]).arg(&seq).output().unwrap();
     assert!(!output.status.success());
     assert!(text(&output).contains("notes.txt"), "{}", text(&output));
     assert!(seq.join("notes.txt").exists());

@@ -318,8 +318,7 @@ fn the_engine_perceives_a_generated_sequence_through_the_oracle() {
     engine.insert_resource(Seen::default());
     // Graph runs on every frame (Integrate skips the frames a mapping session holds out).
     engine.add_systems(dgsg_components::Stage::Graph, count_observations);
-    let options =
-        dgsg::run::RunOptions::new(dir.clone());
+    let options = dgsg::run::RunOptions::new(dir.clone());
     dgsg::run::replay(&mut engine, &options).unwrap();
     let seen = engine.world.resource::<Seen>();
     assert_eq!(seen.frames, 16);

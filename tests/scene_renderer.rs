@@ -9,7 +9,9 @@ use common::{fixture_config, halves};
 use dgsg::engine::{Engine, Plugin};
 use dgsg_components::gaussian::{Gaussian, OfInstance};
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{ImageGrads, RenderOptions, Rendered, SplatBackend, SplatCamera, SplatError, SplatGrads, Subset};
+use dgsg_components::splat::{
+    ImageGrads, RenderOptions, Rendered, SplatBackend, SplatCamera, SplatError, SplatGrads, Subset,
+};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -122,7 +124,12 @@ impl SplatBackend for CountingRenderer {
         self.inner.render(scene, subset, camera, options)
     }
 
-    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
         self.calls.backwards.fetch_add(1, Ordering::SeqCst);
         self.inner.backward(scene, rendered, v_images)
     }
@@ -189,7 +196,12 @@ impl SplatBackend for MaskFailingRenderer {
         }
     }
 
-    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
         dgsg_systems::splat::CpuSplat.backward(scene, rendered, v_images)
     }
 }

@@ -98,7 +98,9 @@ impl RenderFailures {
     pub fn record(&mut self, stage: &str, renderer: &str, error: &crate::splat::SplatError) {
         let count = self.by_stage.entry(stage.to_string()).or_default();
         if *count == 0 {
-            tracing::warn!("{stage}: renderer {renderer} failed ({error}); the stage goes on without that render (further failures are counted in run.json)");
+            tracing::warn!(
+                "{stage}: renderer {renderer} failed ({error}); the stage goes on without that render (further failures are counted in run.json)"
+            );
         }
         *count += 1;
     }

@@ -589,7 +589,11 @@ impl Config {
             return Err(err("graph.box_quantile", shown(self.graph.box_quantile), "a number in [0, 0.5)"));
         }
         if self.graph.caption_concurrency == 0 || self.graph.caption_concurrency > 64 {
-            return Err(err("graph.caption_concurrency", self.graph.caption_concurrency.to_string(), "an integer from 1 to 64"));
+            return Err(err(
+                "graph.caption_concurrency",
+                self.graph.caption_concurrency.to_string(),
+                "an integer from 1 to 64",
+            ));
         }
         if !(self.graph.caption_deadline_s.is_finite() && self.graph.caption_deadline_s > 0.0) {
             return Err(err(

@@ -95,7 +95,10 @@ pub struct Observation {
 pub enum FeedItem {
     Frame(Box<Frame>),
     /// A frame the reader dropped (for example a non-finite pose), counted and reported.
-    Skipped { index: usize, reason: String },
+    Skipped {
+        index: usize,
+        reason: String,
+    },
     /// The source failed; the run stops with this message (it names the file and what was wrong).
     Failed(String),
 }

@@ -289,7 +289,13 @@ mod tests {
     use super::*;
 
     fn gaussian(x: f32) -> GaussianRow {
-        GaussianRow { mean: [x, 0.0, 1.0], log_scale: [-3.0; 3], rotation: [1.0, 0.0, 0.0, 0.0], sh0: [0.0; 3], opacity_logit: 0.0 }
+        GaussianRow {
+            mean: [x, 0.0, 1.0],
+            log_scale: [-3.0; 3],
+            rotation: [1.0, 0.0, 0.0, 0.0],
+            sh0: [0.0; 3],
+            opacity_logit: 0.0,
+        }
     }
 
     #[test]

@@ -432,7 +432,12 @@ pub trait SplatBackend: Send + Sync {
 
     /// Gradients of a scalar loss given its gradients with respect to the images of `rendered`, which must
     /// come from this backend's `render` of the same scene; one entry per row of the scene.
-    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError>;
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError>;
 
     /// Alpha (1 − T) of the subset alone: an instance's rendered mask.
     fn render_alpha(

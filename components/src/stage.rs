@@ -73,8 +73,17 @@ impl SessionMode {
             // A revisit removes what changed before it integrates what is new, so DetectChange comes
             // before Integrate, and Densify only sees the residual detections.
             SessionMode::Revisit => vec![
-                Ingest, Perceive, Relocalize, DetectChange, Integrate, Associate, Densify, Refine, Graph,
-                Reason, Log,
+                Ingest,
+                Perceive,
+                Relocalize,
+                DetectChange,
+                Integrate,
+                Associate,
+                Densify,
+                Refine,
+                Graph,
+                Reason,
+                Log,
             ],
         }
     }

@@ -19,7 +19,10 @@ pub const MAX_DOCUMENT_BYTES: u64 = 1 << 30;
 pub fn read_text_file(path: &Path, max_bytes: u64) -> std::io::Result<String> {
     let meta = std::fs::metadata(path)?;
     if !meta.is_file() {
-        return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("is {}, not a regular file", kind_of(&meta))));
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("is {}, not a regular file", kind_of(&meta)),
+        ));
     }
     if meta.len() > max_bytes {
         return Err(too_large(meta.len(), max_bytes));
@@ -31,12 +34,19 @@ pub fn read_text_file(path: &Path, max_bytes: u64) -> std::io::Result<String> {
     if bytes.len() as u64 > max_bytes {
         return Err(too_large(bytes.len() as u64, max_bytes));
     }
-    String::from_utf8(bytes)
-        .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidData, format!("is not UTF-8 text (byte {})", e.utf8_error().valid_up_to())))
+    String::from_utf8(bytes).map_err(|e| {
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("is not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
+        )
+    })
 }
 
 fn too_large(found: u64, max: u64) -> std::io::Error {
-    std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("is {found} bytes, more than the {max} bytes read from such a file"))
+    std::io::Error::new(
+        std::io::ErrorKind::InvalidInput,
+        format!("is {found} bytes, more than the {max} bytes read from such a file"),
+    )
 }
 
 fn kind_of(meta: &std::fs::Metadata) -> &'static str {

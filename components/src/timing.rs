@@ -126,10 +126,8 @@ pub struct TimingSummary {
 impl TimingSummary {
     /// A fixed-width table for the terminal.
     pub fn table(&self) -> String {
-        let mut out = format!(
-            "{:<16} {:>10} {:>10} {:>10} {:>10}\n",
-            "stage", "mean ms", "p50 ms", "p95 ms", "total s"
-        );
+        let mut out =
+            format!("{:<16} {:>10} {:>10} {:>10} {:>10}\n", "stage", "mean ms", "p50 ms", "p95 ms", "total s");
         for s in self.stages.iter().chain(std::iter::once(&self.frame)) {
             out.push_str(&format!(
                 "{:<16} {:>10.3} {:>10.3} {:>10.3} {:>10.3}\n",

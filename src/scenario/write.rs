@@ -272,10 +272,11 @@ fn refuse_replacing(out: &Path) -> Option<String> {
         version: u32,
     }
     let manifest = out.join(sequence::MANIFEST);
-    let is_sequence = dgsg_components::textfile::read_text_file(&manifest, dgsg_components::textfile::MAX_SETTINGS_BYTES)
-        .ok()
-        .and_then(|text| serde_json::from_str::<FormatOnly>(&text).ok())
-        .is_some_and(|m| m.format == FORMAT_NAME);
+    let is_sequence =
+        dgsg_components::textfile::read_text_file(&manifest, dgsg_components::textfile::MAX_SETTINGS_BYTES)
+            .ok()
+            .and_then(|text| serde_json::from_str::<FormatOnly>(&text).ok())
+            .is_some_and(|m| m.format == FORMAT_NAME);
     if !is_sequence {
         return Some(format!(
             "is not empty and is not a dgsg sequence (no {} of format \"{FORMAT_NAME}\")",

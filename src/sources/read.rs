@@ -1,8 +1,8 @@
 //! Helpers the readers share: image decoding with size checks, and pose parsing with finiteness checks.
 
+use dgsg_components::Intrinsics;
 use dgsg_components::image::{ColorImage, DepthImage, LabelImage};
 use dgsg_components::textfile::read_text_file;
-use dgsg_components::Intrinsics;
 use glam::{Affine3A, Mat3A, Vec3A};
 use std::path::Path;
 
@@ -144,10 +144,7 @@ pub fn non_empty_data_lines<'a>(
 
 /// Lines that carry data: trimmed, numbered from 1, skipping blanks and `#` comments.
 pub fn data_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines()
-        .enumerate()
-        .map(|(i, l)| (i + 1, l.trim()))
-        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
 }
 
 /// Image size the intrinsics promise.

@@ -28,9 +28,7 @@ fn world_with(n: usize) -> (World, Vec<Entity>) {
     let gaussians: Vec<Entity> = (0..n)
         .map(|i| {
             let mean = Vec3::new(rng.range_f32(0.0, 5.0), rng.range_f32(0.0, 5.0), rng.range_f32(0.0, 3.0));
-            world
-                .spawn((gaussian(mean), OfInstance(instances[i % instances.len()])))
-                .id()
+            world.spawn((gaussian(mean), OfInstance(instances[i % instances.len()]))).id()
         })
         .collect();
     world.run_system_cached(extract_splat_scene).unwrap();

@@ -40,7 +40,8 @@ fn scene(n: usize) -> GaussianParams {
             rng.range_f32(0.01f32.ln(), 0.04f32.ln()),
         );
         // Uniform rotation (Shoemake).
-        let (u1, u2, u3) = (rng.next_f32(), rng.range_f32(0.0, std::f32::consts::TAU), rng.range_f32(0.0, std::f32::consts::TAU));
+        let (u1, u2, u3) =
+            (rng.next_f32(), rng.range_f32(0.0, std::f32::consts::TAU), rng.range_f32(0.0, std::f32::consts::TAU));
         let q = Quat::from_xyzw(
             (1.0 - u1).sqrt() * u2.sin(),
             (1.0 - u1).sqrt() * u2.cos(),
@@ -65,7 +66,9 @@ fn gradient_images(width: u32, height: u32) -> ImageGrads {
     let mut rng = SplitMix64::new(7);
     let n = (width * height) as usize;
     ImageGrads {
-        v_color: (0..n).map(|_| [rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0)]).collect(),
+        v_color: (0..n)
+            .map(|_| [rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0), rng.range_f32(-1.0, 1.0)])
+            .collect(),
         v_depth: (0..n).map(|_| rng.range_f32(-1.0, 1.0)).collect(),
         v_alpha: vec![0.0; n],
     }

@@ -287,7 +287,9 @@ pub fn associate_observations(
         let (instance_id, score) = match decision.association {
             Association::Skip => continue,
             Association::Fuse { instance_id, score } => {
-                merges.0.extend(decision.merge_with.iter().map(|&other| (instance_id.min(other), instance_id.max(other))));
+                merges
+                    .0
+                    .extend(decision.merge_with.iter().map(|&other| (instance_id.min(other), instance_id.max(other))));
                 (instance_id, score)
             }
             Association::New => {

@@ -3,9 +3,7 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::Config;
-use dgsg_components::gaussian::{
-    Gaussian, OfInstance, SeededBy, logit, sh0_from_rgb,
-};
+use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, logit, sh0_from_rgb};
 use dgsg_components::instance::InstanceIndex;
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
 use glam::{Quat, Vec3};

@@ -58,7 +58,11 @@ pub fn render_views(
         .map(|view| match renderer.render(scene, Subset::All, &view.camera, options) {
             Ok(out) => Some(out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect()),
             Err(e) => {
-                tracing::warn!("frame {}: renderer {} failed ({e}); the view scores 0", view.frame_index, renderer.name());
+                tracing::warn!(
+                    "frame {}: renderer {} failed ({e}); the view scores 0",
+                    view.frame_index,
+                    renderer.name()
+                );
                 None
             }
         })

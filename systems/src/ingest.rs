@@ -9,11 +9,7 @@ const KEPT_SKIP_REASONS: usize = 16;
 
 /// Takes the next frame, counting (and warning about) frames the reader skipped. With no feed, or when
 /// the feed is exhausted or failed, leaves `CurrentFrame` empty and marks the feed ended.
-pub fn ingest_frame(
-    feed: Option<Res<FrameFeed>>,
-    mut current: ResMut<CurrentFrame>,
-    mut status: ResMut<FeedStatus>,
-) {
+pub fn ingest_frame(feed: Option<Res<FrameFeed>>, mut current: ResMut<CurrentFrame>, mut status: ResMut<FeedStatus>) {
     current.frame = None;
     current.observations.clear();
     let Some(feed) = feed else {

@@ -2,7 +2,9 @@
 //! touches, and collect the occupied voxel set V_i^t of every 2D observation.
 
 use bevy_ecs::prelude::*;
-use dgsg_components::voxel::{BlockCoord, FrameVoxels, ObservedVoxel, VoxelBlock, VoxelIndex, block_and_local, voxel_of};
+use dgsg_components::voxel::{
+    BlockCoord, FrameVoxels, ObservedVoxel, VoxelBlock, VoxelIndex, block_and_local, voxel_of,
+};
 use dgsg_components::{Config, CurrentFrame, Frame};
 use glam::IVec3;
 use std::collections::HashMap;

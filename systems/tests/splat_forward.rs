@@ -5,8 +5,8 @@ mod common;
 
 use common::{Rng, camera, random_scene, world_point};
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{Subset, 
-    GaussianParams, ImageGrads, NO_GAUSSIAN, RenderOptions, Rendered, SavedForward, SplatBackend, SplatError,
+use dgsg_components::splat::{
+    GaussianParams, ImageGrads, NO_GAUSSIAN, RenderOptions, Rendered, SavedForward, SplatBackend, SplatError, Subset,
 };
 use dgsg_systems::splat::camera::CameraModel;
 use dgsg_systems::splat::reference::render_reference;

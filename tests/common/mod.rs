@@ -23,10 +23,7 @@ pub fn fixture_config() -> Config {
 
 /// Frame `i`'s pose: a slow translation along x with a small yaw, so every frame differs.
 pub fn pose(i: usize) -> Affine3A {
-    Affine3A::from_rotation_translation(
-        Quat::from_rotation_z(0.05 * i as f32),
-        Vec3::new(0.1 * i as f32, 0.2, 1.5),
-    )
+    Affine3A::from_rotation_translation(Quat::from_rotation_z(0.05 * i as f32), Vec3::new(0.1 * i as f32, 0.2, 1.5))
 }
 
 pub fn color(i: usize, w: u32, h: u32) -> ColorImage {
@@ -38,7 +35,13 @@ pub fn color(i: usize, w: u32, h: u32) -> ColorImage {
 
 /// Depth in metres; tests compare within one stored unit. Pixel (0, 0) is invalid (0).
 pub fn depth(i: usize, w: u32, h: u32) -> Vec<f32> {
-    (0..h).flat_map(|y| (0..w).map(move |x| if x == 0 && y == 0 { 0.0 } else { 1.0 + 0.01 * x as f32 + 0.1 * i as f32 + 0.005 * y as f32 })).collect()
+    (0..h)
+        .flat_map(|y| {
+            (0..w).map(
+                move |x| if x == 0 && y == 0 { 0.0 } else { 1.0 + 0.01 * x as f32 + 0.1 * i as f32 + 0.005 * y as f32 },
+            )
+        })
+        .collect()
 }
 
 pub fn row_major(p: &Affine3A) -> String {
@@ -77,7 +80,8 @@ pub fn write_scannet(dir: &Path, n: usize) {
         write_color_jpg(&dir.join("color").join(format!("{i}.jpg")), &color(i, W * 2, H * 2));
         write_depth_png(&dir.join("depth").join(format!("{i}.png")), &depth(i, W, H), W, H, 1000.0);
         let m = glam::Mat4::from(pose(i)).transpose().to_cols_array();
-        let rows: Vec<String> = m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
+        let rows: Vec<String> =
+            m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
         std::fs::create_dir_all(dir.join("pose")).unwrap();
         std::fs::write(dir.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
     }
@@ -210,7 +214,9 @@ pub fn generate_mapping_session(name: &str, dir: &Path, noise_free: bool) -> std
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
     let mut text = std::fs::read_to_string(&file).unwrap();
     if noise_free {
-        for key in ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"] {
+        for key in
+            ["miss_rate", "boundary_px", "split_rate", "merge_rate", "false_positives_per_frame", "feature_noise"]
+        {
             let start = text.find(&format!("\n{key} = ")).unwrap_or_else(|| panic!("{name}: no {key}")) + 1;
             let end = start + text[start..].find('\n').unwrap();
             text.replace_range(start..end, &format!("{key} = 0"));

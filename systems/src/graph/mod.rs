@@ -268,7 +268,10 @@ fn instance_gaussians(
                 continue;
             }
             let slot = voxel.candidate_ids.iter().position(|&c| c == id);
-            support.insert(g, bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen });
+            support.insert(
+                g,
+                bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen },
+            );
         }
     }
     let params = scene.params();
@@ -375,7 +378,8 @@ pub fn build_scene_graph(
                     // Described below, all at once; the offline description stands in if that fails.
                     jobs.push(job);
                 } else {
-                    let cached = CachedDescription { best_frame, by_configured: false, description: description.clone() };
+                    let cached =
+                        CachedDescription { best_frame, by_configured: false, description: description.clone() };
                     state.descriptions.insert(id.0, cached);
                 }
                 description
@@ -392,7 +396,8 @@ pub fn build_scene_graph(
         let described = describe_concurrently(captioner, &offline, &requests, concurrency, deadline);
         for (job, description) in jobs.iter().zip(described) {
             let by_configured = description.source != FALLBACK_SOURCE;
-            let cached = CachedDescription { best_frame: job.best_frame, by_configured, description: description.clone() };
+            let cached =
+                CachedDescription { best_frame: job.best_frame, by_configured, description: description.clone() };
             state.descriptions.insert(job.id, cached);
             drafts[job.draft].description = description;
         }
@@ -477,7 +482,12 @@ mod tests {
             match request.instance_id {
                 2 => Err(BackendError::Failed { backend: "flaky".into(), message: "HTTP 500".into() }),
                 3 => panic!("a captioner bug"),
-                id => Ok(Description { caption: format!("node {id}"), category: "thing".into(), role: Role::Asset, source: "flaky".into() }),
+                id => Ok(Description {
+                    caption: format!("node {id}"),
+                    category: "thing".into(),
+                    role: Role::Asset,
+                    source: "flaky".into(),
+                }),
             }
         }
     }
@@ -554,7 +564,10 @@ mod tests {
         assert_eq!(out.len(), 8);
         for (job, d) in jobs.iter().zip(&out) {
             match job.id {
-                2 | 3 => assert_eq!((d.source.as_str(), d.category.as_str(), d.role), (FALLBACK_SOURCE, "mug", Role::Ordinary)),
+                2 | 3 => assert_eq!(
+                    (d.source.as_str(), d.category.as_str(), d.role),
+                    (FALLBACK_SOURCE, "mug", Role::Ordinary)
+                ),
                 id => assert_eq!(d.caption, format!("node {id}")),
             }
         }

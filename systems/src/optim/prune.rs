@@ -4,8 +4,8 @@
 use dgsg_components::config::OptimConfig;
 use dgsg_components::splat::GaussianParams;
 
-use dgsg_components::splat::GaussianMoments;
 use crate::splat::project::sigmoid;
+use dgsg_components::splat::GaussianMoments;
 
 /// Whether Gaussian `i` stays: opacity ≥ prune_opacity, largest scale ≤ prune_max_scale, and every parameter
 /// finite (a non-finite Gaussian is culled by the rasterizer and can never recover).

@@ -215,7 +215,13 @@ pub fn forward_with(
     project::project_into(params, subset.map(|_| &candidates[..]), &model, settings, &mut chunks, &mut projected);
     sort::depth::depth_order_into(&projected.depth, &mut depth_keys, &mut compact_from_rank);
     sort::depth::invert_order_into(&compact_from_rank, &mut rank_of_compact);
-    sort::tiles::tile_intersections_into(|c| projected.rect[c], &compact_from_rank, &grid, &mut tiles_by_rank, &mut isects);
+    sort::tiles::tile_intersections_into(
+        |c| projected.rect[c],
+        &compact_from_rank,
+        &grid,
+        &mut tiles_by_rank,
+        &mut isects,
+    );
     // Positions in the sorted list are u32 (half the memory of usize, for lists of millions).
     if isects.tile_of_isect.len() > u32::MAX as usize {
         return Err(SplatError::TooManyIntersections(isects.tile_of_isect.len()));
@@ -332,7 +338,12 @@ impl SplatBackend for CpuSplat {
         Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
     }
 
-    fn backward(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
         let saved = rendered
             .saved
             .0
