@@ -223,3 +223,69 @@ fn geometry_alone_merges_a_small_object_into_its_support_and_the_rendered_mask_s
     // The large instance's rendered silhouette covers the image; its IoU with the small mask is ~0.05.
     assert_eq!(large_instance_detections([0.0, 1.0, 0.0]), 6, "the rendered-mask IoU keeps it apart");
 }
+
+/// Two instances merged: votes move only through the blocks the merged one voted in, and the kept
+/// instance's voxel count gains only the voxels the merged one held alone (a voxel both voted for is one
+/// voxel, not two).
+#[test]
+fn a_merge_moves_votes_through_the_index_and_counts_shared_voxels_once() {
+    use dgsg_components::instance::{FusedFeature, InstanceIndex, Observations, VoxelCount};
+    use dgsg_components::scene::SplatScene;
+    use dgsg_components::voxel::{Voxel, VoxelBlock, VoxelIndex};
+    use dgsg_systems::associate::{PendingMerges, merge_instances};
+
+    let mut world = World::new();
+    let voxel = |ids: [u32; 3], hits: [u32; 3]| Voxel {
+        candidate_ids: ids,
+        candidate_hits: hits,
+        total_hits: hits.iter().sum(),
+        ..Default::default()
+    };
+    let mut shared = VoxelBlock::default();
+    shared.voxels[0] = voxel([1, 2, 0], [2, 1, 0]); // both
+    shared.voxels[1] = voxel([1, 0, 0], [1, 0, 0]); // 1 alone
+    shared.voxels[2] = voxel([0, 2, 0], [0, 4, 0]); // 2 alone
+    let mut only_two = VoxelBlock::default();
+    only_two.voxels[7] = voxel([2, 0, 0], [1, 0, 0]); // 2 alone
+    let mut elsewhere = VoxelBlock::default();
+    elsewhere.voxels[0] = voxel([2, 0, 0], [5, 0, 0]); // 2, in a block the index does not list for it
+    let blocks = [world.spawn(shared).id(), world.spawn(only_two).id(), world.spawn(elsewhere).id()];
+    let mut index = VoxelIndex::default();
+    index.note_vote(1, blocks[0]);
+    index.note_vote(2, blocks[0]);
+    index.note_vote(2, blocks[1]);
+    let instance = |world: &mut World, id: u32, voxels: u32| {
+        world
+            .spawn((
+                InstanceId(id),
+                FusedFeature { feature: vec![1.0, 0.0], weight: 1.0 },
+                VoxelCount(voxels),
+                DetectionCount(1),
+                Observations(Vec::new()),
+            ))
+            .id()
+    };
+    let (one, two) = (instance(&mut world, 1, 2), instance(&mut world, 2, 3));
+    let mut instances = InstanceIndex::default();
+    instances.entities.extend([(1, one), (2, two)]);
+    world.insert_resource(instances);
+    world.insert_resource(index);
+    world.insert_resource(PendingMerges(vec![(1, 2)]));
+    world.init_resource::<SplatScene>();
+    world.run_system_cached(merge_instances).unwrap();
+    world.flush();
+
+    assert!(world.get_entity(two).is_err(), "the younger instance is gone");
+    assert_eq!(world.get::<VoxelCount>(one).unwrap().0, 4, "2 of its own + the 2 only instance 2 held");
+    let voxels = |world: &World, b: usize| world.get::<VoxelBlock>(blocks[b]).unwrap().voxels.clone();
+    let shared = voxels(&world, 0);
+    assert_eq!((shared[0].candidate_ids, shared[0].candidate_hits), ([1, 0, 0], [3, 0, 0]));
+    assert_eq!((shared[2].candidate_ids, shared[2].candidate_hits), ([0, 1, 0], [0, 4, 0]));
+    assert_eq!(voxels(&world, 1)[7].candidate_ids, [1, 0, 0]);
+    assert_eq!(voxels(&world, 2)[0].candidate_ids, [2, 0, 0], "only the indexed blocks are visited");
+    let index = world.resource::<VoxelIndex>();
+    let mut of_one = index.blocks_of(1);
+    of_one.sort_by_key(|b| blocks.iter().position(|x| x == b));
+    assert_eq!(of_one, vec![blocks[0], blocks[1]]);
+    assert!(index.blocks_of(2).is_empty());
+}
