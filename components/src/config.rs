@@ -30,7 +30,8 @@ pub struct Config {
     pub loss: LossConfig,
     pub keyframe: KeyframeConfig,
     pub optim: OptimConfig,
-    pub raster: RasterConfig,
+    /// The rasterizer's numerical constants, for every stage that renders (the reference 3DGS values).
+    pub raster: crate::splat::RasterSettings,
     pub graph: GraphConfig,
     pub vlm: VlmConfig,
     pub source: SourceConfig,
@@ -170,56 +171,6 @@ impl Default for OptimConfig {
             prune_opacity: 0.005,
             prune_max_scale: 0.5,
         }
-    }
-}
-
-/// The rasterizer's numerical constants, for every stage that renders (the reference 3DGS values).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RasterConfig {
-    /// Gaussians nearer than this to the camera are culled, metres.
-    pub near: f32,
-    /// Added to every 2D covariance's diagonal, px²: a pixel-sized low-pass filter.
-    pub blur: f32,
-    /// Alpha below which a Gaussian is skipped at a pixel (and which sets its screen extent).
-    pub alpha_min: f32,
-    /// Alpha is clamped to this, keeping transmittance invertible in the backward pass.
-    pub alpha_max: f32,
-    /// A pixel stops blending when its transmittance would fall below this.
-    pub transmittance_min: f32,
-    /// The EWA Jacobian's screen-space tangent clamp, as a multiple of the field of view's half-tangent.
-    pub frustum_clamp: f32,
-}
-impl Default for RasterConfig {
-    fn default() -> Self {
-        let s = crate::splat::RasterSettings::default();
-        Self {
-            near: s.near,
-            blur: s.blur,
-            alpha_min: s.alpha_min,
-            alpha_max: s.alpha_max,
-            transmittance_min: s.transmittance_min,
-            frustum_clamp: s.frustum_clamp,
-        }
-    }
-}
-
-impl RasterConfig {
-    pub fn settings(&self) -> crate::splat::RasterSettings {
-        crate::splat::RasterSettings {
-            near: self.near,
-            blur: self.blur,
-            alpha_min: self.alpha_min,
-            alpha_max: self.alpha_max,
-            transmittance_min: self.transmittance_min,
-            frustum_clamp: self.frustum_clamp,
-        }
-    }
-
-    /// Render options with these settings and a black background (the loss compares against images whose
-    /// unobserved pixels carry no colour).
-    pub fn options(&self) -> crate::splat::RenderOptions {
-        crate::splat::RenderOptions { background: [0.0; 3], settings: self.settings() }
     }
 }
 
@@ -652,7 +603,6 @@ mod tests {
         );
         assert_eq!((c.keyframe.every_frames, c.keyframe.window, c.keyframe.iterations), (5, 10, 10));
         assert_eq!(c.graph.top_k_views, 5);
-        assert_eq!(c.raster.settings(), crate::splat::RasterSettings::default());
         c.validate("defaults").unwrap();
     }
 

@@ -255,8 +255,10 @@ pub struct SplatCamera {
     pub world_from_camera: Affine3A,
 }
 
-/// The numerical constants of the rasterizer. The defaults are the reference 3DGS values.
-#[derive(Clone, Copy, Debug, PartialEq)]
+/// The numerical constants of the rasterizer (the configuration's `[raster]`). The defaults are the reference
+/// 3DGS values.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct RasterSettings {
     /// Gaussians whose camera-space depth is below this are culled, metres.
     pub near: f32,
@@ -285,6 +287,14 @@ impl Default for RasterSettings {
             transmittance_min: 1e-4,
             frustum_clamp: 1.3,
         }
+    }
+}
+
+impl RasterSettings {
+    /// Render options with these settings and a black background (the losses compare against images whose
+    /// unobserved pixels carry no colour).
+    pub fn options(&self) -> RenderOptions {
+        RenderOptions { background: [0.0; 3], settings: *self }
     }
 }
 
