@@ -19,6 +19,9 @@ pub const GRAPH_VERSION: u32 = 1;
 /// A camera pose: position and camera-to-world rotation (OpenCV camera axes), quaternion x, y, z, w.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BestViewRecord {
+    /// The session (its ordinal in the recording, 0 the first) and the frame in it.
+    #[serde(default)]
+    pub session: u32,
     pub frame: usize,
     pub position: [f32; 3],
     pub rotation_xyzw: [f32; 4],
@@ -81,7 +84,8 @@ impl GraphDocument {
                     best_view: node.best_view.map(|b| {
                         let q = glam::Quat::from_mat3a(&b.world_from_camera.matrix3).normalize();
                         BestViewRecord {
-                            frame: b.frame_index,
+                            session: b.view.session,
+                            frame: b.view.frame,
                             position: b.world_from_camera.translation.to_array(),
                             rotation_xyzw: q.to_array(),
                             quality: b.quality,

@@ -97,6 +97,7 @@ fn graph_prints_a_runs_scene_graph_as_a_tree_and_names_a_bad_file() {
         children,
         relation: parent.map(|_| Relation::Supported),
         best_view: Some(BestViewRecord {
+            session: 0,
             frame: 4,
             position: [0.0; 3],
             rotation_xyzw: [0.0, 0.0, 0.0, 1.0],

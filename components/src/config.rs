@@ -33,6 +33,8 @@ pub struct Config {
     /// The rasterizer's numerical constants, for every stage that renders (the reference 3DGS values).
     pub raster: crate::splat::RasterSettings,
     pub graph: GraphConfig,
+    /// Relocalization of revisit frames against the map (Sec. III-E).
+    pub reloc: RelocConfig,
     pub vlm: VlmConfig,
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
@@ -183,6 +185,94 @@ pub enum CaptionerKind {
     Offline,
     /// The OpenAI-compatible endpoint of `[vlm]`, falling back to offline per node on failure.
     Vlm,
+}
+
+/// Where a revisit frame's coarse pose comes from, before the Gaussian pose refinement.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LocalizerKind {
+    /// The recording's prior: a revisit's odometry (`odometry.txt`), otherwise the frame's recorded pose.
+    Prior,
+    /// Global descriptors of the archived map views, the top-k nearest, then RGB-D ICP against them.
+    #[default]
+    Retrieval,
+    /// A scene-coordinate regression model (ACE-style) run through ONNX Runtime, then PnP-RANSAC.
+    Onnx,
+}
+
+/// Relocalization of revisit frames (Sec. III-E): a coarse pose, then only the camera pose optimized against
+/// the frozen Gaussian map with the masked RGB-D loss.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RelocConfig {
+    /// "retrieval", "prior" or "onnx": the coarse pose of the first frame and of frames after a failure.
+    pub localizer: LocalizerKind,
+    /// Archived views, nearest by global descriptor, that the frame is aligned against.
+    pub top_k: u32,
+    /// Refinement iterations (the paper's 200), over all pyramid levels together.
+    pub iterations: u32,
+    /// λ8: pixels count only where the map's accumulated alpha exceeds this (the silhouette mask).
+    pub silhouette: f32,
+    /// λ9: weight of the depth L1 term beside the colour L1 term.
+    pub lambda_depth: f32,
+    /// Adam learning rates of the pose: metres and radians per step, at the coarsest level.
+    pub lr_translation: f32,
+    pub lr_rotation: f32,
+    /// Image pyramid levels, each half the resolution of the next; 1 refines at full resolution only.
+    pub pyramid_levels: u32,
+    /// Stop a level once the loss has not improved by `early_stop_tolerance` (relative) for this many
+    /// iterations; 0 runs every iteration.
+    pub early_stop_patience: u32,
+    pub early_stop_tolerance: f32,
+    /// Pixels whose depth residual exceeds this multiple of the median residual are left out of the loss
+    /// (what changed since the map was made); 0 keeps every masked pixel.
+    pub outlier_factor: f32,
+    /// Failure test: the mask must cover at least this share of the frame's pixels...
+    pub min_mask_share: f32,
+    /// ...and the refined loss must stay at or below this.
+    pub max_loss: f32,
+    /// The ONNX scene-coordinate localizer (`localizer = "onnx"`).
+    pub onnx: OnnxLocalizerConfig,
+}
+impl Default for RelocConfig {
+    fn default() -> Self {
+        Self {
+            localizer: LocalizerKind::Retrieval,
+            top_k: 3,
+            iterations: 200,
+            silhouette: 0.98,
+            lambda_depth: 0.5,
+            lr_translation: 0.004,
+            lr_rotation: 0.004,
+            pyramid_levels: 3,
+            early_stop_patience: 12,
+            early_stop_tolerance: 1e-3,
+            outlier_factor: 10.0,
+            min_mask_share: 0.15,
+            max_loss: 0.25,
+            onnx: OnnxLocalizerConfig::default(),
+        }
+    }
+}
+
+/// The scene-coordinate regressor of `reloc.localizer = "onnx"` (the model's contract: docs/FORMATS.md).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnnxLocalizerConfig {
+    /// The .onnx model file.
+    pub model: Option<std::path::PathBuf>,
+    /// The ONNX Runtime library (`libonnxruntime.so.1.31.1`); the env var ORT_DYLIB_PATH when unset.
+    pub runtime: Option<std::path::PathBuf>,
+    /// RANSAC hypotheses drawn.
+    pub ransac_iterations: u32,
+    /// A correspondence is an inlier when it reprojects within this many pixels.
+    pub inlier_px: f32,
+}
+impl Default for OnnxLocalizerConfig {
+    fn default() -> Self {
+        // 10 px and 256 hypotheses: ACE's and DSAC*'s defaults for its RANSAC.
+        Self { model: None, runtime: None, ransac_iterations: 256, inlier_px: 10.0 }
+    }
 }
 
 /// Hierarchical scene graph (Sec. III-D).
@@ -552,6 +642,38 @@ impl Config {
                 shown(self.graph.caption_deadline_s),
                 "a finite number of seconds > 0",
             ));
+        }
+        let reloc = &self.reloc;
+        // (field, value, lowest, highest): a pose step above 0.5 m or 0.5 rad leaves the room's basin at once.
+        let reloc_ranges: [(&str, f32, f32, f32); 9] = [
+            ("reloc.silhouette", reloc.silhouette, 0.0, 0.999),
+            ("reloc.lambda_depth", reloc.lambda_depth, 0.0, 100.0),
+            ("reloc.lr_translation", reloc.lr_translation, 0.0, 0.5),
+            ("reloc.lr_rotation", reloc.lr_rotation, 0.0, 0.5),
+            ("reloc.early_stop_tolerance", reloc.early_stop_tolerance, 0.0, 1.0),
+            ("reloc.outlier_factor", reloc.outlier_factor, 0.0, 1e3),
+            ("reloc.min_mask_share", reloc.min_mask_share, 0.0, 1.0),
+            ("reloc.max_loss", reloc.max_loss, 0.0, 1e3),
+            ("reloc.onnx.inlier_px", reloc.onnx.inlier_px, 0.1, 1e3),
+        ];
+        for (field, v, lo, hi) in reloc_ranges {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(err(field, shown(v), &format!("a number from {} to {}", shown(lo), shown(hi))));
+            }
+        }
+        for (field, v, lo, hi) in [
+            ("reloc.top_k", reloc.top_k, 1, 64),
+            ("reloc.iterations", reloc.iterations, 0, 10_000),
+            // Below 1/8 the living room's 320×240 is 40×30 pixels, too few for a pose.
+            ("reloc.pyramid_levels", reloc.pyramid_levels, 1, 4),
+            ("reloc.onnx.ransac_iterations", reloc.onnx.ransac_iterations, 1, 1_000_000),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(err(field, v.to_string(), &format!("an integer from {lo} to {hi}")));
+            }
+        }
+        if reloc.localizer == LocalizerKind::Onnx && reloc.onnx.model.is_none() {
+            return Err(err("reloc.onnx.model", "unset".into(), "the .onnx model file when reloc.localizer = \"onnx\""));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));

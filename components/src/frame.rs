@@ -128,4 +128,18 @@ pub struct FeedStatus {
     pub ended: bool,
     /// Set when the source failed.
     pub error: Option<String>,
+    /// Feeds attached so far: the current session's ordinal is one less ([`FeedStatus::session`]).
+    pub feeds: u32,
+}
+
+impl FeedStatus {
+    /// The ordinal of the session being replayed, 0 for the first.
+    pub fn session(&self) -> u32 {
+        self.feeds.saturating_sub(1)
+    }
+
+    /// The key of frame `index` of the current session.
+    pub fn view_key(&self, index: usize) -> crate::keyframe::ViewKey {
+        crate::keyframe::ViewKey { session: self.session(), frame: index }
+    }
 }

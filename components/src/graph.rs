@@ -53,7 +53,7 @@ pub enum Relation {
 
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BestView {
-    pub frame_index: usize,
+    pub view: crate::keyframe::ViewKey,
     pub world_from_camera: Affine3A,
     pub quality: f32,
 }

@@ -25,7 +25,7 @@ pub struct DetectionCount(pub u32);
 /// One view that observed the instance, kept for best-view selection and for captioning.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ViewObservation {
-    pub frame_index: usize,
+    pub view: crate::keyframe::ViewKey,
     pub world_from_camera: Affine3A,
     pub mask_pixels: u32,
     pub image_pixels: u32,

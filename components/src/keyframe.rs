@@ -45,6 +45,14 @@ pub struct ArchivedView {
     pub color_jpeg: Vec<u8>,
 }
 
-/// Frame index → archived view.
+/// A view of the run: the session it belongs to (its ordinal among the feeds replayed so far) and its frame
+/// index in that session's recording. Frame indices restart with every session, so the pair is the key.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+pub struct ViewKey {
+    pub session: u32,
+    pub frame: usize,
+}
+
+/// View → archived view.
 #[derive(bevy_ecs::resource::Resource, Clone, Debug, Default)]
-pub struct ViewArchive(pub std::collections::BTreeMap<usize, ArchivedView>);
+pub struct ViewArchive(pub std::collections::BTreeMap<ViewKey, ArchivedView>);

@@ -11,6 +11,7 @@ pub mod graph;
 pub mod image;
 pub mod instance;
 pub mod keyframe;
+pub mod reloc;
 pub mod rng;
 pub mod scene;
 pub mod splat;

@@ -18,6 +18,8 @@ use dgsg_components::instance::{
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::voxel::{CANDIDATE_SLOTS, FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local};
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::keyframe::ViewKey;
 use dgsg_components::{Config, CurrentFrame, Observation};
 use glam::IVec3;
 use rayon::prelude::*;
@@ -242,6 +244,7 @@ pub fn associate_observations(
     mut commands: Commands,
     config: Res<Config>,
     current: Res<CurrentFrame>,
+    status: Res<FeedStatus>,
     frame_voxels: Res<FrameVoxels>,
     mut voxel_index: ResMut<VoxelIndex>,
     mut instance_index: ResMut<InstanceIndex>,
@@ -280,6 +283,7 @@ pub fn associate_observations(
         )
     };
     let image_pixels = frame.depth.len() as u32;
+    let key = status.view_key(frame.index);
     for ((obs, voxels), decision) in current.observations.iter().zip(&frame_voxels.of_observation).zip(decisions) {
         for e in &decision.render_failures {
             failures.record("associate", renderer.0.name(), e);
@@ -301,7 +305,7 @@ pub fn associate_observations(
                         FusedFeature { feature: obs.feature.clone(), weight: 1.0 },
                         VoxelCount(0),
                         DetectionCount(1),
-                        Observations(vec![view(frame, obs, image_pixels)]),
+                        Observations(vec![view(key, frame, obs, image_pixels)]),
                     ))
                     .id();
                 instance_index.entities.insert(id, entity);
@@ -322,14 +326,14 @@ pub fn associate_observations(
             let w = voxels.len() as f32 / count.0.max(1) as f32 * score;
             fuse_feature(&mut fused, &obs.feature, w);
             detections.0 += 1;
-            observations.0.push(view(frame, obs, image_pixels));
+            observations.0.push(view(key, frame, obs, image_pixels));
         }
     }
 }
 
-fn view(frame: &dgsg_components::Frame, obs: &Observation, image_pixels: u32) -> ViewObservation {
+fn view(key: ViewKey, frame: &dgsg_components::Frame, obs: &Observation, image_pixels: u32) -> ViewObservation {
     ViewObservation {
-        frame_index: frame.index,
+        view: key,
         world_from_camera: frame.world_from_camera.unwrap_or_default(),
         mask_pixels: obs.area,
         image_pixels,

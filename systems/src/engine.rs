@@ -351,6 +351,7 @@ impl Engine {
         self.world.insert_resource(feed);
         let mut status = self.world.resource_mut::<FeedStatus>();
         status.ended = false;
+        status.feeds += 1;
     }
 
     /// Feeds frames held in memory (frames made by an experiment, or by a test), then ends the feed.

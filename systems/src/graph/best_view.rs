@@ -3,7 +3,7 @@
 //! q = |mask| / |image| · |visible Gaussians of the instance| / |Gaussians of the instance|.
 
 use dgsg_components::instance::ViewObservation;
-use dgsg_components::keyframe::ArchivedView;
+use dgsg_components::keyframe::{ArchivedView, ViewKey};
 use glam::{Affine3A, Vec3};
 
 /// Indices of the (up to) `k` views whose camera centres are nearest the centroid of all camera centres,
@@ -74,13 +74,13 @@ pub fn best_view(
     views: &[ViewObservation],
     points: &[Vec3],
     k: usize,
-    visible: impl Fn(usize) -> Option<u32>,
+    visible: impl Fn(ViewKey) -> Option<u32>,
 ) -> Option<(usize, f32)> {
     let total = points.len() as u32;
     let mut best: Option<(usize, f32)> = None;
     for i in nearest_to_centroid(views, k) {
         let view = &views[i];
-        let seen = visible(view.frame_index).unwrap_or(total);
+        let seen = visible(view.view).unwrap_or(total);
         let q = quality(view.mask_pixels, view.image_pixels, seen, total);
         if best.is_none_or(|(_, b)| q > b) {
             best = Some((i, q));
@@ -96,9 +96,9 @@ mod tests {
     use dgsg_components::image::DepthImage;
     use dgsg_components::instance::MaskCrop;
 
-    fn observation(frame_index: usize, at: Vec3, mask_pixels: u32) -> ViewObservation {
+    fn observation(frame: usize, at: Vec3, mask_pixels: u32) -> ViewObservation {
         ViewObservation {
-            frame_index,
+            view: ViewKey { session: 0, frame },
             world_from_camera: Affine3A::from_translation(at),
             mask_pixels,
             image_pixels: 100,
@@ -123,7 +123,7 @@ mod tests {
         assert!((q - 0.3).abs() < 1e-6);
         // Visibility decides between equal masks.
         let views = [observation(0, Vec3::X, 50), observation(1, -Vec3::X, 50)];
-        let (best, q) = best_view(&views, &points, 5, |f| Some(if f == 0 { 1 } else { 3 })).unwrap();
+        let (best, q) = best_view(&views, &points, 5, |f| Some(if f.frame == 0 { 1 } else { 3 })).unwrap();
         assert_eq!((best, q), (1, 0.5 * 0.75));
     }
 

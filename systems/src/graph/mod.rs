@@ -15,7 +15,7 @@ use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::rgb_from_sh0;
 use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
 use dgsg_components::instance::{DetectionCount, InstanceId, Observations};
-use dgsg_components::keyframe::{ArchivedView, ViewArchive};
+use dgsg_components::keyframe::{ArchivedView, ViewArchive, ViewKey};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame};
@@ -33,7 +33,7 @@ const ARCHIVE_JPEG_QUALITY: u8 = 90;
 /// A description and what it was made from, so a node is described again only when that changes.
 #[derive(Clone, Debug)]
 struct CachedDescription {
-    best_frame: Option<usize>,
+    best_frame: Option<ViewKey>,
     by_configured: bool,
     description: Description,
 }
@@ -57,7 +57,7 @@ pub fn graph_build_due(config: Res<Config>, current: Res<CurrentFrame>, status: 
 
 /// Keeps the current frame's pose, reduced depth and compressed colour for best views. Only frames with
 /// observations are kept: no instance can have its best view elsewhere.
-pub fn archive_view(current: Res<CurrentFrame>, mut archive: ResMut<ViewArchive>) {
+pub fn archive_view(current: Res<CurrentFrame>, status: Res<FeedStatus>, mut archive: ResMut<ViewArchive>) {
     let Some(frame) = current.frame.as_ref() else {
         return;
     };
@@ -95,7 +95,7 @@ pub fn archive_view(current: Res<CurrentFrame>, mut archive: ResMut<ViewArchive>
         color_jpeg.clear();
     }
     archive.0.insert(
-        frame.index,
+        status.view_key(frame.index),
         ArchivedView { world_from_camera, intrinsics: frame.intrinsics, depth, depth_stride: stride, color_jpeg },
     );
 }
@@ -138,7 +138,7 @@ pub const FALLBACK_SOURCE: &str = "offline (fallback)";
 struct CaptionJob {
     draft: usize,
     id: u32,
-    best_frame: Option<usize>,
+    best_frame: Option<ViewKey>,
     perceived: Option<String>,
     mean_color: [f32; 3],
     size: [f32; 3],
@@ -341,9 +341,9 @@ pub fn build_scene_graph(
         });
         let best_view = best.map(|(i, quality)| {
             let view = &observations.0[i];
-            BestView { frame_index: view.frame_index, world_from_camera: view.world_from_camera, quality }
+            BestView { view: view.view, world_from_camera: view.world_from_camera, quality }
         });
-        let best_frame = best_view.map(|b| b.frame_index);
+        let best_frame = best_view.map(|b| b.view);
         let use_configured = final_build && configured.is_some();
         let reuse = state.descriptions.get(&id.0).filter(|c| match configured {
             // Offline descriptions are cheap: always redone, so they follow the votes of new detections.
@@ -360,7 +360,7 @@ pub fn build_scene_graph(
                 let masked = match (use_configured, best) {
                     (true, Some((i, _))) if configured.is_some_and(|c| c.uses_images()) => {
                         let view = &observations.0[i];
-                        archive.0.get(&view.frame_index).and_then(|a| masked_view::masked_view(a, &view.mask))
+                        archive.0.get(&view.view).and_then(|a| masked_view::masked_view(a, &view.mask))
                     }
                     _ => None,
                 };
