@@ -276,12 +276,74 @@ pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
     m.set("map.voxel_blocks", blocks);
     m.set("map.bytes", gaussians * PLY_BYTES_PER_GAUSSIAN);
 
+    if let Some(reloc) = world.get_resource::<dgsg_components::reloc::Relocalization>() {
+        m.extend(relocalization(&reloc.records));
+    }
+
     let t = &report.timings;
     m.set("runtime.fps", t.fps);
     m.set("runtime.frames", t.frames);
     for s in &t.stages {
         m.set(&format!("runtime.{}_ms", s.stage), s.mean_ms);
     }
+    m
+}
+
+/// A pose's error against the truth: translation in centimetres, rotation in degrees.
+pub fn pose_error(estimate: &glam::Affine3A, truth: &glam::Affine3A) -> (f64, f64) {
+    let t = glam::Vec3::from(estimate.translation - truth.translation).length() as f64 * 100.0;
+    let qa = glam::Quat::from_mat3a(&estimate.matrix3).normalize();
+    let qb = glam::Quat::from_mat3a(&truth.matrix3).normalize();
+    (t, (qa.angle_between(qb) as f64).to_degrees())
+}
+
+/// Revisit frames with a refined pose under both (cm, degrees) count as relocalized (the usual 5 cm / 5°).
+const SUCCESS_CM: f64 = 5.0;
+const SUCCESS_DEG: f64 = 5.0;
+
+/// `reloc.*`: the errors of the refined and the coarse poses against the recorded ones (mean, median, p95),
+/// the share relocalized, the lost frames, how each start pose came, and the time per frame.
+pub fn relocalization(records: &[dgsg_components::reloc::RelocRecord]) -> Metrics {
+    use dgsg_components::reloc::PoseOrigin;
+    let mut m = Metrics::default();
+    if records.is_empty() {
+        return m;
+    }
+    let put = |m: &mut Metrics, key: &str, mut values: Vec<f64>| {
+        if values.is_empty() {
+            return;
+        }
+        values.sort_by(f64::total_cmp);
+        m.set(&format!("{key}.mean"), values.iter().sum::<f64>() / values.len() as f64);
+        m.set(&format!("{key}.median"), dgsg_components::timing::percentile(&values, 0.5));
+        m.set(&format!("{key}.p95"), dgsg_components::timing::percentile(&values, 0.95));
+    };
+    let refined: Vec<(f64, f64)> =
+        records.iter().filter_map(|r| Some(pose_error(r.refined.as_ref()?, r.truth.as_ref()?))).collect();
+    let coarse: Vec<(f64, f64)> =
+        records.iter().filter_map(|r| Some(pose_error(r.coarse.as_ref()?, r.truth.as_ref()?))).collect();
+    put(&mut m, "reloc.t_err_cm", refined.iter().map(|e| e.0).collect());
+    put(&mut m, "reloc.r_err_deg", refined.iter().map(|e| e.1).collect());
+    put(&mut m, "reloc.coarse.t_err_cm", coarse.iter().map(|e| e.0).collect());
+    put(&mut m, "reloc.coarse.r_err_deg", coarse.iter().map(|e| e.1).collect());
+    let with_truth = records.iter().filter(|r| r.truth.is_some()).count();
+    if with_truth > 0 {
+        let ok = refined.iter().filter(|(t, r)| *t < SUCCESS_CM && *r < SUCCESS_DEG).count();
+        m.set("reloc.success", ok as f64 / with_truth as f64);
+        m.set("reloc.integrated_over_5cm", refined.iter().filter(|(t, _)| *t > SUCCESS_CM).count());
+    }
+    m.set("reloc.frames", records.len());
+    m.set("reloc.lost", records.iter().filter(|r| r.lost()).count());
+    for (name, origin) in
+        [("localizer", PoseOrigin::Localizer), ("tracking", PoseOrigin::Tracking), ("fallback", PoseOrigin::Fallback)]
+    {
+        m.set(&format!("reloc.start.{name}"), records.iter().filter(|r| r.origin == Some(origin)).count());
+    }
+    let iterations: f64 = records.iter().map(|r| r.iterations as f64).sum();
+    m.set("reloc.iterations.mean", iterations / records.len() as f64);
+    put(&mut m, "reloc.coarse_ms", records.iter().map(|r| r.coarse_s * 1e3).collect());
+    put(&mut m, "reloc.refine_ms", records.iter().map(|r| r.refine_s * 1e3).collect());
+    put(&mut m, "reloc.total_ms", records.iter().map(|r| (r.coarse_s + r.refine_s) * 1e3).collect());
     m
 }
 

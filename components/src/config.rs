@@ -224,6 +224,10 @@ pub struct RelocConfig {
     /// iterations; 0 runs every iteration.
     pub early_stop_patience: u32,
     pub early_stop_tolerance: f32,
+    /// Beyond the paper: rounds of point-to-plane ICP of the frame's depth against the map's rendered depth
+    /// before the photometric refinement (each round renders the map at the current pose); 0 leaves the
+    /// refinement to the masked loss alone.
+    pub geometric_rounds: u32,
     /// Pixels whose depth residual exceeds this multiple of the median residual are left out of the loss
     /// (what changed since the map was made); 0 keeps every masked pixel.
     pub outlier_factor: f32,
@@ -242,11 +246,12 @@ impl Default for RelocConfig {
             iterations: 200,
             silhouette: 0.98,
             lambda_depth: 0.5,
-            lr_translation: 0.004,
-            lr_rotation: 0.004,
+            lr_translation: 0.01,
+            lr_rotation: 0.01,
             pyramid_levels: 3,
-            early_stop_patience: 12,
+            early_stop_patience: 6,
             early_stop_tolerance: 1e-3,
+            geometric_rounds: 2,
             outlier_factor: 10.0,
             min_mask_share: 0.15,
             max_loss: 0.25,
@@ -666,6 +671,7 @@ impl Config {
             ("reloc.iterations", reloc.iterations, 0, 10_000),
             // Below 1/8 the living room's 320×240 is 40×30 pixels, too few for a pose.
             ("reloc.pyramid_levels", reloc.pyramid_levels, 1, 4),
+            ("reloc.geometric_rounds", reloc.geometric_rounds, 0, 20),
             ("reloc.onnx.ransac_iterations", reloc.onnx.ransac_iterations, 1, 1_000_000),
         ] {
             if !(lo..=hi).contains(&v) {

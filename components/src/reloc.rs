@@ -26,6 +26,10 @@ pub struct CoarsePose {
     pub fitness: f32,
     /// The archived views it was aligned against (retrieval), best first.
     pub views: Vec<ViewKey>,
+    /// Other poses the localizer found plausible, next best first: a room can look alike from two places
+    /// (a box room after a half-turn). Relocalization renders the map at each and keeps the one it explains
+    /// best.
+    pub alternatives: Vec<Affine3A>,
 }
 
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

@@ -449,6 +449,12 @@ pub trait SplatBackend: Send + Sync {
         v_images: &ImageGrads,
     ) -> Result<SplatGrads, SplatError>;
 
+    /// The camera-pose gradient alone (`SplatGrads::v_pose`), for refining a pose against a frozen map. A
+    /// backend should skip the per-Gaussian gradients; the default computes them and keeps only the pose's.
+    fn backward_pose(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<[f32; 6], SplatError> {
+        Ok(self.backward(scene, rendered, v_images)?.v_pose)
+    }
+
     /// Alpha (1 − T) of the subset alone: an instance's rendered mask.
     fn render_alpha(
         &self,

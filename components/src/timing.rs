@@ -106,7 +106,7 @@ impl StageSummary {
 
 /// Nearest-rank percentile of sorted samples (0 for none): with few frames, interpolating would invent
 /// times no frame took.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
+pub fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return 0.0;
     }

@@ -17,6 +17,7 @@ pub mod optim;
 pub mod optimize;
 pub mod perceive;
 pub mod plugins;
+pub mod reloc;
 pub mod scene;
 pub mod splat;
 pub mod timing;
@@ -27,6 +28,12 @@ pub fn frame_not_held_out(
     config: bevy_ecs::system::Res<dgsg_components::Config>,
 ) -> bool {
     current.frame.as_ref().is_some_and(|f| !config.keyframe.is_held_out(f.index))
+}
+
+/// Run condition of the stages that update the map from a frame: the frame has a pose (a revisit frame that
+/// relocalization lost has none, and must not be integrated).
+pub fn frame_posed(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>) -> bool {
+    current.frame.as_ref().is_some_and(|f| f.world_from_camera.is_some())
 }
 
 /// Run condition for every stage after Ingest: a frame is in the loop.

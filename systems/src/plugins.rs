@@ -29,13 +29,20 @@ impl Plugin for MappingPlugin {
             .init_resource::<InstanceIndex>()
             .init_resource::<KeyframeState>()
             .init_resource::<crate::associate::PendingMerges>();
-        engine.add_default_system("integrate", Stage::Integrate, crate::integrate::integrate_frame);
+        // A frame without a pose (one that relocalization lost) updates nothing.
+        engine.add_default_system_with("integrate", Stage::Integrate, || {
+            crate::integrate::integrate_frame.run_if(crate::frame_posed)
+        });
         // Association, then the merges it found, before Densify links new Gaussians to instances.
         engine.add_default_system_with("associate", Stage::Associate, || {
-            (crate::associate::associate_observations, crate::associate::merge_instances).chain()
+            (crate::associate::associate_observations, crate::associate::merge_instances).chain().run_if(crate::frame_posed)
         });
-        engine.add_default_system("densify", Stage::Densify, crate::densify::densify_new_voxels);
-        engine.add_default_system("relabel", Stage::Densify, crate::densify::relabel_observed_gaussians);
+        engine.add_default_system_with("densify", Stage::Densify, || {
+            crate::densify::densify_new_voxels.run_if(crate::frame_posed)
+        });
+        engine.add_default_system_with("relabel", Stage::Densify, || {
+            crate::densify::relabel_observed_gaussians.run_if(crate::frame_posed)
+        });
         engine.add_systems_with(Stage::Densify, || {
             crate::scene::sync_splat_scene.after(DefaultSystem::named("densify")).after(DefaultSystem::named("relabel"))
         });
@@ -73,8 +80,9 @@ impl Plugin for GraphPlugin {
         engine.add_systems_to_with(SessionMode::Mapping, Stage::Perceive, || {
             crate::graph::archive_view.run_if(crate::frame_not_held_out).after(DefaultSystem::named("perceive"))
         });
-        engine.add_systems_to_with(SessionMode::Revisit, Stage::Perceive, || {
-            crate::graph::archive_view.after(DefaultSystem::named("perceive"))
+        // A revisit frame is archived with its relocalized pose, once it has one (a lost frame is not).
+        engine.add_systems_to_with(SessionMode::Revisit, Stage::Relocalize, || {
+            crate::graph::archive_view.after(DefaultSystem::named("relocalize"))
         });
         engine.add_default_system_with("graph", Stage::Graph, || {
             crate::graph::build_scene_graph.run_if(crate::graph::graph_build_due)
@@ -82,11 +90,36 @@ impl Plugin for GraphPlugin {
     }
 }
 
-/// Mapping, evaluation and the scene graph: the pipeline `dgsg run` replays with.
+/// Relocalization of revisit frames (paper Sec. III-E): a coarse pose from the configured localizer (or from
+/// tracking), Gaussian pose refinement, the failure test. The `onnx` localizer is inserted by the shell as a
+/// `CoarseLocalizerBackend`; `prior` is inserted here; `retrieval` is built in.
+pub struct RelocalizationPlugin;
+
+impl Plugin for RelocalizationPlugin {
+    fn build(&self, engine: &mut Engine) {
+        let config = engine.config().reloc.clone();
+        engine
+            .init_resource::<ViewArchive>()
+            .init_resource::<dgsg_components::reloc::Relocalization>()
+            .insert_resource(crate::reloc::RetrievalFallback(crate::reloc::retrieval::RetrievalLocalizer::new(
+                config.top_k,
+            )));
+        if let Some(localizer) = crate::reloc::built_in_localizer(&config) {
+            engine.insert_resource(dgsg_components::reloc::CoarseLocalizerBackend(localizer));
+        }
+        engine.add_default_system("relocalize", Stage::Relocalize, crate::reloc::relocalize_frame);
+    }
+}
+
+/// Mapping, evaluation, relocalization and the scene graph: the pipeline `dgsg run` replays with.
 pub struct DefaultPlugins;
 
 impl Plugin for DefaultPlugins {
     fn build(&self, engine: &mut Engine) {
-        engine.add_plugin(MappingPlugin).add_plugin(EvaluationPlugin).add_plugin(GraphPlugin);
+        engine
+            .add_plugin(MappingPlugin)
+            .add_plugin(EvaluationPlugin)
+            .add_plugin(RelocalizationPlugin)
+            .add_plugin(GraphPlugin);
     }
 }

@@ -117,6 +117,37 @@ fn camera_pose_gradient_matches_finite_differences_of_the_right_perturbation() {
 }
 
 #[test]
+fn pose_only_backward_equals_the_full_backward_pose_gradient_and_finite_differences() {
+    let mut rng = Rng::new(5);
+    let cam = camera(48, 40);
+    let params = random_scene(&mut rng, &cam, 40, [1.5, 3.0], [0.05, 0.2]);
+    let options = smooth_options([0.0, 0.0, 0.0]);
+    let v = weight_images(&mut rng, 48, 40);
+    // A subset, as pose refinement renders the rows in view: the compact order must map back correctly.
+    let rows: Vec<u32> = (0..40).filter(|i| i % 3 != 0).collect();
+    let (_, saved) = forward(&params, Some(&rows), &cam, &options).unwrap();
+    let full = backward(&params, &saved, &v).unwrap().v_pose;
+    let pose_only = dgsg_systems::splat::backward_pose(&params, &saved, &v).unwrap();
+    // The same terms summed in the same chunks up to the chunk boundaries: equal to float rounding.
+    for k in 0..6 {
+        assert!((full[k] - pose_only[k]).abs() <= 1e-5 * (1.0 + full[k].abs()), "k {k}: {full:?} vs {pose_only:?}");
+    }
+    let subset = params.gather(&rows);
+    let mut pairs = Vec::new();
+    for k in 0..6 {
+        let eps = 1e-3f32;
+        let at = |sign: f32| {
+            let mut d = [0.0f32; 6];
+            d[k] = sign * eps;
+            let moved = SplatCamera { world_from_camera: cam.world_from_camera * se3_exp(d), ..cam };
+            scalar(&subset, &moved, &options, &v)
+        };
+        pairs.push((pose_only[k] as f64, (at(1.0) - at(-1.0)) / (2.0 * eps as f64)));
+    }
+    check_group("pose (pose-only backward)", &pairs, 1e-2, 1e-3);
+}
+
+#[test]
 fn gradients_through_the_frustum_clamp_match_finite_differences() {
     // Large Gaussians centred beyond the image edge, so x/z or y/z is clamped in the Jacobian but their
     // footprints still reach the image: the clamp's constant tangent must be differentiated as such.

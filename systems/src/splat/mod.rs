@@ -278,8 +278,12 @@ pub fn forward_with(
     Ok((output, saved))
 }
 
-/// The backward pass of [`forward`] for the same `params`.
-pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+/// What both backward passes check and compute first: the per-intersection 2D gradients.
+fn isect_backward(
+    params: &GaussianParams,
+    saved: &CpuForward,
+    v_images: &ImageGrads,
+) -> Result<Vec<rasterize_backward::IsectGrad>, SplatError> {
     check_params(params)?;
     if params.len() != saved.gaussian_count {
         return Err(SplatError::Length {
@@ -296,8 +300,7 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
             return Err(SplatError::Length { what, got, expected: pixels });
         }
     }
-    let settings = &saved.options.settings;
-    let isect_grads = rasterize_backward::rasterize_backward(
+    Ok(rasterize_backward::rasterize_backward(
         &saved.projected,
         &saved.sorted,
         &saved.ranges,
@@ -306,9 +309,15 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
         &saved.contrib_end,
         v_images,
         saved.options.background,
-        settings,
+        &saved.options.settings,
         saved.simd,
-    );
+    ))
+}
+
+/// The backward pass of [`forward`] for the same `params`.
+pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
+    let isect_grads = isect_backward(params, saved, v_images)?;
+    let settings = &saved.options.settings;
     let lookup = IsectLookup {
         rank_of_compact: &saved.rank_of_compact,
         offsets: &saved.isect_offsets,
@@ -320,6 +329,22 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
     workspace::give_isect_grads(isect_grads);
     let v_pose = camera::pose_gradient(&camera_grad, &saved.model);
     Ok(SplatGrads { gaussians, v_pose })
+}
+
+/// The camera-pose gradient alone of [`forward`]'s images: equal to [`backward`]'s `v_pose`, without the
+/// per-Gaussian gradients (pose refinement against a frozen map).
+pub fn backward_pose(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<[f32; 6], SplatError> {
+    let isect_grads = isect_backward(params, saved, v_images)?;
+    let lookup = IsectLookup {
+        rank_of_compact: &saved.rank_of_compact,
+        offsets: &saved.isect_offsets,
+        sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
+        isect_grads: &isect_grads,
+    };
+    let camera_grad =
+        project_backward::project_backward_pose(params, &saved.model, &saved.options.settings, &saved.projected, &lookup);
+    workspace::give_isect_grads(isect_grads);
+    Ok(camera::pose_gradient(&camera_grad, &saved.model))
 }
 
 impl SplatBackend for CpuSplat {
@@ -350,5 +375,19 @@ impl SplatBackend for CpuSplat {
             .downcast_ref::<CpuForward>()
             .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
         backward(scene.params(), saved, v_images)
+    }
+
+    fn backward_pose(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<[f32; 6], SplatError> {
+        let saved = rendered
+            .saved
+            .0
+            .downcast_ref::<CpuForward>()
+            .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
+        backward_pose(scene.params(), saved, v_images)
     }
 }

@@ -38,11 +38,31 @@ pub fn gaussian_backward(
     settings: &RasterSettings,
     v2d: &IsectGrad,
 ) -> Option<(ParamGrad, Mat3A, Vec3A)> {
+    gaussian_backward_with(params, index, camera, settings, v2d, true)
+}
+
+/// [`gaussian_backward`]'s camera terms alone (∂L/∂W, ∂L/∂t): the parameter gradients are left at zero and
+/// not computed (pose refinement, where the map is frozen).
+pub fn gaussian_camera_backward(
+    params: &GaussianParams,
+    index: usize,
+    camera: &CameraModel,
+    settings: &RasterSettings,
+    v2d: &IsectGrad,
+) -> Option<(Mat3A, Vec3A)> {
+    gaussian_backward_with(params, index, camera, settings, v2d, false).map(|(_, v_w, v_t)| (v_w, v_t))
+}
+
+fn gaussian_backward_with(
+    params: &GaussianParams,
+    index: usize,
+    camera: &CameraModel,
+    settings: &RasterSettings,
+    v2d: &IsectGrad,
+    with_params: bool,
+) -> Option<(ParamGrad, Mat3A, Vec3A)> {
     let e: EwaTerms = ewa_terms(params, index, camera, settings)?;
     let [qa, qb, qc] = conic_from_cov2d(e.cov2d)?;
-    let opacity = sigmoid(params.opacity_logits[index]);
-    let v_opacity_logit = v2d[V_OPACITY] * opacity * (1.0 - opacity);
-    let v_sh0 = [0, 1, 2].map(|ch| SH_C0 * v2d[V_COLOR + ch]);
 
     // ∂L/∂Q as a symmetric matrix, then ∂L/∂Σ₂ = −Q G Q.
     let (ga, gb, gc) = (v2d[V_CONIC], 0.5 * v2d[V_CONIC + 1], v2d[V_CONIC + 2]);
@@ -58,17 +78,6 @@ pub fn gaussian_backward(
     let (c0, c1) = (e.cov3d * t0, e.cov3d * t1);
     let v_t0 = 2.0 * (s00 * c0 + s01 * c1);
     let v_t1 = 2.0 * (s01 * c0 + s11 * c1);
-    let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1);
-
-    let v_rs = 2.0 * (v_cov3d * e.rs);
-    let v_rotation_matrix = Mat3A::from_cols(v_rs.x_axis * e.scale.x, v_rs.y_axis * e.scale.y, v_rs.z_axis * e.scale.z);
-    let v_scale = Vec3A::new(
-        v_rs.x_axis.dot(e.rotation.x_axis),
-        v_rs.y_axis.dot(e.rotation.y_axis),
-        v_rs.z_axis.dot(e.rotation.z_axis),
-    );
-    let v_log_scale = (v_scale * e.scale).to_array();
-    let v_rotation = quat_backward(e.quat, e.quat_norm, &v_rotation_matrix);
 
     // T rows are Wᵀ Jᵢ.
     let w = camera.rotation;
@@ -101,8 +110,24 @@ pub fn gaussian_backward(
     v_p.z += v2d[V_DEPTH];
 
     let mean = Vec3A::from_array(params.means[index]);
-    let v_mean = (w.transpose() * v_p).to_array();
     let v_w = v_w_cov + outer(v_p, mean);
+    if !with_params {
+        return (v_w.is_finite() && v_p.is_finite()).then_some((ParamGrad::default(), v_w, v_p));
+    }
+    let v_mean = (w.transpose() * v_p).to_array();
+    let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1);
+    let v_rs = 2.0 * (v_cov3d * e.rs);
+    let v_rotation_matrix = Mat3A::from_cols(v_rs.x_axis * e.scale.x, v_rs.y_axis * e.scale.y, v_rs.z_axis * e.scale.z);
+    let v_scale = Vec3A::new(
+        v_rs.x_axis.dot(e.rotation.x_axis),
+        v_rs.y_axis.dot(e.rotation.y_axis),
+        v_rs.z_axis.dot(e.rotation.z_axis),
+    );
+    let v_log_scale = (v_scale * e.scale).to_array();
+    let v_rotation = quat_backward(e.quat, e.quat_norm, &v_rotation_matrix);
+    let opacity = sigmoid(params.opacity_logits[index]);
+    let v_opacity_logit = v2d[V_OPACITY] * opacity * (1.0 - opacity);
+    let v_sh0 = [0, 1, 2].map(|ch| SH_C0 * v2d[V_COLOR + ch]);
     let grads = ParamGrad { v_mean, v_log_scale, v_rotation, v_sh0, v_opacity_logit };
     // Overflow in a near-degenerate Gaussian must not leak into the pose sum or the optimizer.
     let finite = grads
@@ -182,6 +207,42 @@ impl IsectLookup<'_> {
             })
             .collect()
     }
+}
+
+/// Compact Gaussians per parallel task of the pose-only backward projection.
+const POSE_CHUNK: usize = 2048;
+
+/// The camera gradient alone (pose refinement: the map is frozen). Visits only the projected Gaussians and
+/// writes no per-Gaussian gradient, so its cost follows what the camera sees, not the size of the map. The
+/// same per-Gaussian terms as [`project_backward`], reduced in fixed chunks: deterministic.
+pub fn project_backward_pose(
+    params: &GaussianParams,
+    camera: &CameraModel,
+    settings: &RasterSettings,
+    projected: &Projected,
+    lookup: &IsectLookup<'_>,
+) -> CameraFromWorldGrad {
+    let v2d_by_rank = lookup.sum_by_rank();
+    let compact = projected.global_from_compact.len();
+    let chunks: Vec<usize> = (0..compact.div_ceil(POSE_CHUNK)).collect();
+    let partial: Vec<CameraFromWorldGrad> = chunks
+        .into_par_iter()
+        .map(|chunk| {
+            let mut camera_grad = CameraFromWorldGrad::default();
+            for c in chunk * POSE_CHUNK..((chunk + 1) * POSE_CHUNK).min(compact) {
+                let v2d = v2d_by_rank[lookup.rank_of_compact[c] as usize];
+                if v2d.iter().all(|&v| v == 0.0) {
+                    continue;
+                }
+                let global = projected.global_from_compact[c] as usize;
+                if let Some((v_w, v_t)) = gaussian_camera_backward(params, global, camera, settings, &v2d) {
+                    camera_grad.add(v_w, v_t);
+                }
+            }
+            camera_grad
+        })
+        .collect();
+    partial.iter().fold(CameraFromWorldGrad::default(), |acc, p| acc.merged(p))
 }
 
 /// Parameter gradients of every Gaussian (zero for those not projected) and the camera gradient.

@@ -1,0 +1,213 @@
+//! Dense RGB-D alignment of a frame against the map rendered at a reference pose (frame-to-model tracking,
+//! as in KinectFusion and ElasticFusion, with the Gaussian map as the model).
+//!
+//! The map is rendered once per round at the reference pose: its depth (divided by alpha), the vertex and
+//! normal maps made from it, and its grey image with its gradient. Each Gauss–Newton iteration then warps the
+//! frame's pixels into that render — no new render per iteration — and minimizes
+//!   Σ w_g (n·(p − v))² + w_p (I(u) − Î(π(p)))²,
+//! p a frame point in world coordinates under the current pose, v and n the render's vertex and normal where
+//! p projects, I and Î the frame's and the render's grey levels, with Huber weights on both. The pose is
+//! updated on the left in world axes (p ← exp(ω) p + t). Gauss–Newton uses the curvature that Adam on the
+//! masked loss does not, so it crosses the flat valleys where a small rotation and a small translation look
+//! alike in a few steps.
+
+use dgsg_components::frame::Intrinsics;
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{RasterSettings, SplatBackend, SplatCamera, SplatError, Subset};
+use glam::{Affine3A, Quat, Vec3};
+
+use super::linalg::{Mat6, accumulate, solve_spd, symmetrize};
+use super::refine::Level;
+
+/// A point pairs with the render's vertex only within this distance, metres: a few times the depth noise
+/// at room distances, and what the geometric prealignment leaves at most.
+const MAX_PAIR_DISTANCE: f32 = 0.08;
+/// Huber thresholds: 1 cm of point-to-plane distance, 0.05 of grey level (13/255). Beyond them a residual
+/// counts linearly — what changed since the map, or its edges, must not dominate.
+const HUBER_GEOMETRIC: f64 = 0.01;
+const HUBER_PHOTOMETRIC: f64 = 0.05;
+/// Weight of a squared grey residual against a squared point-to-plane residual in metres: a grey error of
+/// 0.05 weighs as much as 16 cm of depth. The map's surfaces were seeded on a 3 cm voxel grid, and its
+/// geometry alone pulls the pose a few centimetres off (measured on the living room: 3 cm and 0.5° with a
+/// weight of 0.04, 1 cm and 0.25° with 10, from starts 3 cm and 1.5° off); its colours were optimized
+/// against the mapping views and fix the pose to millimetres. Geometry still holds textureless regions.
+const PHOTOMETRIC_WEIGHT: f64 = 10.0;
+/// Rendered depth counts where the accumulated alpha exceeds this (see `refine::align_to_rendered_depth`).
+const ALPHA_MIN: f32 = 0.5;
+
+/// The map rendered at a reference pose, as the alignment reads it.
+struct Reference {
+    camera_from_world: Affine3A,
+    intrinsics: Intrinsics,
+    vertex: Vec<Option<Vec3>>,
+    normal: Vec<Vec3>,
+    grey: Vec<f32>,
+    grad: Vec<[f32; 2]>,
+}
+
+fn grey(c: [f32; 3]) -> f32 {
+    0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
+}
+
+fn reference(
+    renderer: &dyn SplatBackend,
+    scene: &SplatScene,
+    subset: Subset,
+    intrinsics: Intrinsics,
+    world_from_camera: Affine3A,
+    raster: &RasterSettings,
+) -> Result<Reference, SplatError> {
+    let camera = SplatCamera { intrinsics, world_from_camera };
+    let images = renderer.render(scene, subset, &camera, &raster.options())?.images;
+    let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
+    let depth: Vec<f32> =
+        images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > ALPHA_MIN { d / a } else { 0.0 }).collect();
+    let point = |x: usize, y: usize| -> Option<Vec3> {
+        let d = depth[y * w + x];
+        (d > 0.0).then(|| world_from_camera.transform_point3(intrinsics.unproject(x as f32 + 0.5, y as f32 + 0.5, d)))
+    };
+    let mut vertex = vec![None; w * h];
+    let mut normal = vec![Vec3::ZERO; w * h];
+    let grey_image: Vec<f32> = images.color.iter().map(|&c| grey(c)).collect();
+    let mut grad = vec![[0.0f32; 2]; w * h];
+    let eye = Vec3::from(world_from_camera.translation);
+    for y in 1..h.saturating_sub(1) {
+        for x in 1..w.saturating_sub(1) {
+            let i = y * w + x;
+            grad[i] = [
+                0.5 * (grey_image[i + 1] - grey_image[i - 1]),
+                0.5 * (grey_image[i + w] - grey_image[i - w]),
+            ];
+            let (Some(p), Some(l), Some(r), Some(u), Some(d)) =
+                (point(x, y), point(x - 1, y), point(x + 1, y), point(x, y - 1), point(x, y + 1))
+            else {
+                continue;
+            };
+            // Across a depth jump of more than 10 % the neighbours are another surface.
+            let z = depth[i];
+            if [i - 1, i + 1, i - w, i + w].iter().any(|&j| (depth[j] - z).abs() > 0.1 * z) {
+                continue;
+            }
+            let Some(n) = (r - l).cross(d - u).try_normalize() else { continue };
+            vertex[i] = Some(p);
+            normal[i] = if n.dot(eye - p) < 0.0 { -n } else { n };
+        }
+    }
+    Ok(Reference { camera_from_world: world_from_camera.inverse(), intrinsics, vertex, normal, grey: grey_image, grad })
+}
+
+/// What an alignment found.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DenseAlignment {
+    pub world_from_camera: Affine3A,
+    /// Frame pixels paired with the render in the last iteration.
+    pub pairs: usize,
+}
+
+/// Aligns the frame at `level` to the map from `start`: `rounds` renders, each followed by up to
+/// `iterations` Gauss–Newton steps. `None` when too few pixels pair or the system is singular.
+#[allow(clippy::too_many_arguments)]
+pub fn align_to_map(
+    renderer: &dyn SplatBackend,
+    scene: &SplatScene,
+    subset: Subset,
+    level: &Level,
+    start: Affine3A,
+    rounds: u32,
+    iterations: u32,
+    raster: &RasterSettings,
+) -> Result<Option<DenseAlignment>, SplatError> {
+    let k = level.intrinsics;
+    let (w, h) = (k.width as usize, k.height as usize);
+    let frame_grey: Vec<f32> = level.color.iter().map(|&c| grey(c)).collect();
+    // The frame's points in its camera frame, every pixel with depth.
+    let points: Vec<(usize, Vec3)> = (0..w * h)
+        .filter(|&i| level.depth[i] > 0.0)
+        .map(|i| (i, k.unproject((i % w) as f32 + 0.5, (i / w) as f32 + 0.5, level.depth[i])))
+        .collect();
+    let mut pose = start;
+    let mut last = None;
+    for _ in 0..rounds {
+        let model = reference(renderer, scene, subset, k, pose, raster)?;
+        for _ in 0..iterations {
+            let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose) else {
+                return Ok(last);
+            };
+            pose = orthonormal(step * pose);
+            last = Some(DenseAlignment { world_from_camera: pose, pairs });
+            let moved = Vec3::from(step.translation).length() + 2.0 * Quat::from_mat3a(&step.matrix3).angle_between(Quat::IDENTITY);
+            // Below 0.1 mm (and the equivalent rotation at 2 m) the round has converged.
+            if moved < 1e-4 {
+                break;
+            }
+        }
+    }
+    Ok(last)
+}
+
+fn orthonormal(pose: Affine3A) -> Affine3A {
+    let (_, rotation, translation) = pose.to_scale_rotation_translation();
+    Affine3A::from_rotation_translation(rotation.normalize(), translation)
+}
+
+/// One Gauss–Newton step: the left increment in world axes and the number of pairs.
+fn gauss_newton_step(
+    model: &Reference,
+    points: &[(usize, Vec3)],
+    frame_grey: &[f32],
+    pose: &Affine3A,
+) -> Option<(Affine3A, usize)> {
+    let k = model.intrinsics;
+    let (w, h) = (k.width as i64, k.height as i64);
+    let rotation_t = model.camera_from_world.matrix3;
+    let mut a: Mat6 = [[0.0; 6]; 6];
+    let mut b = [0.0f64; 6];
+    let mut pairs = 0usize;
+    for &(i, p_c) in points {
+        let p = pose.transform_point3(p_c);
+        let q = model.camera_from_world.transform_point3(p);
+        if q.z <= 1e-3 {
+            continue;
+        }
+        let [u, v] = k.project(q);
+        let (x, y) = (u.floor() as i64, v.floor() as i64);
+        if x < 1 || y < 1 || x >= w - 1 || y >= h - 1 {
+            continue;
+        }
+        let j = (y * w + x) as usize;
+        let Some(vertex) = model.vertex[j] else { continue };
+        if vertex.distance(p) > MAX_PAIR_DISTANCE {
+            continue;
+        }
+        let n = model.normal[j];
+        // Geometric row: [nᵀ, (p × n)ᵀ].
+        let r_g = n.dot(p - vertex) as f64;
+        let pxn = p.cross(n);
+        let jac_g = [n.x as f64, n.y as f64, n.z as f64, pxn.x as f64, pxn.y as f64, pxn.z as f64];
+        accumulate(&mut a, &mut b, &jac_g, r_g, huber(r_g, HUBER_GEOMETRIC));
+        // Photometric row: r = I(u_frame) − Î(π(q)); ∂Î/∂δ = ∇Î · ∂π/∂q · Rᵀ · [I, −[p]×].
+        let r_p = (frame_grey[i] - model.grey[j]) as f64;
+        let [gx, gy] = model.grad[j];
+        let (iz, iz2) = (1.0 / q.z, 1.0 / (q.z * q.z));
+        let d_q = Vec3::new(gx * k.fx * iz, gy * k.fy * iz, -(gx * k.fx * q.x + gy * k.fy * q.y) * iz2);
+        // Through q = R p + t: the gradient with respect to the world point is Rᵀ d_q.
+        let d_p = Vec3::from(rotation_t.transpose() * glam::Vec3A::from(d_q));
+        let rot = p.cross(d_p);
+        let jac_p = [-d_p.x as f64, -d_p.y as f64, -d_p.z as f64, -rot.x as f64, -rot.y as f64, -rot.z as f64];
+        accumulate(&mut a, &mut b, &jac_p, r_p, PHOTOMETRIC_WEIGHT * huber(r_p, HUBER_PHOTOMETRIC));
+        pairs += 1;
+    }
+    // Six unknowns, and each pixel pair is noisy: ask for a few hundred.
+    if pairs < 300 {
+        return None;
+    }
+    symmetrize(&mut a);
+    let x = solve_spd(&a, &b.map(|v| -v))?;
+    let rotation = Quat::from_scaled_axis(Vec3::new(x[3] as f32, x[4] as f32, x[5] as f32));
+    Some((Affine3A::from_rotation_translation(rotation, Vec3::new(x[0] as f32, x[1] as f32, x[2] as f32)), pairs))
+}
+
+/// The Huber weight of residual r with threshold c.
+fn huber(r: f64, c: f64) -> f64 {
+    if r.abs() <= c { 1.0 } else { c / r.abs() }
+}

@@ -1,0 +1,277 @@
+//! Relocalize (paper Sec. III-E, first paragraph): every revisit frame gets its pose from the map itself.
+//!
+//! - [`retrieval`]: the built-in coarse localizer (global descriptors of archived views, then [`icp`]);
+//! - [`prior`]: the recording's prior pose (odometry, else the recorded pose);
+//! - [`refine`]: Gaussian pose refinement against the frozen map with the masked RGB-D loss;
+//! - [`relocalize_frame`]: tracking through a revisit — the first frame (and any after a failure) starts from
+//!   the configured localizer, later ones from the previous refined pose moved by the odometry increment; a
+//!   pose that fails the test falls back to retrieval, and a frame still failing is lost: its pose is
+//!   cleared, so the update stages skip it, and it is counted.
+
+pub mod dense;
+pub mod icp;
+pub mod linalg;
+pub mod prior;
+pub mod refine;
+pub mod retrieval;
+
+use std::time::Instant;
+
+use bevy_ecs::prelude::*;
+use dgsg_components::backend::{RenderFailures, SplatRenderer};
+use dgsg_components::config::{LocalizerKind, RelocConfig};
+use dgsg_components::frame::{FeedStatus, Frame};
+use dgsg_components::keyframe::ViewArchive;
+use dgsg_components::reloc::{
+    CoarseLocalizer, CoarseLocalizerBackend, LocalizeRequest, PoseOrigin, RelocRecord, Relocalization,
+};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::SplatBackend;
+use dgsg_components::{Config, CurrentFrame};
+use glam::Affine3A;
+
+use refine::{RefineSettings, Refined};
+use retrieval::RetrievalLocalizer;
+
+/// The built-in retrieval localizer: the default coarse localizer, and the fallback of every other.
+#[derive(Resource)]
+pub struct RetrievalFallback(pub RetrievalLocalizer);
+
+/// The field of view is widened by this share of its half-tangent when choosing the Gaussians to render:
+/// 10° of rotation is a sixth of a 60° field, and a pose refined from a coarse start moves that much at most.
+const VIEW_MARGIN: f32 = 0.35;
+
+/// Whether a refinement's result passes the failure test of `[reloc]`.
+pub fn refined_ok(refined: &Refined, config: &RelocConfig) -> bool {
+    refined.mask_share >= config.min_mask_share && refined.loss.is_finite() && refined.loss <= config.max_loss
+}
+
+/// The Relocalize stage's system: see the module documentation.
+#[allow(clippy::too_many_arguments)]
+pub fn relocalize_frame(
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    mut current: ResMut<CurrentFrame>,
+    archive: Res<ViewArchive>,
+    scene: Res<SplatScene>,
+    renderer: Res<SplatRenderer>,
+    configured: Option<ResMut<CoarseLocalizerBackend>>,
+    mut fallback: ResMut<RetrievalFallback>,
+    mut reloc: ResMut<Relocalization>,
+    mut failures: ResMut<RenderFailures>,
+) {
+    let Some(frame) = current.frame.as_mut() else { return };
+    let session = status.session();
+    if reloc.last_session != Some(session) {
+        reloc.last = None;
+        reloc.last_session = Some(session);
+    }
+    let settings = RefineSettings::from(&config.reloc);
+    let mut configured = configured;
+    let mut record = RelocRecord {
+        session,
+        frame: frame.index,
+        truth: frame.world_from_camera,
+        coarse: None,
+        origin: None,
+        refined: None,
+        loss: f32::INFINITY,
+        mask_share: 0.0,
+        iterations: 0,
+        coarse_s: 0.0,
+        refine_s: 0.0,
+    };
+    let observable = pose_observable(frame);
+    let mut attempts: Vec<PoseOrigin> = Vec::new();
+    if observable {
+        attempts.push(if reloc.last.is_some() { PoseOrigin::Tracking } else { PoseOrigin::Localizer });
+        // Retrieval is the fallback of tracking and of every other localizer; retrying retrieval itself from
+        // the same frame would give the same answer.
+        let configured_is_retrieval = configured.is_none();
+        if attempts[0] == PoseOrigin::Tracking || !configured_is_retrieval {
+            attempts.push(PoseOrigin::Fallback);
+        }
+    }
+    let renderer = renderer.0.as_ref();
+    for origin in attempts {
+        let t0 = Instant::now();
+        let start = match origin {
+            PoseOrigin::Tracking => reloc.last.map(|(pose, odometry)| tracked_start(pose, odometry, frame)),
+            PoseOrigin::Localizer | PoseOrigin::Fallback => {
+                let request = LocalizeRequest { frame, archive: &archive, session };
+                let localizer: &mut dyn CoarseLocalizer = match (&mut configured, origin) {
+                    (Some(backend), PoseOrigin::Localizer) => backend.0.as_mut(),
+                    _ => &mut fallback.0,
+                };
+                match localizer.localize(&request) {
+                    Ok(found) => found.map(|c| most_consistent(renderer, &scene, frame, &c, &settings, &config)),
+                    Err(e) => {
+                        tracing::warn!("frame {}: localizer {} failed: {e}", frame.index, localizer.name());
+                        None
+                    }
+                }
+            }
+        };
+        record.coarse_s += t0.elapsed().as_secs_f64();
+        let Some(start) = start else { continue };
+        if record.coarse.is_none() || origin != PoseOrigin::Tracking {
+            record.coarse = Some(start);
+            record.origin = Some(origin);
+        }
+        let t1 = Instant::now();
+        let far = origin != PoseOrigin::Tracking;
+        let refined = refine_from(renderer, &scene, frame, start, far, &settings, &config);
+        record.refine_s += t1.elapsed().as_secs_f64();
+        match refined {
+            Ok(refined) => {
+                record.iterations += refined.iterations;
+                record.loss = refined.loss;
+                record.mask_share = refined.mask_share;
+                if refined_ok(&refined, &config.reloc) {
+                    record.refined = Some(refined.world_from_camera);
+                    break;
+                }
+            }
+            Err(e) => failures.record("relocalize", renderer.name(), &e),
+        }
+    }
+    match record.refined {
+        Some(pose) => {
+            frame.world_from_camera = Some(pose);
+            reloc.last = Some((pose, frame.odometry_world_from_camera));
+        }
+        None => {
+            tracing::debug!("frame {}: lost (loss {:.3}, mask share {:.2})", frame.index, record.loss, record.mask_share);
+            // Never integrated with a wrong pose: without one the update stages skip the frame.
+            frame.world_from_camera = None;
+            reloc.last = None;
+        }
+    }
+    reloc.records.push(record);
+}
+
+/// Of a localizer's answer and its alternatives, the pose at which the map's render explains the frame best
+/// (the masked loss at the coarsest pyramid level: one cheap render each).
+fn most_consistent(
+    renderer: &dyn SplatBackend,
+    scene: &SplatScene,
+    frame: &Frame,
+    coarse: &dgsg_components::reloc::CoarsePose,
+    settings: &RefineSettings,
+    config: &Config,
+) -> Affine3A {
+    if coarse.alternatives.is_empty() {
+        return coarse.world_from_camera;
+    }
+    let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, 3);
+    let coarsest = levels.last().expect("one level at least");
+    let options = config.raster.options();
+    let loss_at = |pose: &Affine3A| -> f32 {
+        let camera = dgsg_components::splat::SplatCamera { intrinsics: coarsest.intrinsics, world_from_camera: *pose };
+        let rows = refine::rows_in_view(scene, &coarsest.intrinsics, pose, 0.0);
+        match renderer.render(scene, dgsg_components::splat::Subset::Rows(&rows), &camera, &options) {
+            Ok(r) => {
+                let loss = refine::masked_loss(&r.images.color, &r.images.depth, &r.images.alpha, coarsest, settings);
+                // A pose whose view of the map covers little of the frame explains little of it.
+                let share = loss.pixels as f32 / coarsest.depth.len().max(1) as f32;
+                if share < config.reloc.min_mask_share { f32::INFINITY } else { loss.loss }
+            }
+            Err(_) => f32::INFINITY,
+        }
+    };
+    std::iter::once(coarse.world_from_camera)
+        .chain(coarse.alternatives.iter().copied())
+        .map(|pose| (loss_at(&pose), pose))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, pose)| pose)
+        .unwrap_or(coarse.world_from_camera)
+}
+
+/// The previous refined pose moved by the odometry's increment since the previous frame; without odometry,
+/// the previous pose (the motion between two frames at 30 Hz is within the refinement's reach).
+fn tracked_start(previous: Affine3A, previous_odometry: Option<Affine3A>, frame: &Frame) -> Affine3A {
+    match (previous_odometry, frame.odometry_world_from_camera) {
+        (Some(before), Some(now)) => previous * (before.inverse() * now),
+        _ => previous,
+    }
+}
+
+fn refine_from(
+    renderer: &dyn SplatBackend,
+    scene: &SplatScene,
+    frame: &Frame,
+    start: Affine3A,
+    far: bool,
+    settings: &RefineSettings,
+    config: &Config,
+) -> Result<Refined, dgsg_components::splat::SplatError> {
+    let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, VIEW_MARGIN);
+    let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
+    refine::refine_pose(renderer, scene, Some(&rows), &levels, start, far, settings, &config.raster)
+}
+
+/// Whether the frame can fix a pose at all: its geometry constrains every motion (not a plane), or its
+/// colour has texture for the photometric term. A blank wall has neither, and any pose along it would
+/// explain it equally well.
+pub fn pose_observable(frame: &Frame) -> bool {
+    let cloud = retrieval::frame_cloud(frame);
+    if cloud.len() >= 50 && geometric_conditioning(&cloud) >= retrieval::MIN_CONDITIONING {
+        return true;
+    }
+    texture_share(frame) >= MIN_TEXTURE_SHARE
+}
+
+/// Share of pixels (sampled every 2) that must have a colour gradient for a planar frame to be observable.
+const MIN_TEXTURE_SHARE: f32 = 0.02;
+/// A grey-level difference between neighbours of 4/255 is above 8-bit quantization and sensor noise.
+const TEXTURE_STEP: f32 = 4.0;
+
+fn texture_share(frame: &Frame) -> f32 {
+    let c = &frame.color;
+    let grey = |x: u32, y: u32| {
+        let [r, g, b] = *c.get(x, y);
+        0.299 * r as f32 + 0.587 * g as f32 + 0.114 * b as f32
+    };
+    let (mut textured, mut total) = (0u32, 0u32);
+    for y in (0..c.height.saturating_sub(1)).step_by(2) {
+        for x in (0..c.width.saturating_sub(1)).step_by(2) {
+            let g = grey(x, y);
+            total += 1;
+            if (grey(x + 1, y) - g).abs() > TEXTURE_STEP || (grey(x, y + 1) - g).abs() > TEXTURE_STEP {
+                textured += 1;
+            }
+        }
+    }
+    if total == 0 { 0.0 } else { textured as f32 / total as f32 }
+}
+
+/// The conditioning of the point-to-plane problem of the frame's own cloud (see `icp::Alignment`).
+fn geometric_conditioning(cloud: &icp::Cloud) -> f64 {
+    let mut a = [[0.0f64; 6]; 6];
+    let mut b = [0.0f64; 6];
+    let mean_depth = (cloud.points.iter().map(|p| p.length()).sum::<f32>() / cloud.len() as f32).max(0.1) as f64;
+    for (p, n) in cloud.points.iter().zip(&cloud.normals) {
+        let pxn = p.cross(*n);
+        let jac = [
+            n.x as f64,
+            n.y as f64,
+            n.z as f64,
+            pxn.x as f64 / mean_depth,
+            pxn.y as f64 / mean_depth,
+            pxn.z as f64 / mean_depth,
+        ];
+        linalg::accumulate(&mut a, &mut b, &jac, 0.0, 1.0);
+    }
+    linalg::symmetrize(&mut a);
+    let e = linalg::symmetric_eigenvalues(&a);
+    if e[5] > 0.0 { (e[0] / e[5]).max(0.0) } else { 0.0 }
+}
+
+/// The coarse localizer a configuration names, when it is built in (`prior`); `retrieval` is the
+/// [`RetrievalFallback`] itself and `onnx` is made by the shell (it needs ONNX Runtime).
+pub fn built_in_localizer(config: &RelocConfig) -> Option<Box<dyn CoarseLocalizer>> {
+    match config.localizer {
+        LocalizerKind::Prior => Some(Box::new(prior::PriorLocalizer)),
+        LocalizerKind::Retrieval | LocalizerKind::Onnx => None,
+    }
+}
