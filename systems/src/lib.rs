@@ -17,6 +17,7 @@ pub mod optim;
 pub mod optimize;
 pub mod perceive;
 pub mod plugins;
+pub mod pnp;
 pub mod scene;
 pub mod splat;
 pub mod timing;
