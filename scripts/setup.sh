@@ -1,18 +1,20 @@
 #!/usr/bin/env bash
 # Installs what dgsg's tests and tools need beyond cargo, idempotently:
-#   - a Python virtual environment with the Rerun CLI (rerun-sdk) and the ONNX Runtime library (onnxruntime);
+#   - a Python virtual environment with the Rerun CLI (rerun-sdk), the ONNX Runtime library (onnxruntime) and
+#     the onnx package (scripts/make_test_models.py writes the tests' tiny models with it);
 #   - Mesa's lavapipe Vulkan driver, for the GPU backend's tests on machines without a GPU (root only).
 # Prints nothing to do when everything is present. Writes $DGSG_TOOLS/env.sh, which scripts/test.sh sources.
 set -euo pipefail
 
 RERUN_VERSION=0.36.3
 ORT_VERSION=1.31.1
+ONNX_VERSION=1.23.2
 DGSG_TOOLS="${DGSG_TOOLS:-$HOME/.cache/dgsg/tools}"
 venv="$DGSG_TOOLS/venv"
 
 python_bin="$(command -v python3 || true)"
 if [ -z "$python_bin" ]; then
-  echo "setup: python3 is needed to install the Rerun CLI and ONNX Runtime (apt-get install python3 python3-venv)" >&2
+  echo "setup: python3 is needed to install the Rerun CLI, ONNX Runtime and onnx (apt-get install python3 python3-venv)" >&2
   exit 1
 fi
 
@@ -31,6 +33,7 @@ have() {
 missing=()
 have rerun-sdk "$RERUN_VERSION" || missing+=("rerun-sdk==$RERUN_VERSION")
 have onnxruntime "$ORT_VERSION" || missing+=("onnxruntime==$ORT_VERSION")
+have onnx "$ONNX_VERSION" || missing+=("onnx==$ONNX_VERSION")
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing ${missing[*]}"
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${missing[@]}"
@@ -57,5 +60,6 @@ cat > "$DGSG_TOOLS/env.sh" <<ENV
 # Written by scripts/setup.sh
 export DGSG_RERUN_CLI="$venv/bin/rerun"
 export ORT_DYLIB_PATH="$ort_lib"
+export DGSG_PYTHON="$venv/bin/python"
 export RERUN_ANALYTICS=false
 ENV
