@@ -11,6 +11,7 @@ pub mod graph;
 #[cfg(feature = "rerun")]
 pub mod logging;
 pub mod metrics;
+pub mod onnx;
 pub mod oracle;
 pub mod outputs;
 pub mod run;

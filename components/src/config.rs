@@ -255,7 +255,7 @@ impl Default for RelocConfig {
     }
 }
 
-/// The scene-coordinate regressor of `reloc.localizer = "onnx"` (the model's contract: docs/FORMATS.md).
+/// The scene-coordinate regressor of `reloc.localizer = "onnx"` (the model's contract: docs/ACE.md).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnnxLocalizerConfig {
@@ -263,14 +263,16 @@ pub struct OnnxLocalizerConfig {
     pub model: Option<std::path::PathBuf>,
     /// The ONNX Runtime library (`libonnxruntime.so.1.31.1`); the env var ORT_DYLIB_PATH when unset.
     pub runtime: Option<std::path::PathBuf>,
-    /// RANSAC hypotheses drawn.
+    /// RANSAC minimal samples drawn (three correspondences each, giving up to four P3P poses).
     pub ransac_iterations: u32,
-    /// A correspondence is an inlier when it reprojects within this many pixels.
+    /// A correspondence is an inlier when it reprojects within this many pixels of the model's input image.
     pub inlier_px: f32,
 }
 impl Default for OnnxLocalizerConfig {
     fn default() -> Self {
-        // 10 px and 256 hypotheses: ACE's and DSAC*'s defaults for its RANSAC.
+        // 10 px: ACE's (and DSAC*'s) inlier threshold. 256 samples, where ACE's test_ace.py draws 64: at 30 %
+        // inliers a sample of three is all inliers with probability 0.3³ = 0.027, and 256 samples hold one with
+        // probability 1 − 0.973²⁵⁶ ≈ 0.999 (64: 0.83).
         Self { model: None, runtime: None, ransac_iterations: 256, inlier_px: 10.0 }
     }
 }
@@ -673,7 +675,11 @@ impl Config {
             }
         }
         if reloc.localizer == LocalizerKind::Onnx && reloc.onnx.model.is_none() {
-            return Err(err("reloc.onnx.model", "unset".into(), "the .onnx model file when reloc.localizer = \"onnx\""));
+            return Err(err(
+                "reloc.onnx.model",
+                "unset".into(),
+                "the .onnx model file when reloc.localizer = \"onnx\"",
+            ));
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));
