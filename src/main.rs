@@ -183,6 +183,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             dgsg::vlm::install_captioner(&mut engine)
                 .context("setting up the VLM captioner (see [vlm] in the config)")?;
+            dgsg::onnx::install_localizer(&mut engine)?;
             let options = RunOptions {
                 source: source.clone(),
                 rerun,
