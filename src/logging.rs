@@ -90,6 +90,7 @@ pub fn install(
     engine.add_default_system("log_frame", Stage::Log, log_frame);
     engine.add_default_system("log_map", Stage::Log, log_map);
     engine.add_default_system("log_graph", Stage::Log, log_graph);
+    engine.add_default_system("log_relocalization", Stage::Log, log_relocalization);
     Ok(())
 }
 
@@ -203,6 +204,74 @@ fn set_time(rec: &RecordingStream, status: &FeedStatus, frame: Option<&Frame>) {
     if let Some(frame) = frame {
         rec.set_time_sequence("session_frame", frame.index as i64);
     }
+}
+
+/// Logs a revisit frame's three cameras — the recorded (true) pose, the coarse start of the refinement and
+/// the refined pose — under `world/reloc/{true,coarse,refined}`, with each one's trajectory so far as a line
+/// strip beside it (`world/reloc/trajectory/…`). A lost frame logs no refined camera.
+pub fn log_relocalization(
+    log: Res<RerunLog>,
+    current: Res<CurrentFrame>,
+    status: Res<FeedStatus>,
+    reloc: Option<Res<dgsg_components::reloc::Relocalization>>,
+) {
+    let (Some(frame), Some(reloc)) = (current.frame.as_ref(), reloc) else { return };
+    let Some(last) = reloc.records.last().filter(|r| r.session == status.session() && r.frame == frame.index) else {
+        return;
+    };
+    set_time(&log.stream, &status, Some(frame));
+    let session: Vec<_> = reloc.records.iter().filter(|r| r.session == last.session).collect();
+    let k = frame.intrinsics;
+    let result = (|| -> anyhow::Result<()> {
+        type Pick = fn(&dgsg_components::reloc::RelocRecord) -> Option<glam::Affine3A>;
+        let cameras: [(&str, Pick, [u8; 3]); 3] = [
+            ("true", |r| r.truth, [80, 200, 80]),
+            ("coarse", |r| r.coarse, [230, 160, 40]),
+            ("refined", |r| r.refined, [60, 140, 255]),
+        ];
+        for (name, pick, color) in cameras {
+            let path = format!("world/reloc/{name}");
+            match pick(last) {
+                Some(pose) => {
+                    let cols = glam::Mat3::from(pose.matrix3).to_cols_array_2d();
+                    let t = pose.translation;
+                    rec_log(&log.stream, &path, &rerun::Transform3D::from_translation_mat3x3([t.x, t.y, t.z], cols))?;
+                    rec_log(
+                        &log.stream,
+                        &path,
+                        &rerun::Pinhole::from_focal_length_and_resolution(
+                            [k.fx, k.fy],
+                            [k.width as f32, k.height as f32],
+                        )
+                        .with_principal_point([k.cx, k.cy])
+                        .with_camera_xyz(rerun::components::ViewCoordinates::RDF)
+                        // A short frustum: three cameras a centimetre apart must stay distinguishable.
+                        .with_image_plane_distance(0.15),
+                    )?;
+                }
+                None => log.stream.log(path.as_str(), &rerun::Clear::flat())?,
+            }
+            let strip: Vec<[f32; 3]> =
+                session.iter().filter_map(|r| pick(r)).map(|p| p.translation.to_array()).collect();
+            if strip.len() >= 2 {
+                rec_log(
+                    &log.stream,
+                    &format!("world/reloc/trajectory/{name}"),
+                    &rerun::LineStrips3D::new([strip])
+                        .with_colors([rerun::Color::from_rgb(color[0], color[1], color[2])]),
+                )?;
+            }
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        tracing::warn!("Rerun logging of the relocalization failed on frame {}: {e}", frame.index);
+    }
+}
+
+fn rec_log(rec: &RecordingStream, path: &str, archetype: &impl rerun::AsComponents) -> anyhow::Result<()> {
+    rec.log(path, archetype)?;
+    Ok(())
 }
 
 /// Logs the current frame: camera, colour, depth and observations.

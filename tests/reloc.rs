@@ -57,55 +57,137 @@ fn refine_from(engine: &Engine, frame: &Frame, start: Affine3A) -> refine::Refin
     let renderer = engine.world.resource::<SplatRenderer>();
     let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, 0.35);
     let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
-    refine::refine_pose(renderer.0.as_ref(), scene, Some(&rows), &levels, start, true, &settings, &config.raster).unwrap()
-}
-
-fn check_refinement_from_perturbed_poses(name: &str, frames_to_try: &[usize]) {
-    let dir = tempfile::tempdir().unwrap();
-    let seq = generate(name, dir.path());
-    let (engine, frames) = mapped(&seq);
-    for &i in frames_to_try {
-        let frame = &frames[i];
-        let truth = frame.world_from_camera.unwrap();
-        let start = perturbed(&truth, 20.0, 10.0);
-        let refined = refine_from(&engine, frame, start);
-        let (t, r) = pose_error(&refined.world_from_camera, &truth);
-        eprintln!("{name} frame {i}: {t:.2} cm {r:.3}° after {} iterations, loss {:.4}", refined.iterations, refined.loss);
-        assert!(t < 1.0 && r < 0.5, "{name} frame {i}: refined to {t:.2} cm, {r:.3}°");
-    }
+    refine::refine_pose(renderer.0.as_ref(), scene, Some(&rows), &levels, start, true, &settings, &config.raster)
+        .unwrap()
 }
 
 #[test]
 fn refinement_from_20_cm_and_10_degrees_ends_under_1_cm_and_half_a_degree_on_tiny() {
-    check_refinement_from_perturbed_poses("tiny", &[0, 3, 5]);
-}
-
-#[test]
-fn refinement_from_20_cm_and_10_degrees_ends_under_1_cm_and_half_a_degree_on_the_living_room() {
-    check_refinement_from_perturbed_poses("living_room", &[0, 20, 45]);
-}
-
-#[test]
-fn retrieval_debug() {
     let dir = tempfile::tempdir().unwrap();
     let seq = generate("tiny", dir.path());
     let (engine, frames) = mapped(&seq);
+    check_refinement(&engine, "tiny", &frames, &[0, 3, 5]);
+}
+
+/// Refinement of each listed revisit frame from its true pose moved by 20 cm and 10°.
+fn check_refinement(engine: &Engine, name: &str, frames: &[Frame], which: &[usize]) {
+    for &i in which {
+        let frame = &frames[i];
+        let truth = frame.world_from_camera.unwrap();
+        let start = perturbed(&truth, 20.0, 10.0);
+        let refined = refine_from(engine, frame, start);
+        let (t, r) = pose_error(&refined.world_from_camera, &truth);
+        eprintln!(
+            "{name} frame {i}: {t:.2} cm {r:.3}° after {} iterations, loss {:.4}",
+            refined.iterations, refined.loss
+        );
+        assert!(t < 1.0 && r < 0.5, "{name} frame {i}: refined to {t:.2} cm, {r:.3}°");
+    }
+}
+
+/// The living room is mapped once for its two checks: it is the largest of the scenarios.
+#[test]
+fn living_room_refinement_and_retrieval() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("living_room", dir.path());
+    let (engine, frames) = mapped(&seq);
+    check_refinement(&engine, "living_room", &frames, &[0, 20, 45]);
+
+    // Retrieval: the most similar map view is from the right part of the room (its camera within 1.5 m of
+    // the frame's and looking within 45° of the same way), and the ICP pose from it is within 10 cm.
     let archive = engine.world.resource::<ViewArchive>();
-    let mut localizer = RetrievalLocalizer::new(3);
-    for frame in &frames {
+    let mut localizer = RetrievalLocalizer::new(engine.config().reloc.top_k);
+    let (mut right_part, mut close, mut tried) = (0, 0, 0);
+    for frame in frames.iter().step_by(4) {
         let truth = frame.world_from_camera.unwrap();
         let request = LocalizeRequest { frame, archive, session: 1 };
-        let cands = localizer.candidates(&request);
-        for (k, s) in &cands {
-            let (t, r) = pose_error(&archive.0[k].world_from_camera, &truth);
-            eprintln!("frame {}: candidate {:?} sim {s:.3}: {t:.1} cm {r:.1}°", frame.index, k);
+        let candidates = localizer.candidates(&request);
+        let best = archive.0[&candidates[0].0].world_from_camera;
+        let distance = Vec3::from(best.translation - truth.translation).length();
+        let axis = |p: &Affine3A| p.transform_vector3(Vec3::Z);
+        let angle = axis(&best).angle_between(axis(&truth)).to_degrees();
+        tried += 1;
+        right_part += (distance < 1.5 && angle < 45.0) as usize;
+        if let Some(coarse) = localizer.localize(&request).unwrap() {
+            let (t, r) = pose_error(&coarse.world_from_camera, &truth);
+            eprintln!("frame {}: view {distance:.2} m {angle:.0}°, coarse {t:.1} cm {r:.2}°", frame.index);
+            close += (t < 10.0) as usize;
         }
-        let found = localizer.localize(&request).unwrap();
-        if let Some(found) = found {
-            let (t, r) = pose_error(&found.world_from_camera, &truth);
-            eprintln!("frame {}: coarse {t:.2} cm {r:.2}° fitness {:.2}", frame.index, found.fitness);
-        } else {
-            eprintln!("frame {}: none", frame.index);
-        }
+    }
+    assert_eq!(right_part, tried, "{right_part} of {tried} frames retrieved a view from the right part of the room");
+    assert!(close * 10 >= tried * 9, "only {close} of {tried} coarse poses within 10 cm");
+}
+
+/// A frame of a uniform, flat wall fixes no pose: it is reported lost, and nothing of it reaches the map.
+#[test]
+fn a_blank_wall_is_lost_not_given_a_wrong_pose() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let (mut engine, frames) = mapped(&seq);
+    let gaussians = engine.world.resource::<SplatScene>().len();
+    let mut wall = frames[0].clone();
+    wall.color.pixels.iter_mut().for_each(|c| *c = [200, 200, 190]);
+    wall.depth.pixels.iter_mut().for_each(|d| *d = 1.2);
+    wall.odometry_world_from_camera = None;
+    engine.set_mode(dgsg_components::SessionMode::Revisit);
+    engine.attach_frames([wall]);
+    engine.run_feed(|_| {}).unwrap();
+    let reloc = engine.world.resource::<dgsg_components::reloc::Relocalization>();
+    assert_eq!(reloc.records.len(), 1);
+    assert!(reloc.records[0].lost(), "{:?}", reloc.records[0]);
+    assert_eq!(engine.world.resource::<SplatScene>().len(), gaussians, "a lost frame densified the map");
+}
+
+#[test]
+fn a_missing_or_unparsable_odometry_file_is_an_error_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let odometry = seq.join("sessions/revisit/odometry.txt");
+    let text = std::fs::read_to_string(&odometry).unwrap();
+    // The first data line's x translation becomes a word.
+    let corrupted: Vec<String> = text
+        .lines()
+        .scan(false, |done, line| {
+            if *done || line.starts_with('#') || line.trim().is_empty() {
+                return Some(line.to_string());
+            }
+            *done = true;
+            let mut fields: Vec<&str> = line.split_whitespace().collect();
+            fields[2] = "x";
+            Some(fields.join(" "))
+        })
+        .collect();
+    std::fs::write(&odometry, corrupted.join("\n")).unwrap();
+    let e = dgsg::sources::open(&seq, &Config::default().source).err().expect("an unparsable odometry file");
+    let message = format!("{e:#}");
+    assert!(message.contains("odometry.txt") && message.contains("line"), "{message}");
+    std::fs::remove_file(&odometry).unwrap();
+    let e = dgsg::sources::open(&seq, &Config::default().source).err().expect("a missing odometry file");
+    let message = format!("{e:#}");
+    assert!(message.contains(&odometry.display().to_string()), "{message}");
+}
+
+/// A replay writes reloc.* into metrics.json, measured against the recorded poses.
+#[test]
+fn a_replay_reports_relocalization_against_the_recorded_poses() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let mut engine = Engine::new(Config::default());
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let out = dir.path().join("out");
+    let mut options = dgsg::run::RunOptions::new(&seq);
+    options.out = Some(out.clone());
+    dgsg::run::replay(&mut engine, &options).unwrap();
+    let metrics: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+    let get = |k: &str| metrics[k].as_f64().unwrap_or_else(|| panic!("metrics.json has no {k}"));
+    let frames = get("reloc.frames");
+    assert_eq!(frames, 6.0);
+    assert_eq!(get("reloc.lost"), 0.0);
+    // The revisit's odometry starts 22 cm and 5° off; relocalized, every frame is within centimetres.
+    assert!(get("reloc.t_err_cm.p95") < 3.0 && get("reloc.r_err_deg.p95") < 1.5, "{metrics:#}");
+    assert_eq!(get("reloc.success"), 1.0);
+    for key in ["reloc.coarse.t_err_cm.median", "reloc.refine_ms.p95", "reloc.coarse_ms.mean"] {
+        get(key);
     }
 }

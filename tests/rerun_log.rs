@@ -60,6 +60,8 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
         "/world/map/instances",
         "/world/graph/nodes",
         "/world/graph/edges",
+        // The revisit's frames: their recorded pose, beside the coarse and refined ones when they have them.
+        "/world/reloc/true",
     ] {
         assert!(text.lines().any(|l| l.contains(entity)), "entity {entity} not in the recording");
     }

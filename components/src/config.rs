@@ -242,7 +242,7 @@ impl Default for RelocConfig {
     fn default() -> Self {
         Self {
             localizer: LocalizerKind::Retrieval,
-            top_k: 3,
+            top_k: 8,
             iterations: 200,
             silhouette: 0.98,
             lambda_depth: 0.5,

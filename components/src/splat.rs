@@ -451,7 +451,12 @@ pub trait SplatBackend: Send + Sync {
 
     /// The camera-pose gradient alone (`SplatGrads::v_pose`), for refining a pose against a frozen map. A
     /// backend should skip the per-Gaussian gradients; the default computes them and keeps only the pose's.
-    fn backward_pose(&self, scene: &SplatScene, rendered: &Rendered, v_images: &ImageGrads) -> Result<[f32; 6], SplatError> {
+    fn backward_pose(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<[f32; 6], SplatError> {
         Ok(self.backward(scene, rendered, v_images)?.v_pose)
     }
 

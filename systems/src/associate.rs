@@ -11,15 +11,15 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{RenderFailures, SplatRenderer};
+use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::OfInstance;
 use dgsg_components::instance::{
     DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations, ViewObservation, VoxelCount,
 };
+use dgsg_components::keyframe::ViewKey;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::voxel::{CANDIDATE_SLOTS, FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local};
-use dgsg_components::frame::FeedStatus;
-use dgsg_components::keyframe::ViewKey;
 use dgsg_components::{Config, CurrentFrame, Observation};
 use glam::IVec3;
 use rayon::prelude::*;

@@ -35,7 +35,9 @@ impl Plugin for MappingPlugin {
         });
         // Association, then the merges it found, before Densify links new Gaussians to instances.
         engine.add_default_system_with("associate", Stage::Associate, || {
-            (crate::associate::associate_observations, crate::associate::merge_instances).chain().run_if(crate::frame_posed)
+            (crate::associate::associate_observations, crate::associate::merge_instances)
+                .chain()
+                .run_if(crate::frame_posed)
         });
         engine.add_default_system_with("densify", Stage::Densify, || {
             crate::densify::densify_new_voxels.run_if(crate::frame_posed)

@@ -74,10 +74,7 @@ fn reference(
     for y in 1..h.saturating_sub(1) {
         for x in 1..w.saturating_sub(1) {
             let i = y * w + x;
-            grad[i] = [
-                0.5 * (grey_image[i + 1] - grey_image[i - 1]),
-                0.5 * (grey_image[i + w] - grey_image[i - w]),
-            ];
+            grad[i] = [0.5 * (grey_image[i + 1] - grey_image[i - 1]), 0.5 * (grey_image[i + w] - grey_image[i - w])];
             let (Some(p), Some(l), Some(r), Some(u), Some(d)) =
                 (point(x, y), point(x - 1, y), point(x + 1, y), point(x, y - 1), point(x, y + 1))
             else {
@@ -135,7 +132,8 @@ pub fn align_to_map(
             };
             pose = orthonormal(step * pose);
             last = Some(DenseAlignment { world_from_camera: pose, pairs });
-            let moved = Vec3::from(step.translation).length() + 2.0 * Quat::from_mat3a(&step.matrix3).angle_between(Quat::IDENTITY);
+            let moved = Vec3::from(step.translation).length()
+                + 2.0 * Quat::from_mat3a(&step.matrix3).angle_between(Quat::IDENTITY);
             // Below 0.1 mm (and the equivalent rotation at 2 m) the round has converged.
             if moved < 1e-4 {
                 break;

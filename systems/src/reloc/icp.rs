@@ -68,7 +68,8 @@ pub fn cloud_from_grid(
     for y in (1..h.saturating_sub(1)).step_by(step as usize) {
         for x in (1..w.saturating_sub(1)).step_by(step as usize) {
             let Some(p) = point(x, y) else { continue };
-            let (Some(l), Some(r), Some(u), Some(d)) = (point(x - 1, y), point(x + 1, y), point(x, y - 1), point(x, y + 1))
+            let (Some(l), Some(r), Some(u), Some(d)) =
+                (point(x - 1, y), point(x + 1, y), point(x, y - 1), point(x, y + 1))
             else {
                 continue;
             };
@@ -201,12 +202,13 @@ pub fn align(source: &Cloud, target: &Cloud, start: Affine3A, schedule: &[IcpLev
             symmetrize(&mut a);
             conditioning = conditioning_of(&a, mean_depth);
             let neg_b = b.map(|v| -v);
-            let Some(x) = solve_spd(&a, &neg_b) else { return None };
+            let x = solve_spd(&a, &neg_b)?;
             // x = (t, ω) in world axes, applied on the left: p ← exp(ω) p + t.
             let rotation = Quat::from_scaled_axis(Vec3::new(x[3] as f32, x[4] as f32, x[5] as f32));
             let step = Affine3A::from_rotation_translation(rotation, Vec3::new(x[0] as f32, x[1] as f32, x[2] as f32));
             pose = step * pose;
-            let moved = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt() + mean_depth * (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
+            let moved = (x[0] * x[0] + x[1] * x[1] + x[2] * x[2]).sqrt()
+                + mean_depth * (x[3] * x[3] + x[4] * x[4] + x[5] * x[5]).sqrt();
             // Below 0.1 mm of motion at the scene's depth the level has converged.
             if moved < 1e-4 {
                 break;
@@ -229,17 +231,21 @@ pub fn align(source: &Cloud, target: &Cloud, start: Affine3A, schedule: &[IcpLev
     let fitness = inliers as f32 / source.len() as f32;
     let rmse = if inliers > 0 { (sum2 / inliers as f64).sqrt() as f32 } else { f32::INFINITY };
     let (_, rotation, translation) = pose.to_scale_rotation_translation();
-    Some(Alignment { world_from_camera: Affine3A::from_rotation_translation(rotation.normalize(), translation), fitness, rmse, conditioning })
+    Some(Alignment {
+        world_from_camera: Affine3A::from_rotation_translation(rotation.normalize(), translation),
+        fitness,
+        rmse,
+        conditioning,
+    })
 }
 
 /// λ_min / λ_max of the normal equations with the rotation block scaled to metres at `depth`.
 fn conditioning_of(a: &Mat6, depth: f64) -> f64 {
     let mut scaled = *a;
-    for i in 0..6 {
-        for k in 0..6 {
-            let si = if i < 3 { 1.0 } else { 1.0 / depth };
-            let sk = if k < 3 { 1.0 } else { 1.0 / depth };
-            scaled[i][k] *= si * sk;
+    let scale = |i: usize| if i < 3 { 1.0 } else { 1.0 / depth };
+    for (i, row) in scaled.iter_mut().enumerate() {
+        for (k, v) in row.iter_mut().enumerate() {
+            *v *= scale(i) * scale(k);
         }
     }
     let e = symmetric_eigenvalues(&scaled);

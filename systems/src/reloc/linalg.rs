@@ -1,4 +1,6 @@
 //! The small dense linear algebra the pose solvers need: 6×6 symmetric systems and their eigenvalues, in f64.
+// Index loops over matrix entries read as the formulas they implement.
+#![allow(clippy::needless_range_loop)]
 
 /// A symmetric 6×6 matrix, row-major.
 pub type Mat6 = [[f64; 6]; 6];
@@ -15,7 +17,7 @@ pub fn solve_spd(a: &Mat6, b: &[f64; 6]) -> Option<[f64; 6]> {
             }
             if i == j {
                 // Relative to the diagonal's scale: a pivot this small has lost every digit to cancellation.
-                if !(sum > 1e-12 * a[i][i].abs().max(1e-300)) {
+                if sum.is_nan() || sum <= 1e-12 * a[i][i].abs().max(1e-300) {
                     return None;
                 }
                 l[i][i] = sum.sqrt();
@@ -48,7 +50,10 @@ pub fn solve_spd(a: &Mat6, b: &[f64; 6]) -> Option<[f64; 6]> {
 pub fn symmetric_eigenvalues(a: &Mat6) -> [f64; 6] {
     let mut m = *a;
     for _sweep in 0..50 {
-        let off: f64 = (0..6).flat_map(|i| (0..6).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| m[i][j] * m[i][j]).sum();
+        let off: f64 = (0..6)
+            .flat_map(|i| (0..6).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| m[i][j] * m[i][j])
+            .sum();
         let diag: f64 = (0..6).map(|i| m[i][i] * m[i][i]).sum();
         if off <= 1e-24 * diag.max(1e-300) {
             break;

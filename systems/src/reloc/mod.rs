@@ -91,6 +91,9 @@ pub fn relocalize_frame(
         if attempts[0] == PoseOrigin::Tracking || !configured_is_retrieval {
             attempts.push(PoseOrigin::Fallback);
         }
+        // Not the odometry as a last resort: on the office its first pose refined into a wrong minimum that
+        // passed the failure test, and tracking carried 6 cm errors into 37 integrated frames; a lost frame
+        // costs less than a wrong one.
     }
     let renderer = renderer.0.as_ref();
     for origin in attempts {
@@ -141,7 +144,12 @@ pub fn relocalize_frame(
             reloc.last = Some((pose, frame.odometry_world_from_camera));
         }
         None => {
-            tracing::debug!("frame {}: lost (loss {:.3}, mask share {:.2})", frame.index, record.loss, record.mask_share);
+            tracing::debug!(
+                "frame {}: lost (loss {:.3}, mask share {:.2})",
+                frame.index,
+                record.loss,
+                record.mask_share
+            );
             // Never integrated with a wrong pose: without one the update stages skip the frame.
             frame.world_from_camera = None;
             reloc.last = None;

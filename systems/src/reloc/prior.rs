@@ -13,9 +13,11 @@ impl CoarseLocalizer for PriorLocalizer {
 
     fn localize(&mut self, request: &LocalizeRequest) -> Result<Option<CoarsePose>, LocalizeError> {
         let frame = request.frame;
-        Ok(frame
-            .odometry_world_from_camera
-            .or(frame.world_from_camera)
-            .map(|world_from_camera| CoarsePose { world_from_camera, fitness: 1.0, views: Vec::new(), alternatives: Vec::new() }))
+        Ok(frame.odometry_world_from_camera.or(frame.world_from_camera).map(|world_from_camera| CoarsePose {
+            world_from_camera,
+            fitness: 1.0,
+            views: Vec::new(),
+            alternatives: Vec::new(),
+        }))
     }
 }

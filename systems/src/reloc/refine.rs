@@ -90,12 +90,17 @@ impl Level {
         let mut depth = Vec::with_capacity(hw * hh);
         for y in 0..hh {
             for x in 0..hw {
-                let at = [(2 * y) * w + 2 * x, (2 * y) * w + 2 * x + 1, (2 * y + 1) * w + 2 * x, (2 * y + 1) * w + 2 * x + 1];
+                let at = [
+                    (2 * y) * w + 2 * x,
+                    (2 * y) * w + 2 * x + 1,
+                    (2 * y + 1) * w + 2 * x,
+                    (2 * y + 1) * w + 2 * x + 1,
+                ];
                 let mut c = [0.0f32; 3];
                 let (mut d, mut n) = (0.0f32, 0u32);
                 for i in at {
-                    for ch in 0..3 {
-                        c[ch] += 0.25 * self.color[i][ch];
+                    for (sum, v) in c.iter_mut().zip(self.color[i]) {
+                        *sum += 0.25 * v;
                     }
                     if self.depth[i] > 0.0 {
                         d += self.depth[i];
@@ -177,8 +182,8 @@ pub fn masked_loss(
         }
         pixels += 1;
         let mut term = settings.lambda_depth * dd.abs();
-        for ch in 0..3 {
-            let dc = rendered_color[i][ch] - level.color[i][ch];
+        for (ch, (rendered, observed)) in rendered_color[i].iter().zip(level.color[i]).enumerate() {
+            let dc = rendered - observed;
             term += dc.abs();
             grads.v_color[i][ch] = sign(dc);
         }
@@ -209,7 +214,12 @@ fn sign(x: f32) -> f32 {
 /// The rows of the scene that can appear in the frame for poses near `world_from_camera`: in front of the
 /// camera and inside the field of view widened by `margin` (a fraction of its half-tangent) plus three
 /// standard deviations. Rendering only these keeps each iteration's cost at what the camera sees.
-pub fn rows_in_view(scene: &SplatScene, intrinsics: &Intrinsics, world_from_camera: &Affine3A, margin: f32) -> Vec<u32> {
+pub fn rows_in_view(
+    scene: &SplatScene,
+    intrinsics: &Intrinsics,
+    world_from_camera: &Affine3A,
+    margin: f32,
+) -> Vec<u32> {
     let camera_from_world = world_from_camera.inverse();
     let k = intrinsics;
     let tan = [
@@ -373,7 +383,13 @@ pub fn align_to_rendered_depth(
     let mut pose = start;
     // The map is rendered with the frame's focal length over twice its width and height: from a pose that is
     // off by 10°, what the frame sees lies partly outside the frame's own field of view.
-    let wide = Intrinsics { width: 2 * k.width, height: 2 * k.height, cx: k.cx + 0.5 * k.width as f32, cy: k.cy + 0.5 * k.height as f32, ..k };
+    let wide = Intrinsics {
+        width: 2 * k.width,
+        height: 2 * k.height,
+        cx: k.cx + 0.5 * k.width as f32,
+        cy: k.cy + 0.5 * k.height as f32,
+        ..k
+    };
     let _ = subset;
     for _ in 0..rounds {
         let camera = SplatCamera { intrinsics: wide, world_from_camera: pose };
@@ -391,7 +407,7 @@ pub fn align_to_rendered_depth(
         if found.conditioning < super::retrieval::MIN_CONDITIONING || found.fitness < super::retrieval::MIN_FITNESS {
             break;
         }
-        let moved = Vec3A::from(found.world_from_camera.translation - pose.translation).length();
+        let moved = (found.world_from_camera.translation - pose.translation).length();
         pose = found.world_from_camera;
         // Under a millimetre the next render would give the same target.
         if moved < 1e-3 {

@@ -194,15 +194,13 @@ impl RetrievalLocalizer {
                 continue;
             };
             let rgb = decoded.to_rgb8();
-            let color = ColorImage {
-                width: rgb.width(),
-                height: rgb.height(),
-                pixels: rgb.pixels().map(|p| p.0).collect(),
-            };
+            let color =
+                ColorImage { width: rgb.width(), height: rgb.height(), pixels: rgb.pixels().map(|p| p.0).collect() };
             let descriptor = descriptor(&color, &view.depth);
             let grey = color.pixels.iter().map(|&c| grey_level(c)).collect();
-            let cloud = icp::cloud_from_grid(&view.depth, &view.intrinsics, |x, y| archived_pixel(view, x, y), 1, MAX_DEPTH)
-                .transformed(&view.world_from_camera);
+            let cloud =
+                icp::cloud_from_grid(&view.depth, &view.intrinsics, |x, y| archived_pixel(view, x, y), 1, MAX_DEPTH)
+                    .transformed(&view.world_from_camera);
             self.cache.insert(
                 *key,
                 CachedView {
@@ -323,7 +321,8 @@ impl CoarseLocalizer for RetrievalLocalizer {
             if found.conditioning < MIN_CONDITIONING || found.fitness < MIN_FITNESS {
                 continue;
             }
-            let score = found.fitness * self.photometric_agreement(request.frame, &found.world_from_camera, &candidates);
+            let score =
+                found.fitness * self.photometric_agreement(request.frame, &found.world_from_camera, &candidates);
             if score < MIN_SCORE {
                 continue;
             }

@@ -333,7 +333,11 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
 
 /// The camera-pose gradient alone of [`forward`]'s images: equal to [`backward`]'s `v_pose`, without the
 /// per-Gaussian gradients (pose refinement against a frozen map).
-pub fn backward_pose(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<[f32; 6], SplatError> {
+pub fn backward_pose(
+    params: &GaussianParams,
+    saved: &CpuForward,
+    v_images: &ImageGrads,
+) -> Result<[f32; 6], SplatError> {
     let isect_grads = isect_backward(params, saved, v_images)?;
     let lookup = IsectLookup {
         rank_of_compact: &saved.rank_of_compact,
@@ -341,8 +345,13 @@ pub fn backward_pose(params: &GaussianParams, saved: &CpuForward, v_images: &Ima
         sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
         isect_grads: &isect_grads,
     };
-    let camera_grad =
-        project_backward::project_backward_pose(params, &saved.model, &saved.options.settings, &saved.projected, &lookup);
+    let camera_grad = project_backward::project_backward_pose(
+        params,
+        &saved.model,
+        &saved.options.settings,
+        &saved.projected,
+        &lookup,
+    );
     workspace::give_isect_grads(isect_grads);
     Ok(camera::pose_gradient(&camera_grad, &saved.model))
 }
