@@ -35,7 +35,11 @@ fn record(path: &Path, config: dgsg_components::Config) {
 fn saved_recording_verifies_and_holds_the_frame_entities() {
     let dir = tempfile::tempdir().unwrap();
     let rrd = dir.path().join("nested/run.rrd");
-    record(&rrd, fixture_config());
+    // The map (and the rendered view) every other frame, so that it is logged at mapping frames: the fixture's
+    // revisit frames are not relocalizable (its colours are not the map's), so they have no pose to render at.
+    let mut config = fixture_config();
+    config.log.map_every = 2;
+    record(&rrd, config);
     assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
 
     let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);

@@ -202,7 +202,16 @@ pub fn align(source: &Cloud, target: &Cloud, start: Affine3A, schedule: &[IcpLev
             symmetrize(&mut a);
             conditioning = conditioning_of(&a, mean_depth);
             let neg_b = b.map(|v| -v);
-            let x = solve_spd(&a, &neg_b)?;
+            // A little Levenberg damping: at a coarse level the pairs inside the distance may all lie on one
+            // surface (the floor, before the walls come within reach), and the directions they leave free
+            // should stay put rather than make the step fail. 1e-6 of the largest diagonal entry does not
+            // bias a well-posed step.
+            let damping = 1e-6 * (0..6).map(|i| a[i][i]).fold(0.0f64, f64::max);
+            let mut damped = a;
+            for (i, row) in damped.iter_mut().enumerate() {
+                row[i] += damping;
+            }
+            let x = solve_spd(&damped, &neg_b)?;
             // x = (t, ω) in world axes, applied on the left: p ← exp(ω) p + t.
             let rotation = Quat::from_scaled_axis(Vec3::new(x[3] as f32, x[4] as f32, x[5] as f32));
             let step = Affine3A::from_rotation_translation(rotation, Vec3::new(x[0] as f32, x[1] as f32, x[2] as f32));
