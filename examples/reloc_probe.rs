@@ -1,0 +1,107 @@
+//! Pose refinement probe: maps a recording's first session once, then refines revisit frames from their
+//! recorded poses moved by CM centimetres and DEG degrees, for each of several `[reloc]` variants, and prints
+//! the errors and the time per frame. The figures of docs/BENCHMARKS.md ("Relocalization") come from it.
+//!
+//! ```sh
+//! cargo build --release --example reloc_probe
+//! VARIANTS="base;geo=0;geo=0,lv=1,pat=0" CM=20 DEG=10 FRAMES=0,15,30,45 \
+//!     target/release/examples/reloc_probe ~/.cache/dgsg/scenarios/living_room-<hash>
+//! ```
+//! Variant keys: lr (both rates), lrt, lrr, it (iterations), lv (pyramid levels), pat (early-stop patience,
+//! 0 off), tol, out (outlier factor), ld (λ9), geo (dense-alignment rounds, 0 = the paper's refinement alone).
+//! NEAR=1 starts as tracking does (no wide ICP).
+use dgsg::engine::Engine;
+use dgsg::metrics::pose_error;
+use dgsg::sources::SourceItem;
+use dgsg_components::backend::SplatRenderer;
+use dgsg_components::scene::SplatScene;
+use dgsg_components::{Config, Frame};
+use dgsg_systems::reloc::refine::{self, RefineSettings};
+use glam::{Affine3A, Quat, Vec3};
+
+fn perturbed(pose: &Affine3A, cm: f32, deg: f32, k: usize) -> Affine3A {
+    let dirs = [Vec3::new(0.6, -0.48, 0.64), Vec3::new(-0.7, 0.1, 0.3), Vec3::new(0.2, 0.9, -0.4)];
+    let axes = [Vec3::new(-0.3, 0.8, 0.52), Vec3::new(0.9, 0.1, -0.2), Vec3::new(0.1, -0.3, 0.95)];
+    let direction = dirs[k % 3].normalize();
+    let axis = axes[k % 3].normalize();
+    let rotation = Quat::from_axis_angle(axis, deg.to_radians());
+    Affine3A::from_translation(direction * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
+}
+
+fn main() {
+    let Some(seq) = std::env::args().nth(1).map(std::path::PathBuf::from) else {
+        eprintln!("usage: reloc_probe <dgsg sequence folder with a revisit session>");
+        std::process::exit(2);
+    };
+    let mut config = Config::default();
+    config.source.sessions = vec!["mapping".into()];
+    let mut engine = Engine::new(config.clone());
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let t = std::time::Instant::now();
+    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    eprintln!("mapped in {:.1}s", t.elapsed().as_secs_f64());
+    let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
+    let mut revisit = sessions.into_iter().nth(1).unwrap();
+    let mut frames: Vec<Frame> = Vec::new();
+    while let Some(item) = revisit.source.next_item() {
+        if let SourceItem::Frame(f) = item.unwrap() {
+            frames.push(*f);
+        }
+    }
+    let scene = engine.world.resource::<SplatScene>();
+    let renderer = engine.world.resource::<SplatRenderer>();
+    let base = RefineSettings::from(&Config::default().reloc);
+    let raster = Config::default().raster;
+    let variants: Vec<(String, RefineSettings)> = std::env::var("VARIANTS")
+        .unwrap_or("base".into())
+        .split(';')
+        .map(|v| {
+            let mut s = base;
+            for kv in v.split(',').filter(|x| x.contains('=')) {
+                let (k, val) = kv.split_once('=').unwrap();
+                let f: f32 = val.parse().unwrap();
+                match k {
+                    "lr" => {
+                        s.lr_translation = f;
+                        s.lr_rotation = f;
+                    }
+                    "lrt" => s.lr_translation = f,
+                    "lrr" => s.lr_rotation = f,
+                    "it" => s.iterations = f as u32,
+                    "lv" => s.pyramid_levels = f as u32,
+                    "pat" => s.early_stop_patience = f as u32,
+                    "tol" => s.early_stop_tolerance = f,
+                    "out" => s.outlier_factor = f,
+                    "ld" => s.lambda_depth = f,
+                    "geo" => s.geometric_rounds = f as u32,
+                    _ => panic!("{k}"),
+                }
+            }
+            (v.to_string(), s)
+        })
+        .collect();
+    let cm: f32 = std::env::var("CM").map(|v| v.parse().unwrap()).unwrap_or(20.0);
+    let deg: f32 = std::env::var("DEG").map(|v| v.parse().unwrap()).unwrap_or(10.0);
+    let which: Vec<usize> =
+        std::env::var("FRAMES").unwrap_or("0,15,30,45".into()).split(',').map(|x| x.parse().unwrap()).collect();
+    for (name, s) in &variants {
+        let mut errs = Vec::new();
+        let t = std::time::Instant::now();
+        let mut its = 0;
+        for (k, &i) in which.iter().enumerate() {
+            let frame = &frames[i.min(frames.len() - 1)];
+            let truth = frame.world_from_camera.unwrap();
+            let start = perturbed(&truth, cm, deg, k);
+            let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, 0.35);
+            let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, s.pyramid_levels);
+            let far = std::env::var_os("NEAR").is_none();
+            let r =
+                refine::refine_pose(renderer.0.as_ref(), scene, Some(&rows), &levels, start, far, s, &raster).unwrap();
+            its += r.iterations;
+            errs.push(pose_error(&r.world_from_camera, &truth));
+        }
+        let dt = t.elapsed().as_secs_f64() / which.len() as f64;
+        let e: Vec<String> = errs.iter().map(|(t, r)| format!("{t:.2}cm/{r:.2}°")).collect();
+        println!("{name:40} {:.0} ms/frame {:.0} it  {}", dt * 1e3, its as f64 / which.len() as f64, e.join(" "));
+    }
+}
