@@ -292,9 +292,7 @@ pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
 /// A pose's error against the truth: translation in centimetres, rotation in degrees.
 pub fn pose_error(estimate: &glam::Affine3A, truth: &glam::Affine3A) -> (f64, f64) {
     let t = glam::Vec3::from(estimate.translation - truth.translation).length() as f64 * 100.0;
-    let qa = glam::Quat::from_mat3a(&estimate.matrix3).normalize();
-    let qb = glam::Quat::from_mat3a(&truth.matrix3).normalize();
-    (t, (qa.angle_between(qb) as f64).to_degrees())
+    (t, (dgsg_systems::reloc::rotation_angle(estimate, truth) as f64).to_degrees())
 }
 
 /// Revisit frames with a refined pose under both (cm, degrees) count as relocalized (the usual 5 cm / 5°).

@@ -55,9 +55,8 @@ fn refine_from(engine: &Engine, frame: &Frame, start: Affine3A) -> refine::Refin
     let settings = RefineSettings::from(&config.reloc);
     let scene = engine.world.resource::<SplatScene>();
     let renderer = engine.world.resource::<SplatRenderer>();
-    let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, 0.35);
     let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
-    refine::refine_pose(renderer.0.as_ref(), scene, Some(&rows), &levels, start, true, &settings, &config.raster)
+    dgsg_systems::reloc::refine_from(renderer.0.as_ref(), scene, &levels, start, true, &settings, &config.raster)
         .unwrap()
 }
 

@@ -32,8 +32,6 @@ const HUBER_PHOTOMETRIC: f64 = 0.05;
 /// weight of 0.04, 1 cm and 0.25° with 10, from starts 3 cm and 1.5° off); its colours were optimized
 /// against the mapping views and fix the pose to millimetres. Geometry still holds textureless regions.
 const PHOTOMETRIC_WEIGHT: f64 = 10.0;
-/// Rendered depth counts where the accumulated alpha exceeds this (see `refine::align_to_rendered_depth`).
-const ALPHA_MIN: f32 = 0.5;
 
 /// The map rendered at a reference pose, as the alignment reads it.
 struct Reference {
@@ -43,10 +41,6 @@ struct Reference {
     normal: Vec<Vec3>,
     grey: Vec<f32>,
     grad: Vec<[f32; 2]>,
-}
-
-fn grey(c: [f32; 3]) -> f32 {
-    0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
 }
 
 fn reference(
@@ -60,15 +54,14 @@ fn reference(
     let camera = SplatCamera { intrinsics, world_from_camera };
     let images = renderer.render(scene, subset, &camera, &raster.options())?.images;
     let (w, h) = (intrinsics.width as usize, intrinsics.height as usize);
-    let depth: Vec<f32> =
-        images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > ALPHA_MIN { d / a } else { 0.0 }).collect();
+    let depth = super::depth_over_alpha(&images);
     let point = |x: usize, y: usize| -> Option<Vec3> {
         let d = depth[y * w + x];
         (d > 0.0).then(|| world_from_camera.transform_point3(intrinsics.unproject(x as f32 + 0.5, y as f32 + 0.5, d)))
     };
     let mut vertex = vec![None; w * h];
     let mut normal = vec![Vec3::ZERO; w * h];
-    let grey_image: Vec<f32> = images.color.iter().map(|&c| grey(c)).collect();
+    let grey_image: Vec<f32> = images.color.iter().map(|&c| super::luma(c)).collect();
     let mut grad = vec![[0.0f32; 2]; w * h];
     let eye = Vec3::from(world_from_camera.translation);
     for y in 1..h.saturating_sub(1) {
@@ -116,7 +109,7 @@ pub fn align_to_map(
 ) -> Result<Option<DenseAlignment>, SplatError> {
     let k = level.intrinsics;
     let (w, h) = (k.width as usize, k.height as usize);
-    let frame_grey: Vec<f32> = level.color.iter().map(|&c| grey(c)).collect();
+    let frame_grey: Vec<f32> = level.color.iter().map(|&c| super::luma(c)).collect();
     // The frame's points in its camera frame, every pixel with depth.
     let points: Vec<(usize, Vec3)> = (0..w * h)
         .filter(|&i| level.depth[i] > 0.0)
@@ -130,7 +123,7 @@ pub fn align_to_map(
             let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose) else {
                 return Ok(last);
             };
-            pose = orthonormal(step * pose);
+            pose = super::rigid(step * pose);
             last = Some(DenseAlignment { world_from_camera: pose, pairs });
             let moved = Vec3::from(step.translation).length()
                 + 2.0 * Quat::from_mat3a(&step.matrix3).angle_between(Quat::IDENTITY);
@@ -141,11 +134,6 @@ pub fn align_to_map(
         }
     }
     Ok(last)
-}
-
-fn orthonormal(pose: Affine3A) -> Affine3A {
-    let (_, rotation, translation) = pose.to_scale_rotation_translation();
-    Affine3A::from_rotation_translation(rotation.normalize(), translation)
 }
 
 /// One Gauss–Newton step: the left increment in world axes and the number of pairs.

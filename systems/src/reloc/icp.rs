@@ -170,7 +170,7 @@ pub fn align(source: &Cloud, target: &Cloud, start: Affine3A, schedule: &[IcpLev
     if source.len() < 6 || target.len() < 6 || schedule.is_empty() {
         return None;
     }
-    let mean_depth = (source.points.iter().map(|p| p.length()).sum::<f32>() / source.len() as f32).max(0.1) as f64;
+    let mean_depth = mean_depth(source);
     let mut pose = start;
     let mut conditioning = 0.0;
     for level in schedule {
@@ -239,17 +239,16 @@ pub fn align(source: &Cloud, target: &Cloud, start: Affine3A, schedule: &[IcpLev
     }
     let fitness = inliers as f32 / source.len() as f32;
     let rmse = if inliers > 0 { (sum2 / inliers as f64).sqrt() as f32 } else { f32::INFINITY };
-    let (_, rotation, translation) = pose.to_scale_rotation_translation();
-    Some(Alignment {
-        world_from_camera: Affine3A::from_rotation_translation(rotation.normalize(), translation),
-        fitness,
-        rmse,
-        conditioning,
-    })
+    Some(Alignment { world_from_camera: super::rigid(pose), fitness, rmse, conditioning })
+}
+
+/// Mean distance of a camera-frame cloud's points from the camera (at least 10 cm), metres.
+pub fn mean_depth(cloud: &Cloud) -> f64 {
+    (cloud.points.iter().map(|p| p.length()).sum::<f32>() / cloud.len().max(1) as f32).max(0.1) as f64
 }
 
 /// λ_min / λ_max of the normal equations with the rotation block scaled to metres at `depth`.
-fn conditioning_of(a: &Mat6, depth: f64) -> f64 {
+pub fn conditioning_of(a: &Mat6, depth: f64) -> f64 {
     let mut scaled = *a;
     let scale = |i: usize| if i < 3 { 1.0 } else { 1.0 / depth };
     for (i, row) in scaled.iter_mut().enumerate() {

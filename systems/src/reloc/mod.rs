@@ -33,6 +33,43 @@ use glam::Affine3A;
 use refine::{RefineSettings, Refined};
 use retrieval::RetrievalLocalizer;
 
+/// Depth beyond which neither a frame's, a view's nor a render's depth is used: far readings are the noisiest.
+pub const MAX_DEPTH: f32 = 8.0;
+
+/// Rendered depth counts where the accumulated alpha exceeds this: the depth is divided by alpha, and at
+/// lower alpha it is mostly the background's zero.
+pub const RENDERED_ALPHA_MIN: f32 = 0.5;
+
+/// Rec. 601 luma of a colour in [0, 1].
+#[inline]
+pub fn luma([r, g, b]: [f32; 3]) -> f32 {
+    0.299 * r + 0.587 * g + 0.114 * b
+}
+
+/// Luma in [0, 1] of an 8-bit colour.
+#[inline]
+pub fn luma_u8(c: [u8; 3]) -> f32 {
+    luma(c.map(|v| v as f32 / 255.0))
+}
+
+/// A render's depth divided by its alpha where alpha exceeds [`RENDERED_ALPHA_MIN`], 0 elsewhere.
+pub fn depth_over_alpha(images: &dgsg_components::splat::RenderOutput) -> Vec<f32> {
+    images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > RENDERED_ALPHA_MIN { d / a } else { 0.0 }).collect()
+}
+
+/// The pose with its rotation re-orthonormalized, so that products of many updates stay rigid.
+pub fn rigid(pose: Affine3A) -> Affine3A {
+    let (_, rotation, translation) = pose.to_scale_rotation_translation();
+    Affine3A::from_rotation_translation(rotation.normalize(), translation)
+}
+
+/// The angle of the rotation between two poses, radians.
+pub fn rotation_angle(a: &Affine3A, b: &Affine3A) -> f32 {
+    let qa = glam::Quat::from_mat3a(&a.matrix3).normalize();
+    let qb = glam::Quat::from_mat3a(&b.matrix3).normalize();
+    qa.angle_between(qb)
+}
+
 /// The built-in retrieval localizer: the default coarse localizer, and the fallback of every other.
 #[derive(Resource)]
 pub struct RetrievalFallback(pub RetrievalLocalizer);
@@ -40,6 +77,9 @@ pub struct RetrievalFallback(pub RetrievalLocalizer);
 /// The field of view is widened by this share of its half-tangent when choosing the Gaussians to render:
 /// 10° of rotation is a sixth of a 60° field, and a pose refined from a coarse start moves that much at most.
 const VIEW_MARGIN: f32 = 0.35;
+
+/// The pyramid level (1/4 resolution) at which a localizer's alternatives are compared: one cheap render each.
+const CHOICE_LEVEL: u32 = 2;
 
 /// Whether a refinement's result passes the failure test of `[reloc]`.
 pub fn refined_ok(refined: &Refined, config: &RelocConfig) -> bool {
@@ -67,6 +107,12 @@ pub fn relocalize_frame(
         reloc.last_session = Some(session);
     }
     let settings = RefineSettings::from(&config.reloc);
+    // The frame's pyramid, made once for every attempt: the refinement's levels, and the 1/4-resolution level
+    // at which a localizer's alternatives are compared.
+    let levels =
+        refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels.max(CHOICE_LEVEL + 1));
+    let refinement_levels = &levels[..(settings.pyramid_levels as usize).min(levels.len())];
+    let choice_level = &levels[(CHOICE_LEVEL as usize).min(levels.len() - 1)];
     let mut configured = configured;
     let mut record = RelocRecord {
         session,
@@ -107,7 +153,7 @@ pub fn relocalize_frame(
                     _ => &mut fallback.0,
                 };
                 match localizer.localize(&request) {
-                    Ok(found) => found.map(|c| most_consistent(renderer, &scene, frame, &c, &settings, &config)),
+                    Ok(found) => found.map(|c| most_consistent(renderer, &scene, choice_level, &c, &settings, &config)),
                     Err(e) => {
                         tracing::warn!("frame {}: localizer {} failed: {e}", frame.index, localizer.name());
                         None
@@ -123,7 +169,7 @@ pub fn relocalize_frame(
         }
         let t1 = Instant::now();
         let far = origin != PoseOrigin::Tracking;
-        let refined = refine_from(renderer, &scene, frame, start, far, &settings, &config);
+        let refined = refine_from(renderer, &scene, refinement_levels, start, far, &settings, &config.raster);
         record.refine_s += t1.elapsed().as_secs_f64();
         match refined {
             Ok(refined) => {
@@ -163,7 +209,7 @@ pub fn relocalize_frame(
 fn most_consistent(
     renderer: &dyn SplatBackend,
     scene: &SplatScene,
-    frame: &Frame,
+    coarsest: &refine::Level,
     coarse: &dgsg_components::reloc::CoarsePose,
     settings: &RefineSettings,
     config: &Config,
@@ -171,8 +217,6 @@ fn most_consistent(
     if coarse.alternatives.is_empty() {
         return coarse.world_from_camera;
     }
-    let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, 3);
-    let coarsest = levels.last().expect("one level at least");
     let options = config.raster.options();
     let loss_at = |pose: &Affine3A| -> f32 {
         let camera = dgsg_components::splat::SplatCamera { intrinsics: coarsest.intrinsics, world_from_camera: *pose };
@@ -204,18 +248,20 @@ fn tracked_start(previous: Affine3A, previous_odometry: Option<Affine3A>, frame:
     }
 }
 
-fn refine_from(
+/// Refines `start` against the map over the frame's pyramid `levels` (finest first), rendering only the rows
+/// in view of `start` (widened by [`VIEW_MARGIN`]); `far` for a start from a localizer (see
+/// `refine::refine_pose`).
+pub fn refine_from(
     renderer: &dyn SplatBackend,
     scene: &SplatScene,
-    frame: &Frame,
+    levels: &[refine::Level],
     start: Affine3A,
     far: bool,
     settings: &RefineSettings,
-    config: &Config,
+    raster: &dgsg_components::splat::RasterSettings,
 ) -> Result<Refined, dgsg_components::splat::SplatError> {
-    let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, VIEW_MARGIN);
-    let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
-    refine::refine_pose(renderer, scene, Some(&rows), &levels, start, far, settings, &config.raster)
+    let rows = refine::rows_in_view(scene, &levels[0].intrinsics, &start, VIEW_MARGIN);
+    refine::refine_pose(renderer, scene, Some(&rows), levels, start, far, settings, raster)
 }
 
 /// Whether the frame can fix a pose at all: its geometry constrains every motion (not a plane), or its
@@ -236,10 +282,7 @@ const TEXTURE_STEP: f32 = 4.0;
 
 fn texture_share(frame: &Frame) -> f32 {
     let c = &frame.color;
-    let grey = |x: u32, y: u32| {
-        let [r, g, b] = *c.get(x, y);
-        0.299 * r as f32 + 0.587 * g as f32 + 0.114 * b as f32
-    };
+    let grey = |x: u32, y: u32| 255.0 * luma_u8(*c.get(x, y));
     let (mut textured, mut total) = (0u32, 0u32);
     for y in (0..c.height.saturating_sub(1)).step_by(2) {
         for x in (0..c.width.saturating_sub(1)).step_by(2) {
@@ -257,22 +300,13 @@ fn texture_share(frame: &Frame) -> f32 {
 fn geometric_conditioning(cloud: &icp::Cloud) -> f64 {
     let mut a = [[0.0f64; 6]; 6];
     let mut b = [0.0f64; 6];
-    let mean_depth = (cloud.points.iter().map(|p| p.length()).sum::<f32>() / cloud.len() as f32).max(0.1) as f64;
     for (p, n) in cloud.points.iter().zip(&cloud.normals) {
         let pxn = p.cross(*n);
-        let jac = [
-            n.x as f64,
-            n.y as f64,
-            n.z as f64,
-            pxn.x as f64 / mean_depth,
-            pxn.y as f64 / mean_depth,
-            pxn.z as f64 / mean_depth,
-        ];
+        let jac = [n.x as f64, n.y as f64, n.z as f64, pxn.x as f64, pxn.y as f64, pxn.z as f64];
         linalg::accumulate(&mut a, &mut b, &jac, 0.0, 1.0);
     }
     linalg::symmetrize(&mut a);
-    let e = linalg::symmetric_eigenvalues(&a);
-    if e[5] > 0.0 { (e[0] / e[5]).max(0.0) } else { 0.0 }
+    icp::conditioning_of(&a, icp::mean_depth(cloud))
 }
 
 /// The coarse localizer a configuration names, when it is built in (`prior`); `retrieval` is the

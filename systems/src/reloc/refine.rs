@@ -359,10 +359,6 @@ const FAR_ROUNDS: u32 = 3;
 /// Gauss–Newton steps per render of the dense alignment: it converges in 3–6 from a centimetre.
 const DENSE_ITERATIONS: u32 = 10;
 
-/// Rendered depth counts where the accumulated alpha exceeds this: the depth is divided by alpha, and at
-/// lower alpha it is mostly the background's zero.
-const GEOMETRIC_ALPHA: f32 = 0.5;
-
 /// Beyond the paper: `rounds` of robust point-to-plane ICP of the frame's depth (at `level`) against the
 /// map's depth rendered at the current pose. Geometry converges from tens of centimetres in a few
 /// Gauss–Newton steps where the photometric loss's sign gradients crawl, so the masked refinement that
@@ -379,7 +375,7 @@ pub fn align_to_rendered_depth(
 ) -> Result<Affine3A, SplatError> {
     let k = level.intrinsics;
     let frame_depth = DepthImage { width: k.width, height: k.height, pixels: level.depth.clone() };
-    let source = icp::cloud_from_grid(&frame_depth, &k, |x, y| [x as f32 + 0.5, y as f32 + 0.5], 1, MAX_DEPTH);
+    let source = super::retrieval::camera_cloud(&frame_depth, &k, 1);
     let mut pose = start;
     // The map is rendered with the frame's focal length over twice its width and height: from a pose that is
     // off by 10°, what the frame sees lies partly outside the frame's own field of view.
@@ -394,15 +390,8 @@ pub fn align_to_rendered_depth(
     for _ in 0..rounds {
         let camera = SplatCamera { intrinsics: wide, world_from_camera: pose };
         let images = renderer.render(scene, Subset::All, &camera, &raster.options())?.images;
-        let depth: Vec<f32> = images
-            .depth
-            .iter()
-            .zip(&images.alpha)
-            .map(|(&d, &a)| if a > GEOMETRIC_ALPHA { d / a } else { 0.0 })
-            .collect();
-        let rendered = DepthImage { width: wide.width, height: wide.height, pixels: depth };
-        let target = icp::cloud_from_grid(&rendered, &wide, |x, y| [x as f32 + 0.5, y as f32 + 0.5], 1, MAX_DEPTH)
-            .transformed(&pose);
+        let rendered = DepthImage { width: wide.width, height: wide.height, pixels: super::depth_over_alpha(&images) };
+        let target = super::retrieval::camera_cloud(&rendered, &wide, 1).transformed(&pose);
         let Some(found) = icp::align(&source, &target, pose, &WIDE_SCHEDULE) else { break };
         if found.conditioning < super::retrieval::MIN_CONDITIONING || found.fitness < super::retrieval::MIN_FITNESS {
             break;
@@ -424,9 +413,6 @@ const WIDE_SCHEDULE: [icp::IcpLevel; 4] = [
     icp::IcpLevel { max_distance: 0.10, source_step: 3, iterations: 8 },
     icp::IcpLevel { max_distance: 0.04, source_step: 1, iterations: 8 },
 ];
-
-/// Depth beyond which neither the frame's nor the render's depth is used (as in retrieval).
-const MAX_DEPTH: f32 = 8.0;
 
 /// Iterations per level, coarsest first: each level takes half of what is left (the finest takes the rest).
 fn level_budgets(total: u32, levels: usize) -> Vec<u32> {

@@ -90,7 +90,7 @@ fn normalized(mut v: Vec<f32>) -> Vec<f32> {
 pub fn descriptor(color: &ColorImage, depth: &DepthImage) -> Descriptor {
     let grey = grid_means(color.width, color.height, |x, y| {
         let [r, g, b] = *color.get(x, y);
-        Some((0.299 * r as f32 + 0.587 * g as f32 + 0.114 * b as f32) / 255.0)
+        Some(super::luma_u8([r, g, b]))
     });
     let depth_means = grid_means(depth.width, depth.height, |x, y| {
         let d = *depth.get(x, y);
@@ -151,8 +151,7 @@ impl CachedView {
     }
 }
 
-/// Depth beyond which archived and frame depth is not used: far readings are the noisiest.
-const MAX_DEPTH: f32 = 8.0;
+use super::MAX_DEPTH;
 
 /// Views whose poses are closer than this to an already chosen candidate are not tried as a start: they
 /// would start ICP from the same place.
@@ -197,7 +196,7 @@ impl RetrievalLocalizer {
             let color =
                 ColorImage { width: rgb.width(), height: rgb.height(), pixels: rgb.pixels().map(|p| p.0).collect() };
             let descriptor = descriptor(&color, &view.depth);
-            let grey = color.pixels.iter().map(|&c| grey_level(c)).collect();
+            let grey = color.pixels.iter().map(|&c| super::luma_u8(c)).collect();
             let cloud =
                 icp::cloud_from_grid(&view.depth, &view.intrinsics, |x, y| archived_pixel(view, x, y), 1, MAX_DEPTH)
                     .transformed(&view.world_from_camera);
@@ -232,7 +231,7 @@ impl RetrievalLocalizer {
             let distinct = chosen.iter().all(|(c, _)| {
                 let other = self.cache[c].world_from_camera;
                 let d = Vec3::from(pose.translation - other.translation).length();
-                let angle = rotation_angle(&pose, &other);
+                let angle = super::rotation_angle(&pose, &other);
                 d > DISTINCT_TRANSLATION || angle > DISTINCT_ROTATION_RAD
             });
             if distinct {
@@ -241,10 +240,6 @@ impl RetrievalLocalizer {
         }
         chosen
     }
-}
-
-fn grey_level([r, g, b]: [u8; 3]) -> f32 {
-    (0.299 * r as f32 + 0.587 * g as f32 + 0.114 * b as f32) / 255.0
 }
 
 impl RetrievalLocalizer {
@@ -261,7 +256,7 @@ impl RetrievalLocalizer {
                     continue;
                 }
                 let p = pose.transform_point3(k.unproject(x as f32 + 0.5, y as f32 + 0.5, d));
-                let observed = grey_level(*frame.color.get(x, y));
+                let observed = super::luma_u8(*frame.color.get(x, y));
                 let mut visible = false;
                 let mut matched = false;
                 for (key, _) in candidates {
@@ -281,20 +276,14 @@ impl RetrievalLocalizer {
     }
 }
 
-/// The angle of the rotation between two poses, radians.
-pub fn rotation_angle(a: &Affine3A, b: &Affine3A) -> f32 {
-    let qa = glam::Quat::from_mat3a(&a.matrix3).normalize();
-    let qb = glam::Quat::from_mat3a(&b.matrix3).normalize();
-    qa.angle_between(qb)
-}
-
 /// The frame's depth as a camera-frame cloud, sampled every 4 pixels (80×60 at 320×240: ICP's finest level
 /// needs no more).
 pub fn frame_cloud(frame: &Frame) -> Cloud {
-    frame_cloud_at(&frame.depth, &frame.intrinsics, 4)
+    camera_cloud(&frame.depth, &frame.intrinsics, 4)
 }
 
-fn frame_cloud_at(depth: &DepthImage, intrinsics: &Intrinsics, step: u32) -> Cloud {
+/// A full-resolution depth image as a camera-frame cloud (pixel centres at +0.5), every `step` pixels.
+pub fn camera_cloud(depth: &DepthImage, intrinsics: &Intrinsics, step: u32) -> Cloud {
     icp::cloud_from_grid(depth, intrinsics, |x, y| [x as f32 + 0.5, y as f32 + 0.5], step, MAX_DEPTH)
 }
 
@@ -329,7 +318,7 @@ impl CoarseLocalizer for RetrievalLocalizer {
             // Two starts that converged to the same pose are one answer.
             let same = |a: &icp::Alignment| {
                 Vec3::from(a.world_from_camera.translation - found.world_from_camera.translation).length() < 0.05
-                    && rotation_angle(&a.world_from_camera, &found.world_from_camera) < 0.05
+                    && super::rotation_angle(&a.world_from_camera, &found.world_from_camera) < 0.05
             };
             match found_poses.iter_mut().find(|(a, _)| same(a)) {
                 Some(existing) if existing.1 >= score => {}
