@@ -98,10 +98,11 @@ fn main() {
             let r =
                 refine::refine_pose(renderer.0.as_ref(), scene, Some(&rows), &levels, start, far, s, &raster).unwrap();
             its += r.iterations;
-            errs.push(pose_error(&r.world_from_camera, &truth));
+            let (t, d) = pose_error(&r.world_from_camera, &truth);
+            errs.push((t, d, r.loss / r.contrast.max(1e-6)));
         }
         let dt = t.elapsed().as_secs_f64() / which.len() as f64;
-        let e: Vec<String> = errs.iter().map(|(t, r)| format!("{t:.2}cm/{r:.2}°")).collect();
+        let e: Vec<String> = errs.iter().map(|(t, r, q)| format!("{t:.2}cm/{r:.2}° (rel {q:.2})")).collect();
         println!("{name:40} {:.0} ms/frame {:.0} it  {}", dt * 1e3, its as f64 / which.len() as f64, e.join(" "));
     }
 }

@@ -5,6 +5,7 @@
 //! logging and the `dgsg` command line.
 
 pub mod atomic;
+pub mod dynamic;
 pub use dgsg_systems::engine;
 pub mod failpoint;
 pub mod graph;

@@ -180,16 +180,12 @@ pub struct GraphScores {
     pub role_accuracy: Option<f64>,
 }
 
-/// Each node is matched to the ground-truth object most of its Gaussians inside its box lie on (nearest
-/// point of the session's labelled cloud, within the cloud's 10 cm reach); edges and roles are compared
-/// through that match.
-pub fn graph_scores(
+/// The graph as the world holds it, and each node matched to the ground-truth object most of its Gaussians
+/// inside its box lie on (nearest point of the labelled cloud). Node ids are instance ids.
+pub fn node_objects(
     world: &mut bevy_ecs::world::World,
-    session: &str,
-    scene: &SceneGroundTruth,
     cloud: &GroundTruthCloud,
-) -> anyhow::Result<Option<GraphScores>> {
-    use dgsg_components::graph::Role;
+) -> (crate::graph::GraphDocument, std::collections::HashMap<u32, u32>) {
     let GroundTruthCloud { points, grid } = cloud;
     let mut ids = world.query::<(bevy_ecs::entity::Entity, &InstanceId)>();
     let id_of: std::collections::HashMap<bevy_ecs::entity::Entity, u32> =
@@ -225,6 +221,20 @@ pub fn graph_scores(
             v.into_iter().max_by_key(|&(object, n)| (n, std::cmp::Reverse(object))).map(|(o, _)| (instance, o))
         })
         .collect();
+    (doc, object_of)
+}
+
+/// Each node is matched to the ground-truth object most of its Gaussians inside its box lie on (nearest
+/// point of the session's labelled cloud, within the cloud's 10 cm reach); edges and roles are compared
+/// through that match.
+pub fn graph_scores(
+    world: &mut bevy_ecs::world::World,
+    session: &str,
+    scene: &SceneGroundTruth,
+    cloud: &GroundTruthCloud,
+) -> anyhow::Result<Option<GraphScores>> {
+    use dgsg_components::graph::Role;
+    let (doc, object_of) = node_objects(world, cloud);
     let objects: std::collections::HashMap<u32, &crate::sequence::GtObject> = scene
         .objects
         .iter()
@@ -343,6 +353,72 @@ pub fn relocalization(records: &[dgsg_components::reloc::RelocRecord]) -> Metric
     put(&mut m, "reloc.refine_ms", records.iter().map(|r| r.refine_s * 1e3).collect());
     put(&mut m, "reloc.total_ms", records.iter().map(|r| (r.coarse_s + r.refine_s) * 1e3).collect());
     m
+}
+
+/// `reloc.json`: one entry per revisit frame, in replay order, so that a user can see which frames failed
+/// and why (where the start came from, the loss and mask share the failure test saw, the errors).
+#[derive(serde::Serialize)]
+pub struct RelocDocument {
+    pub format: &'static str,
+    pub frames: Vec<RelocFrameEntry>,
+}
+
+#[derive(serde::Serialize)]
+pub struct RelocFrameEntry {
+    pub session: u32,
+    pub frame: usize,
+    pub origin: Option<dgsg_components::reloc::PoseOrigin>,
+    pub lost: bool,
+    /// Camera-to-world, row-major 3×4 (the rotation's rows, each followed by the translation's entry).
+    pub coarse: Option<[[f32; 4]; 3]>,
+    pub refined: Option<[[f32; 4]; 3]>,
+    /// The last refined pose the failure test refused, and its error.
+    pub refused: Option<[[f32; 4]; 3]>,
+    pub refused_error: Option<(f64, f64)>,
+    /// Errors against the recorded pose, centimetres and degrees (absent without one).
+    pub coarse_error: Option<(f64, f64)>,
+    pub refined_error: Option<(f64, f64)>,
+    /// The kept pose's masked loss (absent when no refinement ran).
+    pub loss: Option<f32>,
+    pub mask_share: f32,
+    /// `loss` over the frame's contrast inside the mask (see `reloc.max_relative_loss`).
+    pub relative_loss: Option<f32>,
+    pub iterations: u32,
+    pub coarse_ms: f64,
+    pub refine_ms: f64,
+}
+
+fn rows_3x4(pose: &glam::Affine3A) -> [[f32; 4]; 3] {
+    let m = glam::Mat4::from(*pose);
+    std::array::from_fn(|r| {
+        let row = m.row(r);
+        [row.x, row.y, row.z, row.w]
+    })
+}
+
+pub fn reloc_document(records: &[dgsg_components::reloc::RelocRecord]) -> RelocDocument {
+    let frames = records
+        .iter()
+        .map(|r| RelocFrameEntry {
+            session: r.session,
+            frame: r.frame,
+            origin: r.origin,
+            lost: r.lost(),
+            coarse: r.coarse.as_ref().map(rows_3x4),
+            refined: r.refined.as_ref().map(rows_3x4),
+            refused: r.refused.as_ref().map(rows_3x4),
+            refused_error: r.refused.as_ref().zip(r.truth.as_ref()).map(|(e, t)| pose_error(e, t)),
+            coarse_error: r.coarse.as_ref().zip(r.truth.as_ref()).map(|(e, t)| pose_error(e, t)),
+            refined_error: r.refined.as_ref().zip(r.truth.as_ref()).map(|(e, t)| pose_error(e, t)),
+            loss: r.loss.is_finite().then_some(r.loss),
+            mask_share: r.mask_share,
+            relative_loss: (r.loss.is_finite() && r.contrast > 0.0).then(|| r.loss / r.contrast),
+            iterations: r.iterations,
+            coarse_ms: r.coarse_s * 1e3,
+            refine_ms: r.refine_s * 1e3,
+        })
+        .collect();
+    RelocDocument { format: "dgsg-reloc", frames }
 }
 
 /// Writes each view as `heldout_<frame>.png`: ground truth, render and the absolute error (×4, so that

@@ -217,6 +217,9 @@ pub struct OraclePerception {
     encoder: OracleTextEncoder,
     features: HashMap<String, Vec<f32>>,
     stats: OracleStats,
+    /// The categories of structure ids (walls, floor, ceiling), for the image encoder: a crop showing the
+    /// wall behind a removed object reads as "wall".
+    structure_categories: HashMap<u16, String>,
 }
 
 impl OraclePerception {
@@ -237,6 +240,7 @@ impl OraclePerception {
             encoder,
             features: HashMap::new(),
             stats: OracleStats::default(),
+            structure_categories: HashMap::new(),
         }
     }
 
@@ -244,15 +248,28 @@ impl OraclePerception {
     pub fn from_scene(noise: OracleNoise, scene: &SceneGroundTruth) -> Self {
         let mut categories = HashMap::new();
         let mut structure = BTreeSet::new();
+        let mut structure_categories = HashMap::new();
         for o in &scene.objects {
             let Ok(id) = u16::try_from(o.id) else { continue };
             if o.role == GtRole::Structure {
                 structure.insert(id);
+                structure_categories.insert(id, o.category.clone());
             } else {
                 categories.insert(id, o.category.clone());
             }
         }
-        Self::new(noise, categories, structure)
+        Self { structure_categories, ..Self::new(noise, categories, structure) }
+    }
+
+    /// The image-crop encoder that goes with this oracle: what a crop of a recorded frame shows, read off the
+    /// frame's ground-truth ids, in the text encoder's space.
+    pub fn image_encoder(&self) -> OracleImageEncoder {
+        let mut categories = self.categories.clone();
+        for &id in &self.structure {
+            let name = self.structure_categories.get(&id).cloned().unwrap_or_else(|| "structure".to_string());
+            categories.insert(id, name);
+        }
+        OracleImageEncoder { categories, encoder: self.encoder.clone() }
     }
 
     pub fn text_encoder(&self) -> OracleTextEncoder {
@@ -285,6 +302,52 @@ impl OraclePerception {
         // Per-component σ/√dim gives a noise vector of norm ≈ σ.
         let sigma = self.noise.feature_noise / (clean.len() as f32).sqrt();
         normalized(clean.iter().map(|c| c + sigma * rng.gaussian()).collect())
+    }
+}
+
+/// The oracle's image-crop encoder: the feature of a crop of a recorded frame is the mean of the clean
+/// category features of the ground-truth ids under its mask, weighted by their pixels, normalized; so a crop
+/// of a mug reads as "mug" (cosine ≈ 1 with the mug's fused feature) and a crop of the table where the mug
+/// was reads as "table" (cosine ≈ 0). A render has no ground truth: the oracle cannot read it and says so
+/// (`Ok(None)`), and change detection then takes the instance's fused feature for its rendered crop, which
+/// is what a render of the instance shows.
+#[derive(Clone, Debug)]
+pub struct OracleImageEncoder {
+    categories: HashMap<u16, String>,
+    encoder: OracleTextEncoder,
+}
+
+impl dgsg_components::backend::ImageEncoder for OracleImageEncoder {
+    fn name(&self) -> &str {
+        "oracle-image"
+    }
+
+    fn encode_crop(&self, crop: &dgsg_components::backend::ImageCrop) -> Result<Option<Vec<f32>>, BackendError> {
+        let Some(labels) = crop.labels else { return Ok(None) };
+        if labels.len() != crop.mask.len() {
+            return Err(BackendError::Failed {
+                backend: "oracle-image".into(),
+                message: format!("crop has {} labels for {} mask pixels", labels.len(), crop.mask.len()),
+            });
+        }
+        let mut counts: BTreeMap<u16, u32> = BTreeMap::new();
+        for (&id, &inside) in labels.iter().zip(crop.mask) {
+            if inside && id != 0 {
+                *counts.entry(id).or_insert(0) += 1;
+            }
+        }
+        if counts.is_empty() {
+            return Ok(None);
+        }
+        let mut sum = vec![0.0f32; self.encoder.dim];
+        for (id, n) in counts {
+            let category = self.categories.get(&id).cloned().unwrap_or_else(|| format!("object{id}"));
+            let Some(feature) = self.encoder.embed(&category) else { continue };
+            for (s, f) in sum.iter_mut().zip(feature) {
+                *s += n as f32 * f;
+            }
+        }
+        Ok(Some(normalized(sum)))
     }
 }
 
@@ -611,6 +674,7 @@ pub fn install_oracle(engine: &mut crate::engine::Engine, sequence_dir: &Path) -
         return Ok(false);
     };
     let encoder = oracle.text_encoder();
+    engine.insert_resource(dgsg_components::backend::ImageEncoderBackend(Box::new(oracle.image_encoder())));
     engine.insert_resource(PerceptionBackend(Box::new(oracle)));
     engine.insert_resource(TextEncoderBackend(Box::new(encoder)));
     Ok(true)

@@ -14,8 +14,13 @@ pub const RUN_FORMAT: &str = "dgsg-run";
 pub const RUN_FILE: &str = "run.json";
 pub const METRICS_FILE: &str = "metrics.json";
 pub const RENDERS_DIR: &str = "renders";
+/// Every revisit frame's poses, errors and times (written when a run relocalized frames).
+pub const RELOC_FILE: &str = "reloc.json";
+/// The changes applied to the map by revisits, and every consistency check (written after a revisit).
+pub const CHANGES_FILE: &str = "changes.json";
 /// What a run folder holds besides Rerun recordings a run saved into it.
-pub const RUN_ENTRIES: [&str; 4] = [RUN_FILE, METRICS_FILE, crate::graph::GRAPH_FILE, RENDERS_DIR];
+pub const RUN_ENTRIES: [&str; 6] =
+    [RUN_FILE, METRICS_FILE, crate::graph::GRAPH_FILE, RENDERS_DIR, RELOC_FILE, CHANGES_FILE];
 
 /// A run's outputs, staged until [`RunOutputs::commit`].
 #[derive(Debug)]

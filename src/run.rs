@@ -177,6 +177,10 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     // against that session's ground truth, so they are taken when it ends: a later session changes the
     // scene (and, before change detection, the map) and would be scored against the wrong truth.
     let mut session_metrics = None;
+    // Each finished session's node → object match, and the revisits' change scores.
+    let mut matches: Vec<crate::dynamic::SessionMatch> = Vec::new();
+    let mut dynamic = crate::dynamic::DynamicScores::default();
+    let mut revisit_metrics = crate::metrics::Metrics::default();
     let mut stop = None;
     let never = AtomicBool::new(false);
     let stop_flag = options.stop.as_deref().unwrap_or(&never);
@@ -226,6 +230,23 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 Err(e) => stop = stop.or(Some(Stop::Failed(format!("mapping metrics: {e:#}")))),
             }
         }
+        if let Some(scene) = scene.as_ref().filter(|_| ended) {
+            match crate::dynamic::session_match(&mut engine.world, scene, &session.name, &options.source) {
+                Ok(Some(now)) => {
+                    if session.mode == SessionMode::Revisit
+                        && let Some(before) = matches.last()
+                    {
+                        let changes = crate::dynamic::session_changes(&options.source, &session.name);
+                        let scores = crate::dynamic::score_revisit(scene, before, &now, &changes);
+                        scores.write(&mut revisit_metrics, &format!("revisit.{}.dynamic", session.name));
+                        dynamic.add(&scores);
+                    }
+                    matches.push(now);
+                }
+                Ok(None) => {}
+                Err(e) => tracing::warn!("change metrics of session {} skipped: {e:#}", session.name),
+            }
+        }
         if stop.is_some() {
             break;
         }
@@ -256,6 +277,10 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         metrics: Default::default(),
     };
     let mut metrics = session_metrics.unwrap_or_default();
+    if dynamic.total() > 0 || dynamic.unmapped > 0 {
+        dynamic.write(&mut metrics, "dynamic");
+    }
+    metrics.extend(revisit_metrics);
     metrics.extend(crate::metrics::collect_run(engine, &report));
     report.metrics = metrics;
     // An interrupt is a deliberate stop: its recording replaces an earlier one, as a finished run's does.
@@ -322,12 +347,45 @@ fn unstaged(outputs: &RunOutputs, path: &Path) -> Option<PathBuf> {
     path.strip_prefix(outputs.dir()).ok().map(|inside| outputs.target().join(inside))
 }
 
-/// run.json, graph.json and metrics.json into `dir`.
+/// run.json, graph.json, metrics.json and (after a revisit) reloc.json and changes.json into `dir`.
 fn write_outputs(engine: &mut Engine, dir: &Path, report: &RunReport) -> anyhow::Result<()> {
     write_run_json(dir, report)?;
     crate::graph::GraphDocument::from_world(&mut engine.world).write(&dir.join(crate::graph::GRAPH_FILE))?;
+    if let Some(reloc) = engine.world.get_resource::<dgsg_components::reloc::Relocalization>()
+        && !reloc.records.is_empty()
+    {
+        let path = dir.join(crate::outputs::RELOC_FILE);
+        let document = crate::metrics::reloc_document(&reloc.records);
+        crate::atomic::write_json_atomic(&path, &document).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(log) = engine.world.get_resource::<dgsg_components::change::ChangeLog>()
+        && (!log.records.is_empty() || !log.checks.is_empty())
+    {
+        let path = dir.join(crate::outputs::CHANGES_FILE);
+        let document = ChangesDocument {
+            format: "dgsg-changes",
+            changes: &log.records,
+            checks: log.checks.iter().map(|(instance, check)| InstanceCheck { instance: *instance, check }).collect(),
+        };
+        crate::atomic::write_json_atomic(&path, &document).with_context(|| format!("writing {}", path.display()))?;
+    }
     crate::metrics::write(dir, &report.metrics)
         .with_context(|| format!("writing {}", dir.join(crate::outputs::METRICS_FILE).display()))
+}
+
+/// `changes.json`.
+#[derive(serde::Serialize)]
+struct ChangesDocument<'a> {
+    format: &'static str,
+    changes: &'a [dgsg_components::change::ChangeRecord],
+    checks: Vec<InstanceCheck<'a>>,
+}
+
+#[derive(serde::Serialize)]
+struct InstanceCheck<'a> {
+    instance: u32,
+    #[serde(flatten)]
+    check: &'a dgsg_components::change::ConsistencyCheck,
 }
 
 /// The ground truth of a native sequence, when it has one.

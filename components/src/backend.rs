@@ -25,6 +25,29 @@ pub trait TextEncoder: Send + Sync {
     fn encode(&self, text: &str) -> Result<Vec<f32>, BackendError>;
 }
 
+/// The pixels of one masked image crop for an [`ImageEncoder`]: the crop's box of a frame or of a render,
+/// sRGB in [0, 1], and the mask inside it.
+pub struct ImageCrop<'a> {
+    pub width: u32,
+    pub height: u32,
+    /// Row-major, `width * height`.
+    pub rgb: &'a [[f32; 3]],
+    pub mask: &'a [bool],
+    /// The recorded frame's ground-truth instance ids under the crop, when the crop is of a frame that has
+    /// them (only the scenario oracle reads these; a real encoder reads the pixels).
+    pub labels: Option<&'a [u16]>,
+}
+
+/// An image crop to a unit feature in the [`TextEncoder`]'s space (CLIP's image tower; the scenario oracle's
+/// ground-truth reader). `Ok(None)` when the encoder cannot read this crop (the oracle, given a render).
+pub trait ImageEncoder: Send + Sync {
+    fn name(&self) -> &str;
+    fn encode_crop(&self, crop: &ImageCrop) -> Result<Option<Vec<f32>>, BackendError>;
+}
+
+#[derive(Resource)]
+pub struct ImageEncoderBackend(pub Box<dyn ImageEncoder>);
+
 /// What a captioner knows about the node it describes.
 pub struct CaptionRequest<'a> {
     pub instance_id: u32,

@@ -35,6 +35,8 @@ pub struct Config {
     pub graph: GraphConfig,
     /// Relocalization of revisit frames against the map (Sec. III-E).
     pub reloc: RelocConfig,
+    /// Change detection on revisits (Sec. III-E, "Dynamic Detection and Refinement").
+    pub change: ChangeConfig,
     pub vlm: VlmConfig,
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
@@ -71,6 +73,56 @@ pub struct AssociationConfig {
 impl Default for AssociationConfig {
     fn default() -> Self {
         Self { lambda_geo: 0.4, lambda_iou: 0.4, lambda_sem: 0.2, tau: 0.4, min_mask_pixels: 50 }
+    }
+}
+
+/// Change detection on revisit frames (Sec. III-E): an instance in view is scored
+/// S_change = λ10·S_geo + λ11·S_app + λ12·S_sem and is inconsistent below δ; it is removed once it was
+/// inconsistent in `remove_after` of the last `evidence_frames` frames that saw it unoccluded.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ChangeConfig {
+    /// τd, metres: a rendered depth within this of the observed one agrees (S_geo).
+    pub tau_depth: f32,
+    /// λ10, λ11, λ12: weights of the geometric (depth agreement), appearance (SSIM) and semantic (crop
+    /// feature cosine) consistency.
+    pub lambda_geo: f32,
+    pub lambda_app: f32,
+    pub lambda_sem: f32,
+    /// δ: an instance scoring below this is inconsistent in the frame.
+    pub delta: f32,
+    /// Only instances with more than this share of their Gaussians in the frustum are checked.
+    pub min_in_view: f32,
+    /// An instance more than this share of whose rendered mask is hidden (the observed depth in front of
+    /// it) is occluded: it gets no verdict in that frame.
+    pub max_occluded: f32,
+    /// Instances whose rendered mask has fewer pixels are not checked (too small to judge).
+    pub min_mask_pixels: u32,
+    /// k of n: removal needs `remove_after` inconsistent verdicts among the last `evidence_frames`.
+    pub remove_after: u32,
+    pub evidence_frames: u32,
+    /// Adam steps of the localized refinement when a revisit ends (the paper's 200), over its keyframes,
+    /// the loss inside the update region only; 0 skips it.
+    pub refine_iterations: u32,
+}
+impl Default for ChangeConfig {
+    fn default() -> Self {
+        Self {
+            // The paper's values.
+            tau_depth: 0.05,
+            lambda_geo: 0.2,
+            lambda_app: 0.4,
+            lambda_sem: 0.4,
+            delta: 0.35,
+            min_in_view: 0.5,
+            // Half: an instance mostly behind something new says nothing about itself.
+            max_occluded: 0.5,
+            // The association's minimum mask: below it a detection is not trusted either.
+            min_mask_pixels: 50,
+            remove_after: 3,
+            evidence_frames: 5,
+            refine_iterations: 200,
+        }
     }
 }
 
@@ -233,8 +285,14 @@ pub struct RelocConfig {
     pub outlier_factor: f32,
     /// Failure test: the mask must cover at least this share of the frame's pixels...
     pub min_mask_share: f32,
-    /// ...and the refined loss must stay at or below this.
+    /// ...the refined loss must stay at or below this...
     pub max_loss: f32,
+    /// ...and at or below this share of the frame's own contrast in the mask (the loss against the mask's
+    /// mean colour and depth). A render at an unrelated pose scores about one contrast or more, whatever the
+    /// room's texture; at the right pose the render explains most of the frame's variation. An absolute
+    /// loss cannot tell the two apart across rooms: a finely textured room's right pose can score higher
+    /// than a plain room's wrong one.
+    pub max_relative_loss: f32,
     /// The ONNX scene-coordinate localizer (`localizer = "onnx"`).
     pub onnx: OnnxLocalizerConfig,
 }
@@ -255,6 +313,8 @@ impl Default for RelocConfig {
             outlier_factor: 10.0,
             min_mask_share: 0.15,
             max_loss: 0.25,
+            // A third of the contrast: the render must explain two thirds of the frame's variation.
+            max_relative_loss: 0.35,
             onnx: OnnxLocalizerConfig::default(),
         }
     }
@@ -652,7 +712,33 @@ impl Config {
         }
         let reloc = &self.reloc;
         // (field, value, lowest, highest): a pose step above 0.5 m or 0.5 rad leaves the room's basin at once.
-        let reloc_ranges: [(&str, f32, f32, f32); 9] = [
+        let change = &self.change;
+        let change_ranges: [(&str, f32, f32, f32); 7] = [
+            // Below 5 mm is sensor noise; beyond 1 m no object's removal would show.
+            ("change.tau_depth", change.tau_depth, 0.001, 1.0),
+            ("change.lambda_geo", change.lambda_geo, 0.0, 1.0),
+            ("change.lambda_app", change.lambda_app, 0.0, 1.0),
+            ("change.lambda_sem", change.lambda_sem, 0.0, 1.0),
+            ("change.delta", change.delta, 0.0, 1.0),
+            ("change.min_in_view", change.min_in_view, 0.0, 1.0),
+            ("change.max_occluded", change.max_occluded, 0.0, 1.0),
+        ];
+        for (field, v, lo, hi) in change_ranges {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(err(field, shown(v), &format!("a number from {} to {}", shown(lo), shown(hi))));
+            }
+        }
+        if !(1..=64).contains(&change.evidence_frames) {
+            return Err(err("change.evidence_frames", change.evidence_frames.to_string(), "an integer from 1 to 64"));
+        }
+        if change.remove_after == 0 || change.remove_after > change.evidence_frames {
+            return Err(err(
+                "change.remove_after",
+                change.remove_after.to_string(),
+                "an integer from 1 to change.evidence_frames",
+            ));
+        }
+        let reloc_ranges: [(&str, f32, f32, f32); 10] = [
             ("reloc.silhouette", reloc.silhouette, 0.0, 0.999),
             ("reloc.lambda_depth", reloc.lambda_depth, 0.0, 100.0),
             ("reloc.lr_translation", reloc.lr_translation, 0.0, 0.5),
@@ -661,6 +747,7 @@ impl Config {
             ("reloc.outlier_factor", reloc.outlier_factor, 0.0, 1e3),
             ("reloc.min_mask_share", reloc.min_mask_share, 0.0, 1.0),
             ("reloc.max_loss", reloc.max_loss, 0.0, 1e3),
+            ("reloc.max_relative_loss", reloc.max_relative_loss, 0.0, 1e3),
             ("reloc.onnx.inlier_px", reloc.onnx.inlier_px, 0.1, 1e3),
         ];
         for (field, v, lo, hi) in reloc_ranges {

@@ -62,6 +62,11 @@ impl Gaussian {
 #[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
 pub struct OfInstance(pub Entity);
 
+/// The session (its index in the run) in which Densify spawned this Gaussian: a revisit's localized
+/// refinement may move only what that revisit added.
+#[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SpawnedIn(pub u32);
+
 /// The voxel that seeded this Gaussian: its block entity and the voxel's index inside the block.
 #[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SeededBy {

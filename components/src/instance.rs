@@ -18,6 +18,14 @@ pub struct FusedFeature {
 #[derive(Component, Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct VoxelCount(pub u32);
 
+/// When the instance was first observed: the session (its index in the run) and frame. Change detection
+/// tells the instances a revisit found from those of the map it came back to.
+#[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Born {
+    pub session: u32,
+    pub frame: usize,
+}
+
 /// How many 2D detections were fused into it.
 #[derive(Component, Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct DetectionCount(pub u32);

@@ -4,6 +4,7 @@
 //! Nothing here has behaviour beyond small accessors: systems live in `dgsg-systems`, adapters in `dgsg`.
 
 pub mod backend;
+pub mod change;
 pub mod config;
 pub mod frame;
 pub mod gaussian;

@@ -73,9 +73,14 @@ pub struct RelocRecord {
     pub origin: Option<PoseOrigin>,
     /// `None` when the frame was lost.
     pub refined: Option<Affine3A>,
+    /// The last refined pose the failure test refused (kept for diagnosis: reloc.json).
+    pub refused: Option<Affine3A>,
     /// Masked loss of the kept pose, and the mask's share of the frame's pixels.
     pub loss: f32,
     pub mask_share: f32,
+    /// The frame's contrast inside the mask (the loss against its own mean; `loss / contrast` compares
+    /// across rooms).
+    pub contrast: f32,
     /// Refinement iterations run, over all levels and attempts.
     pub iterations: u32,
     /// Seconds spent on the coarse pose(s) and on the refinement(s).

@@ -306,6 +306,7 @@ pub fn associate_observations(
                         VoxelCount(0),
                         DetectionCount(1),
                         Observations(vec![view(key, frame, obs, image_pixels)]),
+                        dgsg_components::instance::Born { session: status.session(), frame: frame.index },
                     ))
                     .id();
                 instance_index.entities.insert(id, entity);

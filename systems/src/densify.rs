@@ -3,7 +3,8 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::Config;
-use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, logit, sh0_from_rgb};
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn, logit, sh0_from_rgb};
 use dgsg_components::instance::InstanceIndex;
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
 use glam::{Quat, Vec3};
@@ -24,6 +25,7 @@ pub fn voted_instance(voxel: &Voxel) -> u32 {
 pub fn densify_new_voxels(
     mut commands: Commands,
     config: Res<Config>,
+    status: Res<FeedStatus>,
     frame_voxels: Res<FrameVoxels>,
     index: Res<VoxelIndex>,
     instances: Res<InstanceIndex>,
@@ -66,6 +68,7 @@ pub fn densify_new_voxels(
                 opacity_logit,
             },
             SeededBy { block: block_entity, voxel: voxel_index as u16 },
+            SpawnedIn(status.session()),
         ));
         if let Some(&instance) = instances.entities.get(&voted_instance(voxel)) {
             gaussian.insert(OfInstance(instance));

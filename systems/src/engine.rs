@@ -374,8 +374,9 @@ impl Engine {
             if let Some(&next) = order.get(i + 1) {
                 schedule.configure_sets(StageEdge::Exit(stage).before(StageEdge::Enter(next)));
             }
-            // The Graph and Log stages also run once when the feed ends, for the session's final graph.
-            if matches!(stage, Stage::Graph | Stage::Log) {
+            // The Refine, Graph and Log stages also run once when the feed ends: a revisit's localized
+            // refinement, then the session's final graph.
+            if matches!(stage, Stage::Refine | Stage::Graph | Stage::Log) {
                 schedule.configure_sets(stage.run_if(crate::frame_present_or_session_end));
             } else if stage != Stage::Ingest {
                 schedule.configure_sets(stage.run_if(crate::frame_present));

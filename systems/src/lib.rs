@@ -5,6 +5,7 @@
 //! pipeline is a set of plug-ins ([`plugins`]).
 
 pub mod associate;
+pub mod change;
 pub mod densify;
 pub mod engine;
 pub mod evaluate;

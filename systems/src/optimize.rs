@@ -50,6 +50,8 @@ pub struct View<'a> {
     pub camera: SplatCamera,
     pub color: Vec<[f32; 3]>,
     pub depth: &'a [f32],
+    /// The pixels the loss counts (all when `None`): a revisit's refinement counts only its update region.
+    pub mask: Option<Vec<bool>>,
 }
 
 impl<'a> View<'a> {
@@ -58,6 +60,7 @@ impl<'a> View<'a> {
             camera: SplatCamera { intrinsics, world_from_camera },
             color: color.pixels.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect(),
             depth: &depth.pixels,
+            mask: None,
         }
     }
 }
@@ -94,8 +97,12 @@ pub fn optimize_views(
                 continue;
             }
         };
-        let target =
-            TargetView { color: &view.color, depth: Some(view.depth), mask: None, intrinsics: view.camera.intrinsics };
+        let target = TargetView {
+            color: &view.color,
+            depth: Some(view.depth),
+            mask: view.mask.as_deref(),
+            intrinsics: view.camera.intrinsics,
+        };
         let loss = total_loss(&rendered.images, &target, &scene.params().log_scales, &config.loss);
         let mut grads = match renderer.backward(scene, &rendered, &loss.v_images) {
             Ok(g) => g,

@@ -7,6 +7,8 @@
 //! | [`MappingPlugin`] | Integrate, Associate, Densify, Optimize | voxel grid, instances, keyframes, merges |
 //! | [`EvaluationPlugin`] | Ingest (mapping sessions) | the held-out views |
 //! | [`GraphPlugin`] | Perceive (archiving views), Graph | the view archive, the graph's state |
+//! | [`RelocalizationPlugin`] | Relocalize | the tracking state, the coarse localizer |
+//! | [`ChangePlugin`] | DetectChange, Refine | the change log, removed instances, the revisit's keyframes |
 
 use bevy_ecs::prelude::*;
 use dgsg_components::instance::InstanceIndex;
@@ -113,7 +115,42 @@ impl Plugin for RelocalizationPlugin {
     }
 }
 
-/// Mapping, evaluation, relocalization and the scene graph: the pipeline `dgsg run` replays with.
+/// Change detection on revisits (paper Sec. III-E, "Dynamic Detection and Refinement"): consistency of the
+/// instances in view, evidence over frames, removals; the scene is re-extracted after them, so the stages
+/// that follow see the map without what was removed.
+pub struct ChangePlugin;
+
+impl Plugin for ChangePlugin {
+    fn build(&self, engine: &mut Engine) {
+        engine
+            .init_resource::<dgsg_components::change::ChangeLog>()
+            .init_resource::<crate::change::PendingRemovals>()
+            .init_resource::<crate::change::identity::RemovedInstances>()
+            .init_resource::<crate::change::identity::SettledAdditions>()
+            .init_resource::<crate::change::local_refine::RevisitRefinement>();
+        engine.add_default_system_with("detect_change", Stage::DetectChange, || {
+            (
+                crate::change::check_consistency,
+                crate::change::removal::apply_removals,
+                crate::change::identity::settle_additions,
+                crate::scene::sync_splat_scene,
+            )
+                .chain()
+                .run_if(crate::frame_posed)
+        });
+        // Keyframes through the revisit; the localized refinement once it ends.
+        engine.add_default_system_with("refine", Stage::Refine, || {
+            (
+                crate::change::local_refine::keep_revisit_keyframe.run_if(crate::frame_posed),
+                crate::change::local_refine::refine_update_region,
+            )
+                .chain()
+        });
+    }
+}
+
+/// Mapping, evaluation, relocalization, change detection and the scene graph: the pipeline `dgsg run`
+/// replays with.
 pub struct DefaultPlugins;
 
 impl Plugin for DefaultPlugins {
@@ -122,6 +159,7 @@ impl Plugin for DefaultPlugins {
             .add_plugin(MappingPlugin)
             .add_plugin(EvaluationPlugin)
             .add_plugin(RelocalizationPlugin)
+            .add_plugin(ChangePlugin)
             .add_plugin(GraphPlugin);
     }
 }

@@ -133,3 +133,92 @@ pub fn ssim(
     }
     ((total / (3 * pixels) as f64) as f32, grad)
 }
+
+/// Mean SSIM over the pixels of `mask` (all three channels), the value only: for scoring, not training.
+/// Computed on the mask's box grown by the window's half-width, so its cost is the object's, not the
+/// image's; the window sees the same neighbourhood as on the whole image except where the box meets the
+/// image border (zero padding there, as in [`ssim`]). 0 for an empty mask.
+///
+/// # Panics
+/// When the slices do not all have `width * height` pixels.
+pub fn masked_ssim_value(rendered: &[[f32; 3]], target: &[[f32; 3]], width: u32, height: u32, mask: &[bool]) -> f32 {
+    let (w, h) = (width as usize, height as usize);
+    check_len("rendered", rendered.len(), w * h);
+    check_len("target", target.len(), w * h);
+    check_len("mask", mask.len(), w * h);
+    let (mut x0, mut y0, mut x1, mut y1) = (w, h, 0, 0);
+    for (p, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+        let (x, y) = (p % w, p / w);
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+    }
+    if x1 <= x0 {
+        return 0.0;
+    }
+    let (x0, y0) = (x0.saturating_sub(HALF), y0.saturating_sub(HALF));
+    let (x1, y1) = ((x1 + HALF).min(w), (y1 + HALF).min(h));
+    let (cw, ch) = (x1 - x0, y1 - y0);
+    let crop = |src: &[[f32; 3]], c: usize| -> Vec<f32> {
+        (y0..y1).flat_map(|y| (x0..x1).map(move |x| (y, x))).map(|(y, x)| src[y * w + x][c]).collect()
+    };
+    let inside: Vec<bool> = (y0..y1).flat_map(|y| (x0..x1).map(move |x| mask[y * w + x])).collect();
+    let pixels = inside.iter().filter(|m| **m).count();
+    let mut total = 0.0f64;
+    for c in 0..3 {
+        let x = crop(rendered, c);
+        let y = crop(target, c);
+        let mu_x = blur(&x, cw, ch);
+        let mu_y = blur(&y, cw, ch);
+        let e_xx = blur(&x.iter().map(|v| v * v).collect::<Vec<_>>(), cw, ch);
+        let e_yy = blur(&y.iter().map(|v| v * v).collect::<Vec<_>>(), cw, ch);
+        let e_xy = blur(&x.iter().zip(&y).map(|(a, b)| a * b).collect::<Vec<_>>(), cw, ch);
+        for p in (0..cw * ch).filter(|&p| inside[p]) {
+            let (mx, my) = (mu_x[p], mu_y[p]);
+            let (sxx, syy, sxy) = (e_xx[p] - mx * mx, e_yy[p] - my * my, e_xy[p] - mx * my);
+            let s = (2.0 * mx * my + C1) * (2.0 * sxy + C2) / ((mx * mx + my * my + C1) * (sxx + syy + C2));
+            total += s as f64;
+        }
+    }
+    (total / (3 * pixels) as f64) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn image(w: usize, h: usize, seed: u32) -> Vec<[f32; 3]> {
+        (0..w * h)
+            .map(|i| {
+                let v = ((i as u32).wrapping_mul(2654435761).wrapping_add(seed) >> 8) as f32 / (1u32 << 24) as f32;
+                [v, 0.5 * v + 0.2, 1.0 - v]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn masked_value_matches_the_full_ssim_and_depends_only_on_the_masks_neighbourhood() {
+        let (w, h) = (40usize, 30usize);
+        let (a, b) = (image(w, h, 1), image(w, h, 99));
+        let all = vec![true; w * h];
+        let full = ssim(&a, &b, w as u32, h as u32, Some(&all)).0;
+        assert!((masked_ssim_value(&a, &b, w as u32, h as u32, &all) - full).abs() < 1e-5);
+        assert!((masked_ssim_value(&a, &a, w as u32, h as u32, &all) - 1.0).abs() < 1e-5);
+        // A mask in the middle: the value is the full map's mean over the mask (the crop keeps the window).
+        let mut mask = vec![false; w * h];
+        for y in 12..18 {
+            for x in 15..25 {
+                mask[y * w + x] = true;
+            }
+        }
+        let inside = ssim(&a, &b, w as u32, h as u32, Some(&mask)).0;
+        assert!((masked_ssim_value(&a, &b, w as u32, h as u32, &mask) - inside).abs() < 1e-5);
+        // Changing pixels far from the mask changes nothing.
+        let mut far = b.clone();
+        far[0] = [0.0; 3];
+        far[w * h - 1] = [1.0; 3];
+        assert_eq!(
+            masked_ssim_value(&a, &b, w as u32, h as u32, &mask),
+            masked_ssim_value(&a, &far, w as u32, h as u32, &mask)
+        );
+        assert_eq!(masked_ssim_value(&a, &b, w as u32, h as u32, &vec![false; w * h]), 0.0);
+    }
+}

@@ -83,7 +83,10 @@ const CHOICE_LEVEL: u32 = 2;
 
 /// Whether a refinement's result passes the failure test of `[reloc]`.
 pub fn refined_ok(refined: &Refined, config: &RelocConfig) -> bool {
-    refined.mask_share >= config.min_mask_share && refined.loss.is_finite() && refined.loss <= config.max_loss
+    refined.mask_share >= config.min_mask_share
+        && refined.loss.is_finite()
+        && refined.loss <= config.max_loss
+        && refined.loss <= config.max_relative_loss * refined.contrast
 }
 
 /// The Relocalize stage's system: see the module documentation.
@@ -121,8 +124,10 @@ pub fn relocalize_frame(
         coarse: None,
         origin: None,
         refined: None,
+        refused: None,
         loss: f32::INFINITY,
         mask_share: 0.0,
+        contrast: 0.0,
         iterations: 0,
         coarse_s: 0.0,
         refine_s: 0.0,
@@ -176,10 +181,12 @@ pub fn relocalize_frame(
                 record.iterations += refined.iterations;
                 record.loss = refined.loss;
                 record.mask_share = refined.mask_share;
+                record.contrast = refined.contrast;
                 if refined_ok(&refined, &config.reloc) {
                     record.refined = Some(refined.world_from_camera);
                     break;
                 }
+                record.refused = Some(refined.world_from_camera);
             }
             Err(e) => failures.record("relocalize", renderer.name(), &e),
         }

@@ -144,6 +144,11 @@ pub struct MaskedLoss {
     pub loss: f32,
     /// Pixels in the mask (after outlier rejection).
     pub pixels: usize,
+    /// The frame's own variation inside the mask: the same loss against the mask's mean colour and depth
+    /// instead of the render. A render at an unrelated pose scores about as badly as that mean (or worse),
+    /// one at the right pose far better, whatever the room's texture, so `loss / contrast` is comparable
+    /// across scenes where the loss itself is not.
+    pub contrast: f32,
     pub grads: ImageGrads,
 }
 
@@ -172,6 +177,7 @@ pub fn masked_loss(
     }
     let mut grads = ImageGrads::zeros(level.intrinsics.width, level.intrinsics.height);
     let (mut sum, mut pixels) = (0.0f64, 0usize);
+    let mut kept: Vec<u32> = Vec::new();
     for i in 0..n {
         if !in_mask(i) {
             continue;
@@ -181,6 +187,7 @@ pub fn masked_loss(
             continue;
         }
         pixels += 1;
+        kept.push(i as u32);
         let mut term = settings.lambda_depth * dd.abs();
         for (ch, (rendered, observed)) in rendered_color[i].iter().zip(level.color[i]).enumerate() {
             let dc = rendered - observed;
@@ -191,12 +198,37 @@ pub fn masked_loss(
         sum += term as f64;
     }
     if pixels == 0 {
-        return MaskedLoss { loss: f32::INFINITY, pixels, grads };
+        return MaskedLoss { loss: f32::INFINITY, pixels, contrast: 0.0, grads };
     }
     let scale = 1.0 / pixels as f32;
     grads.v_color.par_iter_mut().for_each(|c| *c = c.map(|v| v * scale));
     grads.v_depth.par_iter_mut().for_each(|d| *d *= scale);
-    MaskedLoss { loss: (sum / pixels as f64) as f32, pixels, grads }
+    let contrast = frame_contrast(level, &kept, settings.lambda_depth);
+    MaskedLoss { loss: (sum / pixels as f64) as f32, pixels, contrast, grads }
+}
+
+/// The masked loss of the frame's pixels `kept` against their own mean colour and depth (see
+/// [`MaskedLoss::contrast`]).
+fn frame_contrast(level: &Level, kept: &[u32], lambda_depth: f32) -> f32 {
+    if kept.is_empty() {
+        return 0.0;
+    }
+    let n = kept.len() as f64;
+    let (mut mean_color, mut mean_depth) = ([0.0f64; 3], 0.0f64);
+    for &i in kept {
+        let i = i as usize;
+        for (m, c) in mean_color.iter_mut().zip(level.color[i]) {
+            *m += c as f64 / n;
+        }
+        mean_depth += level.depth[i] as f64 / n;
+    }
+    let mut sum = 0.0f64;
+    for &i in kept {
+        let i = i as usize;
+        let color: f64 = level.color[i].iter().zip(mean_color).map(|(&c, m)| (c as f64 - m).abs()).sum();
+        sum += color + lambda_depth as f64 * (level.depth[i] as f64 - mean_depth).abs();
+    }
+    (sum / n) as f32
 }
 
 /// sign with sign(0) = 0: the subgradient of |x| that leaves an exact pixel alone.
@@ -253,8 +285,10 @@ pub fn rows_in_view(
 pub struct Refined {
     /// The pose of minimum loss at the finest level.
     pub world_from_camera: Affine3A,
-    /// Its loss, and its mask's share of the finest level's pixels.
+    /// Its loss, the frame's contrast in its mask (see [`MaskedLoss::contrast`]), and its mask's share of
+    /// the finest level's pixels.
     pub loss: f32,
+    pub contrast: f32,
     pub mask_share: f32,
     /// Iterations run over all levels (each a render and a pose-only backward pass).
     pub iterations: u32,
@@ -312,7 +346,7 @@ pub fn refine_pose(
         let finest = step + 1 == levels.len();
         let lr_scale = lr_start * 0.5f32.powi(step as i32);
         let mut adam = PoseAdam::new(settings.lr_translation * lr_scale, settings.lr_rotation * lr_scale);
-        let mut best = (f32::INFINITY, pose, 0usize);
+        let mut best = (f32::INFINITY, pose, 0usize, 0.0f32);
         let mut since_improvement = 0u32;
         let mut current = pose;
         // One more evaluation than steps: the pose after the last step is scored too.
@@ -324,7 +358,7 @@ pub fn refine_pose(
             iterations += 1;
             if loss.loss < best.0 {
                 let improved = loss.loss < best.0 * (1.0 - settings.early_stop_tolerance);
-                best = (loss.loss, current, loss.pixels);
+                best = (loss.loss, current, loss.pixels, loss.contrast);
                 if improved {
                     since_improvement = 0;
                 } else {
@@ -346,12 +380,19 @@ pub fn refine_pose(
             result = Some(Refined {
                 world_from_camera: best.1,
                 loss: best.0,
+                contrast: best.3,
                 mask_share: best.2 as f32 / pixels as f32,
                 iterations,
             });
         }
     }
-    Ok(result.unwrap_or(Refined { world_from_camera: start, loss: f32::INFINITY, mask_share: 0.0, iterations }))
+    Ok(result.unwrap_or(Refined {
+        world_from_camera: start,
+        loss: f32::INFINITY,
+        contrast: 0.0,
+        mask_share: 0.0,
+        iterations,
+    }))
 }
 
 /// Renders of the map for the wide ICP of a far start (each round re-renders at the improved pose).

@@ -1,0 +1,249 @@
+//! Additions and moves. An instance a revisit found (its `Born` session is the current one) becomes an
+//! addition once it has `graph.min_detections` detections, the evidence the scene graph asks of any node.
+//! Beyond the paper, which gives a moved object a new identity: an addition that matches an instance removed
+//! in this session takes over its id, its views and detections (and so its caption, which the graph keys by
+//! id), and the change log turns the removal into a move from the old centre to the new one.
+//!
+//! A match needs all three of:
+//! - fused-feature cosine ≥ [`MOVE_MIN_FEATURE_COSINE`], the association's merge threshold (same-category
+//!   features of the oracle and of CLIP sit above it, different categories below);
+//! - the same perceived category, when both instances have one;
+//! - sizes within [`MOVE_SIZE_FACTOR`] axis by axis (sorted extents, plus [`MOVE_SIZE_SLACK`]): the new
+//!   instance has been seen from few views, so its box is partial, but a mug does not become a sofa.
+//!
+//! Of several removed candidates, the most similar feature wins; each removed instance is adopted once.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::change::{ChangeKind, ChangeLog, ChangeRecord};
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::instance::{
+    Born, DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations, ViewObservation,
+};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
+use dgsg_components::{Config, CurrentFrame};
+use glam::Vec3;
+use std::collections::BTreeSet;
+
+use crate::associate::{MERGE_MIN_FEATURE_COSINE, cosine, move_votes};
+
+pub const MOVE_MIN_FEATURE_COSINE: f32 = MERGE_MIN_FEATURE_COSINE;
+/// A partial view's box can be half the object's along an axis; twice is the other way round.
+pub const MOVE_SIZE_FACTOR: f32 = 2.0;
+/// Metres added to the size tolerance: thin objects (a book, a laptop) differ by a voxel or two in height.
+pub const MOVE_SIZE_SLACK: f32 = 0.06;
+/// Quantile of the Gaussians' means bounding an instance (each side): stray Gaussians do not set its size.
+const EXTENT_QUANTILE: f32 = 0.05;
+
+/// What is kept of a removed instance, for a later addition that turns out to be the same object moved.
+#[derive(Clone, Debug)]
+pub struct RemovedInstance {
+    pub id: u32,
+    pub session: u32,
+    pub frame: usize,
+    pub category: Option<String>,
+    pub feature: Vec<f32>,
+    pub size: Vec3,
+    pub center: Vec3,
+    pub observations: Vec<ViewObservation>,
+    pub detections: u32,
+    pub adopted: bool,
+    /// Its Gaussians as they were, so that the localized refinement can find where it used to be seen.
+    pub gaussians: dgsg_components::splat::GaussianParams,
+}
+
+/// The instances removed so far, and the ids whose addition or move is already logged.
+#[derive(Resource, Default, Debug)]
+pub struct RemovedInstances(pub Vec<RemovedInstance>);
+
+/// Instance ids logged as additions (which may still become moves), and those that took an old identity.
+#[derive(Resource, Default, Debug)]
+pub struct SettledAdditions {
+    pub added: BTreeSet<u32>,
+    pub moved: BTreeSet<u32>,
+}
+
+/// Centre and size of an instance's Gaussians (their means, between the 5 % and 95 % quantiles per axis).
+pub fn instance_extent(scene: &SplatScene, instance: Entity) -> Option<(Vec3, Vec3)> {
+    let params = scene.params();
+    let points: Vec<Vec3> = scene
+        .rows_of(instance)
+        .iter()
+        .map(|&r| Vec3::from(params.means[r as usize]))
+        .filter(|p| p.is_finite())
+        .collect();
+    let (min, max) = crate::graph::bounds::robust_box(&points, EXTENT_QUANTILE)?;
+    Some(((min + max) / 2.0, max - min))
+}
+
+/// Whether two boxes' sizes are compatible (see the module documentation).
+pub fn sizes_match(a: Vec3, b: Vec3) -> bool {
+    let sorted = |v: Vec3| {
+        let mut s = v.to_array();
+        s.sort_by(f32::total_cmp);
+        s
+    };
+    sorted(a)
+        .iter()
+        .zip(sorted(b))
+        .all(|(&x, y)| x <= MOVE_SIZE_FACTOR * y + MOVE_SIZE_SLACK && y <= MOVE_SIZE_FACTOR * x + MOVE_SIZE_SLACK)
+}
+
+/// Whether a removed instance could be `category`/`feature`/`size` moved.
+pub fn is_same_object(removed: &RemovedInstance, category: Option<&str>, feature: &[f32], size: Vec3) -> Option<f32> {
+    if let (Some(a), Some(b)) = (removed.category.as_deref(), category)
+        && a != b
+    {
+        return None;
+    }
+    let similarity = cosine(&removed.feature, feature);
+    (similarity >= MOVE_MIN_FEATURE_COSINE && sizes_match(removed.size, size)).then_some(similarity)
+}
+
+type NewInstance<'a> =
+    (Entity, &'a mut InstanceId, &'a FusedFeature, &'a mut DetectionCount, &'a mut Observations, &'a Born);
+
+/// Logs the revisit's confirmed new instances as additions, or gives them the id of the removed instance
+/// they are (a move); see the module documentation.
+#[allow(clippy::too_many_arguments)]
+pub fn settle_additions(
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    current: Res<CurrentFrame>,
+    scene: Res<SplatScene>,
+    mut removed: ResMut<RemovedInstances>,
+    mut settled: ResMut<SettledAdditions>,
+    mut log: ResMut<ChangeLog>,
+    mut index: ResMut<InstanceIndex>,
+    mut voxel_index: ResMut<VoxelIndex>,
+    mut blocks: Query<&mut VoxelBlock>,
+    mut instances: Query<NewInstance>,
+) {
+    let session = status.session();
+    let frame = current.frame.as_ref().map_or(0, |f| f.index);
+    // Every confirmed instance of this revisit that has not taken an old identity: one logged as an addition
+    // may still turn out to be a move, when the old place is found empty only later.
+    let mut fresh: Vec<(Entity, u32)> = instances
+        .iter()
+        .filter(|(_, id, _, detections, _, born)| {
+            born.session == session
+                && session > 0
+                && detections.0 >= config.graph.min_detections
+                && !settled.moved.contains(&id.0)
+        })
+        .map(|(e, id, ..)| (e, id.0))
+        .collect();
+    fresh.sort_by_key(|&(_, id)| id);
+    for (entity, new_id) in fresh {
+        let Ok((_, mut id, fused, mut detections, mut observations, born)) = instances.get_mut(entity) else {
+            continue;
+        };
+        let Some((center, size)) = instance_extent(&scene, entity) else { continue };
+        let category = crate::change::removal::perceived_category(Some(&observations));
+        let best = removed
+            .0
+            .iter()
+            .enumerate()
+            .filter(|(_, r)| !r.adopted && r.session == session)
+            .filter_map(|(i, r)| is_same_object(r, category.as_deref(), &fused.feature, size).map(|s| (i, s)))
+            .max_by(|a, b| a.1.total_cmp(&b.1));
+        let Some((which, similarity)) = best else {
+            if !settled.added.insert(new_id) {
+                continue;
+            }
+            log.records.push(ChangeRecord {
+                session,
+                frame,
+                instance: new_id,
+                kind: ChangeKind::Added,
+                category,
+                from: None,
+                to: Some(center.to_array()),
+                checks: Vec::new(),
+                reason: format!("new: first seen in frame {}, detected {} times", born.frame, detections.0),
+            });
+            continue;
+        };
+        let old = &mut removed.0[which];
+        old.adopted = true;
+        let old_id = old.id;
+        // The votes, the index and the views move to the old id; the entity (and its Gaussians) stay.
+        let new_blocks = voxel_index.blocks_of(new_id);
+        move_votes(&mut blocks, &new_blocks, new_id, old_id);
+        voxel_index.merge_instance_blocks(new_id, old_id);
+        index.entities.remove(&new_id);
+        index.entities.insert(old_id, entity);
+        id.0 = old_id;
+        detections.0 += old.detections;
+        let mut views = std::mem::take(&mut old.observations);
+        views.append(&mut observations.0);
+        observations.0 = views;
+        settled.moved.insert(old_id);
+        if settled.added.remove(&new_id) {
+            log.records.retain(|r| !(r.instance == new_id && r.kind == ChangeKind::Added));
+        }
+        let from = old.center;
+        let reason = format!(
+            "moved {:.2} m: removed in frame {}, found again in frame {} as instance {new_id} (feature cosine {similarity:.2})",
+            (center - from).length(),
+            old.frame,
+            born.frame,
+        );
+        match log.records.iter_mut().rev().find(|r| r.instance == old_id && r.kind == ChangeKind::Removed) {
+            Some(record) => {
+                record.kind = ChangeKind::Moved;
+                record.to = Some(center.to_array());
+                record.reason = reason;
+            }
+            None => log.records.push(ChangeRecord {
+                session,
+                frame,
+                instance: old_id,
+                kind: ChangeKind::Moved,
+                category,
+                from: Some(from.to_array()),
+                to: Some(center.to_array()),
+                checks: Vec::new(),
+                reason,
+            }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sizes_compare_sorted_extents_with_a_factor_and_slack() {
+        let chair = Vec3::new(0.45, 0.45, 0.9);
+        assert!(sizes_match(chair, Vec3::new(0.9, 0.3, 0.4)));
+        assert!(!sizes_match(chair, Vec3::new(2.0, 0.9, 0.8)));
+        // A thin book seen from above: its height differs by a voxel.
+        assert!(sizes_match(Vec3::new(0.2, 0.15, 0.03), Vec3::new(0.18, 0.14, 0.07)));
+        assert!(!sizes_match(Vec3::new(0.09, 0.09, 0.11), Vec3::new(0.45, 0.45, 0.9)));
+    }
+
+    #[test]
+    fn a_move_needs_feature_category_and_size() {
+        let removed = RemovedInstance {
+            id: 7,
+            session: 1,
+            frame: 3,
+            category: Some("chair".into()),
+            feature: vec![1.0, 0.0],
+            size: Vec3::new(0.45, 0.45, 0.9),
+            center: Vec3::ZERO,
+            observations: vec![],
+            detections: 5,
+            adopted: false,
+            gaussians: Default::default(),
+        };
+        let size = Vec3::new(0.4, 0.5, 0.85);
+        assert!(is_same_object(&removed, Some("chair"), &[0.99, 0.1], size).is_some());
+        assert!(is_same_object(&removed, None, &[0.99, 0.1], size).is_some());
+        assert!(is_same_object(&removed, Some("table"), &[0.99, 0.1], size).is_none());
+        assert!(is_same_object(&removed, Some("chair"), &[0.6, 0.8], size).is_none());
+        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], Vec3::new(2.0, 1.0, 0.9)).is_none());
+    }
+}

@@ -1,0 +1,183 @@
+//! Refine (paper Sec. III-E): when a revisit ends, `change.refine_iterations` Adam steps over the revisit's
+//! keyframes with the loss restricted to the update region M_new ∪ M_remove and every other Gaussian frozen
+//! (its parameters bit-identical before and after).
+//!
+//! - The Gaussians that may move: those Densify spawned in this revisit (what is new, and what a removal
+//!   uncovered) and those of instances the revisit found (additions and moved objects).
+//! - M_new in a keyframe: where those Gaussians render (alpha above the silhouette threshold);
+//!   M_remove: where the Gaussians of the instances removed in this revisit rendered (from the copy kept at
+//!   removal), so that what now shows there is fitted.
+//!
+//! Keyframes follow the mapping's policy (`keyframe.*`); a keyframe whose update region is empty is skipped.
+
+use bevy_ecs::prelude::*;
+use dgsg_components::backend::{RenderFailures, SplatRenderer};
+use dgsg_components::frame::{FeedStatus, Intrinsics};
+use dgsg_components::gaussian::{Gaussian, SpawnedIn};
+use dgsg_components::image::{ColorImage, DepthImage};
+use dgsg_components::instance::Born;
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{SplatCamera, Subset};
+use dgsg_components::{Config, CurrentFrame};
+use glam::Affine3A;
+
+use super::identity::RemovedInstances;
+use crate::associate::SILHOUETTE_ALPHA;
+use crate::optimize::{View, is_keyframe, optimize_views};
+
+/// One revisit keyframe.
+#[derive(Clone, Debug)]
+pub struct RevisitKeyframe {
+    pub frame: usize,
+    pub intrinsics: Intrinsics,
+    pub world_from_camera: Affine3A,
+    pub color: ColorImage,
+    pub depth: DepthImage,
+}
+
+/// The current revisit's keyframes, and what the last refinement did.
+#[derive(Resource, Default, Debug)]
+pub struct RevisitRefinement {
+    pub session: Option<u32>,
+    pub keyframes: Vec<RevisitKeyframe>,
+    /// The last refinement: session, keyframes used, Gaussians free to move, iterations, seconds.
+    pub last: Option<RefineReport>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct RefineReport {
+    pub session: u32,
+    pub keyframes: usize,
+    pub free_gaussians: usize,
+    pub iterations: u32,
+    pub seconds: f64,
+    pub last_loss: f32,
+}
+
+/// Keeps the revisit's keyframes (the mapping's keyframe policy), with their relocalized poses.
+pub fn keep_revisit_keyframe(
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    current: Res<CurrentFrame>,
+    mut state: ResMut<RevisitRefinement>,
+) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    let Some(pose) = frame.world_from_camera else { return };
+    let session = status.session();
+    if state.session != Some(session) {
+        state.session = Some(session);
+        state.keyframes.clear();
+    }
+    let last = state.keyframes.last().map(|k| (k.frame, k.world_from_camera));
+    if !is_keyframe(&config.keyframe, frame.index, &pose, last.as_ref()) {
+        return;
+    }
+    state.keyframes.push(RevisitKeyframe {
+        frame: frame.index,
+        intrinsics: frame.intrinsics,
+        world_from_camera: pose,
+        color: frame.color.clone(),
+        depth: frame.depth.clone(),
+    });
+}
+
+/// The rows free to move in `session`'s refinement (see the module documentation).
+pub fn free_rows(scene: &SplatScene, session: u32, spawned: &Query<&SpawnedIn>, born: &Query<&Born>) -> Vec<bool> {
+    (0..scene.len() as u32)
+        .map(|row| {
+            let new_gaussian = spawned.get(scene.entity(row)).is_ok_and(|s| s.0 == session);
+            let new_instance = scene.instance(row).and_then(|i| born.get(i).ok()).is_some_and(|b| b.session == session);
+            new_gaussian || new_instance
+        })
+        .collect()
+}
+
+/// The Refine stage's system: runs once, when a revisit ends.
+#[allow(clippy::too_many_arguments)]
+pub fn refine_update_region(
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    mut scene: ResMut<SplatScene>,
+    renderer: Res<SplatRenderer>,
+    removed: Res<RemovedInstances>,
+    mut state: ResMut<RevisitRefinement>,
+    mut failures: ResMut<RenderFailures>,
+    spawned: Query<&SpawnedIn>,
+    born: Query<&Born>,
+    mut gaussians: Query<&mut Gaussian>,
+) {
+    if !status.ended || status.error.is_some() {
+        return;
+    }
+    let session = status.session();
+    if state.session != Some(session) || state.keyframes.is_empty() || config.change.refine_iterations == 0 {
+        return;
+    }
+    let t0 = std::time::Instant::now();
+    let renderer = renderer.0.as_ref();
+    let options = config.raster.options();
+    let free = free_rows(&scene, session, &spawned, &born);
+    let free_list: Vec<u32> = free.iter().enumerate().filter(|(_, f)| **f).map(|(r, _)| r as u32).collect();
+    let gone: Vec<SplatScene> = removed
+        .0
+        .iter()
+        .filter(|r| r.session == session && !r.gaussians.is_empty())
+        .map(|r| SplatScene::from_params(r.gaussians.clone()))
+        .collect();
+    if free_list.is_empty() && gone.is_empty() {
+        return;
+    }
+    let keyframes = std::mem::take(&mut state.keyframes);
+    let mut views = Vec::new();
+    for k in &keyframes {
+        let camera = SplatCamera { intrinsics: k.intrinsics, world_from_camera: k.world_from_camera };
+        let mut mask = vec![false; (k.intrinsics.width * k.intrinsics.height) as usize];
+        let mut silhouette =
+            |scene: &SplatScene, subset: Subset| match renderer.render(scene, subset, &camera, &options) {
+                Ok(r) => {
+                    for (m, a) in mask.iter_mut().zip(&r.images.alpha) {
+                        *m |= *a > SILHOUETTE_ALPHA;
+                    }
+                }
+                Err(e) => failures.record("refine", renderer.name(), &e),
+            };
+        if !free_list.is_empty() {
+            silhouette(&scene, Subset::Rows(&free_list));
+        }
+        for g in &gone {
+            silhouette(g, Subset::All);
+        }
+        if mask.iter().any(|m| *m) {
+            let mut view = View::new(k.intrinsics, k.world_from_camera, &k.color, &k.depth);
+            view.mask = Some(mask);
+            views.push(view);
+        }
+    }
+    if views.is_empty() {
+        return;
+    }
+    // Nothing outside the update region moves: frozen rows get no Adam step at all.
+    let frozen: Vec<bool> = free.iter().map(|f| !f).collect();
+    let iterations = config.change.refine_iterations;
+    let optimized = optimize_views(&mut scene, &views, iterations, Some(&frozen), renderer, &config);
+    for e in &optimized.failures {
+        failures.record("refine", renderer.name(), e);
+    }
+    for (row, moved) in optimized.changed.iter().enumerate() {
+        if !moved {
+            continue;
+        }
+        if let Ok(mut gaussian) = gaussians.get_mut(scene.entity(row as u32)) {
+            *gaussian = Gaussian::from_row(&scene.gaussian(row as u32));
+        }
+    }
+    state.last = Some(RefineReport {
+        session,
+        keyframes: views.len(),
+        free_gaussians: free_list.len(),
+        iterations,
+        seconds: t0.elapsed().as_secs_f64(),
+        last_loss: optimized.last_loss,
+    });
+    tracing::debug!("refined the update region of session {session}: {:?}", state.last);
+}
