@@ -91,6 +91,7 @@ pub fn install(
     engine.add_default_system("log_map", Stage::Log, log_map);
     engine.add_default_system("log_graph", Stage::Log, log_graph);
     engine.add_default_system("log_relocalization", Stage::Log, log_relocalization);
+    engine.add_default_system("log_changes", Stage::Log, log_changes);
     Ok(())
 }
 
@@ -266,6 +267,105 @@ pub fn log_relocalization(
     })();
     if let Err(e) = result {
         tracing::warn!("Rerun logging of the relocalization failed on frame {}: {e}", frame.index);
+    }
+}
+
+/// Logs each change as it is applied: a removed instance's Gaussians in red
+/// (`world/changes/removed/<id>`), an added one's in green (`world/changes/added/<id>`), a move as an
+/// arrow from the old centre to the new (`world/changes/moved/<id>`), and every change as a line of the
+/// `changes` text log. The instances found inconsistent in the frame are listed there too, at debug level.
+pub fn log_changes(
+    log: Res<RerunLog>,
+    current: Res<CurrentFrame>,
+    status: Res<FeedStatus>,
+    changes: Option<Res<dgsg_components::change::ChangeLog>>,
+    removed: Option<Res<dgsg_systems::change::identity::RemovedInstances>>,
+    scene: Res<dgsg_components::scene::SplatScene>,
+    index: Option<Res<dgsg_components::instance::InstanceIndex>>,
+    mut logged: bevy_ecs::system::Local<Vec<(u32, dgsg_components::change::ChangeKind)>>,
+) {
+    use dgsg_components::change::ChangeKind;
+    let Some(changes) = changes else { return };
+    set_time(&log.stream, &status, current.frame.as_ref());
+    let rec = &log.stream;
+    let result = (|| -> anyhow::Result<()> {
+        for record in &changes.records {
+            let key = (record.instance, record.kind);
+            if logged.contains(&key) {
+                continue;
+            }
+            logged.push(key);
+            let id = record.instance;
+            match record.kind {
+                ChangeKind::Removed => {
+                    let points: Vec<[f32; 3]> = removed
+                        .as_ref()
+                        .and_then(|r| r.0.iter().rev().find(|r| r.id == id))
+                        .map(|r| r.gaussians.means.clone())
+                        .unwrap_or_default();
+                    rec_log(
+                        rec,
+                        &format!("world/changes/removed/{id}"),
+                        &rerun::Points3D::new(points)
+                            .with_colors([rerun::Color::from_rgb(230, 40, 40)])
+                            .with_radii([0.01]),
+                    )?;
+                }
+                ChangeKind::Added => {
+                    let points: Vec<[f32; 3]> = index
+                        .as_ref()
+                        .and_then(|i| i.entities.get(&id))
+                        .map(|&e| scene.rows_of(e).iter().map(|&r| scene.params().means[r as usize]).collect())
+                        .unwrap_or_default();
+                    rec_log(
+                        rec,
+                        &format!("world/changes/added/{id}"),
+                        &rerun::Points3D::new(points)
+                            .with_colors([rerun::Color::from_rgb(40, 200, 60)])
+                            .with_radii([0.01]),
+                    )?;
+                }
+                ChangeKind::Moved => {
+                    if let (Some(from), Some(to)) = (record.from, record.to) {
+                        let vector = [to[0] - from[0], to[1] - from[1], to[2] - from[2]];
+                        rec_log(
+                            rec,
+                            &format!("world/changes/moved/{id}"),
+                            &rerun::Arrows3D::from_vectors([vector])
+                                .with_origins([from])
+                                .with_colors([rerun::Color::from_rgb(250, 200, 40)]),
+                        )?;
+                    }
+                    // The removal it replaced is no longer a removal.
+                    rec.log(format!("world/changes/removed/{id}"), &rerun::Clear::flat())?;
+                }
+            }
+            let kind = match record.kind {
+                ChangeKind::Removed => "removed",
+                ChangeKind::Added => "added",
+                ChangeKind::Moved => "moved",
+            };
+            let what = record.category.as_deref().unwrap_or("instance");
+            rec_log(rec, "changes", &rerun::TextLog::new(format!("{kind} {what} {id}: {}", record.reason)))?;
+        }
+        let inconsistent: Vec<String> = changes
+            .frame_checks
+            .iter()
+            .filter(|(_, c)| c.inconsistent)
+            .map(|(id, c)| format!("{id} ({:.2})", c.scores.total))
+            .collect();
+        if !inconsistent.is_empty() {
+            rec_log(
+                rec,
+                "changes",
+                &rerun::TextLog::new(format!("inconsistent: {}", inconsistent.join(", ")))
+                    .with_level(rerun::TextLogLevel::DEBUG),
+            )?;
+        }
+        Ok(())
+    })();
+    if let Err(e) = result {
+        tracing::warn!("Rerun logging of the changes failed: {e}");
     }
 }
 

@@ -88,4 +88,6 @@ pub struct ChangeLog {
     pub frame_checks: Vec<(u32, ConsistencyCheck)>,
     /// Instances checked but hidden in the current frame (behind the map or behind something new).
     pub frame_occluded: Vec<u32>,
+    /// Every (session, frame, instance) in which an instance in view was hidden and got no verdict.
+    pub occluded: Vec<(u32, usize, u32)>,
 }

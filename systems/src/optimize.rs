@@ -52,6 +52,9 @@ pub struct View<'a> {
     pub depth: &'a [f32],
     /// The pixels the loss counts (all when `None`): a revisit's refinement counts only its update region.
     pub mask: Option<Vec<bool>>,
+    /// The rows to render (all when `None`): those that can reach the view, so that a step costs what the
+    /// camera sees rather than the whole map.
+    pub rows: Option<Vec<u32>>,
 }
 
 impl<'a> View<'a> {
@@ -61,6 +64,7 @@ impl<'a> View<'a> {
             color: color.pixels.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect(),
             depth: &depth.pixels,
             mask: None,
+            rows: None,
         }
     }
 }
@@ -90,7 +94,8 @@ pub fn optimize_views(
     let mut out = Optimized { last_loss: f32::NAN, changed: vec![false; scene.len()], failures: Vec::new() };
     for it in 0..iterations as usize {
         let view = &views[it % views.len()];
-        let rendered = match renderer.render(scene, Subset::All, &view.camera, &options) {
+        let subset = view.rows.as_deref().map_or(Subset::All, Subset::Rows);
+        let rendered = match renderer.render(scene, subset, &view.camera, &options) {
             Ok(r) => r,
             Err(e) => {
                 out.failures.push(e);

@@ -9,7 +9,9 @@
 //!   features of the oracle and of CLIP sit above it, different categories below);
 //! - the same perceived category, when both instances have one;
 //! - sizes within [`MOVE_SIZE_FACTOR`] axis by axis (sorted extents, plus [`MOVE_SIZE_SLACK`]): the new
-//!   instance has been seen from few views, so its box is partial, but a mug does not become a sofa.
+//!   instance has been seen from few views, so its box is partial, but a mug does not become a sofa;
+//! - mean colours (of the Gaussians, sRGB) within [`MOVE_MAX_COLOR_DISTANCE`]: a red apple taken away and
+//!   a yellow one brought are two changes, not a move, though their category features agree.
 //!
 //! Of several removed candidates, the most similar feature wins; each removed instance is adopted once.
 
@@ -32,6 +34,9 @@ pub const MOVE_MIN_FEATURE_COSINE: f32 = MERGE_MIN_FEATURE_COSINE;
 pub const MOVE_SIZE_FACTOR: f32 = 2.0;
 /// Metres added to the size tolerance: thin objects (a book, a laptop) differ by a voxel or two in height.
 pub const MOVE_SIZE_SLACK: f32 = 0.06;
+/// Euclidean sRGB distance of two mean colours that still count as one object: lighting and a partial view
+/// shift an object's mean colour by about 0.1; a red and a yellow apple are 0.6 apart.
+pub const MOVE_MAX_COLOR_DISTANCE: f32 = 0.25;
 /// Quantile of the Gaussians' means bounding an instance (each side): stray Gaussians do not set its size.
 const EXTENT_QUANTILE: f32 = 0.05;
 
@@ -45,6 +50,8 @@ pub struct RemovedInstance {
     pub feature: Vec<f32>,
     pub size: Vec3,
     pub center: Vec3,
+    /// Mean sRGB colour of its Gaussians.
+    pub color: Vec3,
     pub observations: Vec<ViewObservation>,
     pub detections: u32,
     pub adopted: bool,
@@ -61,6 +68,19 @@ pub struct RemovedInstances(pub Vec<RemovedInstance>);
 pub struct SettledAdditions {
     pub added: BTreeSet<u32>,
     pub moved: BTreeSet<u32>,
+}
+
+/// Mean sRGB colour of an instance's Gaussians (clamped to [0, 1]).
+pub fn instance_color(scene: &SplatScene, instance: Entity) -> Vec3 {
+    let rows = scene.rows_of(instance);
+    let params = scene.params();
+    let sum: Vec3 = rows
+        .iter()
+        .map(|&r| {
+            dgsg_components::gaussian::rgb_from_sh0(Vec3::from(params.sh0[r as usize])).clamp(Vec3::ZERO, Vec3::ONE)
+        })
+        .sum();
+    sum / rows.len().max(1) as f32
 }
 
 /// Centre and size of an instance's Gaussians (their means, between the 5 % and 95 % quantiles per axis).
@@ -89,15 +109,22 @@ pub fn sizes_match(a: Vec3, b: Vec3) -> bool {
         .all(|(&x, y)| x <= MOVE_SIZE_FACTOR * y + MOVE_SIZE_SLACK && y <= MOVE_SIZE_FACTOR * x + MOVE_SIZE_SLACK)
 }
 
-/// Whether a removed instance could be `category`/`feature`/`size` moved.
-pub fn is_same_object(removed: &RemovedInstance, category: Option<&str>, feature: &[f32], size: Vec3) -> Option<f32> {
+/// Whether a removed instance could be `category`/`feature`/`size`/`color` moved; its feature cosine if so.
+pub fn is_same_object(
+    removed: &RemovedInstance,
+    category: Option<&str>,
+    feature: &[f32],
+    size: Vec3,
+    color: Vec3,
+) -> Option<f32> {
     if let (Some(a), Some(b)) = (removed.category.as_deref(), category)
         && a != b
     {
         return None;
     }
     let similarity = cosine(&removed.feature, feature);
-    (similarity >= MOVE_MIN_FEATURE_COSINE && sizes_match(removed.size, size)).then_some(similarity)
+    let same_color = removed.color.distance(color) <= MOVE_MAX_COLOR_DISTANCE;
+    (similarity >= MOVE_MIN_FEATURE_COSINE && sizes_match(removed.size, size) && same_color).then_some(similarity)
 }
 
 type NewInstance<'a> =
@@ -140,12 +167,13 @@ pub fn settle_additions(
         };
         let Some((center, size)) = instance_extent(&scene, entity) else { continue };
         let category = crate::change::removal::perceived_category(Some(&observations));
+        let color = instance_color(&scene, entity);
         let best = removed
             .0
             .iter()
             .enumerate()
             .filter(|(_, r)| !r.adopted && r.session == session)
-            .filter_map(|(i, r)| is_same_object(r, category.as_deref(), &fused.feature, size).map(|s| (i, s)))
+            .filter_map(|(i, r)| is_same_object(r, category.as_deref(), &fused.feature, size, color).map(|s| (i, s)))
             .max_by(|a, b| a.1.total_cmp(&b.1));
         let Some((which, similarity)) = best else {
             if !settled.added.insert(new_id) {
@@ -234,16 +262,20 @@ mod tests {
             feature: vec![1.0, 0.0],
             size: Vec3::new(0.45, 0.45, 0.9),
             center: Vec3::ZERO,
+            color: Vec3::new(0.35, 0.22, 0.14),
             observations: vec![],
             detections: 5,
             adopted: false,
             gaussians: Default::default(),
         };
         let size = Vec3::new(0.4, 0.5, 0.85);
-        assert!(is_same_object(&removed, Some("chair"), &[0.99, 0.1], size).is_some());
-        assert!(is_same_object(&removed, None, &[0.99, 0.1], size).is_some());
-        assert!(is_same_object(&removed, Some("table"), &[0.99, 0.1], size).is_none());
-        assert!(is_same_object(&removed, Some("chair"), &[0.6, 0.8], size).is_none());
-        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], Vec3::new(2.0, 1.0, 0.9)).is_none());
+        let brown = Vec3::new(0.3, 0.25, 0.15);
+        assert!(is_same_object(&removed, Some("chair"), &[0.99, 0.1], size, brown).is_some());
+        assert!(is_same_object(&removed, None, &[0.99, 0.1], size, brown).is_some());
+        assert!(is_same_object(&removed, Some("table"), &[0.99, 0.1], size, brown).is_none());
+        assert!(is_same_object(&removed, Some("chair"), &[0.6, 0.8], size, brown).is_none());
+        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], Vec3::new(2.0, 1.0, 0.9), brown).is_none());
+        // A yellow chair brought in is not the brown one moved.
+        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], size, Vec3::new(0.85, 0.7, 0.15)).is_none());
     }
 }

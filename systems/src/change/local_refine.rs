@@ -2,13 +2,14 @@
 //! keyframes with the loss restricted to the update region M_new ∪ M_remove and every other Gaussian frozen
 //! (its parameters bit-identical before and after).
 //!
-//! - The Gaussians that may move: those Densify spawned in this revisit (what is new, and what a removal
-//!   uncovered) and those of instances the revisit found (additions and moved objects).
+//! - The Gaussians that may move: those of instances the revisit found (additions and moved objects), and
+//!   those Densify spawned in this revisit where a removed instance was (what the removal uncovered).
 //! - M_new in a keyframe: where those Gaussians render (alpha above the silhouette threshold);
 //!   M_remove: where the Gaussians of the instances removed in this revisit rendered (from the copy kept at
 //!   removal), so that what now shows there is fitted.
 //!
-//! Keyframes follow the mapping's policy (`keyframe.*`); a keyframe whose update region is empty is skipped.
+//! Keyframes follow the mapping's policy (`keyframe.*`); a keyframe whose update region is empty is skipped,
+//! and each other one is cropped to its region's box, so a step costs what the region covers.
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{RenderFailures, SplatRenderer};
@@ -81,13 +82,69 @@ pub fn keep_revisit_keyframe(
     });
 }
 
-/// The rows free to move in `session`'s refinement (see the module documentation).
-pub fn free_rows(scene: &SplatScene, session: u32, spawned: &Query<&SpawnedIn>, born: &Query<&Born>) -> Vec<bool> {
+/// Pixels the crop keeps around the update region: the SSIM window's half-width, so the loss at the
+/// region's border sees the same neighbourhood as on the whole image.
+const CROP_MARGIN: u32 = 5;
+
+/// A keyframe cropped to its update region.
+struct Crop {
+    intrinsics: Intrinsics,
+    world_from_camera: Affine3A,
+    color: ColorImage,
+    depth: DepthImage,
+    mask: Vec<bool>,
+}
+
+impl Crop {
+    /// The crop of `k` to the box of `mask` grown by [`CROP_MARGIN`]; `None` for an empty mask.
+    fn of(k: &RevisitKeyframe, mask: &[bool]) -> Option<Self> {
+        let (w, h) = (k.intrinsics.width, k.intrinsics.height);
+        let [x0, y0, x1, y1] = super::consistency::mask_box(mask, w)?;
+        let (x0, y0) = (x0.saturating_sub(CROP_MARGIN), y0.saturating_sub(CROP_MARGIN));
+        let (x1, y1) = ((x1 + CROP_MARGIN).min(w), (y1 + CROP_MARGIN).min(h));
+        let bbox = [x0, y0, x1, y1];
+        let (cw, ch) = (x1 - x0, y1 - y0);
+        let intrinsics = Intrinsics {
+            width: cw,
+            height: ch,
+            cx: k.intrinsics.cx - x0 as f32,
+            cy: k.intrinsics.cy - y0 as f32,
+            ..k.intrinsics
+        };
+        Some(Self {
+            intrinsics,
+            world_from_camera: k.world_from_camera,
+            color: ColorImage { width: cw, height: ch, pixels: super::consistency::crop(&k.color.pixels, w, bbox) },
+            depth: DepthImage { width: cw, height: ch, pixels: super::consistency::crop(&k.depth.pixels, w, bbox) },
+            mask: super::consistency::crop(mask, w, bbox),
+        })
+    }
+}
+
+/// The rows free to move in `session`'s refinement: the Gaussians of instances the revisit found (additions
+/// and moved objects), and those Densify spawned in this revisit where a removed instance was (inside its
+/// box grown by `margin`: what the removal uncovered). Surfaces the revisit merely saw for the first time
+/// are not changes and stay as Densify made them.
+pub fn free_rows(
+    scene: &SplatScene,
+    session: u32,
+    removed_boxes: &[(glam::Vec3, glam::Vec3)],
+    margin: f32,
+    spawned: &Query<&SpawnedIn>,
+    born: &Query<&Born>,
+) -> Vec<bool> {
+    let params = scene.params();
     (0..scene.len() as u32)
         .map(|row| {
-            let new_gaussian = spawned.get(scene.entity(row)).is_ok_and(|s| s.0 == session);
             let new_instance = scene.instance(row).and_then(|i| born.get(i).ok()).is_some_and(|b| b.session == session);
-            new_gaussian || new_instance
+            if new_instance {
+                return true;
+            }
+            if !spawned.get(scene.entity(row)).is_ok_and(|s| s.0 == session) {
+                return false;
+            }
+            let p = glam::Vec3::from(params.means[row as usize]);
+            removed_boxes.iter().any(|&(lo, hi)| p.cmpge(lo - margin).all() && p.cmple(hi + margin).all())
         })
         .collect()
 }
@@ -116,7 +173,15 @@ pub fn refine_update_region(
     let t0 = std::time::Instant::now();
     let renderer = renderer.0.as_ref();
     let options = config.raster.options();
-    let free = free_rows(&scene, session, &spawned, &born);
+    let removed_boxes: Vec<(glam::Vec3, glam::Vec3)> = removed
+        .0
+        .iter()
+        .filter(|r| r.session == session)
+        .map(|r| (r.center - r.size / 2.0, r.center + r.size / 2.0))
+        .collect();
+    // Two voxels: the uncovered surface lies just behind and beside the removed object's box.
+    let margin = 2.0 * config.voxel.size;
+    let free = free_rows(&scene, session, &removed_boxes, margin, &spawned, &born);
     let free_list: Vec<u32> = free.iter().enumerate().filter(|(_, f)| **f).map(|(r, _)| r as u32).collect();
     let gone: Vec<SplatScene> = removed
         .0
@@ -128,7 +193,9 @@ pub fn refine_update_region(
         return;
     }
     let keyframes = std::mem::take(&mut state.keyframes);
-    let mut views = Vec::new();
+    // Each keyframe cropped to its update region's box (grown by the SSIM window's reach): the loss counts
+    // no pixel outside it, so the crop's render is exact where it matters and costs what the region covers.
+    let mut crops: Vec<Crop> = Vec::new();
     for k in &keyframes {
         let camera = SplatCamera { intrinsics: k.intrinsics, world_from_camera: k.world_from_camera };
         let mut mask = vec![false; (k.intrinsics.width * k.intrinsics.height) as usize];
@@ -147,12 +214,20 @@ pub fn refine_update_region(
         for g in &gone {
             silhouette(g, Subset::All);
         }
-        if mask.iter().any(|m| *m) {
-            let mut view = View::new(k.intrinsics, k.world_from_camera, &k.color, &k.depth);
-            view.mask = Some(mask);
-            views.push(view);
+        if let Some(crop) = Crop::of(k, &mask) {
+            crops.push(crop);
         }
     }
+    let views: Vec<View> = crops
+        .iter()
+        .map(|c| {
+            let mut view = View::new(c.intrinsics, c.world_from_camera, &c.color, &c.depth);
+            view.mask = Some(c.mask.clone());
+            // Rows that can reach the crop: the rest contribute nothing to its render or its gradient.
+            view.rows = Some(crate::reloc::refine::rows_in_view(&scene, &c.intrinsics, &c.world_from_camera, 0.0));
+            view
+        })
+        .collect();
     if views.is_empty() {
         return;
     }

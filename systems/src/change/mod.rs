@@ -102,15 +102,16 @@ pub fn check_consistency(
         };
         let alone_depth = depth_over_alpha(&alone);
         let masks = consistency::instance_mask(&alone.alpha, &alone_depth, &map_depth, &observed_depth, c.tau_depth);
-        if masks.mask_pixels < c.min_mask_pixels {
+        if masks.silhouette_pixels < c.min_mask_pixels {
             continue;
         }
         // Mostly behind other parts of the map, or behind something new: this view says nothing about it.
         if masks.unhidden_share() < 1.0 - c.max_occluded || masks.occluded_share() > c.max_occluded {
             log.frame_occluded.push(id);
+            log.occluded.push((session, frame.index, id));
             continue;
         }
-        if masks.omega_pixels < c.min_mask_pixels / 2 {
+        if masks.mask_pixels < c.min_mask_pixels || masks.omega_pixels < c.min_mask_pixels / 2 {
             continue;
         }
         let geo = consistency::geometric_consistency(&map_depth, &observed_depth, &masks.omega, c.tau_depth);

@@ -15,7 +15,7 @@ use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 
 use super::PendingRemovals;
-use super::identity::{RemovedInstance, RemovedInstances, instance_extent};
+use super::identity::{RemovedInstance, RemovedInstances, instance_color, instance_extent};
 
 /// The category most of an instance's detections gave, if any gave one.
 pub(crate) fn perceived_category(observations: Option<&Observations>) -> Option<String> {
@@ -79,6 +79,7 @@ pub fn apply_removals(
                 feature: feature.feature.clone(),
                 size,
                 center,
+                color: instance_color(&scene, entity),
                 observations: observations.map(|o| o.0.clone()).unwrap_or_default(),
                 detections: detections.0,
                 adopted: false,

@@ -1,0 +1,279 @@
+//! Change detection on revisits of the tiny room, each change kind alone, measured against the generator's
+//! ground truth: a removal, a move (which keeps the object's id), an addition, a revisit with no change
+//! (nothing removed or added, the graph's nodes as they were), an object hidden behind a new one (kept),
+//! and the localized refinement (every Gaussian outside the update region bit-identical).
+//!
+//! The revisits orbit the room in 16 frames (the committed tiny revisit has 6, too few views of each object
+//! for the k-of-n evidence).
+
+use std::path::{Path, PathBuf};
+
+use dgsg::engine::Engine;
+use dgsg_components::Config;
+use dgsg_components::change::{ChangeKind, ChangeLog};
+
+const REVISIT: &str = r#"
+[[revisit]]
+name = "revisit"
+
+[revisit.trajectory]
+kind = "orbit"
+frames = 16
+center = [1.5, 1.5]
+radius = 0.9
+height = 1.3
+start_deg = 60
+look_at = [1.5, 1.5, 0.6]
+
+[revisit.odometry]
+offset = [0.2, -0.1, 0.0]
+yaw_deg = 5.0
+"#;
+
+/// The tiny room with a 16-frame revisit and `changes` (TOML `[[revisit.change]]` tables), generated into
+/// `dir`.
+fn tiny_with(dir: &Path, name: &str, changes: &str) -> PathBuf {
+    let tiny = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml")).unwrap();
+    let head = &tiny[..tiny.find("[[revisit]]").unwrap()];
+    let perception = &tiny[tiny.find("[perception]").unwrap()..];
+    let text =
+        format!("{}{REVISIT}\n{changes}\n{perception}", head.replace("name = \"tiny\"", &format!("name = \"{name}\"")));
+    let toml = dir.join(format!("{name}.toml"));
+    std::fs::write(&toml, text).unwrap();
+    let out = dir.join(name);
+    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
+    out
+}
+
+/// Replays the sessions of `seq` that `config` selects.
+fn replay(seq: &Path, config: Config) -> (Engine, dgsg::metrics::Metrics) {
+    replay_logged(seq, config, None)
+}
+
+/// The same, saving a Rerun recording to `rrd` when given.
+fn replay_logged(seq: &Path, config: Config, rrd: Option<&Path>) -> (Engine, dgsg::metrics::Metrics) {
+    let mut engine = Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, seq).unwrap());
+    let options = dgsg::run::RunOptions {
+        rerun: rrd.map(|p| dgsg::run::RerunSink::Save(p.to_path_buf())),
+        ..dgsg::run::RunOptions::new(seq)
+    };
+    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    (engine, report.metrics)
+}
+
+fn metric(m: &dgsg::metrics::Metrics, key: &str) -> f64 {
+    m.get_f64(key).unwrap_or_else(|| panic!("metrics.json has no {key}: {}", m.table()))
+}
+
+fn kinds(engine: &Engine) -> Vec<(ChangeKind, u32)> {
+    engine.world.resource::<ChangeLog>().records.iter().map(|r| (r.kind, r.instance)).collect()
+}
+
+#[test]
+fn a_removed_mug_is_removed_and_nothing_else() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = tiny_with(dir.path(), "tiny_remove", "[[revisit.change]]\nremove = \"mug_2\"\n");
+    let (engine, m) = replay(&seq, Config::default());
+    assert_eq!(metric(&m, "dynamic.removed"), 1.0, "{}", m.table());
+    assert_eq!(metric(&m, "dynamic.false_removals"), 0.0);
+    assert_eq!(metric(&m, "dynamic.duplicates"), 0.0);
+    let log = engine.world.resource::<ChangeLog>();
+    let removed: Vec<_> = log.records.iter().filter(|r| r.kind == ChangeKind::Removed).collect();
+    assert_eq!(removed.len(), 1, "{:?}", kinds(&engine));
+    // The evidence that decided it: at least k inconsistent checks among the last n, each below δ.
+    let c = &Config::default().change;
+    let inconsistent: Vec<_> = removed[0].checks.iter().filter(|k| k.inconsistent).collect();
+    assert!(inconsistent.len() >= c.remove_after as usize);
+    assert!(inconsistent.iter().all(|k| k.scores.total < c.delta));
+    assert_eq!(removed[0].category.as_deref(), Some("mug"));
+}
+
+#[test]
+fn a_moved_box_keeps_its_id_and_leaves_no_copy() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = tiny_with(dir.path(), "tiny_move", "[[revisit.change]]\nmove = \"box\"\nposition = [2.4, 0.6]\n");
+    let rrd = dir.path().join("move.rrd");
+    let (mut engine, m) = replay_logged(&seq, Config::default(), Some(&rrd));
+    assert_eq!(metric(&m, "dynamic.moved"), 1.0, "{}", m.table());
+    assert_eq!(metric(&m, "dynamic.identity_kept"), 1.0);
+    assert_eq!(metric(&m, "dynamic.duplicates"), 0.0);
+    assert_eq!(metric(&m, "dynamic.false_removals"), 0.0);
+    let log = engine.world.resource::<ChangeLog>();
+    let moved: Vec<_> = log.records.iter().filter(|r| r.kind == ChangeKind::Moved).cloned().collect();
+    assert_eq!(moved.len(), 1, "{:?}", kinds(&engine));
+    // From the box's place by the wall to its new one by the chair: about 1.8 m.
+    let (from, to) = (glam::Vec3::from(moved[0].from.unwrap()), glam::Vec3::from(moved[0].to.unwrap()));
+    assert!((from.truncate() - glam::Vec2::new(2.5, 2.4)).length() < 0.3, "from {from}");
+    assert!((to.truncate() - glam::Vec2::new(2.4, 0.6)).length() < 0.3, "to {to}");
+    let graph = dgsg::graph::GraphDocument::from_world(&mut engine.world);
+    let node = graph.nodes.iter().find(|n| n.id == moved[0].instance).expect("the moved box's node, under its old id");
+    assert!((glam::Vec2::new(node.center[0], node.center[1]) - glam::Vec2::new(2.4, 0.6)).length() < 0.3);
+    // The viewer shows the move as an arrow and the change log as text (the recording is complete once the
+    // engine, which holds the stream, is gone).
+    drop(engine);
+    let cli = std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into());
+    let print = std::process::Command::new(&cli)
+        .args(["rrd", "print", "-vv", rrd.to_str().unwrap()])
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{cli}` ({e}); run scripts/setup.sh"));
+    assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
+    let text = String::from_utf8_lossy(&print.stdout);
+    let arrow = format!("/world/changes/moved/{}", moved[0].instance);
+    assert!(text.lines().any(|l| l.contains(&arrow)), "no {arrow} in the recording");
+    assert!(text.contains("Arrows3D") && text.contains("TextLog"), "no arrow or change log in the recording");
+}
+
+#[test]
+fn a_new_ball_is_added() {
+    let dir = tempfile::tempdir().unwrap();
+    let ball = r#"
+[[revisit.change]]
+[revisit.change.add]
+name = "ball"
+category = "ball"
+role = "ordinary"
+shape = "sphere"
+size = [0.2, 0.2, 0.2]
+on = "table"
+offset = [0.2, 0.1]
+material = { texture = "checker", color = [0.95, 0.8, 0.1], color2 = [0.1, 0.1, 0.1], scale = 0.05 }
+"#;
+    let seq = tiny_with(dir.path(), "tiny_add", ball);
+    let (engine, m) = replay(&seq, Config::default());
+    assert_eq!(metric(&m, "dynamic.added"), 1.0, "{}", m.table());
+    assert_eq!(metric(&m, "dynamic.false_removals"), 0.0);
+    assert_eq!(metric(&m, "dynamic.duplicates"), 0.0);
+    let added: Vec<_> =
+        engine.world.resource::<ChangeLog>().records.iter().filter(|r| r.kind == ChangeKind::Added).cloned().collect();
+    assert!(added.iter().any(|r| r.category.as_deref() == Some("ball")), "{added:?}");
+}
+
+#[test]
+fn a_revisit_without_changes_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = tiny_with(dir.path(), "tiny_same", "");
+    // The graph after the mapping session alone, then after mapping and the revisit.
+    let mut mapping_only = Config::default();
+    mapping_only.source.sessions = vec!["mapping".into()];
+    let (mut engine, _) = replay(&seq, mapping_only);
+    let before = dgsg::graph::GraphDocument::from_world(&mut engine.world);
+    let (mut engine, m) = replay(&seq, Config::default());
+    let log = engine.world.resource::<ChangeLog>();
+    let removals = log.records.iter().filter(|r| r.kind != ChangeKind::Added).count();
+    let additions: Vec<_> = log.records.iter().filter(|r| r.kind == ChangeKind::Added).collect();
+    assert_eq!(removals, 0, "{:?}", log.records);
+    assert!(additions.is_empty(), "{additions:?}");
+    assert!(!log.checks.is_empty(), "the revisit checked instances");
+    assert_eq!(m.get_f64("dynamic.false_removals").unwrap_or(0.0), 0.0);
+    drop(additions);
+    let after = dgsg::graph::GraphDocument::from_world(&mut engine.world);
+    let shape = |g: &dgsg::graph::GraphDocument| -> Vec<(u32, String, Option<u32>)> {
+        g.nodes.iter().map(|n| (n.id, n.category.clone(), n.parent)).collect()
+    };
+    assert_eq!(shape(&before), shape(&after));
+}
+
+#[test]
+fn a_mug_hidden_behind_a_new_panel_is_kept() {
+    let dir = tempfile::tempdir().unwrap();
+    // A tall panel on the table right beside mug_1, between it and half of the orbit.
+    let panel = r#"
+[[revisit.change]]
+[revisit.change.add]
+name = "panel"
+category = "panel"
+role = "ordinary"
+shape = "box"
+size = [0.04, 0.5, 0.4]
+on = "table"
+offset = [-0.33, 0.05]
+material = { color = [0.2, 0.6, 0.9] }
+"#;
+    let seq = tiny_with(dir.path(), "tiny_hidden", panel);
+    let (mut engine, m) = replay(&seq, Config::default());
+    assert_eq!(metric(&m, "dynamic.false_removals"), 0.0, "{}", m.table());
+    let log = engine.world.resource::<ChangeLog>();
+    assert!(!log.records.iter().any(|r| r.kind == ChangeKind::Removed), "{:?}", log.records);
+    let hidden_frames = log.occluded.len();
+    // The mug stays a node, and some frames saw it hidden (no verdict there).
+    let graph = dgsg::graph::GraphDocument::from_world(&mut engine.world);
+    let mug = graph
+        .nodes
+        .iter()
+        .find(|n| n.category == "mug" && (n.center[0] - 1.25).abs() < 0.15)
+        .unwrap_or_else(|| panic!("{:?}", graph.nodes.iter().map(|n| (&n.category, n.center)).collect::<Vec<_>>()));
+    let log = engine.world.resource::<ChangeLog>();
+    let mug_hidden = log.occluded.iter().filter(|(_, _, id)| *id == mug.id).count();
+    assert!(mug_hidden > 0, "the panel never hid the mug ({hidden_frames} occluded checks in all)");
+}
+
+#[test]
+fn localized_refinement_leaves_every_gaussian_outside_the_update_region_bit_identical() {
+    use dgsg_components::scene::SplatScene;
+    let dir = tempfile::tempdir().unwrap();
+    let seq = tiny_with(dir.path(), "tiny_refine", "[[revisit.change]]\nremove = \"mug_2\"\n");
+    // The mapping session, then the revisit frame by frame, so that the scene can be read just before the
+    // session's end (the refinement runs when the revisit's feed ends).
+    let mut config = Config::default();
+    config.source.sessions = vec!["mapping".into()];
+    let mut engine = Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
+    let revisit = sessions.into_iter().nth(1).unwrap();
+    let mut frames = Vec::new();
+    let mut source = revisit.source;
+    while let Some(item) = source.next_item() {
+        if let dgsg::sources::SourceItem::Frame(f) = item.unwrap() {
+            frames.push(*f);
+        }
+    }
+    let count = frames.len();
+    engine.set_mode(dgsg_components::SessionMode::Revisit);
+    engine.attach_frames(frames);
+    for _ in 0..count {
+        assert!(engine.step().unwrap());
+    }
+    let snapshot = |engine: &mut Engine| {
+        let scene = engine.world.resource::<SplatScene>();
+        let entities = scene.entities().to_vec();
+        entities.into_iter().enumerate().map(|(row, e)| (e, scene.gaussian(row as u32))).collect::<Vec<_>>()
+    };
+    let before = snapshot(&mut engine);
+    // The feed is empty: this step is the session's end (Refine, then the final graph).
+    assert!(!engine.step().unwrap());
+    let report = engine.world.resource::<dgsg_systems::change::local_refine::RevisitRefinement>();
+    let refined = report.last.clone().expect("the revisit ended with a refinement");
+    assert!(refined.free_gaussians > 0 && refined.keyframes > 0, "{refined:?}");
+    let session = engine.world.resource::<dgsg_components::frame::FeedStatus>().session();
+    let free: std::collections::HashSet<bevy_ecs::entity::Entity> = {
+        let mut spawned = engine.world.query::<(bevy_ecs::entity::Entity, &dgsg_components::gaussian::SpawnedIn)>();
+        spawned.iter(&engine.world).filter(|(_, s)| s.0 == session).map(|(e, _)| e).collect()
+    };
+    let after: std::collections::HashMap<_, _> = snapshot(&mut engine).into_iter().collect();
+    let (mut frozen, mut moved) = (0, 0);
+    for (entity, row) in &before {
+        let Some(now) = after.get(entity) else { continue };
+        if free.contains(entity) {
+            moved += (now != row) as usize;
+            continue;
+        }
+        // Instances the revisit found may move too; the map the revisit came back to may not.
+        frozen += 1;
+        let same = now.mean.map(f32::to_bits) == row.mean.map(f32::to_bits)
+            && now.log_scale.map(f32::to_bits) == row.log_scale.map(f32::to_bits)
+            && now.rotation.map(f32::to_bits) == row.rotation.map(f32::to_bits)
+            && now.sh0.map(f32::to_bits) == row.sh0.map(f32::to_bits)
+            && now.opacity_logit.to_bits() == row.opacity_logit.to_bits();
+        let born_now = {
+            let scene = engine.world.resource::<SplatScene>();
+            scene.row(*entity).and_then(|r| scene.instance(r)).is_some_and(|i| {
+                engine.world.get::<dgsg_components::instance::Born>(i).is_some_and(|b| b.session == session)
+            })
+        };
+        assert!(same || born_now, "a frozen Gaussian moved: {row:?} → {now:?}");
+    }
+    assert!(frozen > 1000, "{frozen} frozen Gaussians");
+    assert!(moved > 0, "the update region moved");
+}
