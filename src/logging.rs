@@ -274,6 +274,7 @@ pub fn log_relocalization(
 /// (`world/changes/removed/<id>`), an added one's in green (`world/changes/added/<id>`), a move as an
 /// arrow from the old centre to the new (`world/changes/moved/<id>`), and every change as a line of the
 /// `changes` text log. The instances found inconsistent in the frame are listed there too, at debug level.
+#[allow(clippy::too_many_arguments)]
 pub fn log_changes(
     log: Res<RerunLog>,
     current: Res<CurrentFrame>,
@@ -303,13 +304,7 @@ pub fn log_changes(
                         .and_then(|r| r.0.iter().rev().find(|r| r.id == id))
                         .map(|r| r.gaussians.means.clone())
                         .unwrap_or_default();
-                    rec_log(
-                        rec,
-                        &format!("world/changes/removed/{id}"),
-                        &rerun::Points3D::new(points)
-                            .with_colors([rerun::Color::from_rgb(230, 40, 40)])
-                            .with_radii([0.01]),
-                    )?;
+                    log_points(rec, &format!("world/changes/removed/{id}"), points, [230, 40, 40])?;
                 }
                 ChangeKind::Added => {
                     let points: Vec<[f32; 3]> = index
@@ -317,13 +312,7 @@ pub fn log_changes(
                         .and_then(|i| i.entities.get(&id))
                         .map(|&e| scene.rows_of(e).iter().map(|&r| scene.params().means[r as usize]).collect())
                         .unwrap_or_default();
-                    rec_log(
-                        rec,
-                        &format!("world/changes/added/{id}"),
-                        &rerun::Points3D::new(points)
-                            .with_colors([rerun::Color::from_rgb(40, 200, 60)])
-                            .with_radii([0.01]),
-                    )?;
+                    log_points(rec, &format!("world/changes/added/{id}"), points, [40, 200, 60])?;
                 }
                 ChangeKind::Moved => {
                     if let (Some(from), Some(to)) = (record.from, record.to) {
@@ -367,6 +356,11 @@ pub fn log_changes(
     if let Err(e) = result {
         tracing::warn!("Rerun logging of the changes failed: {e}");
     }
+}
+
+/// Points of one colour, 1 cm in radius (a Gaussian's means: the instance's shape).
+fn log_points(rec: &RecordingStream, path: &str, points: Vec<[f32; 3]>, [r, g, b]: [u8; 3]) -> anyhow::Result<()> {
+    rec_log(rec, path, &rerun::Points3D::new(points).with_colors([rerun::Color::from_rgb(r, g, b)]).with_radii([0.01]))
 }
 
 fn rec_log(rec: &RecordingStream, path: &str, archetype: &impl rerun::AsComponents) -> anyhow::Result<()> {

@@ -140,6 +140,30 @@ pub fn collect_mapping(
     Ok(m)
 }
 
+/// A revisit's reconstruction at its held-out frames (their recorded poses), with the map as the revisit
+/// found it (`psnr_before`) and as it left it: `revisit.<session>.recon.{psnr,ssim,psnr_before,ssim_before,
+/// heldout_frames}`.
+pub fn collect_revisit(engine: &mut Engine, session: &str) -> Metrics {
+    let mut m = Metrics::default();
+    let world = &mut engine.world;
+    let Some(held) = world.get_resource::<dgsg_systems::evaluate::RevisitHeldOut>() else { return m };
+    let options = world.resource::<dgsg_components::Config>().raster.options();
+    let renderer = world.resource::<SplatRenderer>().0.as_ref();
+    let prefix = format!("revisit.{session}.recon");
+    m.set(&format!("{prefix}.heldout_frames"), held.views.len());
+    if let Some((psnr, ssim)) = view_metrics(world.resource::<SplatScene>(), &held.views, renderer, &options) {
+        m.set(&format!("{prefix}.psnr"), psnr);
+        m.set(&format!("{prefix}.ssim"), ssim);
+    }
+    if let Some(before) = held.before.as_ref()
+        && let Some((psnr, ssim)) = view_metrics(before, &held.views, renderer, &options)
+    {
+        m.set(&format!("{prefix}.psnr_before"), psnr);
+        m.set(&format!("{prefix}.ssim_before"), ssim);
+    }
+    m
+}
+
 /// Segmentation scores as metrics. Without a single matched primitive every class ratio is 0/0: the
 /// scores are left out (no data), not written as zeros.
 fn set_semseg(m: &mut Metrics, scores: &crate::semseg::SegmentationScores) {

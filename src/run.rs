@@ -230,6 +230,9 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 Err(e) => stop = stop.or(Some(Stop::Failed(format!("mapping metrics: {e:#}")))),
             }
         }
+        if session.mode == SessionMode::Revisit && ended {
+            revisit_metrics.extend(crate::metrics::collect_revisit(engine, &session.name));
+        }
         if let Some(scene) = scene.as_ref().filter(|_| ended) {
             match crate::dynamic::session_match(&mut engine.world, scene, &session.name, &options.source) {
                 Ok(Some(now)) => {

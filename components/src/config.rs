@@ -710,11 +710,20 @@ impl Config {
                 "a finite number of seconds > 0",
             ));
         }
-        let reloc = &self.reloc;
+        let (reloc, change) = (&self.reloc, &self.change);
         // (field, value, lowest, highest): a pose step above 0.5 m or 0.5 rad leaves the room's basin at once.
-        let change = &self.change;
-        let change_ranges: [(&str, f32, f32, f32); 7] = [
-            // Below 5 mm is sensor noise; beyond 1 m no object's removal would show.
+        let stage_ranges: [(&str, f32, f32, f32); 17] = [
+            ("reloc.silhouette", reloc.silhouette, 0.0, 0.999),
+            ("reloc.lambda_depth", reloc.lambda_depth, 0.0, 100.0),
+            ("reloc.lr_translation", reloc.lr_translation, 0.0, 0.5),
+            ("reloc.lr_rotation", reloc.lr_rotation, 0.0, 0.5),
+            ("reloc.early_stop_tolerance", reloc.early_stop_tolerance, 0.0, 1.0),
+            ("reloc.outlier_factor", reloc.outlier_factor, 0.0, 1e3),
+            ("reloc.min_mask_share", reloc.min_mask_share, 0.0, 1.0),
+            ("reloc.max_loss", reloc.max_loss, 0.0, 1e3),
+            ("reloc.max_relative_loss", reloc.max_relative_loss, 0.0, 1e3),
+            ("reloc.onnx.inlier_px", reloc.onnx.inlier_px, 0.1, 1e3),
+            // Below 1 mm is sensor noise; beyond 1 m no object's removal would show.
             ("change.tau_depth", change.tau_depth, 0.001, 1.0),
             ("change.lambda_geo", change.lambda_geo, 0.0, 1.0),
             ("change.lambda_app", change.lambda_app, 0.0, 1.0),
@@ -723,7 +732,7 @@ impl Config {
             ("change.min_in_view", change.min_in_view, 0.0, 1.0),
             ("change.max_occluded", change.max_occluded, 0.0, 1.0),
         ];
-        for (field, v, lo, hi) in change_ranges {
+        for (field, v, lo, hi) in stage_ranges {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(err(field, shown(v), &format!("a number from {} to {}", shown(lo), shown(hi))));
             }
@@ -737,23 +746,6 @@ impl Config {
                 change.remove_after.to_string(),
                 "an integer from 1 to change.evidence_frames",
             ));
-        }
-        let reloc_ranges: [(&str, f32, f32, f32); 10] = [
-            ("reloc.silhouette", reloc.silhouette, 0.0, 0.999),
-            ("reloc.lambda_depth", reloc.lambda_depth, 0.0, 100.0),
-            ("reloc.lr_translation", reloc.lr_translation, 0.0, 0.5),
-            ("reloc.lr_rotation", reloc.lr_rotation, 0.0, 0.5),
-            ("reloc.early_stop_tolerance", reloc.early_stop_tolerance, 0.0, 1.0),
-            ("reloc.outlier_factor", reloc.outlier_factor, 0.0, 1e3),
-            ("reloc.min_mask_share", reloc.min_mask_share, 0.0, 1.0),
-            ("reloc.max_loss", reloc.max_loss, 0.0, 1e3),
-            ("reloc.max_relative_loss", reloc.max_relative_loss, 0.0, 1e3),
-            ("reloc.onnx.inlier_px", reloc.onnx.inlier_px, 0.1, 1e3),
-        ];
-        for (field, v, lo, hi) in reloc_ranges {
-            if !(v.is_finite() && v >= lo && v <= hi) {
-                return Err(err(field, shown(v), &format!("a number from {} to {}", shown(lo), shown(hi))));
-            }
         }
         for (field, v, lo, hi) in [
             ("reloc.top_k", reloc.top_k, 1, 64),
@@ -886,7 +878,7 @@ mod tests {
 
     #[test]
     fn features_that_do_not_exist_have_no_section() {
-        for section in ["relocalization", "change", "refine", "retrieval", "lookat"] {
+        for section in ["relocalization", "changes", "refine", "retrieval", "lookat"] {
             let e = Config::from_toml_str(&format!("[{section}]\n"), "f.toml").unwrap_err().to_string();
             assert!(e.contains(section), "{e}");
         }

@@ -126,6 +126,23 @@ pub struct FrameVoxels {
     pub of_observation: Vec<Vec<IVec3>>,
 }
 
+/// The instance each of the current frame's observations went to (same order as
+/// `CurrentFrame::observations`; `None` for one Associate skipped), stamped with the (session, frame).
+#[derive(Resource, Default, Debug)]
+pub struct FrameAssociations {
+    pub stamp: Option<(u32, usize)>,
+    pub instances: Vec<Option<u32>>,
+}
+
+/// In a revisit, the voxels Densify may seed in the current frame: those of observations that went to an
+/// instance the revisit found, and those inside what a removal uncovered. Stamped with the (session, frame)
+/// it was made for; Densify seeds everywhere when the stamp is not the current frame's (a mapping session).
+#[derive(Resource, Default, Debug)]
+pub struct DensifyRegion {
+    pub stamp: Option<(u32, usize)>,
+    pub voxels: std::collections::HashSet<IVec3>,
+}
+
 /// Global voxel coordinate of a world point.
 #[inline]
 pub fn voxel_of(point: glam::Vec3, voxel_size: f32) -> IVec3 {

@@ -252,12 +252,15 @@ pub fn associate_observations(
     renderer: Res<SplatRenderer>,
     mut failures: ResMut<RenderFailures>,
     mut merges: ResMut<PendingMerges>,
+    mut associations: ResMut<dgsg_components::voxel::FrameAssociations>,
     mut blocks: Query<&mut VoxelBlock>,
     mut instances: Query<InstanceItem>,
 ) {
     let Some(frame) = current.frame.as_ref() else {
         return;
     };
+    associations.stamp = Some((status.session(), frame.index));
+    associations.instances.clear();
     if current.observations.is_empty() {
         return;
     }
@@ -289,7 +292,10 @@ pub fn associate_observations(
             failures.record("associate", renderer.0.name(), e);
         }
         let (instance_id, score) = match decision.association {
-            Association::Skip => continue,
+            Association::Skip => {
+                associations.instances.push(None);
+                continue;
+            }
             Association::Fuse { instance_id, score } => {
                 merges
                     .0
@@ -313,6 +319,7 @@ pub fn associate_observations(
                 (id, f32::NAN)
             }
         };
+        associations.instances.push(Some(instance_id));
         let (gained, lost) = apply_votes(&mut blocks, &mut voxel_index, voxels, instance_id);
         adjust_voxel_counts(&mut instances, &mut commands, &instance_index, instance_id, gained, &lost);
         if score.is_finite() {

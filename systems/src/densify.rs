@@ -22,15 +22,21 @@ pub fn voted_instance(voxel: &Voxel) -> u32 {
 }
 
 /// The Densify stage's system.
+#[allow(clippy::too_many_arguments)]
 pub fn densify_new_voxels(
     mut commands: Commands,
     config: Res<Config>,
     status: Res<FeedStatus>,
     frame_voxels: Res<FrameVoxels>,
+    current: Res<dgsg_components::CurrentFrame>,
+    region: Res<dgsg_components::voxel::DensifyRegion>,
     index: Res<VoxelIndex>,
     instances: Res<InstanceIndex>,
     mut blocks: Query<&mut VoxelBlock>,
 ) {
+    // In a revisit, only what is new (see `DensifyRegion`); in a mapping session, every voxel.
+    let stamp = current.frame.as_ref().map(|f| (status.session(), f.index));
+    let restricted = stamp.is_some() && region.stamp == stamp;
     let log_scale = Vec3::splat(config.gaussian.log_scale);
     let opacity_logit = logit(config.gaussian.opacity);
     // Group by block so that each block is fetched once, not once per voxel.
@@ -56,7 +62,7 @@ pub fn densify_new_voxels(
         let Ok(mut voxels) = blocks.get_mut(block_entity) else { continue };
         let voxel = &mut voxels.voxels[voxel_index];
         voxel.seen += 1;
-        if voxel.gaussian.is_some() {
+        if voxel.gaussian.is_some() || (restricted && !region.voxels.contains(&observed.voxel)) {
             continue;
         }
         let mut gaussian = commands.spawn((

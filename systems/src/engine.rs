@@ -48,6 +48,10 @@ pub enum EngineError {
 
 /// The stages that change the map from a frame's content: held-out frames skip them.
 const MAPPING_STAGES: [Stage; 4] = [Stage::Integrate, Stage::Associate, Stage::Densify, Stage::Optimize];
+/// The stages a revisit's held-out frames skip: they are for evaluation only (the map is rendered at their
+/// recorded poses before and after the revisit's update).
+const REVISIT_STAGES: [Stage; 6] =
+    [Stage::Relocalize, Stage::DetectChange, Stage::Integrate, Stage::Associate, Stage::Densify, Stage::Refine];
 
 type SystemFactory = Box<dyn Fn() -> ScheduleConfigs<ScheduleSystem> + Send + Sync>;
 
@@ -384,6 +388,9 @@ impl Engine {
             // Held-out frames of a mapping session are for evaluation only: they never reach the map.
             if mode == SessionMode::Mapping && MAPPING_STAGES.contains(&stage) {
                 schedule.configure_sets(stage.run_if(crate::frame_not_held_out));
+            }
+            if mode == SessionMode::Revisit && REVISIT_STAGES.contains(&stage) {
+                schedule.configure_sets(stage.run_if(crate::frame_absent_or_not_held_out));
             }
             schedule.add_systems(crate::timing::enter_stage(stage).in_set(StageEdge::Enter(stage)));
             schedule.add_systems(crate::timing::exit_stage(stage).in_set(StageEdge::Exit(stage)));

@@ -33,6 +33,40 @@ pub fn keep_held_out_view(config: Res<Config>, current: Res<CurrentFrame>, mut v
     }
 }
 
+/// A revisit's held-out frames (at their recorded poses) and the map as it was when the revisit began, so
+/// that the update is scored on views it never used: before (the map it came back to) and after.
+#[derive(Resource, Default, Debug)]
+pub struct RevisitHeldOut {
+    pub session: Option<u32>,
+    pub views: Vec<EvalView>,
+    /// The Gaussians at the revisit's first frame.
+    pub before: Option<SplatScene>,
+}
+
+/// Keeps a revisit's held-out frames, and the map at its first frame. Runs in the revisit schedule only.
+pub fn keep_revisit_held_out_view(
+    config: Res<Config>,
+    status: Res<dgsg_components::frame::FeedStatus>,
+    current: Res<CurrentFrame>,
+    scene: Res<SplatScene>,
+    mut held: ResMut<RevisitHeldOut>,
+) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    if held.session != Some(status.session()) {
+        held.session = Some(status.session());
+        held.views.clear();
+        held.before = Some(SplatScene::from_params(scene.params().clone()));
+    }
+    let Some(world_from_camera) = frame.world_from_camera else { return };
+    if config.keyframe.is_held_out(frame.index) {
+        held.views.push(EvalView {
+            frame_index: frame.index,
+            camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
+            color: frame.color.clone(),
+        });
+    }
+}
+
 /// PSNR in dB of a render (clamped to [0, 1], as it would be displayed) against 8-bit ground truth.
 pub fn psnr(rendered: &[[f32; 3]], target: &ColorImage) -> f64 {
     let mse = rendered

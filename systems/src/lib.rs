@@ -32,6 +32,15 @@ pub fn frame_not_held_out(
     current.frame.as_ref().is_some_and(|f| !config.keyframe.is_held_out(f.index))
 }
 
+/// Run condition of a revisit's updating stages: no frame (a session's end, for the stages that run then),
+/// or a frame that is not held out for evaluation.
+pub fn frame_absent_or_not_held_out(
+    current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>,
+    config: bevy_ecs::system::Res<dgsg_components::Config>,
+) -> bool {
+    current.frame.as_ref().is_none_or(|f| !config.keyframe.is_held_out(f.index))
+}
+
 /// Run condition of the stages that update the map from a frame: the frame has a pose (a revisit frame that
 /// relocalization lost has none, and must not be integrated).
 pub fn frame_posed(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>) -> bool {

@@ -30,7 +30,9 @@ impl Plugin for MappingPlugin {
             .init_resource::<FrameVoxels>()
             .init_resource::<InstanceIndex>()
             .init_resource::<KeyframeState>()
-            .init_resource::<crate::associate::PendingMerges>();
+            .init_resource::<crate::associate::PendingMerges>()
+            .init_resource::<dgsg_components::voxel::FrameAssociations>()
+            .init_resource::<dgsg_components::voxel::DensifyRegion>();
         // A frame without a pose (one that relocalization lost) updates nothing.
         engine.add_default_system_with("integrate", Stage::Integrate, || {
             crate::integrate::integrate_frame.run_if(crate::frame_posed)
@@ -61,14 +63,18 @@ impl Plugin for MappingPlugin {
 }
 
 /// The held-out views of mapping sessions (every `keyframe.holdout_every`-th frame, which the mapping
-/// stages skip), kept for the reconstruction metrics.
+/// stages skip), kept for the reconstruction metrics; a revisit's likewise (the updating stages skip them),
+/// with the map as the revisit found it.
 pub struct EvaluationPlugin;
 
 impl Plugin for EvaluationPlugin {
     fn build(&self, engine: &mut Engine) {
-        engine.init_resource::<crate::evaluate::HeldOutViews>();
+        engine.init_resource::<crate::evaluate::HeldOutViews>().init_resource::<crate::evaluate::RevisitHeldOut>();
         engine.add_systems_to_with(SessionMode::Mapping, Stage::Ingest, || {
             crate::evaluate::keep_held_out_view.after(DefaultSystem::named("ingest"))
+        });
+        engine.add_systems_to_with(SessionMode::Revisit, Stage::Ingest, || {
+            crate::evaluate::keep_revisit_held_out_view.after(DefaultSystem::named("ingest"))
         });
     }
 }
@@ -137,6 +143,12 @@ impl Plugin for ChangePlugin {
             )
                 .chain()
                 .run_if(crate::frame_posed)
+        });
+        // A revisit densifies only what is new: residual detections and what removals uncovered.
+        engine.add_systems_to_with(SessionMode::Revisit, Stage::Densify, || {
+            crate::change::identity::residual_densify_region
+                .run_if(crate::frame_posed)
+                .before(DefaultSystem::named("densify"))
         });
         // Keyframes through the revisit; the localized refinement once it ends.
         engine.add_default_system_with("refine", Stage::Refine, || {

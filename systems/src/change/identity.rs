@@ -238,6 +238,70 @@ pub fn settle_additions(
     }
 }
 
+/// A revisit's Densify region for the current frame (see `DensifyRegion`): the voxels of observations that
+/// went to an instance this revisit found (residual detections: additions and moved objects), those inside
+/// the box of an instance removed in this revisit, grown by two voxels (what the removal uncovered), and
+/// voxels no frame had observed before (space the map never covered: the map grows there as it would have
+/// in the mapping session, and nothing it already held is touched).
+#[allow(clippy::too_many_arguments)]
+pub fn residual_densify_region(
+    config: Res<Config>,
+    status: Res<FeedStatus>,
+    current: Res<CurrentFrame>,
+    associations: Res<dgsg_components::voxel::FrameAssociations>,
+    frame_voxels: Res<dgsg_components::voxel::FrameVoxels>,
+    removed: Res<RemovedInstances>,
+    index: Res<InstanceIndex>,
+    voxel_index: Res<VoxelIndex>,
+    born: Query<&Born>,
+    blocks: Query<&VoxelBlock>,
+    mut region: ResMut<dgsg_components::voxel::DensifyRegion>,
+) {
+    let Some(frame) = current.frame.as_ref() else { return };
+    let session = status.session();
+    region.stamp = Some((session, frame.index));
+    region.voxels.clear();
+    if associations.stamp == region.stamp {
+        for (instance, voxels) in associations.instances.iter().zip(&frame_voxels.of_observation) {
+            let found_now = instance
+                .and_then(|id| index.entities.get(&id))
+                .and_then(|&e| born.get(e).ok())
+                .is_some_and(|b| b.session == session);
+            if found_now {
+                region.voxels.extend(voxels.iter().copied());
+            }
+        }
+    }
+    // Never observed before this frame (Densify counts the frames that saw a voxel, after this system).
+    for observed in &frame_voxels.observed {
+        let (block, local) = dgsg_components::voxel::block_and_local(observed.voxel);
+        let unseen = voxel_index
+            .blocks
+            .get(&block)
+            .and_then(|&e| blocks.get(e).ok())
+            .is_none_or(|b| b.voxels[VoxelBlock::voxel_index(local)].seen == 0);
+        if unseen {
+            region.voxels.insert(observed.voxel);
+        }
+    }
+    let margin = 2.0 * config.voxel.size;
+    let boxes: Vec<(Vec3, Vec3)> = removed
+        .0
+        .iter()
+        .filter(|r| r.session == session)
+        .map(|r| (r.center - r.size / 2.0 - margin, r.center + r.size / 2.0 + margin))
+        .collect();
+    if boxes.is_empty() {
+        return;
+    }
+    for observed in &frame_voxels.observed {
+        let c = dgsg_components::voxel::voxel_center(observed.voxel, config.voxel.size);
+        if boxes.iter().any(|&(lo, hi)| c.cmpge(lo).all() && c.cmple(hi).all()) {
+            region.voxels.insert(observed.voxel);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
