@@ -179,19 +179,14 @@ pub fn score_revisit(
     s
 }
 
-/// The node → object match of the world's graph against `session`'s labelled cloud; `None` when the scene
-/// has no cloud for it.
+/// The node → object match of the world's graph against `session`'s labelled cloud.
 pub fn session_match(
     world: &mut bevy_ecs::world::World,
-    scene: &SceneGroundTruth,
+    cloud: &crate::metrics::GroundTruthCloud,
     session: &str,
-    source: &std::path::Path,
-) -> anyhow::Result<Option<SessionMatch>> {
-    let Some(cloud) = crate::metrics::GroundTruthCloud::load(scene, session, source)? else {
-        return Ok(None);
-    };
-    let (doc, object_of) = crate::metrics::node_objects(world, &cloud);
-    Ok(Some(SessionMatch { session: session.to_string(), object_of, nodes: doc.nodes.iter().map(|n| n.id).collect() }))
+) -> SessionMatch {
+    let (doc, object_of) = crate::metrics::node_objects(world, cloud);
+    SessionMatch { session: session.to_string(), object_of, nodes: doc.nodes.iter().map(|n| n.id).collect() }
 }
 
 /// The ground-truth changes of a native sequence's session (empty for other layouts).

@@ -337,9 +337,9 @@ pub fn log_changes(
             let what = record.category.as_deref().unwrap_or("instance");
             rec_log(rec, "changes", &rerun::TextLog::new(format!("{kind} {what} {id}: {}", record.reason)))?;
         }
+        let frame = current.frame.as_ref().map_or(usize::MAX, |f| f.index);
         let inconsistent: Vec<String> = changes
-            .frame_checks
-            .iter()
+            .frame_checks(status.session(), frame)
             .filter(|(_, c)| c.inconsistent)
             .map(|(id, c)| format!("{id} ({:.2})", c.scores.total))
             .collect();

@@ -59,13 +59,37 @@ impl Metrics {
 }
 
 /// The metrics of the map at the end of the mapping session `session`: reconstruction on its held-out
-/// frames and keyframes, instance count, and segmentation against its labelled ground-truth cloud. With
-/// `renders`, each held-out view is also written there as a PNG.
+/// frames and keyframes, instance count, and segmentation against its labelled ground-truth cloud (read
+/// from `source`). With `renders`, each held-out view is also written there as a PNG.
 pub fn collect_mapping(
     engine: &mut Engine,
     session: &str,
     source: &Path,
     scene: Option<&SceneGroundTruth>,
+    renders: Option<&Path>,
+) -> anyhow::Result<Metrics> {
+    let cloud = load_cloud_logged(scene, session, source);
+    collect_mapping_with(engine, session, scene, cloud.as_ref(), renders)
+}
+
+/// The session's labelled cloud, or `None` (with a warning when reading it failed).
+pub fn load_cloud_logged(scene: Option<&SceneGroundTruth>, session: &str, source: &Path) -> Option<GroundTruthCloud> {
+    match scene.map(|scene| GroundTruthCloud::load(scene, session, source)) {
+        Some(Ok(cloud)) => cloud,
+        Some(Err(e)) => {
+            tracing::warn!("segmentation, scene-graph and change metrics of session {session} skipped: {e}");
+            None
+        }
+        None => None,
+    }
+}
+
+/// [`collect_mapping`] with the session's cloud already read.
+pub fn collect_mapping_with(
+    engine: &mut Engine,
+    session: &str,
+    scene: Option<&SceneGroundTruth>,
+    cloud: Option<&GroundTruthCloud>,
     renders: Option<&Path>,
 ) -> anyhow::Result<Metrics> {
     let mut m = Metrics::default();
@@ -114,23 +138,15 @@ pub fn collect_mapping(
         m.set("instances.gt_count", gt);
     }
 
-    // Segmentation and the graph, against the session's labelled ground-truth cloud (read once for both).
-    let cloud = match scene.map(|scene| GroundTruthCloud::load(scene, session, source)) {
-        Some(Ok(cloud)) => cloud,
-        Some(Err(e)) => {
-            tracing::warn!("segmentation and scene-graph metrics skipped: {e}");
-            None
-        }
-        None => None,
-    };
-    if let (Some(scene), Some(cloud)) = (scene, &cloud) {
+    // Segmentation and the graph, against the session's labelled ground-truth cloud.
+    if let (Some(scene), Some(cloud)) = (scene, cloud) {
         match semseg_scores(world, session, scene, cloud) {
             Ok(Some(scores)) => set_semseg(&mut m, &scores),
             Ok(None) => {}
             Err(e) => tracing::warn!("semantic segmentation metrics skipped: {e}"),
         }
     }
-    if let (Some(scene), Some(cloud)) = (scene, &cloud) {
+    if let (Some(scene), Some(cloud)) = (scene, cloud) {
         match graph_scores(world, session, scene, cloud) {
             Ok(Some(g)) => set_graph(&mut m, &g),
             Ok(None) => {}

@@ -218,12 +218,18 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         }
         // The mapping metrics are taken when the mapping session ends, or, when it stops early, of what
         // it mapped.
-        if session_metrics.is_none() && reports.len() == 1 && reports[0].mode == SessionMode::Mapping {
-            match crate::metrics::collect_mapping(
+        // The session's labelled cloud, read once for the mapping metrics and the change metrics.
+        let mapping_metrics_due =
+            session_metrics.is_none() && reports.len() == 1 && reports[0].mode == SessionMode::Mapping;
+        let cloud = (mapping_metrics_due || ended)
+            .then(|| crate::metrics::load_cloud_logged(scene.as_ref(), &session.name, &options.source))
+            .flatten();
+        if mapping_metrics_due {
+            match crate::metrics::collect_mapping_with(
                 engine,
                 &session.name,
-                &options.source,
                 scene.as_ref(),
+                cloud.as_ref(),
                 renders.as_deref(),
             ) {
                 Ok(m) => session_metrics = Some(m),
@@ -233,22 +239,17 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         if session.mode == SessionMode::Revisit && ended {
             revisit_metrics.extend(crate::metrics::collect_revisit(engine, &session.name));
         }
-        if let Some(scene) = scene.as_ref().filter(|_| ended) {
-            match crate::dynamic::session_match(&mut engine.world, scene, &session.name, &options.source) {
-                Ok(Some(now)) => {
-                    if session.mode == SessionMode::Revisit
-                        && let Some(before) = matches.last()
-                    {
-                        let changes = crate::dynamic::session_changes(&options.source, &session.name);
-                        let scores = crate::dynamic::score_revisit(scene, before, &now, &changes);
-                        scores.write(&mut revisit_metrics, &format!("revisit.{}.dynamic", session.name));
-                        dynamic.add(&scores);
-                    }
-                    matches.push(now);
-                }
-                Ok(None) => {}
-                Err(e) => tracing::warn!("change metrics of session {} skipped: {e:#}", session.name),
+        if let (Some(scene), Some(cloud)) = (scene.as_ref().filter(|_| ended), cloud.as_ref()) {
+            let now = crate::dynamic::session_match(&mut engine.world, cloud, &session.name);
+            if session.mode == SessionMode::Revisit
+                && let Some(before) = matches.last()
+            {
+                let changes = crate::dynamic::session_changes(&options.source, &session.name);
+                let scores = crate::dynamic::score_revisit(scene, before, &now, &changes);
+                scores.write(&mut revisit_metrics, &format!("revisit.{}.dynamic", session.name));
+                dynamic.add(&scores);
             }
+            matches.push(now);
         }
         if stop.is_some() {
             break;

@@ -77,17 +77,23 @@ pub struct ChangeRecord {
     pub reason: String,
 }
 
-/// Every change applied so far, in order; every check made (for changes.json and the benchmarks); and the
-/// instances the current frame checked, for the viewer.
+/// Every change applied so far, in order, and every check made (for changes.json, the viewer and the
+/// benchmarks).
 #[derive(Resource, Default, Debug)]
 pub struct ChangeLog {
     pub records: Vec<ChangeRecord>,
     /// (instance id, check), in the order made.
     pub checks: Vec<(u32, ConsistencyCheck)>,
-    /// The current frame's checks: (instance id, check). Replaced every frame.
-    pub frame_checks: Vec<(u32, ConsistencyCheck)>,
-    /// Instances checked but hidden in the current frame (behind the map or behind something new).
-    pub frame_occluded: Vec<u32>,
-    /// Every (session, frame, instance) in which an instance in view was hidden and got no verdict.
+    /// Every (session, frame, instance) in which an instance in view was hidden (behind the map or behind
+    /// something new) and got no verdict.
     pub occluded: Vec<(u32, usize, u32)>,
+}
+
+impl ChangeLog {
+    /// The checks made in one frame: the last ones of the history.
+    pub fn frame_checks(&self, session: u32, frame: usize) -> impl Iterator<Item = &(u32, ConsistencyCheck)> {
+        let start =
+            self.checks.iter().rposition(|(_, c)| (c.session, c.frame) != (session, frame)).map_or(0, |i| i + 1);
+        self.checks[start..].iter()
+    }
 }

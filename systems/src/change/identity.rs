@@ -63,6 +63,24 @@ pub struct RemovedInstance {
 #[derive(Resource, Default, Debug)]
 pub struct RemovedInstances(pub Vec<RemovedInstance>);
 
+impl RemovedInstances {
+    /// The boxes of the instances removed in `session`, grown by two voxels of `voxel_size`: where a removal
+    /// uncovered the surface behind and beside it (Densify may seed there, Refine may move what it seeded).
+    pub fn uncovered_boxes(&self, session: u32, voxel_size: f32) -> Vec<(Vec3, Vec3)> {
+        let margin = 2.0 * voxel_size;
+        self.0
+            .iter()
+            .filter(|r| r.session == session)
+            .map(|r| (r.center - r.size / 2.0 - margin, r.center + r.size / 2.0 + margin))
+            .collect()
+    }
+}
+
+/// Whether `p` lies in one of `boxes`.
+pub fn inside_any(boxes: &[(Vec3, Vec3)], p: Vec3) -> bool {
+    boxes.iter().any(|&(lo, hi)| p.cmpge(lo).all() && p.cmple(hi).all())
+}
+
 /// Instance ids logged as additions (which may still become moves), and those that took an old identity.
 #[derive(Resource, Default, Debug)]
 pub struct SettledAdditions {
@@ -161,12 +179,17 @@ pub fn settle_additions(
         .map(|(e, id, ..)| (e, id.0))
         .collect();
     fresh.sort_by_key(|&(_, id)| id);
+    // An addition already logged is looked at again only while some removal of this session is unclaimed.
+    let unclaimed = removed.0.iter().any(|r| !r.adopted && r.session == session);
     for (entity, new_id) in fresh {
+        if !unclaimed && settled.added.contains(&new_id) {
+            continue;
+        }
         let Ok((_, mut id, fused, mut detections, mut observations, born)) = instances.get_mut(entity) else {
             continue;
         };
         let Some((center, size)) = instance_extent(&scene, entity) else { continue };
-        let category = crate::change::removal::perceived_category(Some(&observations));
+        let category = crate::graph::perceived_category(&observations);
         let color = instance_color(&scene, entity);
         let best = removed
             .0
@@ -284,19 +307,12 @@ pub fn residual_densify_region(
             region.voxels.insert(observed.voxel);
         }
     }
-    let margin = 2.0 * config.voxel.size;
-    let boxes: Vec<(Vec3, Vec3)> = removed
-        .0
-        .iter()
-        .filter(|r| r.session == session)
-        .map(|r| (r.center - r.size / 2.0 - margin, r.center + r.size / 2.0 + margin))
-        .collect();
+    let boxes = removed.uncovered_boxes(session, config.voxel.size);
     if boxes.is_empty() {
         return;
     }
     for observed in &frame_voxels.observed {
-        let c = dgsg_components::voxel::voxel_center(observed.voxel, config.voxel.size);
-        if boxes.iter().any(|&(lo, hi)| c.cmpge(lo).all() && c.cmple(hi).all()) {
+        if inside_any(&boxes, dgsg_components::voxel::voxel_center(observed.voxel, config.voxel.size)) {
             region.voxels.insert(observed.voxel);
         }
     }

@@ -22,7 +22,7 @@ use dgsg_components::splat::{SplatCamera, Subset};
 use dgsg_components::{Config, CurrentFrame};
 use glam::Affine3A;
 
-use super::identity::RemovedInstances;
+use super::identity::{RemovedInstances, inside_any};
 use crate::associate::SILHOUETTE_ALPHA;
 use crate::optimize::{View, is_keyframe, optimize_views};
 
@@ -122,31 +122,33 @@ impl Crop {
 }
 
 /// The rows free to move in `session`'s refinement: the Gaussians of instances the revisit found (additions
-/// and moved objects), and those Densify spawned in this revisit where a removed instance was (inside its
-/// box grown by `margin`: what the removal uncovered). Surfaces the revisit merely saw for the first time
-/// are not changes and stay as Densify made them.
+/// and moved objects), and those Densify spawned in this revisit inside `uncovered` (the boxes of what it
+/// removed: see `RemovedInstances::uncovered_boxes`). Surfaces the revisit merely saw for the first time are
+/// not changes and stay as Densify made them. Visits only the revisit's own instances and Gaussians.
 pub fn free_rows(
     scene: &SplatScene,
     session: u32,
-    removed_boxes: &[(glam::Vec3, glam::Vec3)],
-    margin: f32,
-    spawned: &Query<&SpawnedIn>,
-    born: &Query<&Born>,
+    uncovered: &[(glam::Vec3, glam::Vec3)],
+    spawned: &Query<(Entity, &SpawnedIn)>,
+    born: &Query<(Entity, &Born)>,
 ) -> Vec<bool> {
-    let params = scene.params();
-    (0..scene.len() as u32)
-        .map(|row| {
-            let new_instance = scene.instance(row).and_then(|i| born.get(i).ok()).is_some_and(|b| b.session == session);
-            if new_instance {
-                return true;
+    let mut free = vec![false; scene.len()];
+    for (instance, _) in born.iter().filter(|(_, b)| b.session == session) {
+        for &row in scene.rows_of(instance) {
+            free[row as usize] = true;
+        }
+    }
+    if !uncovered.is_empty() {
+        let means = &scene.params().means;
+        for (gaussian, _) in spawned.iter().filter(|(_, s)| s.0 == session) {
+            if let Some(row) = scene.row(gaussian)
+                && inside_any(uncovered, glam::Vec3::from(means[row as usize]))
+            {
+                free[row as usize] = true;
             }
-            if !spawned.get(scene.entity(row)).is_ok_and(|s| s.0 == session) {
-                return false;
-            }
-            let p = glam::Vec3::from(params.means[row as usize]);
-            removed_boxes.iter().any(|&(lo, hi)| p.cmpge(lo - margin).all() && p.cmple(hi + margin).all())
-        })
-        .collect()
+        }
+    }
+    free
 }
 
 /// The Refine stage's system: runs once, when a revisit ends.
@@ -159,8 +161,8 @@ pub fn refine_update_region(
     removed: Res<RemovedInstances>,
     mut state: ResMut<RevisitRefinement>,
     mut failures: ResMut<RenderFailures>,
-    spawned: Query<&SpawnedIn>,
-    born: Query<&Born>,
+    spawned: Query<(Entity, &SpawnedIn)>,
+    born: Query<(Entity, &Born)>,
     mut gaussians: Query<&mut Gaussian>,
 ) {
     if !status.ended || status.error.is_some() {
@@ -173,15 +175,8 @@ pub fn refine_update_region(
     let t0 = std::time::Instant::now();
     let renderer = renderer.0.as_ref();
     let options = config.raster.options();
-    let removed_boxes: Vec<(glam::Vec3, glam::Vec3)> = removed
-        .0
-        .iter()
-        .filter(|r| r.session == session)
-        .map(|r| (r.center - r.size / 2.0, r.center + r.size / 2.0))
-        .collect();
-    // Two voxels: the uncovered surface lies just behind and beside the removed object's box.
-    let margin = 2.0 * config.voxel.size;
-    let free = free_rows(&scene, session, &removed_boxes, margin, &spawned, &born);
+    let uncovered = removed.uncovered_boxes(session, config.voxel.size);
+    let free = free_rows(&scene, session, &uncovered, &spawned, &born);
     let free_list: Vec<u32> = free.iter().enumerate().filter(|(_, f)| **f).map(|(r, _)| r as u32).collect();
     let gone: Vec<SplatScene> = removed
         .0

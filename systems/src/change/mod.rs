@@ -52,8 +52,6 @@ pub fn check_consistency(
     mut failures: ResMut<RenderFailures>,
     mut instances: Query<(Entity, &InstanceId, &FusedFeature, Option<&mut ChangeEvidence>)>,
 ) {
-    log.frame_checks.clear();
-    log.frame_occluded.clear();
     pending.0.clear();
     let Some(frame) = current.frame.as_ref() else { return };
     let Some(pose) = frame.world_from_camera else { return };
@@ -107,7 +105,6 @@ pub fn check_consistency(
         }
         // Mostly behind other parts of the map, or behind something new: this view says nothing about it.
         if masks.unhidden_share() < 1.0 - c.max_occluded || masks.occluded_share() > c.max_occluded {
-            log.frame_occluded.push(id);
             log.occluded.push((session, frame.index, id));
             continue;
         }
@@ -133,7 +130,6 @@ pub fn check_consistency(
             scores: ConsistencyScores { geo, app, sem, total, pixels: masks.mask_pixels },
             inconsistent: total < c.delta,
         };
-        log.frame_checks.push((id, check));
         log.checks.push((id, check));
         let Ok((_, _, _, evidence)) = instances.get_mut(entity) else { continue };
         let inconsistent = match evidence {

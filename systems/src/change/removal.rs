@@ -17,17 +17,6 @@ use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 use super::PendingRemovals;
 use super::identity::{RemovedInstance, RemovedInstances, instance_color, instance_extent};
 
-/// The category most of an instance's detections gave, if any gave one.
-pub(crate) fn perceived_category(observations: Option<&Observations>) -> Option<String> {
-    let mut counts: std::collections::BTreeMap<&str, u32> = Default::default();
-    for o in observations.map(|o| o.0.as_slice()).unwrap_or_default() {
-        if let Some(label) = o.label.as_deref() {
-            *counts.entry(label).or_insert(0) += 1;
-        }
-    }
-    counts.into_iter().max_by_key(|&(label, n)| (n, std::cmp::Reverse(label))).map(|(l, _)| l.to_string())
-}
-
 /// Whether an instance was seen consistent in `session` (a check that passed).
 fn seen_consistent(evidence: Option<&ChangeEvidence>, session: u32) -> bool {
     evidence.is_some_and(|e| e.checks.iter().any(|c| c.session == session && !c.inconsistent))
@@ -69,7 +58,7 @@ pub fn apply_removals(
         let rows = scene.rows_of(entity);
         let extent = instance_extent(&scene, entity);
         let center = extent.map(|(c, _)| c.to_array());
-        let category = perceived_category(observations);
+        let category = observations.and_then(crate::graph::perceived_category);
         if let Some((center, size)) = extent {
             removed.0.push(RemovedInstance {
                 id,

@@ -119,7 +119,7 @@ struct Draft {
 }
 
 /// The most frequent detector label of an instance's views (ties: the one seen first).
-fn perceived_category(observations: &Observations) -> Option<String> {
+pub(crate) fn perceived_category(observations: &Observations) -> Option<String> {
     let mut counts: Vec<(&str, u32)> = Vec::new();
     for label in observations.0.iter().filter_map(|o| o.label.as_deref()) {
         match counts.iter_mut().find(|(l, _)| *l == label) {
