@@ -121,7 +121,20 @@ pub fn collect_mapping_with(
         write_renders(dir, &held_out_renders, &held_out)?;
     }
 
-    // Instances.
+    m.extend(scene_metrics(world, session, scene, cloud));
+    Ok(m)
+}
+
+/// The map's instances, segmentation and scene graph against the ground truth of `session` (its objects and
+/// labelled cloud): `instances.*`, `semseg.*` and `graph.*`. Taken when the mapping session ends, and again
+/// under `revisit.<session>.` when a revisit ends, against that session's ground truth.
+pub fn scene_metrics(
+    world: &mut bevy_ecs::world::World,
+    session: &str,
+    scene: Option<&SceneGroundTruth>,
+    cloud: Option<&GroundTruthCloud>,
+) -> Metrics {
+    let mut m = Metrics::default();
     let min_detections = world.resource::<dgsg_components::Config>().graph.min_detections;
     let mut instances = world.query::<(&InstanceId, &dgsg_components::instance::DetectionCount)>();
     let live = instances.iter(world).count();
@@ -153,15 +166,25 @@ pub fn collect_mapping_with(
             Err(e) => tracing::warn!("scene-graph metrics skipped: {e}"),
         }
     }
-    Ok(m)
+    m
 }
 
-/// A revisit's reconstruction at its held-out frames (their recorded poses), with the map as the revisit
-/// found it (`psnr_before`) and as it left it: `revisit.<session>.recon.{psnr,ssim,psnr_before,ssim_before,
-/// heldout_frames}`.
-pub fn collect_revisit(engine: &mut Engine, session: &str) -> Metrics {
+/// A revisit's metrics when it ends, under `revisit.<session>.`: the reconstruction at its held-out frames
+/// (their recorded poses), with the map as the revisit found it (`recon.psnr_before`) and as it left it
+/// (`recon.{psnr,ssim,psnr_before,ssim_before,heldout_frames}`), and the instances, segmentation and scene
+/// graph against the session's own ground truth (`instances.*`, `semseg.*`, `graph.*`, as the mapping
+/// session's keys).
+pub fn collect_revisit(
+    engine: &mut Engine,
+    session: &str,
+    scene: Option<&SceneGroundTruth>,
+    cloud: Option<&GroundTruthCloud>,
+) -> Metrics {
     let mut m = Metrics::default();
     let world = &mut engine.world;
+    for (key, value) in scene_metrics(world, session, scene, cloud).0 {
+        m.0.insert(format!("revisit.{session}.{key}"), value);
+    }
     let Some(held) = world.get_resource::<dgsg_systems::evaluate::RevisitHeldOut>() else { return m };
     let options = world.resource::<dgsg_components::Config>().raster.options();
     let renderer = world.resource::<SplatRenderer>().0.as_ref();
@@ -518,7 +541,7 @@ pub fn write(out: &Path, metrics: &Metrics) -> anyhow::Result<()> {
 /// The segmentation scores, or `None` when the sequence has no ground-truth cloud or no text encoder runs.
 fn semseg_scores(
     world: &mut bevy_ecs::world::World,
-    mapping: &str,
+    session: &str,
     scene: &SceneGroundTruth,
     cloud: &GroundTruthCloud,
 ) -> anyhow::Result<Option<crate::semseg::SegmentationScores>> {
@@ -533,7 +556,7 @@ fn semseg_scores(
     let mut classes: Vec<String> = scene
         .objects
         .iter()
-        .filter(|o| o.role != GtRole::Structure && o.sessions.iter().any(|s| s == mapping))
+        .filter(|o| o.role != GtRole::Structure && o.sessions.iter().any(|s| s == session))
         .map(|o| o.category.clone())
         .collect();
     classes.sort();

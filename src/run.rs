@@ -237,7 +237,12 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             }
         }
         if session.mode == SessionMode::Revisit && ended {
-            revisit_metrics.extend(crate::metrics::collect_revisit(engine, &session.name));
+            revisit_metrics.extend(crate::metrics::collect_revisit(
+                engine,
+                &session.name,
+                scene.as_ref(),
+                cloud.as_ref(),
+            ));
         }
         if let (Some(scene), Some(cloud)) = (scene.as_ref().filter(|_| ended), cloud.as_ref()) {
             let now = crate::dynamic::session_match(&mut engine.world, cloud, &session.name);

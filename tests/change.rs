@@ -87,6 +87,10 @@ fn a_removed_mug_is_removed_and_nothing_else() {
     assert!(inconsistent.len() >= c.remove_after as usize);
     assert!(inconsistent.iter().all(|k| k.scores.total < c.delta));
     assert_eq!(removed[0].category.as_deref(), Some("mug"));
+    // The revisit's own metrics, against its ground truth: one object fewer, and its node gone.
+    assert_eq!(metric(&m, "revisit.revisit.instances.gt_count"), metric(&m, "instances.gt_count") - 1.0);
+    assert_eq!(metric(&m, "revisit.revisit.graph.nodes"), metric(&m, "graph.nodes") - 1.0, "{}", m.table());
+    assert!(metric(&m, "revisit.revisit.semseg.miou") > 0.9 * metric(&m, "semseg.miou"), "{}", m.table());
 }
 
 #[test]
