@@ -127,7 +127,7 @@ fn living_room_refinement_and_retrieval() {
     let (mut right_part, mut close, mut tried) = (0, 0, 0);
     for frame in frames.iter().step_by(4) {
         let truth = frame.world_from_camera.unwrap();
-        let request = LocalizeRequest { frame, archive, session: 1 };
+        let request = LocalizeRequest { frame, archive, session: 1, map: None };
         let candidates = localizer.candidates(&request);
         let best = archive.0[&candidates[0].0].world_from_camera;
         let distance = Vec3::from(best.translation - truth.translation).length();
@@ -219,3 +219,4 @@ fn a_replay_reports_relocalization_against_the_recorded_poses() {
         get(key);
     }
 }
+

@@ -152,7 +152,7 @@ fn config(model: &Path) -> OnnxLocalizerConfig {
 
 fn localize(localizer: &mut dyn CoarseLocalizer, frame: &Frame) -> Option<CoarsePose> {
     let archive = ViewArchive::default();
-    localizer.localize(&LocalizeRequest { frame, archive: &archive, session: 1 }).expect("the model runs")
+    localizer.localize(&LocalizeRequest { frame, archive: &archive, session: 1, map: None }).expect("the model runs")
 }
 
 /// Translation (m) and rotation (°) between two poses.

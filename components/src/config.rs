@@ -261,6 +261,9 @@ pub struct RelocConfig {
     pub localizer: LocalizerKind,
     /// Archived views, nearest by global descriptor, that the frame is aligned against.
     pub top_k: u32,
+    /// Beyond the paper: retrieval also ranks views of the map rendered at poses sampled over the mapped
+    /// floor (`reloc::map_views`), `top_k` of them beside the archived ones, rendered once per revisit.
+    pub map_views: bool,
     /// Refinement iterations (the paper's 200), over all pyramid levels together.
     pub iterations: u32,
     /// λ8: pixels count only where the map's accumulated alpha exceeds this (the silhouette mask).
@@ -301,6 +304,7 @@ impl Default for RelocConfig {
         Self {
             localizer: LocalizerKind::Retrieval,
             top_k: 8,
+            map_views: false,
             iterations: 200,
             silhouette: 0.98,
             lambda_depth: 0.5,

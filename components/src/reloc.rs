@@ -9,13 +9,23 @@ use glam::Affine3A;
 use crate::frame::Frame;
 use crate::keyframe::{ViewArchive, ViewKey};
 
-/// What a coarse localizer sees: the frame (colour, depth, intrinsics, odometry prior, recorded pose) and
-/// the views of the map.
+/// What a coarse localizer sees: the frame (colour, depth, intrinsics, odometry prior, recorded pose), the
+/// views of the map, and the map itself when it can be rendered.
 pub struct LocalizeRequest<'a> {
     pub frame: &'a Frame,
     pub archive: &'a ViewArchive,
     /// Only views of sessions before this one are the map's: later ones carry estimated poses.
     pub session: u32,
+    /// The Gaussian map and a renderer, for localizers that render the map at poses no session took.
+    pub map: Option<MapAccess<'a>>,
+}
+
+/// The map as a localizer may render it.
+#[derive(Clone, Copy)]
+pub struct MapAccess<'a> {
+    pub scene: &'a crate::scene::SplatScene,
+    pub renderer: &'a dyn crate::splat::SplatBackend,
+    pub options: crate::splat::RenderOptions,
 }
 
 /// A coarse pose and how much the localizer trusts it.

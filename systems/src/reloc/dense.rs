@@ -49,6 +49,7 @@ fn reference(
     subset: Subset,
     intrinsics: Intrinsics,
     world_from_camera: Affine3A,
+    silhouette: f32,
     raster: &RasterSettings,
 ) -> Result<Reference, SplatError> {
     let camera = SplatCamera { intrinsics, world_from_camera };
@@ -68,6 +69,13 @@ fn reference(
         for x in 1..w.saturating_sub(1) {
             let i = y * w + x;
             grad[i] = [0.5 * (grey_image[i + 1] - grey_image[i - 1]), 0.5 * (grey_image[i + w] - grey_image[i - w])];
+            // Only where the render is confident, as the masked loss (the paper's silhouette λ8): at the edge
+            // of what the map covers the colour is darkened by the black background and the depth is a few
+            // stray Gaussians', and both pull the pose towards the map's holes (17–23 cm from the true pose
+            // on the office revisit's first frames, which see half-mapped space).
+            if images.alpha[i] <= silhouette {
+                continue;
+            }
             let (Some(p), Some(l), Some(r), Some(u), Some(d)) =
                 (point(x, y), point(x - 1, y), point(x + 1, y), point(x, y - 1), point(x, y + 1))
             else {
@@ -95,7 +103,8 @@ pub struct DenseAlignment {
 }
 
 /// Aligns the frame at `level` to the map from `start`: `rounds` renders, each followed by up to
-/// `iterations` Gauss–Newton steps. `None` when too few pixels pair or the system is singular.
+/// `iterations` Gauss–Newton steps, pairing only pixels where the render's alpha exceeds `silhouette`.
+/// `None` when too few pixels pair or the system is singular.
 #[allow(clippy::too_many_arguments)]
 pub fn align_to_map(
     renderer: &dyn SplatBackend,
@@ -105,6 +114,7 @@ pub fn align_to_map(
     start: Affine3A,
     rounds: u32,
     iterations: u32,
+    silhouette: f32,
     raster: &RasterSettings,
 ) -> Result<Option<DenseAlignment>, SplatError> {
     let k = level.intrinsics;
@@ -118,7 +128,7 @@ pub fn align_to_map(
     let mut pose = start;
     let mut last = None;
     for _ in 0..rounds {
-        let model = reference(renderer, scene, subset, k, pose, raster)?;
+        let model = reference(renderer, scene, subset, k, pose, silhouette, raster)?;
         for _ in 0..iterations {
             let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose) else {
                 return Ok(last);

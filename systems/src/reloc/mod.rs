@@ -11,6 +11,7 @@
 pub mod dense;
 pub mod icp;
 pub mod linalg;
+pub mod map_views;
 pub mod prior;
 pub mod refine;
 pub mod retrieval;
@@ -23,7 +24,7 @@ use dgsg_components::config::{LocalizerKind, RelocConfig};
 use dgsg_components::frame::{FeedStatus, Frame};
 use dgsg_components::keyframe::ViewArchive;
 use dgsg_components::reloc::{
-    CoarseLocalizer, CoarseLocalizerBackend, LocalizeRequest, PoseOrigin, RelocRecord, Relocalization,
+    CoarseLocalizer, CoarseLocalizerBackend, LocalizeRequest, MapAccess, PoseOrigin, RelocRecord, Relocalization,
 };
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::SplatBackend;
@@ -152,7 +153,9 @@ pub fn relocalize_frame(
         let start = match origin {
             PoseOrigin::Tracking => reloc.last.map(|(pose, odometry)| tracked_start(pose, odometry, frame)),
             PoseOrigin::Localizer | PoseOrigin::Fallback => {
-                let request = LocalizeRequest { frame, archive: &archive, session };
+                let map = MapAccess { scene: &scene, renderer, options: config.raster.options() };
+                let map = config.reloc.map_views.then_some(map);
+                let request = LocalizeRequest { frame, archive: &archive, session, map };
                 let localizer: &mut dyn CoarseLocalizer = match (&mut configured, origin) {
                     (Some(backend), PoseOrigin::Localizer) => backend.0.as_mut(),
                     _ => &mut fallback.0,

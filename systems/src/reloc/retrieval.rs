@@ -1,11 +1,13 @@
 //! The built-in coarse localizer (`reloc.localizer = "retrieval"`): global descriptors of the archived map
-//! views, the top-k nearest to the frame's, then robust point-to-plane ICP of the frame's depth against
-//! those views' depth, starting from each of their poses; the best-fitting alignment wins.
+//! views and of views of the map rendered at sampled poses ([`super::map_views`]), the top-k nearest of
+//! each kind to the frame's, then robust point-to-plane ICP of the frame's depth against those views' depth,
+//! starting from each of their poses; the best-fitting alignment wins.
 //!
 //! The descriptor is a small blurred image, as PTAM's relocalizer uses (Klein & Murray, ECCV 2008): the
 //! frame's grey levels and its depth averaged over a 40×30 grid, each zero-mean and unit-length. Two views
 //! from nearby poses have nearby small images; the depth half makes it robust to lighting and to
-//! textureless walls. Descriptors and clouds of archived views are computed once, when first needed.
+//! textureless walls. Descriptors and clouds of archived views are computed once, when first needed; the
+//! map views once per revisit session.
 
 use std::collections::HashMap;
 
@@ -170,16 +172,78 @@ pub const MIN_SCORE: f32 = 0.25;
 /// corridor): it is refused rather than trusted.
 pub const MIN_CONDITIONING: f64 = 1e-4;
 
-/// The retrieval localizer and its cache of archived views.
+/// The retrieval localizer, its cache of archived views and the map views rendered for the current session.
 #[derive(Default)]
 pub struct RetrievalLocalizer {
     top_k: usize,
     cache: HashMap<ViewKey, CachedView>,
+    /// Views of the map rendered at sampled poses (see [`super::map_views`]), and the session they were
+    /// rendered for: the map changes when a revisit updates it, so each revisit renders its own.
+    rendered: Vec<CachedView>,
+    rendered_for: Option<u32>,
+}
+
+/// A candidate start: an archived view, or a rendered view of the map (its index).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum ViewId {
+    Archived(ViewKey),
+    Rendered(usize),
 }
 
 impl RetrievalLocalizer {
     pub fn new(top_k: u32) -> Self {
-        Self { top_k: top_k.max(1) as usize, cache: HashMap::new() }
+        Self { top_k: top_k.max(1) as usize, ..Self::default() }
+    }
+
+    /// How many rendered map views the current session ranks.
+    pub fn rendered_views(&self) -> usize {
+        self.rendered.len()
+    }
+
+    fn view(&self, id: ViewId) -> &CachedView {
+        match id {
+            ViewId::Archived(key) => &self.cache[&key],
+            ViewId::Rendered(i) => &self.rendered[i],
+        }
+    }
+
+    /// Renders the map views of this session once, when the request carries the map.
+    fn refresh_rendered(&mut self, request: &LocalizeRequest) {
+        let Some(map) = request.map.as_ref() else { return };
+        if self.rendered_for == Some(request.session) {
+            return;
+        }
+        self.rendered_for = Some(request.session);
+        let t0 = std::time::Instant::now();
+        let cameras: Vec<Affine3A> = self.cache.values().map(|v| v.world_from_camera).collect();
+        let poses = super::map_views::sample_poses(map, &cameras);
+        let k = request.frame.intrinsics;
+        // A quarter of the frame's resolution, and never below the descriptor's grid.
+        let small = k.scaled_to((k.width / 4).max(GRID_W), (k.height / 4).max(GRID_H));
+        let views = super::map_views::render_views(map, small, &poses);
+        self.rendered = views
+            .into_iter()
+            .map(|v| {
+                let grey = v.color.pixels.iter().map(|&c| super::luma_u8(c)).collect();
+                let cloud = camera_cloud(&v.depth, &v.intrinsics, 1).transformed(&v.world_from_camera);
+                CachedView {
+                    world_from_camera: v.world_from_camera,
+                    intrinsics: v.intrinsics,
+                    descriptor: descriptor(&v.color, &v.depth),
+                    cloud,
+                    grey,
+                    depth: v.depth,
+                    depth_stride: 1,
+                }
+            })
+            .collect();
+        tracing::debug!(
+            "retrieval: {} of {} sampled map views kept for session {} in {:.0} ms",
+            self.rendered.len(),
+            poses.len(),
+            request.session,
+            t0.elapsed().as_secs_f64() * 1e3
+        );
     }
 
     /// Caches the archived views of earlier sessions not seen yet (JPEG decoding happens here, once per view).
@@ -219,23 +283,57 @@ impl RetrievalLocalizer {
     pub fn candidates(&mut self, request: &LocalizeRequest) -> Vec<(ViewKey, f32)> {
         self.refresh(request);
         let query = descriptor(&request.frame.color, &request.frame.depth);
-        let mut ranked: Vec<(ViewKey, f32)> =
-            self.cache.iter().map(|(k, v)| (*k, v.descriptor.similarity(&query))).collect();
-        ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-        let mut chosen: Vec<(ViewKey, f32)> = Vec::new();
-        for (key, score) in ranked {
+        let ranked: Vec<(ViewId, f32)> =
+            self.cache.iter().map(|(k, v)| (ViewId::Archived(*k), v.descriptor.similarity(&query))).collect();
+        self.best_distinct(ranked)
+            .into_iter()
+            .filter_map(|(id, score)| match id {
+                ViewId::Archived(key) => Some((key, score)),
+                ViewId::Rendered(_) => None,
+            })
+            .collect()
+    }
+
+    /// The top-k archived views and the top-k rendered map views, each ranked on its own: a render is
+    /// smoother than a frame, so the two kinds' similarities are not comparable.
+    fn all_candidates(&mut self, request: &LocalizeRequest) -> Vec<(ViewId, f32)> {
+        let mut chosen: Vec<(ViewId, f32)> =
+            self.candidates(request).into_iter().map(|(k, s)| (ViewId::Archived(k), s)).collect();
+        self.refresh_rendered(request);
+        if !self.rendered.is_empty() {
+            let query = descriptor(&request.frame.color, &request.frame.depth);
+            let ranked: Vec<(ViewId, f32)> = self
+                .rendered
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (ViewId::Rendered(i), v.descriptor.similarity(&query)))
+                .collect();
+            chosen.extend(self.best_distinct(ranked));
+        }
+        chosen
+    }
+
+    /// The `top_k` best of `ranked`, without views whose poses nearly coincide.
+    fn best_distinct(&self, mut ranked: Vec<(ViewId, f32)>) -> Vec<(ViewId, f32)> {
+        let order = |id: &ViewId| match id {
+            ViewId::Archived(k) => (0, k.session as usize, k.frame),
+            ViewId::Rendered(i) => (1, 0, *i),
+        };
+        ranked.sort_by(|a, b| b.1.total_cmp(&a.1).then(order(&a.0).cmp(&order(&b.0))));
+        let mut chosen: Vec<(ViewId, f32)> = Vec::new();
+        for (id, score) in ranked {
             if chosen.len() == self.top_k {
                 break;
             }
-            let pose = self.cache[&key].world_from_camera;
+            let pose = self.view(id).world_from_camera;
             let distinct = chosen.iter().all(|(c, _)| {
-                let other = self.cache[c].world_from_camera;
+                let other = self.view(*c).world_from_camera;
                 let d = Vec3::from(pose.translation - other.translation).length();
                 let angle = super::rotation_angle(&pose, &other);
                 d > DISTINCT_TRANSLATION || angle > DISTINCT_ROTATION_RAD
             });
             if distinct {
-                chosen.push((key, score));
+                chosen.push((id, score));
             }
         }
         chosen
@@ -246,7 +344,7 @@ impl RetrievalLocalizer {
     /// Share of the frame's sampled points that, under `pose`, land where a candidate view saw the same
     /// surface with the same grey level. Geometry alone cannot tell a room from its mirror image or its
     /// half-turn (a box room aligns either way); colour can.
-    fn photometric_agreement(&self, frame: &Frame, pose: &Affine3A, candidates: &[(ViewKey, f32)]) -> f32 {
+    fn photometric_agreement(&self, frame: &Frame, pose: &Affine3A, candidates: &[(ViewId, f32)]) -> f32 {
         let k = frame.intrinsics;
         let (mut agree, mut seen) = (0u32, 0u32);
         for y in (0..frame.depth.height).step_by(4) {
@@ -259,8 +357,8 @@ impl RetrievalLocalizer {
                 let observed = super::luma_u8(*frame.color.get(x, y));
                 let mut visible = false;
                 let mut matched = false;
-                for (key, _) in candidates {
-                    if let Some(g) = self.cache[key].grey_at(p) {
+                for (id, _) in candidates {
+                    if let Some(g) = self.view(*id).grey_at(p) {
                         visible = true;
                         if (g - observed).abs() <= GREY_TOLERANCE {
                             matched = true;
@@ -293,19 +391,19 @@ impl CoarseLocalizer for RetrievalLocalizer {
     }
 
     fn localize(&mut self, request: &LocalizeRequest) -> Result<Option<CoarsePose>, LocalizeError> {
-        let candidates = self.candidates(request);
+        let candidates = self.all_candidates(request);
         if candidates.is_empty() {
             return Ok(None);
         }
         let mut target = Cloud::default();
-        for (key, _) in &candidates {
-            target.extend(&self.cache[key].cloud);
+        for (id, _) in &candidates {
+            target.extend(&self.view(*id).cloud);
         }
         let source = frame_cloud(request.frame);
         // (alignment, geometric fitness × photometric agreement)
         let mut found_poses: Vec<(icp::Alignment, f32)> = Vec::new();
-        for (key, _) in &candidates {
-            let start = self.cache[key].world_from_camera;
+        for (id, _) in &candidates {
+            let start = self.view(*id).world_from_camera;
             let Some(found) = icp::align(&source, &target, start, &DEFAULT_SCHEDULE) else { continue };
             if found.conditioning < MIN_CONDITIONING || found.fitness < MIN_FITNESS {
                 continue;
@@ -331,7 +429,13 @@ impl CoarseLocalizer for RetrievalLocalizer {
         Ok(Some(CoarsePose {
             world_from_camera: best.world_from_camera,
             fitness: score,
-            views: candidates.iter().map(|(k, _)| *k).collect(),
+            views: candidates
+                .iter()
+                .filter_map(|(id, _)| match id {
+                    ViewId::Archived(key) => Some(*key),
+                    ViewId::Rendered(_) => None,
+                })
+                .collect(),
             alternatives: found_poses[1..].iter().map(|(a, _)| a.world_from_camera).collect(),
         }))
     }
