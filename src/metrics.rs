@@ -359,6 +359,10 @@ pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
     for s in &t.stages {
         m.set(&format!("runtime.{}_ms", s.stage), s.mean_ms);
     }
+    // What ran when each session ended (a revisit's Refine, the final graph): seconds over all session ends.
+    for s in &t.session_end {
+        m.set(&format!("runtime.session_end.{}_s", s.stage), s.total_s);
+    }
     m
 }
 

@@ -291,6 +291,16 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     }
     metrics.extend(revisit_metrics);
     metrics.extend(crate::metrics::collect_run(engine, &report));
+    if dynamic.total() > 0 {
+        // The update: DetectChange in every revisit frame, then Refine and the graph's sync when each
+        // session ended, over the ground truth's changes.
+        let t = &report.timings;
+        let per_frame = |name: &str| t.stages.iter().find(|s| s.stage == name).map_or(0.0, |s| s.total_s);
+        let at_end = |name: &str| t.session_end.iter().find(|s| s.stage == name).map_or(0.0, |s| s.total_s);
+        let update = per_frame("detect_change") + at_end("refine") + at_end("graph");
+        metrics.set("dynamic.update_s", update);
+        metrics.set("dynamic.update_s_per_change", update / dynamic.total() as f64);
+    }
     report.metrics = metrics;
     // An interrupt is a deliberate stop: its recording replaces an earlier one, as a finished run's does.
     // After an error the earlier recording stays and this one is kept beside it.

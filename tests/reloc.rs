@@ -219,4 +219,3 @@ fn a_replay_reports_relocalization_against_the_recorded_poses() {
         get(key);
     }
 }
-

@@ -7,8 +7,9 @@ use std::time::{Duration, Instant};
 
 use crate::stage::Stage;
 
-/// Per-stage wall times. `enter`/`exit` are called by the engine's edge systems; frames that ended the
-/// feed (no frame ingested) are dropped with `discard_frame`.
+/// Per-stage wall times. `enter`/`exit` are called by the engine's edge systems. A run of the schedule that
+/// found the feed ended (no frame ingested) is not a frame: what its stages took (a revisit's Refine, the
+/// session's final graph) is kept apart, per session end, by `finish_session_end`.
 #[derive(Resource, Default, Debug)]
 pub struct StageTimings {
     open: BTreeMap<&'static str, Instant>,
@@ -18,6 +19,8 @@ pub struct StageTimings {
     pub frames: Vec<Vec<(&'static str, f64)>>,
     /// Wall time of each completed frame, in seconds.
     pub frame_seconds: Vec<f64>,
+    /// One entry per feed end: stage name → seconds of the stages that ran when it ended.
+    pub session_ends: Vec<Vec<(&'static str, f64)>>,
 }
 
 impl StageTimings {
@@ -42,9 +45,19 @@ impl StageTimings {
         self.open.clear();
     }
 
-    /// Forgets the frame in progress (a run of the schedule that found the feed exhausted).
-    pub fn discard_frame(&mut self) {
-        self.current.clear();
+    /// Closes a run of the schedule that found the feed exhausted: the times of the stages that run at a
+    /// session's end (`ran`; the others' edges only measured their own skip) are kept as a session end's,
+    /// not a frame's.
+    pub fn finish_session_end(&mut self, ran: &[Stage]) {
+        let stages: Vec<_> = self
+            .current
+            .drain(..)
+            .filter(|(name, _)| ran.iter().any(|s| s.name() == *name))
+            .map(|(name, d)| (name, d.as_secs_f64()))
+            .collect();
+        if !stages.is_empty() {
+            self.session_ends.push(stages);
+        }
         self.open.clear();
         self.frame_started = None;
     }
@@ -69,12 +82,23 @@ impl StageTimings {
             .collect();
         let total: f64 = self.frame_seconds.iter().sum();
         let frames = self.frame_seconds.len();
+        let mut end_order: Vec<&'static str> = Vec::new();
+        let mut at_end: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+        for end in &self.session_ends {
+            for (name, secs) in end {
+                if !at_end.contains_key(name) {
+                    end_order.push(name);
+                }
+                at_end.entry(name).or_default().push(*secs);
+            }
+        }
         TimingSummary {
             frames,
             total_seconds: total,
             fps: if total > 0.0 { frames as f64 / total } else { 0.0 },
             frame: StageSummary::from_samples("frame", &self.frame_seconds),
             stages,
+            session_end: end_order.into_iter().map(|name| StageSummary::from_samples(name, &at_end[name])).collect(),
         }
     }
 }
@@ -121,6 +145,8 @@ pub struct TimingSummary {
     pub fps: f64,
     pub frame: StageSummary,
     pub stages: Vec<StageSummary>,
+    /// The stages run when a session's feed ended (one sample per session end).
+    pub session_end: Vec<StageSummary>,
 }
 
 impl TimingSummary {
@@ -135,6 +161,12 @@ impl TimingSummary {
             ));
         }
         out.push_str(&format!("{} frames in {:.3} s: {:.2} frames/s\n", self.frames, self.total_seconds, self.fps));
+        for s in &self.session_end {
+            out.push_str(&format!(
+                "{:<16} {:>10.3} ms at each session end, {:.3} s in all\n",
+                s.stage, s.mean_ms, s.total_s
+            ));
+        }
         out
     }
 }
@@ -149,5 +181,25 @@ mod tests {
         assert_eq!(percentile(&sorted, 0.5), 10.0);
         assert_eq!(percentile(&sorted, 0.95), 19.0);
         assert_eq!(percentile(&[3.0], 0.95), 3.0);
+    }
+
+    #[test]
+    fn a_session_end_keeps_only_the_stages_that_run_there_and_is_not_a_frame() {
+        let mut t = StageTimings::default();
+        t.enter(Stage::Integrate);
+        t.exit(Stage::Integrate);
+        t.finish_frame();
+        t.enter(Stage::Integrate);
+        t.exit(Stage::Integrate);
+        t.enter(Stage::Refine);
+        std::thread::sleep(Duration::from_millis(2));
+        t.exit(Stage::Refine);
+        t.finish_session_end(&[Stage::Refine]);
+        let s = t.summary();
+        assert_eq!(s.frames, 1);
+        assert_eq!(s.session_end.len(), 1);
+        assert_eq!(s.session_end[0].stage, "refine");
+        assert!(s.session_end[0].total_s >= 0.002);
+        assert!(s.stages.iter().all(|x| x.stage != "refine"));
     }
 }

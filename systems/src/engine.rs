@@ -53,6 +53,10 @@ const MAPPING_STAGES: [Stage; 4] = [Stage::Integrate, Stage::Associate, Stage::D
 const REVISIT_STAGES: [Stage; 6] =
     [Stage::Relocalize, Stage::DetectChange, Stage::Integrate, Stage::Associate, Stage::Densify, Stage::Refine];
 
+/// Stages that also run once when a session's feed ends: a revisit's localized refinement, then the
+/// session's final graph and its logging.
+pub const SESSION_END_STAGES: [Stage; 3] = [Stage::Refine, Stage::Graph, Stage::Log];
+
 type SystemFactory = Box<dyn Fn() -> ScheduleConfigs<ScheduleSystem> + Send + Sync>;
 
 /// Which modes a registered system runs in.
@@ -380,7 +384,7 @@ impl Engine {
             }
             // The Refine, Graph and Log stages also run once when the feed ends: a revisit's localized
             // refinement, then the session's final graph.
-            if matches!(stage, Stage::Refine | Stage::Graph | Stage::Log) {
+            if SESSION_END_STAGES.contains(&stage) {
                 schedule.configure_sets(stage.run_if(crate::frame_present_or_session_end));
             } else if stage != Stage::Ingest {
                 schedule.configure_sets(stage.run_if(crate::frame_present));
@@ -452,7 +456,7 @@ impl Engine {
         if processed {
             timings.finish_frame();
         } else {
-            timings.discard_frame();
+            timings.finish_session_end(&SESSION_END_STAGES);
         }
         Ok(processed)
     }
