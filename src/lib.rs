@@ -9,6 +9,7 @@ pub mod dynamic;
 pub use dgsg_systems::engine;
 pub mod failpoint;
 pub mod graph;
+pub mod grounding;
 #[cfg(feature = "rerun")]
 pub mod logging;
 pub mod metrics;

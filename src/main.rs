@@ -51,6 +51,19 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Answer a language query on a run's scene graph (its graph.json and instances.json).
+    Query {
+        /// A run folder (`dgsg run ... --out DIR`).
+        run: PathBuf,
+        /// The query, e.g. "the mug on the coffee table".
+        query: Option<String>,
+        /// A file of queries, one per line (or a scenario's queries.json), answered in turn.
+        #[arg(long)]
+        queries: Option<PathBuf>,
+        /// Print the answers as JSON.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the effective configuration as TOML.
     Config {
         #[arg(long)]
@@ -139,6 +152,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Query { run, query, queries, json } => query_command(&run, query, queries.as_deref(), json),
         Command::Config { config } => {
             print!("{}", load_config(config.as_ref())?.to_toml());
             Ok(())
@@ -208,6 +222,74 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// `dgsg query`: each answer as a line (node, category, caption, box, score and the reason), or JSON.
+fn query_command(
+    run: &std::path::Path,
+    query: Option<String>,
+    file: Option<&std::path::Path>,
+    json: bool,
+) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let (nodes, encoder_name, dim) = dgsg::grounding::nodes_from_run(run)?;
+    let encoder = dgsg::grounding::text_encoder_named(&encoder_name, dim)?;
+    let mut texts: Vec<String> = query.into_iter().collect();
+    if let Some(file) = file {
+        let text = dgsg::components::textfile::read_text_file(file, dgsg::components::textfile::MAX_DOCUMENT_BYTES)
+            .with_context(|| format!("reading {}", file.display()))?;
+        if text.trim_start().starts_with('{') {
+            let set: dgsg::sequence::QuerySet =
+                serde_json::from_str(&text).with_context(|| format!("parsing {}", file.display()))?;
+            texts.extend(set.queries.into_iter().map(|q| q.text));
+        } else {
+            texts
+                .extend(text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')).map(String::from));
+        }
+    }
+    if texts.is_empty() {
+        anyhow::bail!("no query: give one as an argument or a file with --queries");
+    }
+    let mut answers = Vec::new();
+    let mut failed = 0;
+    for text in &texts {
+        match dgsg::systems::mind::ground(text, &nodes, encoder.as_ref()) {
+            Ok(a) => {
+                if !json {
+                    println!(
+                        "{text}\n  → #{} {} ({}) at [{:.2}, {:.2}, {:.2}], {:.0} × {:.0} × {:.0} cm, score {:.2}: {}",
+                        a.node,
+                        a.category,
+                        a.caption,
+                        a.center[0],
+                        a.center[1],
+                        a.center[2],
+                        100.0 * a.size[0],
+                        100.0 * a.size[1],
+                        100.0 * a.size[2],
+                        a.score,
+                        a.reason
+                    );
+                }
+                answers.push(serde_json::to_value(&a)?);
+            }
+            Err(e) => {
+                failed += 1;
+                if json {
+                    answers.push(serde_json::json!({ "query": text, "error": e.to_string() }));
+                } else {
+                    println!("{text}\n  → no answer: {e}");
+                }
+            }
+        }
+    }
+    if json {
+        println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "answers": answers }))?);
+    }
+    if failed == texts.len() {
+        anyhow::bail!("none of the {} queries could be answered", texts.len());
+    }
+    Ok(())
 }
 
 fn print_report(report: &dgsg::run::RunReport, out: Option<&std::path::Path>) {

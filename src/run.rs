@@ -170,6 +170,13 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         );
     }
     let scene = load_scene(&options.source)?;
+    let queries = match crate::grounding::load_queries(&options.source) {
+        Ok(q) => q,
+        Err(e) => {
+            tracing::warn!("grounding metrics skipped: {e:#}");
+            Vec::new()
+        }
+    };
     let renders = outputs.as_ref().filter(|_| options.renders).map(|o| o.dir().join(crate::outputs::RENDERS_DIR));
 
     let mut reports = Vec::new();
@@ -181,6 +188,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     let mut matches: Vec<crate::dynamic::SessionMatch> = Vec::new();
     let mut dynamic = crate::dynamic::DynamicScores::default();
     let mut revisit_metrics = crate::metrics::Metrics::default();
+    let mut grounding_metrics = crate::metrics::Metrics::default();
     let mut stop = None;
     let never = AtomicBool::new(false);
     let stop_flag = options.stop.as_deref().unwrap_or(&never);
@@ -236,6 +244,19 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 Err(e) => stop = stop.or(Some(Stop::Failed(format!("mapping metrics: {e:#}")))),
             }
         }
+        // Grounding: the session's queries on the map as the session left it (the mapping session's when its
+        // metrics are taken, a revisit's when it ends).
+        if let Some(scene) = scene.as_ref()
+            && (mapping_metrics_due || (session.mode == SessionMode::Revisit && ended))
+            && let Some(scores) = crate::grounding::collect(&mut engine.world, scene, &queries, &session.name)
+        {
+            let prefix = if session.mode == SessionMode::Revisit {
+                format!("revisit.{}.grounding", session.name)
+            } else {
+                "grounding".to_string()
+            };
+            scores.write(&mut grounding_metrics, &prefix);
+        }
         if session.mode == SessionMode::Revisit && ended {
             revisit_metrics.extend(crate::metrics::collect_revisit(
                 engine,
@@ -290,6 +311,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         dynamic.write(&mut metrics, "dynamic");
     }
     metrics.extend(revisit_metrics);
+    metrics.extend(grounding_metrics);
     metrics.extend(crate::metrics::collect_run(engine, &report));
     if dynamic.total() > 0 {
         // The update: DetectChange in every revisit frame, then Refine and the graph's sync when each
@@ -366,10 +388,15 @@ fn unstaged(outputs: &RunOutputs, path: &Path) -> Option<PathBuf> {
     path.strip_prefix(outputs.dir()).ok().map(|inside| outputs.target().join(inside))
 }
 
-/// run.json, graph.json, metrics.json and (after a revisit) reloc.json and changes.json into `dir`.
+/// run.json, graph.json, instances.json, metrics.json and (after a revisit) reloc.json and changes.json into
+/// `dir`.
 fn write_outputs(engine: &mut Engine, dir: &Path, report: &RunReport) -> anyhow::Result<()> {
     write_run_json(dir, report)?;
-    crate::graph::GraphDocument::from_world(&mut engine.world).write(&dir.join(crate::graph::GRAPH_FILE))?;
+    let graph = crate::graph::GraphDocument::from_world(&mut engine.world);
+    graph.write(&dir.join(crate::graph::GRAPH_FILE))?;
+    let instances = crate::grounding::InstancesDocument::from_world(&mut engine.world, &graph);
+    let path = dir.join(crate::grounding::INSTANCES_FILE);
+    crate::atomic::write_json_atomic(&path, &instances).with_context(|| format!("writing {}", path.display()))?;
     if let Some(reloc) = engine.world.get_resource::<dgsg_components::reloc::Relocalization>()
         && !reloc.records.is_empty()
     {

@@ -14,6 +14,7 @@ pub mod ingest;
 pub mod instances;
 pub mod integrate;
 pub mod loss;
+pub mod mind;
 pub mod optim;
 pub mod optimize;
 pub mod perceive;

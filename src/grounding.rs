@@ -1,0 +1,235 @@
+//! Grounding on a run's map (the 3D Gaussian Mind, `dgsg_systems::mind`): the scene graph as
+//! [`MindNode`]s, from the world or from a run folder (`graph.json` and `instances.json`), `dgsg query`,
+//! and the grounding metrics over a scenario's `queries.json`.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use bevy_ecs::world::World;
+use dgsg_components::backend::{TextEncoder, TextEncoderBackend};
+use dgsg_components::instance::{DetectionCount, FusedFeature, InstanceId};
+use dgsg_systems::mind::{self, MindNode};
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+use crate::graph::GraphDocument;
+use crate::metrics::Metrics;
+use crate::sequence::{GtQuery, SceneGroundTruth};
+
+pub const INSTANCES_FILE: &str = "instances.json";
+pub const INSTANCES_FORMAT: &str = "dgsg-instances";
+pub const INSTANCES_VERSION: u32 = 1;
+
+/// `instances.json`: each graph node's fused feature, so that a run folder can be queried later.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InstancesDocument {
+    pub format: String,
+    pub version: u32,
+    /// The text encoder whose space the features live in (`oracle-text`, …): a query must be encoded by
+    /// the same one.
+    pub text_encoder: String,
+    pub instances: Vec<InstanceRecord>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct InstanceRecord {
+    pub id: u32,
+    pub detections: u32,
+    pub feature: Vec<f32>,
+}
+
+impl InstancesDocument {
+    /// The features of the instances that are graph nodes.
+    pub fn from_world(world: &mut World, graph: &GraphDocument) -> Self {
+        let encoder = world.get_resource::<TextEncoderBackend>().map_or("none".to_string(), |e| e.0.name().to_string());
+        let in_graph: std::collections::HashSet<u32> = graph.nodes.iter().map(|n| n.id).collect();
+        let mut query = world.query::<(&InstanceId, &FusedFeature, Option<&DetectionCount>)>();
+        let mut instances: Vec<InstanceRecord> = query
+            .iter(world)
+            .filter(|(id, ..)| in_graph.contains(&id.0))
+            .map(|(id, f, d)| InstanceRecord { id: id.0, detections: d.map_or(0, |d| d.0), feature: f.feature.clone() })
+            .collect();
+        instances.sort_by_key(|r| r.id);
+        Self { format: INSTANCES_FORMAT.into(), version: INSTANCES_VERSION, text_encoder: encoder, instances }
+    }
+
+    pub fn read(path: &Path) -> anyhow::Result<Self> {
+        let text = dgsg_components::textfile::read_text_file(path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let doc: Self = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        if doc.format != INSTANCES_FORMAT {
+            bail!("{}: `format` is `{}`, expected `{INSTANCES_FORMAT}`", path.display(), doc.format);
+        }
+        if doc.version > INSTANCES_VERSION {
+            bail!("{}: `version` {} is newer than this dgsg reads ({INSTANCES_VERSION})", path.display(), doc.version);
+        }
+        Ok(doc)
+    }
+}
+
+/// The graph's nodes with their features and best-view positions.
+pub fn nodes_of(graph: &GraphDocument, features: &HashMap<u32, Vec<f32>>) -> Vec<MindNode> {
+    graph
+        .nodes
+        .iter()
+        .map(|n| MindNode {
+            id: n.id,
+            category: n.category.clone(),
+            caption: n.caption.clone(),
+            center: Vec3::from(n.center),
+            size: Vec3::from(n.size),
+            parent: n.parent,
+            relation: n.relation,
+            view: n.best_view.as_ref().map(|v| Vec3::from(v.position)),
+            feature: features.get(&n.id).cloned().unwrap_or_default(),
+        })
+        .collect()
+}
+
+/// The world's scene graph as grounding reads it, now.
+pub fn nodes_from_world(world: &mut World) -> Vec<MindNode> {
+    let graph = GraphDocument::from_world(world);
+    let features =
+        InstancesDocument::from_world(world, &graph).instances.into_iter().map(|r| (r.id, r.feature)).collect();
+    nodes_of(&graph, &features)
+}
+
+/// A run folder's nodes and the name of the text encoder of their features.
+pub fn nodes_from_run(dir: &Path) -> anyhow::Result<(Vec<MindNode>, String, usize)> {
+    let graph = GraphDocument::read(dir)?;
+    let path = dir.join(INSTANCES_FILE);
+    if !path.is_file() {
+        bail!("{} is missing: the run folder was written by a dgsg without grounding; run it again", path.display());
+    }
+    let instances = InstancesDocument::read(&path)?;
+    let dim = instances.instances.first().map_or(0, |r| r.feature.len());
+    if let Some(bad) = instances.instances.iter().find(|r| r.feature.len() != dim) {
+        bail!(
+            "{}: instance {} has a feature of {} values, the others {dim}",
+            path.display(),
+            bad.id,
+            bad.feature.len()
+        );
+    }
+    let features = instances.instances.into_iter().map(|r| (r.id, r.feature)).collect();
+    Ok((nodes_of(&graph, &features), instances.text_encoder, dim))
+}
+
+/// The text encoder a run's features were made with, when this build can make it without the recording.
+pub fn text_encoder_named(name: &str, dim: usize) -> anyhow::Result<Box<dyn TextEncoder>> {
+    match name {
+        "oracle-text" => Ok(Box::new(crate::oracle::OracleTextEncoder::new(dim))),
+        other => bail!(
+            "the run's features come from the text encoder `{other}`, which `dgsg query` cannot load on its own \
+             (it knows `oracle-text`)"
+        ),
+    }
+}
+
+/// Acc@0.25 and Acc@0.5 over a set of queries, by difficulty and kind, and the latency.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct GroundingScores {
+    /// (queries, hits at 0.25, hits at 0.5) per group; "" is all queries.
+    pub groups: BTreeMap<String, (usize, usize, usize)>,
+    pub latencies_ms: Vec<f64>,
+    /// Queries that could not be grounded (parse error, no candidate): counted as misses.
+    pub failed: usize,
+}
+
+impl GroundingScores {
+    fn add(&mut self, group: String, iou: f32) {
+        let g = self.groups.entry(group).or_default();
+        g.0 += 1;
+        g.1 += (iou >= 0.25) as usize;
+        g.2 += (iou >= 0.5) as usize;
+    }
+
+    /// `prefix.acc25`, `prefix.acc50`, `prefix.queries`, `prefix.<difficulty>.acc25`, …,
+    /// `prefix.kind.<kind>.acc25`, …, `prefix.latency_ms.{mean,p95}`, `prefix.failed`.
+    pub fn write(&self, m: &mut Metrics, prefix: &str) {
+        for (group, &(n, hit25, hit50)) in &self.groups {
+            let key = if group.is_empty() { prefix.to_string() } else { format!("{prefix}.{group}") };
+            m.set(&format!("{key}.queries"), n);
+            if n > 0 {
+                m.set(&format!("{key}.acc25"), hit25 as f64 / n as f64);
+                m.set(&format!("{key}.acc50"), hit50 as f64 / n as f64);
+            }
+        }
+        m.set(&format!("{prefix}.failed"), self.failed);
+        if !self.latencies_ms.is_empty() {
+            let mut sorted = self.latencies_ms.clone();
+            sorted.sort_by(f64::total_cmp);
+            m.set(&format!("{prefix}.latency_ms.mean"), sorted.iter().sum::<f64>() / sorted.len() as f64);
+            m.set(&format!("{prefix}.latency_ms.p95"), dgsg_components::timing::percentile(&sorted, 0.95));
+        }
+    }
+}
+
+/// Answers the queries of `session` on `nodes` and scores each answer's box against the target's
+/// ground-truth box in that session.
+pub fn score_queries(
+    nodes: &[MindNode],
+    encoder: &dyn TextEncoder,
+    scene: &SceneGroundTruth,
+    queries: &[GtQuery],
+    session: &str,
+) -> GroundingScores {
+    let mut scores = GroundingScores::default();
+    let boxes: HashMap<u32, (Vec3, Vec3)> = scene
+        .objects
+        .iter()
+        .filter_map(|o| o.state_in(session).map(|s| (o.id, (Vec3::from(s.aabb_min), Vec3::from(s.aabb_max)))))
+        .collect();
+    for q in queries.iter().filter(|q| q.session == session) {
+        let Some(&truth) = boxes.get(&q.target) else { continue };
+        let t0 = std::time::Instant::now();
+        let answer = mind::ground(&q.text, nodes, encoder);
+        scores.latencies_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let iou = match &answer {
+            Ok(a) => {
+                let (c, s) = (Vec3::from(a.center), Vec3::from(a.size));
+                mind::box_iou((c - s / 2.0, c + s / 2.0), truth)
+            }
+            Err(e) => {
+                tracing::debug!("query {} `{}`: {e}", q.id, q.text);
+                scores.failed += 1;
+                0.0
+            }
+        };
+        scores.add(String::new(), iou);
+        scores.add(q.difficulty.clone(), iou);
+        scores.add(format!("kind.{}", q.kind), iou);
+    }
+    scores
+}
+
+/// A sequence's queries (`queries.json`, named by its manifest), when it has any.
+pub fn load_queries(source: &Path) -> anyhow::Result<Vec<GtQuery>> {
+    if !source.join(crate::sequence::MANIFEST).is_file() {
+        return Ok(Vec::new());
+    }
+    let manifest = crate::sources::native::read_manifest(source)?;
+    let Some(file) = manifest.queries else { return Ok(Vec::new()) };
+    let path = source.join(file);
+    let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let set: crate::sequence::QuerySet =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    Ok(set.queries)
+}
+
+/// The grounding metrics of the map as the world holds it, for the queries of `session`.
+pub fn collect(
+    world: &mut World,
+    scene: &SceneGroundTruth,
+    queries: &[GtQuery],
+    session: &str,
+) -> Option<GroundingScores> {
+    if !queries.iter().any(|q| q.session == session) {
+        return None;
+    }
+    let nodes = nodes_from_world(world);
+    let encoder = world.get_resource::<TextEncoderBackend>()?;
+    Some(score_queries(&nodes, encoder.0.as_ref(), scene, queries, session))
+}

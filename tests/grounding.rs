@@ -1,0 +1,88 @@
+//! Grounding on maps the engine builds (the 3D Gaussian Mind's offline path): every query of the tiny
+//! room answered on its map hits its target's ground-truth box, the metrics report it, and `dgsg query`
+//! answers from the run folder alone, with clear errors for what it cannot answer.
+
+use std::path::Path;
+use std::process::Command;
+
+use dgsg::engine::Engine;
+use dgsg_components::Config;
+use glam::Vec3;
+
+fn generate(name: &str, dir: &Path) -> std::path::PathBuf {
+    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
+    let out = dir.join(name);
+    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
+    out
+}
+
+#[test]
+fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let mut config = Config::default();
+    config.source.sessions = vec!["mapping".into()];
+    let mut engine = Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let run = dir.path().join("run");
+    let options = dgsg::run::RunOptions { out: Some(run.clone()), ..dgsg::run::RunOptions::new(&seq) };
+    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+
+    // Each mapping query against the ground truth: the answered node's box overlaps its target's.
+    let scene = dgsg::run::load_scene(&seq).unwrap().unwrap();
+    let queries = dgsg::grounding::load_queries(&seq).unwrap();
+    let mapping: Vec<_> = queries.iter().filter(|q| q.session == "mapping").collect();
+    assert!(mapping.len() >= 5, "tiny has {} mapping queries", mapping.len());
+    let nodes = dgsg::grounding::nodes_from_world(&mut engine.world);
+    let encoder = engine.world.resource::<dgsg_components::backend::TextEncoderBackend>();
+    for q in &mapping {
+        let answer = dgsg::systems::mind::ground(&q.text, &nodes, encoder.0.as_ref())
+            .unwrap_or_else(|e| panic!("query `{}`: {e}", q.text));
+        let state = scene.objects.iter().find(|o| o.id == q.target).and_then(|o| o.state_in("mapping")).unwrap();
+        let truth = (Vec3::from(state.aabb_min), Vec3::from(state.aabb_max));
+        let (c, s) = (Vec3::from(answer.center), Vec3::from(answer.size));
+        let iou = dgsg::systems::mind::box_iou((c - s / 2.0, c + s / 2.0), truth);
+        eprintln!("`{}` → #{} {} (IoU {iou:.2}): {}", q.text, answer.node, answer.category, answer.reason);
+        assert!(
+            iou >= 0.25,
+            "`{}` answered #{} {} with IoU {iou:.2} against its target",
+            q.text,
+            answer.node,
+            answer.category
+        );
+    }
+    let m = &report.metrics;
+    assert_eq!(m.get_f64("grounding.acc25"), Some(1.0), "{}", m.table());
+    assert_eq!(m.get_f64("grounding.queries"), Some(mapping.len() as f64));
+    assert!(m.get_f64("grounding.kind.category.acc25").is_some());
+    drop(engine);
+
+    // The run folder alone: the same answer through the command line, as text and as JSON.
+    let first = mapping[0];
+    let out = Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .args(["query", run.to_str().unwrap(), &first.text, "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let node = json["answers"][0]["node"].as_u64().expect("an answer with a node id");
+    let graph = dgsg::graph::GraphDocument::read(&run).unwrap();
+    assert!(graph.nodes.iter().any(|n| u64::from(n.id) == node));
+
+    // What it cannot answer: an error naming the phrase, non-zero exit; a folder without instances.json.
+    let out = Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .args(["query", run.to_str().unwrap(), "the piano"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stdout).contains("piano"));
+    std::fs::remove_file(run.join(dgsg::grounding::INSTANCES_FILE)).unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["query", run.to_str().unwrap(), &first.text]).output().unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("instances.json"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
