@@ -127,6 +127,43 @@ pub fn text_encoder_named(name: &str, dim: usize) -> anyhow::Result<Box<dyn Text
     }
 }
 
+/// Algorithm S1's annotated views of an answer's Target candidates, rendered from the world's map at the
+/// mapping keyframes' intrinsics, the eye kept inside the map's XY extent.
+pub fn roi_images(
+    world: &mut World,
+    nodes: &[MindNode],
+    answer: &mind::Answer,
+) -> anyhow::Result<Vec<(mind::lookatfit::RoiView, mind::roi::RoiImage)>> {
+    let Some(intrinsics) =
+        world.query::<&dgsg_components::keyframe::Keyframe>().iter(world).next().map(|k| k.intrinsics)
+    else {
+        bail!("the map has no keyframe, so no camera to render its views with");
+    };
+    let scene = world.resource::<dgsg_components::scene::SplatScene>();
+    let means = &scene.params().means;
+    if means.is_empty() {
+        bail!("the map has no Gaussians to render");
+    }
+    let (mut lo, mut hi) = (glam::Vec2::splat(f32::MAX), glam::Vec2::splat(f32::MIN));
+    for m in means {
+        lo = lo.min(glam::Vec2::new(m[0], m[1]));
+        hi = hi.max(glam::Vec2::new(m[0], m[1]));
+    }
+    // Without a best view, the room's middle at a standing camera's height.
+    let middle = ((lo + hi) / 2.0).extend(1.5);
+    let targets: Vec<u32> = answer.target_candidates.iter().map(|c| c.0).collect();
+    let anchors: Vec<Vec<u32>> = answer.anchor_candidates.iter().map(|s| s.iter().map(|c| c.0).collect()).collect();
+    let views = mind::lookatfit::roi_views(&targets, &anchors, nodes, &intrinsics, (lo, hi), middle);
+    let renderer = world.resource::<dgsg_components::backend::SplatRenderer>();
+    let options = world.resource::<dgsg_components::Config>().raster.options();
+    let mut out = Vec::with_capacity(views.len());
+    for view in views {
+        let image = mind::roi::render_roi(&view, nodes, scene, renderer.0.as_ref(), intrinsics, &options)?;
+        out.push((view, image));
+    }
+    Ok(out)
+}
+
 /// Acc@0.25 and Acc@0.5 over a set of queries, by difficulty and kind, and the latency.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GroundingScores {

@@ -51,6 +51,28 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
             answer.category
         );
     }
+    // Algorithm S1's view of the first relation query: the Target and its anchors fit, the map is rendered
+    // there, and the Target's id is drawn in red.
+    let relation = mapping.iter().find(|q| !q.anchors.is_empty()).expect("a tiny query with an anchor");
+    let answer = dgsg::systems::mind::ground(&relation.text, &nodes, encoder.0.as_ref()).unwrap();
+    let views = dgsg::grounding::roi_images(&mut engine.world, &nodes, &answer).unwrap();
+    assert_eq!(views.len(), answer.target_candidates.len(), "one view per Target candidate");
+    for (view, image) in &views {
+        assert!(view.fits, "`{}`: the view of #{} does not fit its region", relation.text, view.target);
+        let lit = image.pixels.iter().filter(|p| p.iter().any(|&c| c > 10)).count();
+        assert!(lit * 2 > image.pixels.len(), "the view of #{} is mostly empty", view.target);
+        assert!(image.labels.iter().any(|&(id, _, target)| id == view.target && target));
+        assert!(image.pixels.contains(&dgsg::systems::mind::roi::TARGET_COLOR));
+        if !view.anchors.is_empty() {
+            assert!(image.pixels.contains(&dgsg::systems::mind::roi::ANCHOR_COLOR));
+        }
+        // DGSG_ROI_DIR=… keeps the views as PNGs, to look at.
+        if let Some(dir) = std::env::var_os("DGSG_ROI_DIR") {
+            let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
+            let png = image::RgbImage::from_raw(image.width, image.height, flat).unwrap();
+            png.save(Path::new(&dir).join(format!("roi_{}.png", view.target))).unwrap();
+        }
+    }
     let m = &report.metrics;
     assert_eq!(m.get_f64("grounding.acc25"), Some(1.0), "{}", m.table());
     assert_eq!(m.get_f64("grounding.queries"), Some(mapping.len() as f64));
@@ -70,10 +92,8 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     assert!(graph.nodes.iter().any(|n| u64::from(n.id) == node));
 
     // What it cannot answer: an error naming the phrase, non-zero exit; a folder without instances.json.
-    let out = Command::new(env!("CARGO_BIN_EXE_dgsg"))
-        .args(["query", run.to_str().unwrap(), "the piano"])
-        .output()
-        .unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["query", run.to_str().unwrap(), "the piano"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stdout).contains("piano"));
     std::fs::remove_file(run.join(dgsg::grounding::INSTANCES_FILE)).unwrap();

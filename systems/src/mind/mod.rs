@@ -6,11 +6,15 @@
 //! world or read from a run's `graph.json` and `instances.json`, so that a live run and `dgsg query` answer
 //! through the same code.
 //!
-//! Not built yet (issue 14): LookAtFit and the RoI renders (Algorithm S1), the VLM parse and reasoner.
+//! [`lookatfit`] and [`roi`] make Algorithm S1's relation-aware views: one per Target candidate, the map
+//! rendered there with the Target's id in red and the Anchors' in blue. The offline reasoner does not read
+//! them; they are what a VLM reasoner is shown (not built yet, nor the VLM parse).
 
+pub mod lookatfit;
 pub mod parse;
 pub mod reason;
 pub mod retrieve;
+pub mod roi;
 
 use dgsg_components::backend::{BackendError, TextEncoder};
 pub use dgsg_components::graph::Relation;
