@@ -22,6 +22,23 @@ const ON_GAP: f32 = 0.08;
 const MIN_OVERLAP: f32 = 0.5;
 /// "left of" / "right of": within this gap of the anchor, metres (beyond, it is elsewhere in the room).
 const SIDE_GAP: f32 = 1.5;
+/// Retrieval scores this close are the same to the reasoner (half the retrieval's own margin).
+const SCORE_TIE: f32 = 0.05;
+
+/// The size a superlative compares. "largest" / "smallest": the area of the box's two largest extents, not
+/// its volume: a node's thinnest extent is mostly the spread of its Gaussians about the surface (a book's
+/// 4 cm came out 3 and 5 cm on the living room's shelf, which flipped the volume order of two books whose
+/// faces differ by half); "tallest": the height.
+pub fn size_measure(size: Vec3, superlative: Superlative) -> f32 {
+    match superlative {
+        Superlative::Largest | Superlative::Smallest => {
+            let mut e = size.to_array();
+            e.sort_by(f32::total_cmp);
+            e[1] * e[2]
+        }
+        Superlative::Tallest => size.z,
+    }
+}
 
 /// The reasoner's pick and why.
 #[derive(Clone, Debug, PartialEq)]
@@ -113,12 +130,7 @@ pub fn decide(
     }
     // A superlative ranks the targets that satisfy the relation by size, then takes the rank-th.
     if let Some(superlative) = parsed.superlative {
-        let measure = |id: u32| {
-            node(id).map_or(0.0, |n| match superlative {
-                Superlative::Largest | Superlative::Smallest => n.size.x * n.size.y * n.size.z,
-                Superlative::Tallest => n.size.z,
-            })
-        };
+        let measure = |id: u32| node(id).map_or(0.0, |n| size_measure(n.size, superlative));
         let mut ids: Vec<u32> = options.iter().map(|o| o.0).collect();
         ids.sort_unstable();
         ids.dedup();
@@ -143,14 +155,12 @@ pub fn decide(
             reason: format!("the {rank}{word} of {} candidates; {}", ids.len(), best.5),
         });
     }
-    // Satisfied options: the best retrieval score, then the lowest cost; unsatisfied: the lowest cost.
-    options.sort_by(|a, b| {
-        if satisfied {
-            b.2.total_cmp(&a.2).then(a.4.total_cmp(&b.4)).then(a.0.cmp(&b.0))
-        } else {
-            a.4.total_cmp(&b.4).then(b.2.total_cmp(&a.2)).then(a.0.cmp(&b.0))
-        }
-    });
+    // Among the options whose retrieval score is within SCORE_TIE of the best, the best fit of the relation
+    // (lowest cost) wins: two mugs score 0.999 and 0.998 for "mug", a difference that says nothing, while
+    // which of them is nearer the vase is what the query asks.
+    let best_score = options.iter().map(|o| o.2).fold(f32::MIN, f32::max);
+    options.retain(|o| o.2 >= best_score - SCORE_TIE);
+    options.sort_by(|a, b| a.4.total_cmp(&b.4).then(b.2.total_cmp(&a.2)).then(a.0.cmp(&b.0)));
     let (node, anchors, score, _, _, why) = options.swap_remove(0);
     let reason = if satisfied { why } else { format!("no candidate satisfies the relation; nearest: {why}") };
     Some(Decision { node, anchors, score, satisfied, reason })
