@@ -106,3 +106,44 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+/// A query sent during a live run (a message to the Reason stage) is answered against the graph of that
+/// frame: after a revisit frame, the mug that the mapping session put on the table.
+#[test]
+fn a_query_sent_during_a_live_run_is_answered_in_the_reason_stage() {
+    use bevy_ecs::message::Messages;
+    use dgsg::systems::mind::live::{GroundingRequest, GroundingResponse};
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let mut config = Config::default();
+    config.source.sessions = vec!["mapping".into()];
+    let mut engine = Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
+    let mut source = sessions.into_iter().nth(1).unwrap().source;
+    let mut frames = Vec::new();
+    while let Some(item) = source.next_item() {
+        if let dgsg::sources::SourceItem::Frame(f) = item.unwrap() {
+            frames.push(*f);
+        }
+    }
+    let first = frames[0].index;
+    engine.set_mode(dgsg_components::SessionMode::Revisit);
+    engine.attach_frames(frames);
+    let mut requests = engine.world.resource_mut::<Messages<GroundingRequest>>();
+    requests.write(GroundingRequest { id: 7, text: "the mug on the table".into() });
+    requests.write(GroundingRequest { id: 8, text: "the piano".into() });
+    assert!(engine.step().unwrap());
+    let responses = engine.world.resource::<Messages<GroundingResponse>>();
+    let mut cursor = responses.get_cursor();
+    let answered: Vec<&GroundingResponse> = cursor.read(responses).collect();
+    assert_eq!(answered.len(), 2, "both requests answered in the frame they were sent");
+    let mug = answered.iter().find(|r| r.id == 7).unwrap();
+    assert_eq!(mug.frame, Some(first));
+    let answer = mug.answer.as_ref().unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(answer.category, "mug");
+    assert!(answer.satisfied, "{}", answer.reason);
+    let piano = answered.iter().find(|r| r.id == 8).unwrap();
+    assert!(piano.answer.as_ref().is_err_and(|e| e.contains("piano")));
+}

@@ -9,6 +9,7 @@
 //! | [`GraphPlugin`] | Perceive (archiving views), Graph | the view archive, the graph's state |
 //! | [`RelocalizationPlugin`] | Relocalize | the tracking state, the coarse localizer |
 //! | [`ChangePlugin`] | DetectChange, Refine | the change log, removed instances, the revisit's keyframes |
+//! | [`MindPlugin`] | Reason | the grounding request and response messages |
 
 use bevy_ecs::prelude::*;
 use dgsg_components::instance::InstanceIndex;
@@ -163,6 +164,20 @@ impl Plugin for ChangePlugin {
 
 /// Mapping, evaluation, relocalization, change detection and the scene graph: the pipeline `dgsg run`
 /// replays with.
+/// The 3D Gaussian Mind's live side (paper Sec. III-F): queries sent as [`GroundingRequest`] messages are
+/// answered in the Reason stage against the graph of that frame.
+///
+/// [`GroundingRequest`]: crate::mind::live::GroundingRequest
+pub struct MindPlugin;
+
+impl Plugin for MindPlugin {
+    fn build(&self, engine: &mut Engine) {
+        bevy_ecs::message::MessageRegistry::register_message::<crate::mind::live::GroundingRequest>(&mut engine.world);
+        bevy_ecs::message::MessageRegistry::register_message::<crate::mind::live::GroundingResponse>(&mut engine.world);
+        engine.add_default_system("reason", Stage::Reason, crate::mind::live::answer_queries);
+    }
+}
+
 pub struct DefaultPlugins;
 
 impl Plugin for DefaultPlugins {
@@ -172,6 +187,7 @@ impl Plugin for DefaultPlugins {
             .add_plugin(EvaluationPlugin)
             .add_plugin(RelocalizationPlugin)
             .add_plugin(ChangePlugin)
-            .add_plugin(GraphPlugin);
+            .add_plugin(GraphPlugin)
+            .add_plugin(MindPlugin);
     }
 }

@@ -10,6 +10,7 @@
 //! rendered there with the Target's id in red and the Anchors' in blue. The offline reasoner does not read
 //! them; they are what a VLM reasoner is shown (not built yet, nor the VLM parse).
 
+pub mod live;
 pub mod lookatfit;
 pub mod parse;
 pub mod reason;
