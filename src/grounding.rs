@@ -81,7 +81,13 @@ pub fn nodes_of(graph: &GraphDocument, features: &HashMap<u32, Vec<f32>>) -> Vec
             size: Vec3::from(n.size),
             parent: n.parent,
             relation: n.relation,
-            view: n.best_view.as_ref().map(|v| Vec3::from(v.position)),
+            view: n.best_view.as_ref().map(|v| {
+                let [x, y, z, w] = v.rotation_xyzw;
+                glam::Affine3A::from_rotation_translation(
+                    glam::Quat::from_xyzw(x, y, z, w).normalize(),
+                    Vec3::from(v.position),
+                )
+            }),
             feature: features.get(&n.id).cloned().unwrap_or_default(),
         })
         .collect()
@@ -162,6 +168,54 @@ pub fn roi_images(
         out.push((view, image));
     }
     Ok(out)
+}
+
+/// The images the VLM reasoner is shown for `answer`'s Target candidates: none (`text`), the map rendered at
+/// each candidate's best view with its id (`best_view`), or Algorithm S1's views (`roi`).
+pub fn vlm_images(
+    world: &mut World,
+    nodes: &[MindNode],
+    answer: &mind::Answer,
+    inputs: crate::vlm::VlmInputs,
+) -> anyhow::Result<Vec<(u32, dgsg_components::image::ColorImage)>> {
+    use crate::vlm::VlmInputs;
+    let to_color = |image: mind::roi::RoiImage| dgsg_components::image::ColorImage {
+        width: image.width,
+        height: image.height,
+        pixels: image.pixels,
+    };
+    match inputs {
+        VlmInputs::Text => Ok(Vec::new()),
+        VlmInputs::Roi => {
+            Ok(roi_images(world, nodes, answer)?.into_iter().map(|(v, i)| (v.target, to_color(i))).collect())
+        }
+        VlmInputs::BestView => {
+            let Some(intrinsics) =
+                world.query::<&dgsg_components::keyframe::Keyframe>().iter(world).next().map(|k| k.intrinsics)
+            else {
+                bail!("the map has no keyframe, so no camera to render its views with");
+            };
+            let scene = world.resource::<dgsg_components::scene::SplatScene>();
+            let renderer = world.resource::<dgsg_components::backend::SplatRenderer>();
+            let options = world.resource::<dgsg_components::Config>().raster.options();
+            let mut out = Vec::new();
+            for &(id, _) in &answer.target_candidates {
+                let Some(node) = nodes.iter().find(|n| n.id == id) else { continue };
+                let Some(pose) = node.view else { continue };
+                let view = mind::lookatfit::RoiView {
+                    target: id,
+                    anchors: Vec::new(),
+                    world_from_camera: pose,
+                    look_at: node.center,
+                    step: 0,
+                    fits: true,
+                };
+                let image = mind::roi::render_roi(&view, nodes, scene, renderer.0.as_ref(), intrinsics, &options)?;
+                out.push((id, to_color(image)));
+            }
+            Ok(out)
+        }
+    }
 }
 
 /// Acc@0.25 and Acc@0.5 over a set of queries, by difficulty and kind, and the latency.

@@ -63,6 +63,14 @@ enum Command {
         /// Print the answers as JSON.
         #[arg(long)]
         json: bool,
+        /// Let the VLM of the configuration's `[vlm]` choose among the candidates, shown `text` (the graph
+        /// and the candidates; `bestview` and `roi` need the map's Gaussians, which a run folder does not
+        /// hold). Without it the offline reasoner answers.
+        #[arg(long, value_name = "INPUTS")]
+        vlm_inputs: Option<String>,
+        /// The configuration whose `[vlm]` the reasoner uses.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Print the effective configuration as TOML.
     Config {
@@ -152,7 +160,25 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Query { run, query, queries, json } => query_command(&run, query, queries.as_deref(), json),
+        Command::Query { run, query, queries, json, vlm_inputs, config } => {
+            let reasoner = match vlm_inputs.as_deref() {
+                None => None,
+                Some(name) => {
+                    let inputs = dgsg::vlm::VlmInputs::from_name(name)
+                        .ok_or_else(|| anyhow::anyhow!("--vlm-inputs {name}: expected `text`, `bestview` or `roi`"))?;
+                    if inputs != dgsg::vlm::VlmInputs::Text {
+                        anyhow::bail!(
+                            "--vlm-inputs {name}: the views are rendered from the map's Gaussians, which a run folder \
+                             does not hold; use `text`"
+                        );
+                    }
+                    let config = load_config(config.as_ref())?;
+                    let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
+                    Some(dgsg::vlm::VlmReasoner::new(client, config.vlm.json_retries))
+                }
+            };
+            query_command(&run, query, queries.as_deref(), json, reasoner.as_ref())
+        }
         Command::Config { config } => {
             print!("{}", load_config(config.as_ref())?.to_toml());
             Ok(())
@@ -230,9 +256,14 @@ fn query_command(
     query: Option<String>,
     file: Option<&std::path::Path>,
     json: bool,
+    reasoner: Option<&dgsg::vlm::VlmReasoner>,
 ) -> anyhow::Result<()> {
     use anyhow::Context;
     let (nodes, encoder_name, dim) = dgsg::grounding::nodes_from_run(run)?;
+    let graph_json = match reasoner {
+        Some(_) => serde_json::to_string(&dgsg::graph::GraphDocument::read(run)?)?,
+        None => String::new(),
+    };
     let encoder = dgsg::grounding::text_encoder_named(&encoder_name, dim)?;
     let mut texts: Vec<String> = query.into_iter().collect();
     if let Some(file) = file {
@@ -254,7 +285,13 @@ fn query_command(
     let mut failed = 0;
     for text in &texts {
         match dgsg::systems::mind::ground(text, &nodes, encoder.as_ref()) {
-            Ok(a) => {
+            Ok(mut a) => {
+                if let Some(reasoner) = reasoner {
+                    let r = reasoner.reason(&nodes, &graph_json, &a, &[]);
+                    if let Some(node) = nodes.iter().find(|n| n.id == r.node) {
+                        a.choose(node, r.reason, r.source);
+                    }
+                }
                 if !json {
                     println!(
                         "{text}\n  → #{} {} ({}) at [{:.2}, {:.2}, {:.2}], {:.0} × {:.0} × {:.0} cm, score {:.2}: {}",

@@ -2,10 +2,10 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::{TcpListener, TcpStream};
-use std::sync::{Arc, Mutex, Once};
+use std::sync::{Arc, Once};
 use std::time::{Duration, Instant};
+
+use common::loopback::{MODEL, Reply, Server, completion, ok, status};
 
 use base64::Engine as _;
 use dgsg::vlm::{
@@ -15,153 +15,16 @@ use dgsg_components::backend::{BackendError, CaptionRequest, Captioner, Descript
 use dgsg_components::config::VlmConfig;
 use dgsg_components::graph::Role;
 use dgsg_components::image::ColorImage;
-use serde_json::{Value, json};
+use serde_json::json;
 
 const KEY_ENV: &str = "DGSG_TEST_VLM_CLIENT_KEY_3F9A";
 const KEY: &str = "sk-test-3f9a-do-not-leak";
-const MODEL: &str = "test-vlm";
 
 /// Sets the key before any test reaches the network: every test calls this first, so no other test
 /// thread is resolving an address (which reads the environment in libc) while the variable is written.
 fn setup() {
     static SET_KEY: Once = Once::new();
     SET_KEY.call_once(|| unsafe { std::env::set_var(KEY_ENV, KEY) });
-}
-
-#[derive(Clone, Debug)]
-struct Recorded {
-    method: String,
-    path: String,
-    headers: Vec<(String, String)>,
-    body: Vec<u8>,
-}
-
-impl Recorded {
-    fn header(&self, name: &str) -> Option<&str> {
-        self.headers.iter().find(|(n, _)| n.eq_ignore_ascii_case(name)).map(|(_, v)| v.as_str())
-    }
-
-    fn json(&self) -> Value {
-        serde_json::from_slice(&self.body).expect("the request body is JSON")
-    }
-}
-
-struct Reply {
-    delay: Duration,
-    status: u16,
-    body: String,
-}
-
-fn ok(body: String) -> Reply {
-    Reply { delay: Duration::ZERO, status: 200, body }
-}
-
-fn status(status: u16, body: &str) -> Reply {
-    Reply { delay: Duration::ZERO, status, body: body.into() }
-}
-
-/// A chat-completions answer whose first choice says `content`.
-fn completion(content: &str) -> String {
-    json!({
-        "id": "chatcmpl-test",
-        "object": "chat.completion",
-        "model": MODEL,
-        "choices": [{"index": 0, "message": {"role": "assistant", "content": content}, "finish_reason": "stop"}],
-    })
-    .to_string()
-}
-
-struct Server {
-    base_url: String,
-    requests: Arc<Mutex<Vec<Recorded>>>,
-}
-
-impl Server {
-    /// Answers request `i` (0-based, in arrival order) with `script(i, &request)`, one connection per
-    /// request, each on its own thread so a sleeping answer does not hold up the next attempt.
-    fn start(script: impl Fn(usize, &Recorded) -> Reply + Send + Sync + 'static) -> Server {
-        let listener = TcpListener::bind("127.0.0.1:0").expect("bind a loopback port");
-        let base_url = format!("http://{}/v1", listener.local_addr().expect("local address"));
-        let requests = Arc::new(Mutex::new(Vec::new()));
-        let script = Arc::new(script);
-        let recorded = requests.clone();
-        std::thread::spawn(move || {
-            for stream in listener.incoming().flatten() {
-                let (script, recorded) = (script.clone(), recorded.clone());
-                std::thread::spawn(move || serve_one(stream, &*script, &recorded));
-            }
-        });
-        Server { base_url, requests }
-    }
-
-    fn count(&self) -> usize {
-        self.requests.lock().unwrap().len()
-    }
-
-    fn requests(&self) -> Vec<Recorded> {
-        self.requests.lock().unwrap().clone()
-    }
-
-    fn config(&self) -> VlmConfig {
-        VlmConfig {
-            base_url: self.base_url.clone(),
-            model: MODEL.into(),
-            api_key_env: KEY_ENV.into(),
-            timeout_s: 2.0,
-            retries: 2,
-            backoff_ms: 10,
-            max_image_bytes: 1 << 20,
-            json_retries: 2,
-        }
-    }
-}
-
-fn serve_one(stream: TcpStream, script: &dyn Fn(usize, &Recorded) -> Reply, recorded: &Mutex<Vec<Recorded>>) {
-    let Some(request) = read_request(&stream) else {
-        return;
-    };
-    let index = {
-        let mut requests = recorded.lock().unwrap();
-        requests.push(request.clone());
-        requests.len() - 1
-    };
-    let reply = script(index, &request);
-    std::thread::sleep(reply.delay);
-    let head = format!(
-        "HTTP/1.1 {} Scripted\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n",
-        reply.status,
-        reply.body.len()
-    );
-    let mut stream = stream;
-    // The client may have given up (the timeout test); a failed write is what it should see.
-    let _ = stream.write_all(head.as_bytes()).and_then(|()| stream.write_all(reply.body.as_bytes()));
-}
-
-fn read_request(stream: &TcpStream) -> Option<Recorded> {
-    let mut reader = BufReader::new(stream);
-    let mut line = String::new();
-    reader.read_line(&mut line).ok()?;
-    let mut words = line.split_whitespace();
-    let (method, path) = (words.next()?.to_string(), words.next()?.to_string());
-    let mut headers = Vec::new();
-    loop {
-        line.clear();
-        reader.read_line(&mut line).ok()?;
-        let header = line.trim_end();
-        if header.is_empty() {
-            break;
-        }
-        let (name, value) = header.split_once(':')?;
-        headers.push((name.trim().to_string(), value.trim().to_string()));
-    }
-    let length = headers
-        .iter()
-        .find(|(n, _)| n.eq_ignore_ascii_case("content-length"))
-        .and_then(|(_, v)| v.parse::<usize>().ok())
-        .unwrap_or(0);
-    let mut body = vec![0; length];
-    reader.read_exact(&mut body).ok()?;
-    Some(Recorded { method, path, headers, body })
 }
 
 /// A deterministic image whose pixels differ, so a decoded PNG can be compared pixel by pixel.
@@ -183,7 +46,7 @@ fn image_message(image: ColorImage, text: &str) -> ChatMessage {
 fn success_sends_model_key_and_png_and_returns_the_content() {
     setup();
     let server = Server::start(|_, _| ok(completion("a red mug")));
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     let image = test_image(7, 5);
     let messages = [ChatMessage::system("You describe objects."), image_message(image.clone(), "Describe it.")];
 
@@ -215,7 +78,7 @@ fn success_sends_model_key_and_png_and_returns_the_content() {
 fn no_authorization_header_without_the_key_variable() {
     setup();
     let server = Server::start(|_, _| ok(completion("fine")));
-    let config = VlmConfig { api_key_env: "DGSG_TEST_VLM_CLIENT_UNSET_3F9A".into(), ..server.config() };
+    let config = VlmConfig { api_key_env: "DGSG_TEST_VLM_CLIENT_UNSET_3F9A".into(), ..server.config(KEY_ENV) };
     VlmClient::new(&config).unwrap().chat(&[ChatMessage::user("hi")]).unwrap();
     assert_eq!(server.requests()[0].header("authorization"), None);
 }
@@ -224,7 +87,7 @@ fn no_authorization_header_without_the_key_variable() {
 fn timeout_is_retried_then_reported_with_the_attempts() {
     setup();
     let server = Server::start(|_, _| Reply { delay: Duration::from_secs(2), ..ok(completion("too late")) });
-    let config = VlmConfig { timeout_s: 0.3, retries: 1, ..server.config() };
+    let config = VlmConfig { timeout_s: 0.3, retries: 1, ..server.config(KEY_ENV) };
     let client = VlmClient::new(&config).unwrap();
 
     let start = Instant::now();
@@ -244,7 +107,7 @@ fn http_500_then_success_is_retried() {
     setup();
     let server =
         Server::start(|i, _| if i == 0 { status(500, "worker crashed") } else { ok(completion("second try")) });
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     assert_eq!(client.chat(&[ChatMessage::user("hi")]).unwrap(), "second try");
     assert_eq!(server.count(), 2);
 }
@@ -253,7 +116,7 @@ fn http_500_then_success_is_retried() {
 fn http_429_then_success_is_retried() {
     setup();
     let server = Server::start(|i, _| if i == 0 { status(429, "slow down") } else { ok(completion("after the wait")) });
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     assert_eq!(client.chat(&[ChatMessage::user("hi")]).unwrap(), "after the wait");
     assert_eq!(server.count(), 2);
 }
@@ -262,7 +125,7 @@ fn http_429_then_success_is_retried() {
 fn http_500_forever_names_the_status_and_the_attempts() {
     setup();
     let server = Server::start(|_, _| status(500, "{\"error\": {\"message\": \"CUDA out of memory\"}}"));
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
     assert!(matches!(error, VlmError::Status { status: 500, attempts: 3, .. }), "{error:?}");
     let message = error.to_string();
@@ -278,7 +141,7 @@ fn http_400_is_not_retried_and_an_echoed_key_is_redacted() {
         let echoed = request.header("authorization").unwrap_or("").to_string();
         status(400, &format!("{{\"error\": \"bad request from {echoed}\"}}"))
     });
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
     assert!(matches!(error, VlmError::Status { status: 400, attempts: 1, .. }), "{error:?}");
     assert_eq!(server.count(), 1);
@@ -295,7 +158,7 @@ fn a_body_that_is_not_chat_completions_is_a_clear_error() {
         1 => ok(json!({"choices": []}).to_string()),
         _ => ok("<html>gateway</html>".into()),
     });
-    let client = VlmClient::new(&server.config()).unwrap();
+    let client = VlmClient::new(&server.config(KEY_ENV)).unwrap();
     for expected in ["no \"choices\" array", "\"choices\" is empty", "not JSON"] {
         let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
         assert!(matches!(error, VlmError::BadResponse { attempts: 1, .. }), "{error:?}");
@@ -309,7 +172,7 @@ fn a_body_that_is_not_chat_completions_is_a_clear_error() {
 fn an_image_over_max_image_bytes_fails_before_anything_is_sent() {
     setup();
     let server = Server::start(|_, _| ok(completion("should not be asked")));
-    let config = VlmConfig { max_image_bytes: 1000, ..server.config() };
+    let config = VlmConfig { max_image_bytes: 1000, ..server.config(KEY_ENV) };
     let client = VlmClient::new(&config).unwrap();
     let error = client.chat(&[image_message(test_image(64, 64), "Describe it.")]).unwrap_err();
     match error {
@@ -363,7 +226,7 @@ fn caption_request(view: Option<&ColorImage>) -> CaptionRequest<'_> {
 }
 
 fn captioner(server: &Server, json_retries: u32) -> VlmCaptioner {
-    VlmCaptioner::new(VlmClient::new(&server.config()).unwrap(), json_retries, Box::new(OfflineStandIn))
+    VlmCaptioner::new(VlmClient::new(&server.config(KEY_ENV)).unwrap(), json_retries, Box::new(OfflineStandIn))
 }
 
 const CAPTION: &str = "A tall floor lamp with a brass pole and a cream fabric shade.";
@@ -421,7 +284,7 @@ fn malformed_json_every_time_falls_back() {
 fn a_failed_caption_request_falls_back() {
     setup();
     let server = Server::start(|_, _| status(503, "loading model"));
-    let config = VlmConfig { retries: 0, ..server.config() };
+    let config = VlmConfig { retries: 0, ..server.config(KEY_ENV) };
     let captioner = VlmCaptioner::new(VlmClient::new(&config).unwrap(), 2, Box::new(OfflineStandIn));
     let description = captioner.describe(&caption_request(None)).unwrap();
     assert_eq!(description.source, FALLBACK_SOURCE);
@@ -472,7 +335,7 @@ fn a_run_with_the_vlm_captioner_describes_every_node_once_from_its_masked_view()
 
     let mut config = dgsg_components::Config::default();
     config.graph.captioner = dgsg_components::config::CaptionerKind::Vlm;
-    config.vlm = server.config();
+    config.vlm = server.config(KEY_ENV);
     // One optimization step per keyframe: this test is about the graph's descriptions, not the map.
     config.keyframe.iterations = 1;
     let mut engine = dgsg::Engine::new(config.clone());
@@ -527,7 +390,7 @@ fn a_stalled_endpoint_is_cut_off_at_the_pass_deadline_and_the_rest_fall_back() {
         }
     });
     // Per-request timeouts and retries that alone would hold each stalled node for 3 × 60 s.
-    let config = VlmConfig { timeout_s: 60.0, retries: 2, ..server.config() };
+    let config = VlmConfig { timeout_s: 60.0, retries: 2, ..server.config(KEY_ENV) };
     let captioner = VlmCaptioner::new(VlmClient::new(&config).unwrap(), 2, Box::new(OfflineStandIn));
     let offline = dgsg_systems::graph::offline::OfflineCaptioner::new(&dgsg_components::config::GraphConfig::default());
     let requests: Vec<CaptionRequest> =
@@ -563,7 +426,7 @@ fn credentials_in_the_base_url_are_redacted_everywhere_it_is_shown() {
         base_url: with_credentials,
         retries: 0,
         api_key_env: "DGSG_TEST_VLM_CLIENT_UNSET_3F9A".into(),
-        ..server.config()
+        ..server.config(KEY_ENV)
     };
     let client = VlmClient::new(&config).unwrap();
     let error = client.chat(&[ChatMessage::user("hi")]).unwrap_err();
@@ -575,7 +438,7 @@ fn credentials_in_the_base_url_are_redacted_everywhere_it_is_shown() {
         assert!(!shown.contains("s3cret-pw") && !shown.contains("robot:") && !shown.contains(&encoded), "{shown}");
         assert!(shown.contains("<redacted>@127.0.0.1"), "{shown}");
     }
-    let bad = VlmConfig { base_url: "ftp://robot:s3cret-pw@example.org/v1".into(), ..server.config() };
+    let bad = VlmConfig { base_url: "ftp://robot:s3cret-pw@example.org/v1".into(), ..server.config(KEY_ENV) };
     let shown = VlmClient::new(&bad).unwrap_err().to_string();
     assert!(!shown.contains("s3cret-pw") && shown.contains("ftp://<redacted>@example.org/v1"), "{shown}");
 }

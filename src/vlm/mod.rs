@@ -60,9 +60,11 @@
 
 mod captioner;
 mod client;
+mod reasoner;
 
 pub use captioner::{FALLBACK_SOURCE, VlmCaptioner, parse_category_role};
 pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError, redact_userinfo};
+pub use reasoner::{Reasoned, VlmInputs, VlmReasoner, parse_answer as parse_reasoner_answer};
 
 use dgsg_components::backend::Captioner;
 use dgsg_components::config::CaptionerKind;

@@ -1,6 +1,8 @@
 //! Fixtures the tests write themselves: tiny recordings in every supported layout.
 #![allow(dead_code)]
 
+pub mod loopback;
+
 use dgsg::sequence::{self, SequenceManifest, SessionInfo};
 use dgsg_components::image::ColorImage;
 use dgsg_components::{Config, Intrinsics, SessionMode};

@@ -45,7 +45,7 @@ pub fn nodes_of(graph: &Query<NodeItem>, instances: &Query<(&InstanceId, Option<
                 size: node.aabb_max - node.aabb_min,
                 parent: parent.and_then(|p| id_of_node(p.0)),
                 relation: relation.map(|r| r.0),
-                view: node.best_view.map(|v| glam::Vec3::from(v.world_from_camera.translation)),
+                view: node.best_view.map(|v| v.world_from_camera),
                 feature: feature.map(|f| f.feature.clone()).unwrap_or_default(),
             })
         })

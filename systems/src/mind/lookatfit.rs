@@ -55,7 +55,14 @@ pub fn roi_views(
         .filter_map(|&t| {
             let target = node(t)?;
             let framed: Vec<&MindNode> = anchors.iter().filter(|&&a| a != t).filter_map(|&a| node(a)).collect();
-            Some(look_at_fit(target, &framed, intrinsics, bounds_xy, Vec3::Z, target.view.unwrap_or(fallback_eye)))
+            Some(look_at_fit(
+                target,
+                &framed,
+                intrinsics,
+                bounds_xy,
+                Vec3::Z,
+                target.view_position().unwrap_or(fallback_eye),
+            ))
         })
         .collect()
 }
@@ -158,7 +165,10 @@ mod tests {
     }
 
     fn node(id: u32, center: [f32; 3], size: [f32; 3], view: Option<[f32; 3]>) -> MindNode {
-        MindNode { view: view.map(Vec3::from), ..MindNode::at(id, "x", center.into(), size.into()) }
+        MindNode {
+            view: view.map(|p| Affine3A::from_translation(Vec3::from(p))),
+            ..MindNode::at(id, "x", center.into(), size.into())
+        }
     }
 
     const ROOM: (Vec2, Vec2) = (Vec2::new(0.0, 0.0), Vec2::new(6.0, 5.0));
@@ -169,7 +179,7 @@ mod tests {
         // at first.
         let mug = node(1, [3.0, 2.5, 0.47], [0.09, 0.09, 0.11], Some([3.0, 2.0, 0.9]));
         let table = node(2, [3.0, 2.5, 0.21], [1.1, 0.6, 0.42], None);
-        let view = look_at_fit(&mug, &[&table], &k(), ROOM, Vec3::Z, mug.view.unwrap());
+        let view = look_at_fit(&mug, &[&table], &k(), ROOM, Vec3::Z, mug.view_position().unwrap());
         assert!(view.fits, "{view:?}");
         assert!(view.step > 0, "the first eye already fit; the test does not exercise the back-off");
         let vertices: Vec<Vec3> = box_vertices(&mug).into_iter().chain(box_vertices(&table)).collect();
@@ -187,7 +197,7 @@ mod tests {
         // A 5.6 m sofa along the wall of a 6 m room, its best view 2 m in front: backing off far enough to
         // fit it would leave the room.
         let sofa = node(1, [3.0, 4.5, 0.4], [5.6, 0.9, 0.8], Some([3.0, 2.5, 1.4]));
-        let view = look_at_fit(&sofa, &[], &k(), ROOM, Vec3::Z, sofa.view.unwrap());
+        let view = look_at_fit(&sofa, &[], &k(), ROOM, Vec3::Z, sofa.view_position().unwrap());
         let eye = Vec3::from(view.world_from_camera.translation);
         assert!(eye.x >= ROOM.0.x && eye.x <= ROOM.1.x && eye.y >= ROOM.0.y && eye.y <= ROOM.1.y, "{eye}");
         // The first eye is the best view raised by max(0.2, 0.35 ρ).

@@ -34,8 +34,8 @@ pub struct MindNode {
     pub size: Vec3,
     pub parent: Option<u32>,
     pub relation: Option<Relation>,
-    /// The best view's camera position, when the node has one.
-    pub view: Option<Vec3>,
+    /// The best view's camera pose (camera-to-world), when the node has one.
+    pub view: Option<glam::Affine3A>,
     /// The fused instance feature (the text encoder's space).
     pub feature: Vec<f32>,
 }
@@ -54,6 +54,11 @@ impl MindNode {
             view: None,
             feature: Vec::new(),
         }
+    }
+
+    /// The best view's camera centre.
+    pub fn view_position(&self) -> Option<Vec3> {
+        self.view.map(|v| Vec3::from(v.translation))
     }
 
     /// The box's corners, min and max.
@@ -82,6 +87,21 @@ pub struct Answer {
     pub target_candidates: Vec<(u32, f32)>,
     pub anchor_candidates: Vec<Vec<(u32, f32)>>,
     pub anchors: Vec<u32>,
+    /// Who chose the node: `offline`, `vlm:<model>`, or `offline (fallback)` when the VLM gave no answer.
+    pub reasoner: String,
+}
+
+impl Answer {
+    /// The same query answered with another of the nodes (a VLM reasoner's choice).
+    pub fn choose(&mut self, node: &MindNode, reason: String, reasoner: String) {
+        self.node = node.id;
+        self.category = node.category.clone();
+        self.caption = node.caption.clone();
+        self.center = node.center.to_array();
+        self.size = node.size.to_array();
+        self.reason = reason;
+        self.reasoner = reasoner;
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -128,6 +148,7 @@ pub fn ground(query: &str, nodes: &[MindNode], encoder: &dyn TextEncoder) -> Res
         target_candidates: targets,
         anchor_candidates: anchor_sets,
         anchors: decision.anchors,
+        reasoner: "offline".into(),
     })
 }
 

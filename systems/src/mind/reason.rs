@@ -230,7 +230,7 @@ fn relation_holds(relation: SpatialRelation, t: &MindNode, a: &MindNode, nodes: 
         }
         SpatialRelation::LeftOf | SpatialRelation::RightOf => {
             // Seen from the anchor's best view, or from the middle of the mapped nodes.
-            let eye = a.view.unwrap_or_else(|| centroid(nodes));
+            let eye = a.view_position().unwrap_or_else(|| centroid(nodes));
             let forward = (a.center - eye).truncate().normalize_or_zero();
             let right = Vec2::new(forward.y, -forward.x);
             let lateral = (t.center - a.center).truncate().dot(right);
