@@ -27,6 +27,16 @@ pub fn robust_box(points: &[Vec3], q: f32) -> Option<(Vec3, Vec3)> {
     Some((min, max))
 }
 
+/// A node box with two extents under this is a point or a line, not an object (a floor patch that became
+/// a 12 × 1 × 1 cm "sofa" on the living room): no node. Flat objects (a rug, a sheet of paper) keep one thin
+/// extent and stay.
+pub const MIN_NODE_EXTENT: f32 = 0.02;
+
+/// Whether a box of extent `size` is degenerate (see [`MIN_NODE_EXTENT`]).
+pub fn is_degenerate(size: Vec3) -> bool {
+    size.to_array().iter().filter(|&&e| !(e >= MIN_NODE_EXTENT)).count() >= 2
+}
+
 /// The votes a voxel gave an instance, and the frames that saw the voxel.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct VoxelSupport {
@@ -63,6 +73,15 @@ mod tests {
         assert_eq!(kept.len(), 50);
         assert!(kept.iter().all(|p| p.z == 0.7));
         assert!(consistently_voted(&[], 0.3, 2).is_empty());
+    }
+
+    #[test]
+    fn points_and_lines_are_degenerate_flat_objects_are_not() {
+        assert!(is_degenerate(Vec3::new(0.12, 0.01, 0.01)));
+        assert!(is_degenerate(Vec3::ZERO));
+        assert!(is_degenerate(Vec3::new(f32::NAN, 0.5, 0.001)));
+        assert!(!is_degenerate(Vec3::new(2.3, 1.5, 0.01)));
+        assert!(!is_degenerate(Vec3::new(0.1, 0.1, 0.1)));
     }
 
     #[test]

@@ -71,13 +71,19 @@ impl RoleLexicon {
 
     /// The role of `category`: the whole phrase, else its last word ("coffee table" → table), else Ordinary.
     pub fn role(&self, category: &str) -> Role {
+        self.known_role(category).unwrap_or(Role::Ordinary)
+    }
+
+    /// The lexicon's role of `category` (the whole phrase, else its last word), `None` when it does not list
+    /// it: the graph then infers the role from the node's geometry.
+    pub fn known_role(&self, category: &str) -> Option<Role> {
         let category = normalize(category);
         if let Some(&role) = self.0.get(&category) {
-            return role;
+            return Some(role);
         }
         let head = category.rsplit(' ').next().unwrap_or_default();
         let singular = head.strip_suffix('s').unwrap_or(head);
-        self.0.get(head).or_else(|| self.0.get(singular)).copied().unwrap_or(Role::Ordinary)
+        self.0.get(head).or_else(|| self.0.get(singular)).copied()
     }
 }
 
@@ -130,6 +136,10 @@ pub struct OfflineCaptioner {
 impl OfflineCaptioner {
     pub fn new(config: &GraphConfig) -> Self {
         Self { lexicon: RoleLexicon::new(config) }
+    }
+
+    pub fn lexicon(&self) -> &RoleLexicon {
+        &self.lexicon
     }
 
     /// The description without a model; never fails.

@@ -49,7 +49,7 @@ fn reference(
     subset: Subset,
     intrinsics: Intrinsics,
     world_from_camera: Affine3A,
-    silhouette: f32,
+    min_alpha: f32,
     raster: &RasterSettings,
 ) -> Result<Reference, SplatError> {
     let camera = SplatCamera { intrinsics, world_from_camera };
@@ -69,11 +69,8 @@ fn reference(
         for x in 1..w.saturating_sub(1) {
             let i = y * w + x;
             grad[i] = [0.5 * (grey_image[i + 1] - grey_image[i - 1]), 0.5 * (grey_image[i + w] - grey_image[i - w])];
-            // Only where the render is confident, as the masked loss (the paper's silhouette λ8): at the edge
-            // of what the map covers the colour is darkened by the black background and the depth is a few
-            // stray Gaussians', and both pull the pose towards the map's holes (17–23 cm from the true pose
-            // on the office revisit's first frames, which see half-mapped space).
-            if images.alpha[i] <= silhouette {
+            // Only where the render's alpha exceeds `min_alpha` (see `align_to_map`).
+            if images.alpha[i] <= min_alpha {
                 continue;
             }
             let (Some(p), Some(l), Some(r), Some(u), Some(d)) =
@@ -103,8 +100,15 @@ pub struct DenseAlignment {
 }
 
 /// Aligns the frame at `level` to the map from `start`: `rounds` renders, each followed by up to
-/// `iterations` Gauss–Newton steps, pairing only pixels where the render's alpha exceeds `silhouette`.
+/// `iterations` Gauss–Newton steps, pairing only pixels where the render's alpha exceeds `min_alpha`.
 /// `None` when too few pixels pair or the system is singular.
+///
+/// From far, `min_alpha` = 0.5 ([`super::RENDERED_ALPHA_MIN`]): the edges of what the map covers, darkened
+/// by the black background, are part of what pulls the pose in (from 20 cm and 10° on the tiny room every
+/// frame ended under 1.1 cm this way, and frames 0, 1 and 3 ended 7–9 cm off with confident pixels only).
+/// Near the optimum (tracking), the silhouette λ8 = 0.98 of the masked loss: there those edges and their few
+/// stray Gaussians only bias the pose towards the map's holes (from the true poses of the office revisit's
+/// first frames the alignment moved 17–23 cm with alpha > 0.5, 3 cm with alpha > 0.98).
 #[allow(clippy::too_many_arguments)]
 pub fn align_to_map(
     renderer: &dyn SplatBackend,
@@ -114,7 +118,7 @@ pub fn align_to_map(
     start: Affine3A,
     rounds: u32,
     iterations: u32,
-    silhouette: f32,
+    min_alpha: f32,
     raster: &RasterSettings,
 ) -> Result<Option<DenseAlignment>, SplatError> {
     let k = level.intrinsics;
@@ -128,7 +132,7 @@ pub fn align_to_map(
     let mut pose = start;
     let mut last = None;
     for _ in 0..rounds {
-        let model = reference(renderer, scene, subset, k, pose, silhouette, raster)?;
+        let model = reference(renderer, scene, subset, k, pose, min_alpha, raster)?;
         for _ in 0..iterations {
             let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose) else {
                 return Ok(last);
