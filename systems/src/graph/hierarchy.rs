@@ -78,39 +78,6 @@ pub fn surface_under(asset_points: &[Vec3], min: Vec3, max: Vec3, center_z: f32,
         .max_by(f32::total_cmp)
 }
 
-/// A box rests on the floor when its bottom is within this of the floor, beyond the voxel size (depth
-/// noise, the Gaussians' spread about the floor).
-const FLOOR_GAP: f32 = 0.05;
-/// A box rests on another when its bottom is within this of the other's top, beyond the voxel size…
-const SUPPORT_GAP: f32 = 0.05;
-/// …and at least this share of its footprint lies over the other's.
-const SUPPORT_OVERLAP: f32 = 0.5;
-
-/// The role of node `i` from the boxes of all nodes, for a category the lexicon does not know: it rests on
-/// the floor and supports or contains another node → Asset; it rests on the floor alone → Standalone;
-/// anything else (on an Asset, on a wall) → Ordinary.
-pub fn role_from_geometry(i: usize, boxes: &[(Vec3, Vec3)], floor: f32, voxel: f32) -> Role {
-    let (min, max) = boxes[i];
-    let on_floor = min.z <= floor + FLOOR_GAP + voxel;
-    if !on_floor {
-        return Role::Ordinary;
-    }
-    let holds_another = boxes.iter().enumerate().any(|(j, &(omin, omax))| {
-        if j == i {
-            return false;
-        }
-        let center = (omin + omax) / 2.0;
-        let inside =
-            center.cmpge(min).all() && center.cmple(max).all() && (omax - omin).length() < (max - min).length();
-        let w = (omax.x.min(max.x) - omin.x.max(min.x)).max(0.0);
-        let h = (omax.y.min(max.y) - omin.y.max(min.y)).max(0.0);
-        let footprint = ((omax.x - omin.x) * (omax.y - omin.y)).max(1e-6);
-        let on_top = (omin.z - max.z).abs() <= SUPPORT_GAP + voxel && w * h / footprint >= SUPPORT_OVERLAP;
-        inside || on_top
-    });
-    if holds_another { Role::Asset } else { Role::Standalone }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -118,23 +85,6 @@ mod tests {
     fn node(role: Role, min: [f32; 3], max: [f32; 3]) -> HierarchyNode {
         let (min, max) = (Vec3::from(min), Vec3::from(max));
         HierarchyNode { role, min, max, center: (min + max) / 2.0 }
-    }
-
-    #[test]
-    fn roles_from_geometry() {
-        // A crate on the floor with a box on it, a stool on the floor alone, the box on the crate, a frame on
-        // the wall.
-        let boxes = [
-            (Vec3::new(0.0, 0.0, 0.0), Vec3::new(1.0, 1.0, 0.5)),
-            (Vec3::new(2.0, 0.0, 0.01), Vec3::new(2.4, 0.4, 0.45)),
-            (Vec3::new(0.3, 0.3, 0.51), Vec3::new(0.5, 0.5, 0.7)),
-            (Vec3::new(3.0, 2.0, 1.2), Vec3::new(3.6, 2.02, 1.6)),
-        ];
-        let role = |i| role_from_geometry(i, &boxes, 0.0, 0.03);
-        assert_eq!(
-            (role(0), role(1), role(2), role(3)),
-            (Role::Asset, Role::Standalone, Role::Ordinary, Role::Ordinary)
-        );
     }
 
     #[test]

@@ -288,19 +288,6 @@ fn instance_gaussians(
     out
 }
 
-/// The floor's height: the 2nd percentile of the Gaussians' heights (the floor is the lowest mapped surface
-/// of a room; a few Gaussians below it are noise).
-fn floor_height(scene: &SplatScene) -> f32 {
-    let means = &scene.params().means;
-    let step = (means.len() / 20_000).max(1);
-    let mut z: Vec<f32> = means.iter().step_by(step).map(|m| m[2]).filter(|z| z.is_finite()).collect();
-    if z.is_empty() {
-        return 0.0;
-    }
-    let k = ((z.len() as f32 * 0.02) as usize).min(z.len() - 1);
-    *z.select_nth_unstable_by(k, f32::total_cmp).1
-}
-
 /// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
 /// `graph.min_detections` times, their best views and
 /// descriptions, and the hierarchy; nodes of instances that are gone are despawned.
@@ -420,20 +407,6 @@ pub fn build_scene_graph(
     }
     // Stable node order (by instance id), so that ties in the hierarchy resolve the same way every run.
     drafts.sort_by_key(|d| d.id);
-    // Offline descriptions of categories the lexicon does not list get their role from the geometry.
-    let floor = floor_height(&scene);
-    let unknown: Vec<bool> = drafts
-        .iter()
-        .map(|d| d.description.source == "offline" && offline.lexicon().known_role(&d.description.category).is_none())
-        .collect();
-    if unknown.iter().any(|&u| u) {
-        let boxes: Vec<(Vec3, Vec3)> = drafts.iter().map(|d| (d.min, d.max)).collect();
-        for (i, draft) in drafts.iter_mut().enumerate() {
-            if unknown[i] {
-                draft.description.role = hierarchy::role_from_geometry(i, &boxes, floor, config.voxel.size);
-            }
-        }
-    }
 
     let hierarchy: Vec<HierarchyNode> = drafts
         .iter()

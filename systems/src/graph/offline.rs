@@ -75,7 +75,7 @@ impl RoleLexicon {
     }
 
     /// The lexicon's role of `category` (the whole phrase, else its last word), `None` when it does not list
-    /// it: the graph then infers the role from the node's geometry.
+    /// it.
     pub fn known_role(&self, category: &str) -> Option<Role> {
         let category = normalize(category);
         if let Some(&role) = self.0.get(&category) {
@@ -136,10 +136,6 @@ pub struct OfflineCaptioner {
 impl OfflineCaptioner {
     pub fn new(config: &GraphConfig) -> Self {
         Self { lexicon: RoleLexicon::new(config) }
-    }
-
-    pub fn lexicon(&self) -> &RoleLexicon {
-        &self.lexicon
     }
 
     /// The description without a model; never fails.

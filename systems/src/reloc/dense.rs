@@ -103,12 +103,14 @@ pub struct DenseAlignment {
 /// `iterations` Gauss–Newton steps, pairing only pixels where the render's alpha exceeds `min_alpha`.
 /// `None` when too few pixels pair or the system is singular.
 ///
-/// From far, `min_alpha` = 0.5 ([`super::RENDERED_ALPHA_MIN`]): the edges of what the map covers, darkened
-/// by the black background, are part of what pulls the pose in (from 20 cm and 10° on the tiny room every
-/// frame ended under 1.1 cm this way, and frames 0, 1 and 3 ended 7–9 cm off with confident pixels only).
-/// Near the optimum (tracking), the silhouette λ8 = 0.98 of the masked loss: there those edges and their few
-/// stray Gaussians only bias the pose towards the map's holes (from the true poses of the office revisit's
-/// first frames the alignment moved 17–23 cm with alpha > 0.5, 3 cm with alpha > 0.98).
+/// Relocalization passes 0.5 ([`super::RENDERED_ALPHA_MIN`]). The silhouette λ8 = 0.98 of the masked loss
+/// was measured too: from the true poses of the office revisit's first frames, which see half-mapped space,
+/// the alignment moved them 17–23 cm with alpha > 0.5 and 3 cm with alpha > 0.98 (the map's edges, darkened
+/// by the black background, pull the pose towards its holes), and the office revisit tracked at 1.66 cm
+/// instead of 2.15 cm at the median; but the tiny room's map, from ten 160×120 frames, then left three of
+/// six 20 cm starts 7–9 cm off (all under 1.1 cm with 0.5), and its tracked revisit 4.8 cm off at the p95,
+/// even with 0.98 used only for tracking. Which pixels to trust depends on how much of the view the map
+/// covers; a rule that serves both is open.
 #[allow(clippy::too_many_arguments)]
 pub fn align_to_map(
     renderer: &dyn SplatBackend,

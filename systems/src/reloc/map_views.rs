@@ -157,9 +157,10 @@ mod tests {
         let pose = looking(Vec3::new(1.0, 2.0, 1.5), 90f32.to_radians(), -30f32.to_radians());
         let forward = pose.transform_vector3(Vec3::Z);
         assert!((forward - Vec3::new(0.0, 30f32.to_radians().cos(), -0.5)).length() < 1e-5, "{forward}");
-        // Image down points below the horizon, image right to the right of the heading (−x when facing +y).
+        // Image down points below the horizon, image right to the right of the heading (+x, east, when
+        // facing +y, north).
         assert!(pose.transform_vector3(Vec3::Y).z < 0.0);
-        assert!(pose.transform_vector3(Vec3::X).x < -0.99);
+        assert!(pose.transform_vector3(Vec3::X).x > 0.99);
         assert!((pose.matrix3.determinant() - 1.0).abs() < 1e-5);
         assert!((pitch_of(&pose) + 30f32.to_radians()).abs() < 1e-5);
     }

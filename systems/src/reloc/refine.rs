@@ -330,7 +330,7 @@ pub fn refine_pose(
             pose,
             settings.geometric_rounds,
             DENSE_ITERATIONS,
-            if far { super::RENDERED_ALPHA_MIN } else { settings.silhouette },
+            super::RENDERED_ALPHA_MIN,
             raster,
         )? {
             pose = found.world_from_camera;
