@@ -224,8 +224,16 @@ pub struct GroundingScores {
     /// (queries, hits at 0.25, hits at 0.5) per group; "" is all queries.
     pub groups: BTreeMap<String, (usize, usize, usize)>,
     pub latencies_ms: Vec<f64>,
+    /// The latency of each answered query with its RoI views rendered (Algorithm S1's views of every Target
+    /// candidate, what a VLM reasoner is shown), when they were.
+    pub roi_latencies_ms: Vec<f64>,
     /// Queries that could not be grounded (parse error, no candidate): counted as misses.
     pub failed: usize,
+    /// Each answered query: its id, the answer and its latency without RoI views.
+    pub answered: Vec<(u32, mind::Answer, f64)>,
+    /// Queries the VLM parser / reasoner gave no usable answer for, which the offline step answered.
+    pub vlm_parse_fallbacks: usize,
+    pub vlm_reason_fallbacks: usize,
 }
 
 impl GroundingScores {
@@ -248,11 +256,17 @@ impl GroundingScores {
             }
         }
         m.set(&format!("{prefix}.failed"), self.failed);
-        if !self.latencies_ms.is_empty() {
-            let mut sorted = self.latencies_ms.clone();
-            sorted.sort_by(f64::total_cmp);
-            m.set(&format!("{prefix}.latency_ms.mean"), sorted.iter().sum::<f64>() / sorted.len() as f64);
-            m.set(&format!("{prefix}.latency_ms.p95"), dgsg_components::timing::percentile(&sorted, 0.95));
+        if self.vlm_parse_fallbacks > 0 || self.vlm_reason_fallbacks > 0 {
+            m.set(&format!("{prefix}.vlm_parse_fallbacks"), self.vlm_parse_fallbacks);
+            m.set(&format!("{prefix}.vlm_reason_fallbacks"), self.vlm_reason_fallbacks);
+        }
+        for (key, latencies) in [("latency_ms", &self.latencies_ms), ("latency_roi_ms", &self.roi_latencies_ms)] {
+            if !latencies.is_empty() {
+                let mut sorted = latencies.clone();
+                sorted.sort_by(f64::total_cmp);
+                m.set(&format!("{prefix}.{key}.mean"), sorted.iter().sum::<f64>() / sorted.len() as f64);
+                m.set(&format!("{prefix}.{key}.p95"), dgsg_components::timing::percentile(&sorted, 0.95));
+            }
         }
     }
 }
@@ -266,6 +280,16 @@ pub fn score_queries(
     queries: &[GtQuery],
     session: &str,
 ) -> GroundingScores {
+    score_queries_with(scene, queries, session, |q| mind::ground(&q.text, nodes, encoder).map_err(|e| e.to_string()))
+}
+
+/// [`score_queries`] with any way of answering a query.
+pub fn score_queries_with(
+    scene: &SceneGroundTruth,
+    queries: &[GtQuery],
+    session: &str,
+    mut answer_of: impl FnMut(&GtQuery) -> Result<mind::Answer, String>,
+) -> GroundingScores {
     let mut scores = GroundingScores::default();
     let boxes: HashMap<u32, (Vec3, Vec3)> = scene
         .objects
@@ -275,12 +299,15 @@ pub fn score_queries(
     for q in queries.iter().filter(|q| q.session == session) {
         let Some(&truth) = boxes.get(&q.target) else { continue };
         let t0 = std::time::Instant::now();
-        let answer = mind::ground(&q.text, nodes, encoder);
-        scores.latencies_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        let iou = match &answer {
+        let answer = answer_of(q);
+        let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
+        scores.latencies_ms.push(latency_ms);
+        let iou = match answer {
             Ok(a) => {
                 let (c, s) = (Vec3::from(a.center), Vec3::from(a.size));
-                mind::box_iou((c - s / 2.0, c + s / 2.0), truth)
+                let iou = mind::box_iou((c - s / 2.0, c + s / 2.0), truth);
+                scores.answered.push((q.id, a, latency_ms));
+                iou
             }
             Err(e) => {
                 tracing::debug!("query {} `{}`: {e}", q.id, q.text);
@@ -310,7 +337,38 @@ pub fn load_queries(source: &Path) -> anyhow::Result<Vec<GtQuery>> {
     Ok(set.queries)
 }
 
-/// The grounding metrics of the map as the world holds it, for the queries of `session`.
+/// The VLM steps `[mind]` asks for, on the `[vlm]` endpoint; a step whose client cannot be made is left to
+/// the offline code, with a warning.
+struct VlmSteps {
+    parser: Option<crate::vlm::VlmParser>,
+    reasoner: Option<(crate::vlm::VlmReasoner, crate::vlm::VlmInputs)>,
+}
+
+impl VlmSteps {
+    fn from_world(world: &World, mind: &dgsg_components::config::MindConfig) -> Self {
+        use dgsg_components::config::MindStepKind;
+        let vlm = &world.resource::<dgsg_components::Config>().vlm;
+        let client = || match crate::vlm::VlmClient::new(vlm) {
+            Ok(c) => Some(c),
+            Err(e) => {
+                tracing::warn!("the [vlm] endpoint cannot be used for grounding, answering offline: {e}");
+                None
+            }
+        };
+        let parser = (mind.parser == MindStepKind::Vlm)
+            .then(client)
+            .flatten()
+            .map(|c| crate::vlm::VlmParser::new(c, vlm.json_retries));
+        let reasoner = (mind.reasoner == MindStepKind::Vlm)
+            .then(client)
+            .flatten()
+            .map(|c| (crate::vlm::VlmReasoner::new(c, vlm.json_retries), mind.vlm_inputs.into()));
+        Self { parser, reasoner }
+    }
+}
+
+/// The grounding metrics of the map as the world holds it, for the queries of `session`, parsed and
+/// reasoned as `[mind]` says.
 pub fn collect(
     world: &mut World,
     scene: &SceneGroundTruth,
@@ -321,6 +379,57 @@ pub fn collect(
         return None;
     }
     let nodes = nodes_from_world(world);
-    let encoder = world.get_resource::<TextEncoderBackend>()?;
-    Some(score_queries(&nodes, encoder.0.as_ref(), scene, queries, session))
+    world.get_resource::<TextEncoderBackend>()?;
+    let mind_config = world.resource::<dgsg_components::Config>().mind.clone();
+    let vlm = VlmSteps::from_world(world, &mind_config);
+    let graph_json = match &vlm.reasoner {
+        Some(_) => serde_json::to_string(&GraphDocument::from_world(world)).unwrap_or_default(),
+        None => String::new(),
+    };
+    let (mut parse_fallbacks, mut reason_fallbacks) = (0, 0);
+    let mut scores = world.resource_scope::<TextEncoderBackend, _>(|world, encoder| {
+        let encoder = encoder.0.as_ref();
+        score_queries_with(scene, queries, session, |q| {
+            let parsed = match &vlm.parser {
+                None => mind::parse::parse(&q.text).map_err(|e| e.to_string())?,
+                Some(parser) => {
+                    let p = parser.parse(&q.text).map_err(|e| e.to_string())?;
+                    parse_fallbacks += usize::from(!p.source.starts_with("vlm:"));
+                    p.parsed
+                }
+            };
+            let mut answer = mind::ground_parsed(&q.text, parsed, &nodes, encoder).map_err(|e| e.to_string())?;
+            if let Some((reasoner, inputs)) = &vlm.reasoner {
+                let images = vlm_images(world, &nodes, &answer, *inputs).unwrap_or_else(|e| {
+                    tracing::warn!("query {}: no images for the VLM reasoner: {e:#}", q.id);
+                    Vec::new()
+                });
+                let reasoned = reasoner.reason(&nodes, &graph_json, &answer, &images);
+                reason_fallbacks += usize::from(!reasoned.source.starts_with("vlm:"));
+                if let Some(node) = nodes.iter().find(|n| n.id == reasoned.node) {
+                    answer.choose(node, reasoned.reason, reasoned.source);
+                }
+            }
+            Ok(answer)
+        })
+    });
+    scores.vlm_parse_fallbacks = parse_fallbacks;
+    scores.vlm_reason_fallbacks = reason_fallbacks;
+    // Each answer's RoI views, rendered from the map as it is: their time is the latency with RoI views,
+    // and with a Rerun stream they are logged with the answer.
+    for (query, answer, latency_ms) in &scores.answered {
+        let t0 = std::time::Instant::now();
+        let views = roi_images(world, &nodes, answer);
+        if views.is_ok() {
+            scores.roi_latencies_ms.push(latency_ms + t0.elapsed().as_secs_f64() * 1e3);
+        }
+        #[cfg(feature = "rerun")]
+        if let Err(e) = crate::logging::log_grounding(world, &format!("{session}/q{query}"), answer, &nodes, views.ok())
+        {
+            tracing::warn!("Rerun logging of query {query} failed: {e:#}");
+        }
+        #[cfg(not(feature = "rerun"))]
+        let _ = (query, views);
+    }
+    Some(scores)
 }

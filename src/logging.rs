@@ -11,6 +11,10 @@
 //! | `world/camera/image/render` | the map rendered at the camera, every `log.map_every` frames |
 //! | `world/map/gaussians` | the Gaussians, as points or ellipsoids, coloured by colour or instance |
 //! | `world/map/instances` | a box per instance, labelled |
+//! | `world/grounding/<query>/candidates` | a query's Target candidates (red) and Anchor candidates (blue) |
+//! | `world/grounding/<query>/answer` | the answer's box (green), labelled with the query |
+//! | `grounding/<query>/roi/<target>` | Algorithm S1's annotated view of each Target candidate |
+//! | `grounding` | each query and its answer, as a text log |
 //!
 //! Glam types are not passed to rerun (it links another glam version): only arrays.
 
@@ -92,6 +96,7 @@ pub fn install(
     engine.add_default_system("log_graph", Stage::Log, log_graph);
     engine.add_default_system("log_relocalization", Stage::Log, log_relocalization);
     engine.add_default_system("log_changes", Stage::Log, log_changes);
+    engine.add_default_system("log_grounding_responses", Stage::Log, log_grounding_responses);
     Ok(())
 }
 
@@ -648,5 +653,110 @@ pub fn log_graph_now(world: &mut World) -> anyhow::Result<()> {
         .map(|n| (n.parent.map_or_else(|| "root".to_string(), |p| p.to_string()), n.id.to_string()))
         .collect();
     rec.log("graph", &rerun::GraphEdges::new(edges).with_directed_edges())?;
+    Ok(())
+}
+
+/// Logs the answers of the live queries the Reason stage gave this frame (a plug-in's
+/// `GroundingRequest`s), each under `query-<id>`.
+pub fn log_grounding_responses(
+    world: &mut World,
+    mut cursor: bevy_ecs::system::Local<bevy_ecs::message::MessageCursor<dgsg_systems::mind::live::GroundingResponse>>,
+) {
+    use dgsg_systems::mind::live::GroundingResponse;
+    if world.get_resource::<RerunLog>().is_none() {
+        return;
+    }
+    let Some(messages) = world.get_resource::<bevy_ecs::message::Messages<GroundingResponse>>() else { return };
+    let responses: Vec<GroundingResponse> = cursor.read(messages).cloned().collect();
+    if responses.is_empty() {
+        return;
+    }
+    let nodes = crate::grounding::nodes_from_world(world);
+    for response in responses {
+        let tag = format!("query-{}", response.id);
+        let result = match &response.answer {
+            Ok(answer) => log_grounding(world, &tag, answer, &nodes, None),
+            Err(why) => world
+                .resource::<RerunLog>()
+                .stream
+                .log(
+                    "grounding",
+                    &rerun::TextLog::new(format!("{tag}: no answer: {why}")).with_level(rerun::TextLogLevel::WARN),
+                )
+                .map_err(anyhow::Error::from),
+        };
+        if let Err(e) = result {
+            tracing::warn!("Rerun logging of {tag} failed: {e}");
+        }
+    }
+}
+
+/// Logs one grounded query under `tag`: its candidates' boxes, the answer's box, the annotated RoI view of
+/// each Target candidate (`views`, or rendered from the map now when `None`), and a line of the
+/// `grounding` text log. Nothing without a Rerun stream.
+pub fn log_grounding(
+    world: &mut World,
+    tag: &str,
+    answer: &dgsg_systems::mind::Answer,
+    nodes: &[dgsg_systems::mind::MindNode],
+    views: Option<Vec<(dgsg_systems::mind::lookatfit::RoiView, dgsg_systems::mind::roi::RoiImage)>>,
+) -> anyhow::Result<()> {
+    let Some(log) = world.get_resource::<RerunLog>().cloned() else { return Ok(()) };
+    let rec = &log.stream;
+    set_time(rec, world.resource::<FeedStatus>(), world.resource::<CurrentFrame>().frame.as_ref());
+    let node = |id: u32| nodes.iter().find(|n| n.id == id);
+    let (mut centers, mut halves, mut colors, mut labels) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut add = |id: u32, color: [u8; 3], role: &str| {
+        if let Some(n) = node(id) {
+            centers.push(n.center.to_array());
+            halves.push((n.size / 2.0).to_array());
+            colors.push(rerun::Color::from_rgb(color[0], color[1], color[2]));
+            labels.push(format!("{role} #{id} {}", n.category));
+        }
+    };
+    for &(id, _) in &answer.target_candidates {
+        add(id, [230, 40, 40], "target");
+    }
+    for set in &answer.anchor_candidates {
+        for &(id, _) in set {
+            add(id, [40, 90, 230], "anchor");
+        }
+    }
+    rec.log(
+        format!("world/grounding/{tag}/candidates"),
+        &rerun::Boxes3D::from_centers_and_half_sizes(centers, halves).with_colors(colors).with_labels(labels),
+    )?;
+    let half = answer.size.map(|s| s / 2.0);
+    rec.log(
+        format!("world/grounding/{tag}/answer"),
+        &rerun::Boxes3D::from_centers_and_half_sizes([answer.center], [half])
+            .with_colors([rerun::Color::from_rgb(40, 200, 60)])
+            .with_labels([format!("{} → #{} {}", answer.query, answer.node, answer.category)]),
+    )?;
+    rec.log(
+        "grounding",
+        &rerun::TextLog::new(format!(
+            "{tag}: {} → #{} {} ({}), score {:.2}: {}",
+            answer.query, answer.node, answer.category, answer.caption, answer.score, answer.reason
+        )),
+    )?;
+    let views = match views {
+        Some(views) => Ok(views),
+        None => crate::grounding::roi_images(world, nodes, answer),
+    };
+    match views {
+        Ok(views) => {
+            for (view, image) in views {
+                rec.log(
+                    format!("grounding/{tag}/roi/{}", view.target),
+                    &rerun::Image::from_rgb24(
+                        image.pixels.iter().flatten().copied().collect::<Vec<u8>>(),
+                        [image.width, image.height],
+                    ),
+                )?;
+            }
+        }
+        Err(e) => tracing::debug!("no RoI views for {tag}: {e:#}"),
+    }
     Ok(())
 }

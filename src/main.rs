@@ -68,7 +68,11 @@ enum Command {
         /// hold). Without it the offline reasoner answers.
         #[arg(long, value_name = "INPUTS")]
         vlm_inputs: Option<String>,
-        /// The configuration whose `[vlm]` the reasoner uses.
+        /// Who reads the query into Target and Anchor phrases: `offline` (the built-in parser) or `vlm`
+        /// (the paper's parse prompt to the configuration's `[vlm]`; the offline parse when it fails).
+        #[arg(long, value_name = "PARSER", default_value = "offline")]
+        parser: String,
+        /// The configuration whose `[vlm]` the VLM parser and reasoner use.
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -160,7 +164,16 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Query { run, query, queries, json, vlm_inputs, config } => {
+        Command::Query { run, query, queries, json, vlm_inputs, parser, config } => {
+            let vlm_parser = match parser.as_str() {
+                "offline" => None,
+                "vlm" => {
+                    let config = load_config(config.as_ref())?;
+                    let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
+                    Some(dgsg::vlm::VlmParser::new(client, config.vlm.json_retries))
+                }
+                other => anyhow::bail!("--parser {other}: expected `offline` or `vlm`"),
+            };
             let reasoner = match vlm_inputs.as_deref() {
                 None => None,
                 Some(name) => {
@@ -177,7 +190,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                     Some(dgsg::vlm::VlmReasoner::new(client, config.vlm.json_retries))
                 }
             };
-            query_command(&run, query, queries.as_deref(), json, reasoner.as_ref())
+            query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref())
         }
         Command::Config { config } => {
             print!("{}", load_config(config.as_ref())?.to_toml());
@@ -256,6 +269,7 @@ fn query_command(
     query: Option<String>,
     file: Option<&std::path::Path>,
     json: bool,
+    parser: Option<&dgsg::vlm::VlmParser>,
     reasoner: Option<&dgsg::vlm::VlmReasoner>,
 ) -> anyhow::Result<()> {
     use anyhow::Context;
@@ -284,7 +298,14 @@ fn query_command(
     let mut answers = Vec::new();
     let mut failed = 0;
     for text in &texts {
-        match dgsg::systems::mind::ground(text, &nodes, encoder.as_ref()) {
+        let grounded = match parser {
+            None => dgsg::systems::mind::ground(text, &nodes, encoder.as_ref()),
+            Some(parser) => match parser.parse(text) {
+                Ok(p) => dgsg::systems::mind::ground_parsed(text, p.parsed, &nodes, encoder.as_ref()),
+                Err(e) => Err(dgsg::systems::mind::GroundError::Unparsed(e.to_string())),
+            },
+        };
+        match grounded {
             Ok(mut a) => {
                 if let Some(reasoner) = reasoner {
                     let r = reasoner.reason(&nodes, &graph_json, &a, &[]);

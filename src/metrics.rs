@@ -223,6 +223,7 @@ fn set_graph(m: &mut Metrics, g: &GraphScores) {
     m.set_some("graph.edge_precision", g.edge_precision);
     m.set_some("graph.edge_recall", g.edge_recall);
     m.set_some("graph.role_accuracy", g.role_accuracy);
+    m.set_some("graph.caption_color_accuracy", g.caption_color_accuracy);
 }
 
 /// The scene graph against the ground truth of a session.
@@ -241,6 +242,25 @@ pub struct GraphScores {
     pub edge_recall: Option<f64>,
     /// Matched nodes whose role is their object's, over matched nodes; `None` without matched nodes.
     pub role_accuracy: Option<f64>,
+    /// Matched nodes whose caption names a colour of their object's material, over matched nodes whose
+    /// object has a known colour; `None` without such nodes. A caption colour counts when its family (the
+    /// hue or grey, without "dark" / "light": [`color_family`](dgsg_systems::graph::offline::color_family))
+    /// is that of the material's colour, of its texture's second colour, or of their mix.
+    pub caption_color_accuracy: Option<f64>,
+}
+
+/// Whether `caption` names a colour of `object`'s material (see [`GraphScores::caption_color_accuracy`]);
+/// `None` when the ground truth has no colour for it.
+pub fn caption_names_object_color(caption: &str, object: &crate::sequence::GtObject) -> Option<bool> {
+    use dgsg_systems::graph::offline::{color_family, color_name, colors_in};
+    let color = object.color?;
+    let mut families = vec![color_family(color_name(color))];
+    if let Some(second) = object.color2 {
+        let mix = [0, 1, 2].map(|i| (color[i] + second[i]) / 2.0);
+        families.push(color_family(color_name(second)));
+        families.push(color_family(color_name(mix)));
+    }
+    Some(colors_in(caption).iter().any(|named| families.contains(&color_family(named))))
 }
 
 /// The graph as the world holds it, and each node matched to the ground-truth object most of its Gaussians
@@ -328,6 +348,8 @@ pub fn graph_scores(
     };
     let matched_nodes: Vec<_> = doc.nodes.iter().filter_map(|n| matched(n.id).map(|o| (n, objects[&o]))).collect();
     let right_roles = matched_nodes.iter().filter(|(n, o)| role_of(o.role) == Some(n.role)).count();
+    let colors: Vec<bool> =
+        matched_nodes.iter().filter_map(|(n, o)| caption_names_object_color(&n.caption, o)).collect();
     Ok(Some(GraphScores {
         nodes: doc.nodes.len(),
         matched_nodes: matched_nodes.len(),
@@ -336,6 +358,7 @@ pub fn graph_scores(
         edge_precision: ratio(correct, predicted.len()),
         edge_recall: ratio(found, gt_edges.len()),
         role_accuracy: ratio(right_roles, matched_nodes.len()),
+        caption_color_accuracy: ratio(colors.iter().filter(|&&c| c).count(), colors.len()),
     }))
 }
 
@@ -608,9 +631,27 @@ mod tests {
             sessions: vec!["map".into()],
             shape: None,
             color: None,
+            color2: None,
             size: None,
             states: vec![],
         }
+    }
+
+    #[test]
+    fn a_caption_colour_counts_by_family_against_both_texture_colours() {
+        let mut sofa = object(1, GtRole::Asset, None);
+        assert_eq!(caption_names_object_color("a blue sofa", &sofa), None, "no colour in the ground truth");
+        sofa.color = Some([0.25, 0.38, 0.55]);
+        assert_eq!(caption_names_object_color("a dark blue sofa, about 200 cm", &sofa), Some(true));
+        assert_eq!(caption_names_object_color("a dark grey sofa", &sofa), Some(false));
+        assert_eq!(caption_names_object_color("a sofa", &sofa), Some(false));
+        // Teal and white stripes: teal, white, or their pale teal mix.
+        let mut vase = object(2, GtRole::Ordinary, None);
+        vase.color = Some([0.20, 0.55, 0.60]);
+        vase.color2 = Some([0.90, 0.92, 0.90]);
+        assert_eq!(caption_names_object_color("a white vase", &vase), Some(true));
+        assert_eq!(caption_names_object_color("a light teal vase", &vase), Some(true));
+        assert_eq!(caption_names_object_color("a red vase", &vase), Some(false));
     }
 
     #[test]

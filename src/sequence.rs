@@ -137,6 +137,9 @@ pub struct GtObject {
     /// Main sRGB colour in [0, 1], when generated.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub color: Option<[f32; 3]>,
+    /// The second sRGB colour of a checker, stripes or noise texture, when the scenario names one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color2: Option<[f32; 3]>,
     /// Extent in the object's own frame (before its yaw), metres, when generated. Unlike the world
     /// AABB it does not grow when the object turns, so "largest" and "tallest" compare objects themselves.
     #[serde(default, skip_serializing_if = "Option::is_none")]

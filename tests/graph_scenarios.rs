@@ -1,5 +1,6 @@
 //! The scene graph on every committed scenario with noise-free oracle perception and the offline captioner:
-//! roles and hierarchy equal the ground truth, and graph.json round-trips into the tree `dgsg graph` prints.
+//! roles and hierarchy equal the ground truth, captions name the colours, and graph.json round-trips into the
+//! tree `dgsg graph` prints.
 
 mod common;
 
@@ -21,20 +22,26 @@ fn graph_matches_ground_truth(name: &str) {
     let get =
         |k: &str| m.get_f64(k).unwrap_or_else(|| panic!("{name}: no {k} in {:?}", m.0.keys().collect::<Vec<_>>()));
     let summary = format!(
-        "{name}: {} nodes ({} matched), {} edges against {} in the ground truth, precision {}, recall {}, roles {}",
+        "{name}: {} nodes ({} matched), {} edges against {} in the ground truth, precision {}, recall {}, roles {}, \
+         caption colours {}",
         get("graph.nodes"),
         get("graph.matched_nodes"),
         get("graph.edges"),
         get("graph.gt_edges"),
         get("graph.edge_precision"),
         get("graph.edge_recall"),
-        get("graph.role_accuracy")
+        get("graph.role_accuracy"),
+        get("graph.caption_color_accuracy")
     );
+    eprintln!("{summary}");
     let doc = GraphDocument::read(&out).unwrap();
     assert!(get("graph.gt_edges") > 0.0 || name == "tiny", "{summary}");
     assert_eq!(get("graph.role_accuracy"), 1.0, "{summary}\n{}", doc.tree());
     assert_eq!(get("graph.edge_precision"), 1.0, "{summary}\n{}", doc.tree());
     assert_eq!(get("graph.edge_recall"), 1.0, "{summary}\n{}", doc.tree());
+    // Captions name the colour the best view saw: at least three in four name their object's colour family
+    // (a white thing seen only from the side reads light grey, so not all).
+    assert!(get("graph.caption_color_accuracy") >= 0.75, "{summary}\n{}", doc.tree());
 
     // The document is the world's graph: parents are Assets, children lists mirror parents, every node has
     // a best view with a positive quality.

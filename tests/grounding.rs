@@ -25,7 +25,12 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     let mut engine = Engine::new(config);
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     let run = dir.path().join("run");
-    let options = dgsg::run::RunOptions { out: Some(run.clone()), ..dgsg::run::RunOptions::new(&seq) };
+    let rrd = dir.path().join("grounding.rrd");
+    #[cfg(feature = "rerun")]
+    let rerun = Some(dgsg::run::RerunSink::Save(rrd.clone()));
+    #[cfg(not(feature = "rerun"))]
+    let rerun = None;
+    let options = dgsg::run::RunOptions { out: Some(run.clone()), rerun, ..dgsg::run::RunOptions::new(&seq) };
     let report = dgsg::run::replay(&mut engine, &options).unwrap();
 
     // Each mapping query against the ground truth: the answered node's box overlaps its target's.
@@ -77,7 +82,30 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     assert_eq!(m.get_f64("grounding.acc25"), Some(1.0), "{}", m.table());
     assert_eq!(m.get_f64("grounding.queries"), Some(mapping.len() as f64));
     assert!(m.get_f64("grounding.kind.category.acc25").is_some());
+    let (text_ms, roi_ms) = (m.get_f64("grounding.latency_ms.mean"), m.get_f64("grounding.latency_roi_ms.mean"));
+    assert!(roi_ms.unwrap() > text_ms.unwrap(), "rendering the RoI views takes time: {roi_ms:?} vs {text_ms:?}");
     drop(engine);
+
+    // The recording holds each query's candidates, answer and RoI views (complete now the engine is gone).
+    #[cfg(feature = "rerun")]
+    {
+        let cli = std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into());
+        let print = Command::new(&cli)
+            .args(["rrd", "print", "-vv", rrd.to_str().unwrap()])
+            .output()
+            .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{cli}` ({e}); run scripts/setup.sh"));
+        assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
+        let text = String::from_utf8_lossy(&print.stdout);
+        let q = format!("/world/grounding/mapping/q{}", mapping[0].id);
+        for entity in
+            [format!("{q}/candidates"), format!("{q}/answer"), format!("/grounding/mapping/q{}/roi/", mapping[0].id)]
+        {
+            assert!(text.lines().any(|l| l.contains(&entity)), "no {entity} in the recording");
+        }
+        assert!(text.contains("TextLog"), "no grounding text log in the recording");
+    }
+    #[cfg(not(feature = "rerun"))]
+    let _ = rrd;
 
     // The run folder alone: the same answer through the command line, as text and as JSON.
     let first = mapping[0];

@@ -76,3 +76,110 @@ fn the_vlm_sees_the_graph_the_candidates_and_the_roi_views_and_a_bad_answer_fall
     assert_eq!((reasoned.node, reasoned.source.as_str()), (offline.node, "offline (fallback)"));
     assert_eq!(stubborn.count(), 2);
 }
+
+#[test]
+fn the_vlm_parser_sends_the_papers_prompt_and_a_bad_reply_falls_back_to_the_offline_parse() {
+    use dgsg::systems::mind::parse::SpatialRelation;
+    use dgsg::vlm::VlmParser;
+
+    // First prose, then, asked again, the phrases as the prompt's examples give them.
+    let server = Server::start(|i, _| {
+        ok(completion(if i == 0 {
+            "The target is the office chair."
+        } else {
+            r#"{"Target": "office chair", "Anchor": ["desk", "sofa"]}"#
+        }))
+    });
+    let parser = VlmParser::new(VlmClient::new(&server.config(KEY_ENV)).unwrap(), 1);
+    let query = "Which office chair stands between the desk and the sofa?";
+    let parsed = parser.parse(query).unwrap();
+    assert_eq!(parsed.source, "vlm:test-vlm");
+    assert_eq!(parsed.parsed.target, "office chair");
+    assert_eq!(parsed.parsed.anchors, vec!["desk".to_string(), "sofa".to_string()]);
+    assert_eq!(parsed.parsed.relation, SpatialRelation::Between);
+    let requests = server.requests();
+    assert_eq!(requests.len(), 2);
+    let first = requests[0].json();
+    let prompt = first["messages"][0]["content"].as_str().unwrap().to_string();
+    assert!(prompt.contains("Target") && prompt.contains("Anchor") && prompt.ends_with(query), "{prompt}");
+    let retry = requests[1].json();
+    let last = retry["messages"].as_array().unwrap().last().unwrap()["content"].as_str().unwrap().to_string();
+    assert!(last.contains("not a JSON object"), "{last}");
+
+    // Never a usable reply: the offline parse of the same query, marked as a fallback.
+    let stubborn = Server::start(|_, _| ok(completion(r#"{"Anchor": "desk"}"#)));
+    let parser = VlmParser::new(VlmClient::new(&stubborn.config(KEY_ENV)).unwrap(), 1);
+    let fallback = parser.parse("the mug on the coffee table").unwrap();
+    assert_eq!(fallback.source, "offline (fallback)");
+    assert_eq!(fallback.parsed, dgsg::systems::mind::parse::parse("the mug on the coffee table").unwrap());
+    assert_eq!(stubborn.count(), 2);
+    // Neither the VLM nor the offline parser can read it: an error that says both.
+    let e = parser.parse("on the").unwrap_err().to_string();
+    assert!(e.contains("VLM") && e.contains("offline"), "{e}");
+}
+
+/// `[mind]` in a run: the scenario queries scored when the metrics are taken go through the VLM parser and
+/// the VLM reasoner with the RoI views; parses the endpoint botches fall back to the offline parse and are
+/// counted.
+#[test]
+fn a_run_with_the_vlm_mind_shows_the_reasoner_the_roi_views_and_counts_fallbacks() {
+    use dgsg_components::config::{MindStepKind, VlmInputsKind};
+    // Parse requests get prose (never usable); reasoning requests get the first Target candidate listed.
+    let server = Server::start(|_, request| {
+        let body = request.json();
+        let messages = body["messages"].as_array().cloned().unwrap_or_default();
+        let text: String = messages
+            .iter()
+            .flat_map(|m| match &m["content"] {
+                serde_json::Value::String(s) => vec![s.clone()],
+                serde_json::Value::Array(parts) => {
+                    parts.iter().filter_map(|p| p["text"].as_str().map(String::from)).collect()
+                }
+                _ => vec![],
+            })
+            .collect();
+        if text.contains("identify relationships between objects") {
+            return ok(completion("The target is the one on the left."));
+        }
+        let first = text.split("Target candidates:\n  - node ").nth(1).and_then(|r| r.split(' ').next()).unwrap_or("0");
+        ok(completion(&format!("{{\"node\": {first}, \"reason\": \"the best match\"}}")))
+    });
+    let dir = tempfile::tempdir().unwrap();
+    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml");
+    let seq = dir.path().join("tiny");
+    dgsg::scenario::write::generate_file(&toml, &seq, false).unwrap();
+    let mut config = Config::default();
+    config.source.sessions = vec!["mapping".into()];
+    config.vlm = server.config(KEY_ENV);
+    config.vlm.json_retries = 0;
+    config.mind.parser = MindStepKind::Vlm;
+    config.mind.reasoner = MindStepKind::Vlm;
+    config.mind.vlm_inputs = VlmInputsKind::Roi;
+    let mut engine = Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let report = dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    let m = &report.metrics;
+    let queries = m.get_f64("grounding.queries").expect("the tiny mapping queries were scored");
+    assert_eq!(m.get_f64("grounding.vlm_parse_fallbacks"), Some(queries), "every parse fell back: {}", m.table());
+    assert_eq!(m.get_f64("grounding.vlm_reason_fallbacks"), Some(0.0), "{}", m.table());
+    let requests = server.requests();
+    let reasoning: Vec<_> = requests
+        .iter()
+        .map(|r| r.json())
+        .filter(|b| b["messages"][0]["content"].as_str().is_some_and(|s| s.contains("You find the one object")))
+        .collect();
+    assert_eq!(
+        reasoning.len() as f64,
+        queries - m.get_f64("grounding.failed").unwrap(),
+        "one reasoning request per answered query"
+    );
+    for body in &reasoning {
+        let parts = body["messages"][1]["content"].as_array().expect("text and image parts");
+        let images = parts.iter().filter(|p| p["type"] == "image_url").count();
+        let text: String = parts.iter().filter_map(|p| p["text"].as_str()).collect();
+        let candidates =
+            text.split("Target candidates:\n").nth(1).unwrap_or("").split("Anchor phrase").next().unwrap_or("");
+        let listed = candidates.lines().filter(|l| l.trim_start().starts_with("- node ")).count();
+        assert_eq!(images, listed, "one RoI view per Target candidate:\n{text}");
+    }
+}

@@ -553,6 +553,7 @@ fn scene_with_objects(ids: &[u32]) -> dgsg::sequence::SceneGroundTruth {
         sessions: vec!["map".into(), "revisit".into()],
         shape: None,
         color: None,
+        color2: None,
         size: None,
         states: vec![],
     };

@@ -219,7 +219,7 @@ fn caption_request(view: Option<&ColorImage>) -> CaptionRequest<'_> {
     CaptionRequest {
         instance_id: 42,
         perceived_category: Some("lamp"),
-        mean_color: [0.9, 0.8, 0.2],
+        color: [0.9, 0.8, 0.2],
         size: [0.3, 0.3, 1.6],
         masked_view: view,
     }
@@ -368,7 +368,7 @@ fn request_for(id: u32, behaviour: &'static str) -> CaptionRequest<'static> {
     CaptionRequest {
         instance_id: id,
         perceived_category: Some(behaviour),
-        mean_color: [0.5; 3],
+        color: [0.5; 3],
         size: [0.2; 3],
         masked_view: None,
     }

@@ -53,8 +53,9 @@ pub struct CaptionRequest<'a> {
     pub instance_id: u32,
     /// The category perception gave most often to the instance's detections, when it gave any.
     pub perceived_category: Option<&'a str>,
-    /// Mean colour of the instance's Gaussians, sRGB in [0, 1].
-    pub mean_color: [f32; 3],
+    /// The instance's colour, sRGB in [0, 1]: what the best view observed inside its mask (the mean's hue,
+    /// the upper quartile's brightness), else the mean colour of its Gaussians.
+    pub color: [f32; 3],
     /// Box size (x, y, z) in metres.
     pub size: [f32; 3],
     /// The best view's captured colour image with everything outside the instance's mask blacked out,

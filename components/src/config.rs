@@ -38,6 +38,8 @@ pub struct Config {
     /// Change detection on revisits (Sec. III-E, "Dynamic Detection and Refinement").
     pub change: ChangeConfig,
     pub vlm: VlmConfig,
+    /// The 3D Gaussian Mind's parser and reasoner for the scenario queries a run scores (Sec. III-F).
+    pub mind: MindConfig,
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
     pub log: LogConfig,
@@ -239,6 +241,49 @@ pub enum CaptionerKind {
     Vlm,
 }
 
+/// Who does one step of the 3D Gaussian Mind: the built-in offline code or the `[vlm]` endpoint.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum MindStepKind {
+    #[default]
+    Offline,
+    /// The paper's prompt to the `[vlm]` endpoint; the offline step's result when it gives no usable answer.
+    Vlm,
+}
+
+/// What the VLM reasoner is shown besides the query, the graph and the candidates (the paper's input
+/// ablation, Table III).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum VlmInputsKind {
+    /// No image.
+    Text,
+    /// Each Target candidate's best view, rendered from the map and labelled.
+    #[serde(rename = "bestview", alias = "best_view")]
+    BestView,
+    /// Algorithm S1's relation-aware view of each Target candidate.
+    #[default]
+    Roi,
+}
+
+/// The 3D Gaussian Mind in a run: how the scenario's queries are parsed and answered when the metrics are
+/// taken (`grounding.*`). `dgsg query` has its own flags.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MindConfig {
+    /// Who reads a query into Target and Anchor phrases: "offline" or "vlm".
+    pub parser: MindStepKind,
+    /// Who chooses among the Target candidates: "offline" (the spatial reasoner) or "vlm".
+    pub reasoner: MindStepKind,
+    /// What the VLM reasoner is shown: "text", "bestview" or "roi" (the paper's full method).
+    pub vlm_inputs: VlmInputsKind,
+}
+impl Default for MindConfig {
+    fn default() -> Self {
+        Self { parser: MindStepKind::Offline, reasoner: MindStepKind::Offline, vlm_inputs: VlmInputsKind::Roi }
+    }
+}
+
 /// Where a revisit frame's coarse pose comes from, before the Gaussian pose refinement.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -378,7 +423,7 @@ pub struct GraphConfig {
     pub box_quantile: f32,
     /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
-    /// ("coffee table" → "table"), else it is Ordinary.
+    /// ("coffee table" → "table"), else its role comes from the map's geometry (see `graph/roles.rs`).
     pub roles: std::collections::BTreeMap<String, crate::graph::Role>,
 }
 impl Default for GraphConfig {
@@ -772,6 +817,15 @@ impl Config {
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));
+        }
+        if (self.mind.parser == MindStepKind::Vlm || self.mind.reasoner == MindStepKind::Vlm)
+            && self.vlm.model.is_empty()
+        {
+            return Err(err(
+                "vlm.model",
+                "\"\"".into(),
+                "the model name the endpoint serves (mind.parser or mind.reasoner = \"vlm\" needs it)",
+            ));
         }
         if self.graph.captioner == CaptionerKind::Vlm && self.vlm.model.is_empty() {
             return Err(err(

@@ -81,6 +81,8 @@ pub struct ObjectDef {
     pub trim: Material,
     /// sRGB colour of the main material, for scene.json.
     pub color: [f32; 3],
+    /// The second colour of a textured main material, when the scenario names one (scene.json).
+    pub color2: Option<[f32; 3]>,
     pub parts: Vec<Part>,
     pub local_bounds: Aabb,
     pub supports: Vec<Support>,
@@ -437,6 +439,7 @@ fn build_object(ctx: &Ctx, field: &str, spec: &ObjectSpec, id: u16, seed: u64) -
         material,
         trim,
         color: spec.material.color,
+        color2: spec.material.color2.filter(|_| spec.material.texture != super::spec::TextureKind::Solid),
         parts,
         local_bounds,
         supports,

@@ -35,7 +35,7 @@ pub use write::generate;
 
 /// Bumped whenever the generator's output for the same file changes, so caches of older output are not
 /// reused.
-pub const GENERATOR_REVISION: u32 = 1;
+pub const GENERATOR_REVISION: u32 = 2;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ScenarioError {

@@ -78,6 +78,7 @@ pub fn scene_ground_truth(scenario: &Scenario) -> SceneGroundTruth {
             sessions: all_sessions.clone(),
             shape: None,
             color: None,
+            color2: None,
             size: None,
             states,
         });
@@ -109,6 +110,7 @@ pub fn scene_ground_truth(scenario: &Scenario) -> SceneGroundTruth {
             sessions: states.iter().map(|s| s.session.clone()).collect(),
             shape: Some(def.shape.name().to_string()),
             color: Some(def.color),
+            color2: def.color2,
             size: Some(def.size.to_array()),
             states,
         });

@@ -192,11 +192,11 @@ impl VlmCaptioner {
 /// What the map knows about a node without a view, as the text of the caption request.
 fn measurements(request: &CaptionRequest) -> String {
     let category = request.perceived_category.unwrap_or("unknown");
-    let [r, g, b] = request.mean_color.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8);
+    let [r, g, b] = request.color.map(|c| (c.clamp(0.0, 1.0) * 255.0).round() as u8);
     let [x, y, z] = request.size;
     format!(
         "Perceived category: {category}.\n\
-         Mean colour of its surface: sRGB ({r}, {g}, {b}), #{r:02x}{g:02x}{b:02x}.\n\
+         Colour of its surface as observed: sRGB ({r}, {g}, {b}), #{r:02x}{g:02x}{b:02x}.\n\
          Bounding box: {x:.2} m × {y:.2} m × {z:.2} m (x × y × z).\n\
          Describe this object."
     )

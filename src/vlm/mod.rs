@@ -60,10 +60,12 @@
 
 mod captioner;
 mod client;
+mod parser;
 mod reasoner;
 
 pub use captioner::{FALLBACK_SOURCE, VlmCaptioner, parse_category_role};
 pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError, redact_userinfo};
+pub use parser::{VlmParseError, VlmParsed, VlmParser, parse_phrases};
 pub use reasoner::{Reasoned, VlmInputs, VlmReasoner, parse_answer as parse_reasoner_answer};
 
 use dgsg_components::backend::Captioner;

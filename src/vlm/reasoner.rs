@@ -23,6 +23,17 @@ pub enum VlmInputs {
     Roi,
 }
 
+impl From<dgsg_components::config::VlmInputsKind> for VlmInputs {
+    fn from(kind: dgsg_components::config::VlmInputsKind) -> Self {
+        use dgsg_components::config::VlmInputsKind;
+        match kind {
+            VlmInputsKind::Text => Self::Text,
+            VlmInputsKind::BestView => Self::BestView,
+            VlmInputsKind::Roi => Self::Roi,
+        }
+    }
+}
+
 impl VlmInputs {
     pub fn from_name(name: &str) -> Option<Self> {
         match name {

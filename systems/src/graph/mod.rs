@@ -8,6 +8,7 @@ pub mod bounds;
 pub mod hierarchy;
 pub mod masked_view;
 pub mod offline;
+pub mod roles;
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Description};
@@ -140,7 +141,7 @@ struct CaptionJob {
     id: u32,
     best_frame: Option<ViewKey>,
     perceived: Option<String>,
-    mean_color: [f32; 3],
+    color: [f32; 3],
     size: [f32; 3],
     masked: Option<dgsg_components::image::ColorImage>,
 }
@@ -150,7 +151,7 @@ impl CaptionJob {
         CaptionRequest {
             instance_id: self.id,
             perceived_category: self.perceived.as_deref(),
-            mean_color: self.mean_color,
+            color: self.color,
             size: self.size,
             masked_view: self.masked.as_ref(),
         }
@@ -326,6 +327,8 @@ pub fn build_scene_graph(
         .collect();
 
     let k = config.graph.top_k_views as usize;
+    // Best views decoded once per build: several nodes often share one.
+    let mut decoded_views: HashMap<ViewKey, Option<image::RgbImage>> = HashMap::new();
     let mut drafts: Vec<Draft> = Vec::new();
     let mut jobs: Vec<CaptionJob> = Vec::new();
     for &(entity, id, _, observations) in &confirmed {
@@ -342,6 +345,23 @@ pub fn build_scene_graph(
         let best = best_view::best_view(&observations.0, centers, k, |frame| {
             archive.0.get(&frame).map(|view| best_view::visible_count(centers, view))
         });
+        if final_build && tracing::enabled!(tracing::Level::DEBUG) {
+            let candidates: Vec<String> = best_view::nearest_to_centroid(&observations.0, k)
+                .into_iter()
+                .map(|i| {
+                    let v = &observations.0[i];
+                    let seen = archive.0.get(&v.view).map(|a| best_view::visible_count(centers, a));
+                    format!("frame {} mask {} seen {seen:?}", v.view.frame, v.mask_pixels)
+                })
+                .collect();
+            tracing::debug!(
+                instance = id.0,
+                gaussians = centers.len(),
+                ?best,
+                "best-view candidates: {}",
+                candidates.join("; ")
+            );
+        }
         let best_view = best.map(|(i, quality)| {
             let view = &observations.0[i];
             BestView { view: view.view, world_from_camera: view.world_from_camera, quality }
@@ -372,7 +392,15 @@ pub fn build_scene_graph(
                     id: id.0,
                     best_frame,
                     perceived,
-                    mean_color: (owned.color_sum / owned.voted.len().max(1) as f32).to_array(),
+                    color: best
+                        .and_then(|(i, _)| {
+                            let view = &observations.0[i];
+                            let decoded = decoded_views
+                                .entry(view.view)
+                                .or_insert_with(|| archive.0.get(&view.view).and_then(masked_view::decode_view));
+                            decoded.as_ref().and_then(|image| masked_view::observed_color(image, &view.mask))
+                        })
+                        .unwrap_or_else(|| (owned.color_sum / owned.voted.len().max(1) as f32).to_array()),
                     size: (max - min).to_array(),
                     masked,
                 };
@@ -408,10 +436,23 @@ pub fn build_scene_graph(
     // Stable node order (by instance id), so that ties in the hierarchy resolve the same way every run.
     drafts.sort_by_key(|d| d.id);
 
-    let hierarchy: Vec<HierarchyNode> = drafts
+    let mut hierarchy: Vec<HierarchyNode> = drafts
         .iter()
         .map(|d| HierarchyNode { role: d.description.role, min: d.min, max: d.max, center: d.center })
         .collect();
+    // An offline description of a category the lexicon does not list takes its role from the geometry.
+    let unknown: Vec<usize> = (0..drafts.len())
+        .filter(|&i| drafts[i].description.source == "offline" && !offline.knows(&drafts[i].description.category))
+        .collect();
+    if !unknown.is_empty()
+        && let Some(floor_z) = roles::floor_height(scene.params().means.iter().map(|m| m[2]))
+    {
+        for i in unknown {
+            let role = roles::geometric_role(&hierarchy, i, floor_z);
+            drafts[i].description.role = role;
+            hierarchy[i].role = role;
+        }
+    }
     let margin = config.voxel.size;
     let parents = assign_parents(&hierarchy, |asset, child| {
         let points = supported.get(&drafts[asset].instance)?;
@@ -530,7 +571,7 @@ mod tests {
             .map(|id| CaptionRequest {
                 instance_id: id,
                 perceived_category: Some("mug"),
-                mean_color: [0.5; 3],
+                color: [0.5; 3],
                 size: [0.1; 3],
                 masked_view: None,
             })
@@ -555,7 +596,7 @@ mod tests {
                 id,
                 best_frame: None,
                 perceived: Some("mug".into()),
-                mean_color: [0.8, 0.1, 0.1],
+                color: [0.8, 0.1, 0.1],
                 size: [0.1, 0.1, 0.1],
                 masked: None,
             })

@@ -8,7 +8,7 @@
 //!
 //! [`lookatfit`] and [`roi`] make Algorithm S1's relation-aware views: one per Target candidate, the map
 //! rendered there with the Target's id in red and the Anchors' in blue. The offline reasoner does not read
-//! them; they are what a VLM reasoner is shown (not built yet, nor the VLM parse).
+//! them; they are what the VLM reasoner (the binary's `vlm` module, beside the VLM parser) is shown.
 
 pub mod live;
 pub mod lookatfit;
@@ -114,11 +114,23 @@ pub enum GroundError {
     NoCandidate(String),
     #[error("no node of the graph is like the anchor `{0}`")]
     NoAnchor(String),
+    /// A parser other than the offline one (the VLM's) could not read the query.
+    #[error("{0}")]
+    Unparsed(String),
 }
 
 /// Grounds `query` on `nodes` with the offline parser and reasoner.
 pub fn ground(query: &str, nodes: &[MindNode], encoder: &dyn TextEncoder) -> Result<Answer, GroundError> {
-    let parsed = parse::parse(query)?;
+    ground_parsed(query, parse::parse(query)?, nodes, encoder)
+}
+
+/// Grounds `query`, already parsed (by the offline parser or a VLM's), with the offline reasoner.
+pub fn ground_parsed(
+    query: &str,
+    parsed: parse::ParsedQuery,
+    nodes: &[MindNode],
+    encoder: &dyn TextEncoder,
+) -> Result<Answer, GroundError> {
     let (targets, target_phrase) = retrieve::candidates(&parsed.target, nodes, encoder)?;
     if targets.is_empty() {
         return Err(GroundError::NoCandidate(target_phrase));

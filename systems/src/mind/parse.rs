@@ -219,6 +219,33 @@ pub fn parse(query: &str) -> Result<ParsedQuery, ParseError> {
     Ok(ParsedQuery { target, anchors, relation, superlative, rank, two_of_one })
 }
 
+/// The relation and the superlative a query's words name, wherever they stand: what a parse that gives
+/// only the phrases (the VLM parser's, the paper's prompt) leaves out. The first relation phrase wins, as
+/// in [`parse`]; none found is [`SpatialRelation::None`].
+pub fn modifiers(query: &str) -> (SpatialRelation, Option<Superlative>, usize) {
+    let lowered = query.to_lowercase();
+    let words: Vec<&str> =
+        lowered.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty() && !FILLER.contains(w)).collect();
+    let relation = (0..words.len())
+        .find_map(|at| {
+            RELATIONS
+                .iter()
+                .copied()
+                .chain(std::iter::once((RIGHT_OF, SpatialRelation::RightOf)))
+                .find(|(phrase, _)| words[at..].starts_with(phrase))
+                .map(|(_, relation)| relation)
+        })
+        .unwrap_or(SpatialRelation::None);
+    for (i, w) in words.iter().enumerate() {
+        if let Some(&(_, s)) = SUPERLATIVES.iter().find(|(x, _)| x == w) {
+            let rank =
+                i.checked_sub(1).and_then(|j| ORDINALS.iter().find(|(o, _)| *o == words[j])).map_or(1, |&(_, r)| r);
+            return (relation, Some(s), rank);
+        }
+    }
+    (relation, None, 1)
+}
+
 /// The words of a phrase without trailing posture verbs ("the mug sitting" before "on").
 fn noun_phrase(words: &[&str]) -> String {
     let mut end = words.len();
@@ -351,6 +378,17 @@ mod tests {
         let e = parse("the mug on the").unwrap_err();
         assert!(e.to_string().contains("the mug on the") && e.to_string().contains("after `on`"), "{e}");
         assert!(matches!(parse("the cushion between the sofa"), Err(ParseError::MissingAnchor { .. })));
+    }
+
+    #[test]
+    fn modifiers_are_found_wherever_they_stand() {
+        assert_eq!(modifiers("the mug that sits on the table"), (SpatialRelation::On, None, 1));
+        assert_eq!(
+            modifiers("of the bowls, the second largest one"),
+            (SpatialRelation::None, Some(Superlative::Largest), 2)
+        );
+        assert_eq!(modifiers("the lamp, to the right of the sofa"), (SpatialRelation::RightOf, None, 1));
+        assert_eq!(modifiers("the chair"), (SpatialRelation::None, None, 1));
     }
 
     #[test]
