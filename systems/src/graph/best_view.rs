@@ -59,6 +59,38 @@ pub fn visible_count(points: &[Vec3], view: &ArchivedView) -> u32 {
     count
 }
 
+/// How much of a view's mask a box accounts for: the rectangle around the box's eight corners projected
+/// into the view, clipped to the image, over the mask's pixels. A box holds its object, so that rectangle
+/// covers the object's silhouette and the share is about 1 or more (less only where the mask spills past
+/// the object); a box that accounts for a small part of the mask holds a fragment of what the mask saw.
+/// `None` when a corner is at or behind the camera (the rectangle is unbounded) or the mask is empty.
+pub fn box_mask_coverage(min: Vec3, max: Vec3, view: &ArchivedView, mask_pixels: u32) -> Option<f32> {
+    if mask_pixels == 0 {
+        return None;
+    }
+    let camera_from_world = view.world_from_camera.inverse();
+    let k = view.intrinsics;
+    let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
+    for corner in 0..8 {
+        let p = Vec3::new(
+            if corner & 1 == 0 { min.x } else { max.x },
+            if corner & 2 == 0 { min.y } else { max.y },
+            if corner & 4 == 0 { min.z } else { max.z },
+        );
+        let c = camera_from_world.transform_point3(p);
+        // The rasterizer's 1 cm near plane.
+        if c.z <= 0.01 {
+            return None;
+        }
+        let [u, v] = k.project(c);
+        lo = [lo[0].min(u), lo[1].min(v)];
+        hi = [hi[0].max(u), hi[1].max(v)];
+    }
+    let width = (hi[0].min(k.width as f32) - lo[0].max(0.0)).max(0.0);
+    let height = (hi[1].min(k.height as f32) - lo[1].max(0.0)).max(0.0);
+    Some(width * height / mask_pixels as f32)
+}
+
 /// The paper's view quality.
 pub fn quality(mask_pixels: u32, image_pixels: u32, visible: u32, total: u32) -> f32 {
     if image_pixels == 0 || total == 0 {
@@ -146,5 +178,29 @@ mod tests {
             Vec3::new(0.0, 0.0, -1.0), // behind the camera
         ];
         assert_eq!(visible_count(&points, &view), 2);
+    }
+
+    #[test]
+    fn a_box_covers_its_mask_and_a_fragment_does_not() {
+        let intrinsics = Intrinsics { width: 100, height: 100, fx: 100.0, fy: 100.0, cx: 50.0, cy: 50.0 };
+        let view = ArchivedView {
+            world_from_camera: Affine3A::IDENTITY,
+            intrinsics,
+            depth: DepthImage::filled(1, 1, 0.0),
+            depth_stride: 100,
+            color_jpeg: Vec::new(),
+        };
+        // A 0.4 m cube 2 m ahead: its front face projects to 20 × 20 pixels, its back one to about 18 × 18.
+        let (min, max) = (Vec3::new(-0.2, -0.2, 2.0), Vec3::new(0.2, 0.2, 2.4));
+        let whole = box_mask_coverage(min, max, &view, 400).unwrap();
+        assert!((whole - 1.0).abs() < 1e-3, "{whole}");
+        // A 4 cm sliver of it against the same mask.
+        let sliver = box_mask_coverage(Vec3::new(-0.02, -0.02, 2.0), Vec3::new(0.02, 0.02, 2.1), &view, 400).unwrap();
+        assert!(sliver < 0.02, "{sliver}");
+        // Clipped by the image: only the part inside counts.
+        let off = box_mask_coverage(min + Vec3::X, max + Vec3::X, &view, 400).unwrap();
+        assert!(off < whole, "{off}");
+        assert_eq!(box_mask_coverage(-max, -min, &view, 400), None, "behind the camera");
+        assert_eq!(box_mask_coverage(min, max, &view, 0), None);
     }
 }

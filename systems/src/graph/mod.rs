@@ -28,6 +28,10 @@ use hierarchy::{HierarchyNode, assign_parents, surface_under};
 /// Archived depth keeps every 4th pixel in x and y: enough to tell which Gaussians a view saw, at 1/16 of
 /// the memory.
 const ARCHIVE_DEPTH_STRIDE: u32 = 4;
+/// Below this share of its masks covered by its box (in the best of the views near the centroid), an
+/// instance is a fragment and gets no node; see `build_scene_graph`.
+const FRAGMENT_COVERAGE: f32 = 0.25;
+
 /// JPEG quality of archived colour images: high enough that a captioner sees what the camera saw.
 const ARCHIVE_JPEG_QUALITY: u8 = 90;
 
@@ -345,6 +349,22 @@ pub fn build_scene_graph(
         let best = best_view::best_view(&observations.0, centers, k, |frame| {
             archive.0.get(&frame).map(|view| best_view::visible_count(centers, view))
         });
+        // A box that accounts for under a quarter of the mask in every view that saw the instance holds a
+        // fragment of what the masks saw (the rest of the object's Gaussians went to another instance): no
+        // node, or the graph holds the object twice. A quarter leaves room for masks that spill past an
+        // object (a noisy detector's dilation); the best of all views decides, so spilled masks, and the
+        // views from before a move (whose masks are where the object was), do not drop a real object.
+        let coverage = observations
+            .0
+            .iter()
+            .filter_map(|v| {
+                archive.0.get(&v.view).and_then(|a| best_view::box_mask_coverage(min, max, a, v.mask_pixels))
+            })
+            .reduce(f32::max);
+        if coverage.is_some_and(|c| c < FRAGMENT_COVERAGE) {
+            tracing::debug!(instance = id.0, ?coverage, "no node: the box accounts for little of the masks");
+            continue;
+        }
         if final_build && tracing::enabled!(tracing::Level::DEBUG) {
             let candidates: Vec<String> = best_view::nearest_to_centroid(&observations.0, k)
                 .into_iter()

@@ -269,7 +269,10 @@ impl OfflineCaptioner {
         let category =
             request.perceived_category.map(normalize).filter(|c| !c.is_empty()).unwrap_or_else(|| "object".into());
         let [x, y, z] = request.size.map(|s| (s * 100.0).round() as i64);
-        let caption = format!("a {} {category}, about {x} × {y} × {z} cm", color_name(request.color));
+        let color = color_name(request.color);
+        // "an orange mug", "a red one": only orange starts with a vowel among the names.
+        let article = if color.starts_with(['a', 'e', 'i', 'o', 'u']) { "an" } else { "a" };
+        let caption = format!("{article} {color} {category}, about {x} × {y} × {z} cm");
         Description { role: self.lexicon.role(&category), caption, category, source: "offline".into() }
     }
 }
@@ -356,6 +359,8 @@ mod tests {
         };
         let d = captioner.describe(&request).unwrap();
         assert_eq!(d.caption, "a red mug, about 10 × 10 × 12 cm");
+        let orange = CaptionRequest { color: [0.95, 0.55, 0.15], ..request };
+        assert!(captioner.describe(&orange).unwrap().caption.starts_with("an orange mug"));
         assert_eq!((d.category.as_str(), d.role), ("mug", Role::Ordinary));
         let unknown = CaptionRequest { perceived_category: None, ..request };
         assert_eq!(captioner.describe(&unknown).unwrap().category, "object");
