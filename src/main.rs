@@ -70,9 +70,11 @@ enum Command {
         vlm_inputs: Option<String>,
         /// Who reads the query into Target and Anchor phrases: `offline` (the built-in parser) or `vlm`
         /// (the paper's parse prompt to the configuration's `[vlm]`; the offline parse when it fails).
-        #[arg(long, value_name = "PARSER", default_value = "offline")]
-        parser: String,
-        /// The configuration whose `[vlm]` the VLM parser and reasoner use.
+        /// Without it, the configuration's `mind.parser` (offline by default).
+        #[arg(long, value_name = "PARSER")]
+        parser: Option<String>,
+        /// The configuration whose `[vlm]` the VLM parser and reasoner use; its `[mind]` chooses them when
+        /// the flags do not (its reasoner is then shown text).
         #[arg(long)]
         config: Option<PathBuf>,
     },
@@ -165,17 +167,19 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Query { run, query, queries, json, vlm_inputs, parser, config } => {
-            let vlm_parser = match parser.as_str() {
-                "offline" => None,
-                "vlm" => {
-                    let config = load_config(config.as_ref())?;
-                    let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
-                    Some(dgsg::vlm::VlmParser::new(client, config.vlm.json_retries))
-                }
-                other => anyhow::bail!("--parser {other}: expected `offline` or `vlm`"),
+            use dgsg::components::config::MindStepKind;
+            // Flags win; without them a --config's [mind] decides (its views are not available on a run
+            // folder, so its reasoner is shown text).
+            let loaded = config.as_ref().map(|c| load_config(Some(c))).transpose()?;
+            let mind = loaded.as_ref().map(|c| c.mind.clone()).unwrap_or_default();
+            let use_vlm_parser = match parser.as_deref() {
+                None => mind.parser == MindStepKind::Vlm,
+                Some("offline") => false,
+                Some("vlm") => true,
+                Some(other) => anyhow::bail!("--parser {other}: expected `offline` or `vlm`"),
             };
-            let reasoner = match vlm_inputs.as_deref() {
-                None => None,
+            let use_vlm_reasoner = match vlm_inputs.as_deref() {
+                None => mind.reasoner == MindStepKind::Vlm,
                 Some(name) => {
                     let inputs = dgsg::vlm::VlmInputs::from_name(name)
                         .ok_or_else(|| anyhow::anyhow!("--vlm-inputs {name}: expected `text`, `bestview` or `roi`"))?;
@@ -185,10 +189,28 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                              does not hold; use `text`"
                         );
                     }
-                    let config = load_config(config.as_ref())?;
-                    let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
-                    Some(dgsg::vlm::VlmReasoner::new(client, config.vlm.json_retries))
+                    true
                 }
+            };
+            let vlm_config = || -> anyhow::Result<dgsg::components::Config> {
+                match &loaded {
+                    Some(c) => Ok(c.clone()),
+                    None => load_config(None),
+                }
+            };
+            let vlm_parser = if use_vlm_parser {
+                let config = vlm_config()?;
+                let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
+                Some(dgsg::vlm::VlmParser::new(client, config.vlm.json_retries))
+            } else {
+                None
+            };
+            let reasoner = if use_vlm_reasoner {
+                let config = vlm_config()?;
+                let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
+                Some(dgsg::vlm::VlmReasoner::new(client, config.vlm.json_retries))
+            } else {
+                None
             };
             query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref())
         }

@@ -157,7 +157,10 @@ fn a_run_with_the_vlm_mind_shows_the_reasoner_the_roi_views_and_counts_fallbacks
     config.mind.vlm_inputs = VlmInputsKind::Roi;
     let mut engine = Engine::new(config);
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
-    let report = dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    let run = dir.path().join("run");
+    let options = dgsg::run::RunOptions { out: Some(run.clone()), ..dgsg::run::RunOptions::new(&seq) };
+    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    drop(engine);
     let m = &report.metrics;
     let queries = m.get_f64("grounding.queries").expect("the tiny mapping queries were scored");
     assert_eq!(m.get_f64("grounding.vlm_parse_fallbacks"), Some(queries), "every parse fell back: {}", m.table());
@@ -182,4 +185,27 @@ fn a_run_with_the_vlm_mind_shows_the_reasoner_the_roi_views_and_counts_fallbacks
         let listed = candidates.lines().filter(|l| l.trim_start().starts_with("- node ")).count();
         assert_eq!(images, listed, "one RoI view per Target candidate:\n{text}");
     }
+
+    // `dgsg query` with that configuration: its [mind] picks the VLM parser and reasoner (shown text, as a
+    // run folder has no Gaussians to render).
+    let before = server.count();
+    let config_file = dir.path().join("mind.toml");
+    std::fs::write(
+        &config_file,
+        format!(
+            "[vlm]\nbase_url = \"{}\"\nmodel = \"test-vlm\"\napi_key_env = \"{KEY_ENV}\"\njson_retries = 0\n\n\
+             [mind]\nparser = \"vlm\"\nreasoner = \"vlm\"\n",
+            server.base_url
+        ),
+    )
+    .unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .args(["query", run.to_str().unwrap(), "the mug on the table", "--json", "--config"])
+        .arg(&config_file)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let json: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(json["answers"][0]["reasoner"], "vlm:test-vlm", "{json}");
+    assert_eq!(server.count(), before + 2, "one parse and one reasoning request");
 }
