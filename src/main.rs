@@ -192,25 +192,15 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                     true
                 }
             };
-            let vlm_config = || -> anyhow::Result<dgsg::components::Config> {
-                match &loaded {
-                    Some(c) => Ok(c.clone()),
-                    None => load_config(None),
-                }
+            let vlm = loaded.map(|c| c.vlm).unwrap_or_default();
+            let client = || dgsg::vlm::VlmClient::new(&vlm);
+            let vlm_parser = match use_vlm_parser {
+                true => Some(dgsg::vlm::VlmParser::new(client()?, vlm.json_retries)),
+                false => None,
             };
-            let vlm_parser = if use_vlm_parser {
-                let config = vlm_config()?;
-                let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
-                Some(dgsg::vlm::VlmParser::new(client, config.vlm.json_retries))
-            } else {
-                None
-            };
-            let reasoner = if use_vlm_reasoner {
-                let config = vlm_config()?;
-                let client = dgsg::vlm::VlmClient::new(&config.vlm)?;
-                Some(dgsg::vlm::VlmReasoner::new(client, config.vlm.json_retries))
-            } else {
-                None
+            let reasoner = match use_vlm_reasoner {
+                true => Some(dgsg::vlm::VlmReasoner::new(client()?, vlm.json_retries)),
+                false => None,
             };
             query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref())
         }

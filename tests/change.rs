@@ -6,6 +6,8 @@
 //! The revisits orbit the room in 16 frames (the committed tiny revisit has 6, too few views of each object
 //! for the k-of-n evidence).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 
 use dgsg::engine::Engine;
@@ -116,13 +118,7 @@ fn a_moved_box_keeps_its_id_and_leaves_no_copy() {
     // The viewer shows the move as an arrow and the change log as text (the recording is complete once the
     // engine, which holds the stream, is gone).
     drop(engine);
-    let cli = std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into());
-    let print = std::process::Command::new(&cli)
-        .args(["rrd", "print", "-vv", rrd.to_str().unwrap()])
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{cli}` ({e}); run scripts/setup.sh"));
-    assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
-    let text = String::from_utf8_lossy(&print.stdout);
+    let text = common::rrd_print(&rrd);
     let arrow = format!("/world/changes/moved/{}", moved[0].instance);
     assert!(text.lines().any(|l| l.contains(&arrow)), "no {arrow} in the recording");
     assert!(text.contains("Arrows3D") && text.contains("TextLog"), "no arrow or change log in the recording");

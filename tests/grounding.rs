@@ -2,28 +2,17 @@
 //! room answered on its map hits its target's ground-truth box, the metrics report it, and `dgsg query`
 //! answers from the run folder alone, with clear errors for what it cannot answer.
 
-use std::path::Path;
+mod common;
+
 use std::process::Command;
 
-use dgsg::engine::Engine;
 use dgsg_components::Config;
 use glam::Vec3;
-
-fn generate(name: &str, dir: &Path) -> std::path::PathBuf {
-    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("scenarios/{name}.toml"));
-    let out = dir.join(name);
-    dgsg::scenario::write::generate_file(&toml, &out, false).unwrap();
-    out
-}
 
 #[test]
 fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_folder() {
     let dir = tempfile::tempdir().unwrap();
-    let seq = generate("tiny", dir.path());
-    let mut config = Config::default();
-    config.source.sessions = vec!["mapping".into()];
-    let mut engine = Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let seq = common::generate_tiny(dir.path());
     let run = dir.path().join("run");
     let rrd = dir.path().join("grounding.rrd");
     #[cfg(feature = "rerun")]
@@ -31,7 +20,7 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     #[cfg(not(feature = "rerun"))]
     let rerun = None;
     let options = dgsg::run::RunOptions { out: Some(run.clone()), rerun, ..dgsg::run::RunOptions::new(&seq) };
-    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    let (mut engine, report) = common::map_with_oracle(Config::default(), &options);
 
     // Each mapping query against the ground truth: the answered node's box overlaps its target's.
     let scene = dgsg::run::load_scene(&seq).unwrap().unwrap();
@@ -75,7 +64,7 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
         if let Some(dir) = std::env::var_os("DGSG_ROI_DIR") {
             let flat: Vec<u8> = image.pixels.iter().flatten().copied().collect();
             let png = image::RgbImage::from_raw(image.width, image.height, flat).unwrap();
-            png.save(Path::new(&dir).join(format!("roi_{}.png", view.target))).unwrap();
+            png.save(std::path::Path::new(&dir).join(format!("roi_{}.png", view.target))).unwrap();
         }
     }
     let m = &report.metrics;
@@ -89,13 +78,7 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     // The recording holds each query's candidates, answer and RoI views (complete now the engine is gone).
     #[cfg(feature = "rerun")]
     {
-        let cli = std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into());
-        let print = Command::new(&cli)
-            .args(["rrd", "print", "-vv", rrd.to_str().unwrap()])
-            .output()
-            .unwrap_or_else(|e| panic!("cannot run the Rerun CLI `{cli}` ({e}); run scripts/setup.sh"));
-        assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
-        let text = String::from_utf8_lossy(&print.stdout);
+        let text = common::rrd_print(&rrd);
         let q = format!("/world/grounding/mapping/q{}", mapping[0].id);
         for entity in
             [format!("{q}/candidates"), format!("{q}/answer"), format!("/grounding/mapping/q{}/roi/", mapping[0].id)]
@@ -142,12 +125,8 @@ fn a_query_sent_during_a_live_run_is_answered_in_the_reason_stage() {
     use bevy_ecs::message::Messages;
     use dgsg::systems::mind::live::{GroundingRequest, GroundingResponse};
     let dir = tempfile::tempdir().unwrap();
-    let seq = generate("tiny", dir.path());
-    let mut config = Config::default();
-    config.source.sessions = vec!["mapping".into()];
-    let mut engine = Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
-    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+    let seq = common::generate_tiny(dir.path());
+    let (mut engine, _) = common::map_with_oracle(Config::default(), &dgsg::run::RunOptions::new(&seq));
     let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
     let mut source = sessions.into_iter().nth(1).unwrap().source;
     let mut frames = Vec::new();

@@ -4,32 +4,18 @@
 
 mod common;
 
-use std::path::Path;
-
 use common::loopback::{Server, completion, ok};
-use dgsg::engine::Engine;
 use dgsg::vlm::{VlmClient, VlmInputs, VlmReasoner};
 use dgsg_components::Config;
 
 /// No such variable is set: the requests carry no key.
 const KEY_ENV: &str = "DGSG_TEST_GROUNDING_VLM_UNSET_7C21";
 
-fn mapped_tiny(dir: &Path) -> (Engine, std::path::PathBuf) {
-    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml");
-    let seq = dir.join("tiny");
-    dgsg::scenario::write::generate_file(&toml, &seq, false).unwrap();
-    let mut config = Config::default();
-    config.source.sessions = vec!["mapping".into()];
-    let mut engine = Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
-    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
-    (engine, seq)
-}
-
 #[test]
 fn the_vlm_sees_the_graph_the_candidates_and_the_roi_views_and_a_bad_answer_falls_back() {
     let dir = tempfile::tempdir().unwrap();
-    let (mut engine, _) = mapped_tiny(dir.path());
+    let seq = common::generate_tiny(dir.path());
+    let (mut engine, _) = common::map_with_oracle(Config::default(), &dgsg::run::RunOptions::new(&seq));
     let nodes = dgsg::grounding::nodes_from_world(&mut engine.world);
     let encoder = engine.world.resource::<dgsg_components::backend::TextEncoderBackend>();
     let offline = dgsg::systems::mind::ground("the largest mug on the table", &nodes, encoder.0.as_ref()).unwrap();
@@ -145,21 +131,16 @@ fn a_run_with_the_vlm_mind_shows_the_reasoner_the_roi_views_and_counts_fallbacks
         ok(completion(&format!("{{\"node\": {first}, \"reason\": \"the best match\"}}")))
     });
     let dir = tempfile::tempdir().unwrap();
-    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml");
-    let seq = dir.path().join("tiny");
-    dgsg::scenario::write::generate_file(&toml, &seq, false).unwrap();
+    let seq = common::generate_tiny(dir.path());
     let mut config = Config::default();
-    config.source.sessions = vec!["mapping".into()];
     config.vlm = server.config(KEY_ENV);
     config.vlm.json_retries = 0;
     config.mind.parser = MindStepKind::Vlm;
     config.mind.reasoner = MindStepKind::Vlm;
     config.mind.vlm_inputs = VlmInputsKind::Roi;
-    let mut engine = Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     let run = dir.path().join("run");
     let options = dgsg::run::RunOptions { out: Some(run.clone()), ..dgsg::run::RunOptions::new(&seq) };
-    let report = dgsg::run::replay(&mut engine, &options).unwrap();
+    let (engine, report) = common::map_with_oracle(config, &options);
     drop(engine);
     let m = &report.metrics;
     let queries = m.get_f64("grounding.queries").expect("the tiny mapping queries were scored");

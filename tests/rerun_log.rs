@@ -8,18 +8,6 @@ use common::*;
 use dgsg::engine::Engine;
 use dgsg::run::{RerunSink, RunOptions, replay};
 use std::path::Path;
-use std::process::Command;
-
-/// The Rerun CLI: `DGSG_RERUN_CLI`, else `rerun` on PATH (scripts/setup.sh installs it).
-fn rerun_cli() -> String {
-    std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into())
-}
-
-fn cli(args: &[&str]) -> std::process::Output {
-    Command::new(rerun_cli()).args(args).env("RERUN_ANALYTICS", "false").output().unwrap_or_else(|e| {
-        panic!("cannot run the Rerun CLI `{}` ({e}); run scripts/setup.sh or set DGSG_RERUN_CLI", rerun_cli())
-    })
-}
 
 fn record(path: &Path, config: dgsg_components::Config) {
     let dir = tempfile::tempdir().unwrap();
@@ -42,7 +30,7 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
     record(&rrd, config);
     assert!(std::fs::metadata(&rrd).unwrap().len() > 0);
 
-    let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
+    let verify = rerun_cli(&["rrd", "verify", rrd.to_str().unwrap()]);
     assert!(
         verify.status.success(),
         "rerun rrd verify failed:\n{}\n{}",
@@ -50,7 +38,7 @@ fn saved_recording_verifies_and_holds_the_frame_entities() {
         String::from_utf8_lossy(&verify.stderr)
     );
 
-    let print = cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    let print = rerun_cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
     assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
     let text = String::from_utf8_lossy(&print.stdout);
     for entity in [
@@ -98,9 +86,9 @@ fn gaussians_can_be_logged_as_ellipsoids_coloured_by_instance() {
     config.log.color_by = dgsg_components::config::ColorBy::Instance;
     config.log.map_every = 1;
     record(&rrd, config);
-    let verify = cli(&["rrd", "verify", rrd.to_str().unwrap()]);
+    let verify = rerun_cli(&["rrd", "verify", rrd.to_str().unwrap()]);
     assert!(verify.status.success(), "{}", String::from_utf8_lossy(&verify.stderr));
-    let print = cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    let print = rerun_cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
     let text = String::from_utf8_lossy(&print.stdout);
     assert!(text.contains("Ellipsoids3D") && !text.contains("Points3D"), "ellipsoids expected");
 }

@@ -8,6 +8,7 @@ use dgsg_components::graph::Role;
 use serde_json::Value;
 
 use super::client::{ChatMessage, ChatRole, ContentPart, VlmClient};
+use super::reply::{Unread, ask_until_read, reply_object, short};
 
 /// What a fallback description's `source` says.
 /// The source of a description that fell back to the offline captioner.
@@ -105,39 +106,21 @@ impl VlmCaptioner {
             ),
             None => "Perception gave it no category.".into(),
         };
-        let mut messages = vec![
+        let messages = vec![
             ChatMessage::system(CATEGORY_SYSTEM_PROMPT),
             ChatMessage::user(format!("Object description: {caption}\n{hint}")),
         ];
-        let attempts = self.json_retries.saturating_add(1);
-        let mut attempt = 1;
-        loop {
-            let answer = self
-                .client
-                .chat_until(&messages, deadline)
-                .map_err(|e| format!("the category/role request failed: {e}"))?;
-            let problem = match parse_category_role(&answer) {
-                Ok(parsed) => return Ok(parsed),
-                Err(problem) => problem,
-            };
-            if attempt >= attempts {
-                return Err(format!(
+        let format = "Reply with only the JSON object {\"category\": \"<noun phrase>\", \"role\": \"asset\" | \
+                      \"standalone\" | \"ordinary\"} and nothing else.";
+        ask_until_read(&self.client, messages, self.json_retries, deadline, format, parse_category_role).map_err(
+            |unread| match unread {
+                Unread::Request(e) => format!("the category/role request failed: {e}"),
+                Unread::Reply { attempts, problem, reply } => format!(
                     "no usable category/role answer in {attempts} attempt(s), the last {problem}: {}",
-                    short(&answer)
-                ));
-            }
-            tracing::debug!(
-                instance = request.instance_id,
-                attempt,
-                "VLM category/role answer unusable ({problem}), asking again"
-            );
-            messages.push(ChatMessage::assistant(answer));
-            messages.push(ChatMessage::user(format!(
-                "That reply could not be used: it {problem}. Reply with only the JSON object \
-                 {{\"category\": \"<noun phrase>\", \"role\": \"asset\" | \"standalone\" | \"ordinary\"}} and nothing else."
-            )));
-            attempt += 1;
-        }
+                    short(&reply)
+                ),
+            },
+        )
     }
 
     fn fall_back(&self, request: &CaptionRequest, why: &str) -> Result<Description, BackendError> {
@@ -205,9 +188,7 @@ fn measurements(request: &CaptionRequest) -> String {
 /// Reads `{"category": "...", "role": "..."}`, alone or in one ```json fence. The error completes the
 /// sentence "the reply …", so it can be told back to the model.
 pub fn parse_category_role(answer: &str) -> Result<(String, Role), String> {
-    let json = unfence(answer.trim())?;
-    let value: Value = serde_json::from_str(json).map_err(|_| "is not a single JSON object".to_string())?;
-    let object = value.as_object().ok_or("is JSON but not an object")?;
+    let object = reply_object(answer)?;
     let category = match object.get("category") {
         None => return Err("has no \"category\" key".into()),
         Some(Value::String(category)) => category.split_whitespace().collect::<Vec<_>>().join(" "),
@@ -223,32 +204,6 @@ pub fn parse_category_role(answer: &str) -> Result<(String, Role), String> {
         Some(_) => return Err("has a \"role\" that is not a string".into()),
     };
     Ok((category, role))
-}
-
-/// The inside of a single ```json fence, or the text itself when it is not fenced.
-fn unfence(text: &str) -> Result<&str, String> {
-    let Some(rest) = text.strip_prefix("```") else {
-        return Ok(text);
-    };
-    let (info, body) = rest.split_once('\n').ok_or("has an unterminated code fence")?;
-    if !info.trim().eq_ignore_ascii_case("json") {
-        return Err("has a code fence that is not ```json".into());
-    }
-    let inner = body.trim_end().strip_suffix("```").ok_or("has an unterminated code fence or text after it")?;
-    if inner.contains("```") {
-        return Err("has more than one code fence".into());
-    }
-    Ok(inner.trim())
-}
-
-/// A model's text quoted in a message: one line, bounded.
-fn short(text: &str) -> String {
-    const CHARS: usize = 120;
-    let one_line = text.split_whitespace().collect::<Vec<_>>().join(" ");
-    match one_line.char_indices().nth(CHARS) {
-        Some((cut, _)) => format!("{}…", &one_line[..cut]),
-        None => one_line,
-    }
 }
 
 #[cfg(test)]

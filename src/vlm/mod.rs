@@ -62,6 +62,7 @@ mod captioner;
 mod client;
 mod parser;
 mod reasoner;
+mod reply;
 
 pub use captioner::{FALLBACK_SOURCE, VlmCaptioner, parse_category_role};
 pub use client::{ChatMessage, ChatRole, ContentPart, VlmClient, VlmError, redact_userinfo};

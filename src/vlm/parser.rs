@@ -9,6 +9,7 @@
 
 use dgsg_systems::mind::parse::{self, ParseError, ParsedQuery, SpatialRelation};
 
+use super::reply::{ask_until_read, reply_object, unread_why};
 use super::{ChatMessage, VlmClient};
 
 /// The paper's parse prompt, its task and examples; the query follows it.
@@ -48,33 +49,16 @@ impl VlmParser {
 
     /// Parses `query` through the VLM; falls back to the offline parse.
     pub fn parse(&self, query: &str) -> Result<VlmParsed, VlmParseError> {
-        let mut messages = vec![ChatMessage::user(format!("{PARSE_PROMPT}{query}"))];
-        let attempts = self.json_retries.saturating_add(1);
-        let mut why = String::new();
-        for attempt in 1..=attempts {
-            let answer = match self.client.chat(&messages) {
-                Ok(a) => a,
-                Err(e) => {
-                    why = format!("the request failed: {e}");
-                    break;
-                }
-            };
-            match parse_phrases(&answer) {
-                Ok((target, anchors)) => {
-                    let parsed = combine(query, target, anchors);
-                    return Ok(VlmParsed { parsed, source: format!("vlm:{}", self.client.model()) });
-                }
-                Err(problem) => {
-                    why = format!("attempt {attempt}: the reply {problem}");
-                    messages.push(ChatMessage::assistant(answer));
-                    messages.push(ChatMessage::user(format!(
-                        "That reply could not be used: it {problem}. Return exactly one JSON object \
-                         {{\"Target\": \"<phrase>\", \"Anchor\": \"<phrase>\" or [\"<phrase>\", …] or \"\"}} and \
-                         nothing else."
-                    )));
-                }
+        let messages = vec![ChatMessage::user(format!("{PARSE_PROMPT}{query}"))];
+        let format = "Return exactly one JSON object {\"Target\": \"<phrase>\", \"Anchor\": \"<phrase>\" or \
+                      [\"<phrase>\", …] or \"\"} and nothing else.";
+        let why = match ask_until_read(&self.client, messages, self.json_retries, None, format, parse_phrases) {
+            Ok((target, anchors)) => {
+                let parsed = combine(query, target, anchors);
+                return Ok(VlmParsed { parsed, source: format!("vlm:{}", self.client.model()) });
             }
-        }
+            Err(unread) => unread_why(unread),
+        };
         match parse::parse(query) {
             Ok(parsed) => {
                 tracing::warn!(%query, "VLM parse unavailable, using the offline parse: {why}");
@@ -85,21 +69,13 @@ impl VlmParser {
     }
 }
 
-/// The VLM's phrases with the relation and superlative of the query's words. Phrases are lower-cased and
-/// stripped of articles, as the offline parser's, so that both retrieve alike; a superlative the VLM left in
+/// The VLM's phrases with the relation and superlative of the query's words. Phrases are cleaned as the
+/// offline parser's ([`parse::clean_phrase`]), so that both retrieve alike; a superlative the VLM left in
 /// the Target phrase ("largest table") is taken out of it.
 fn combine(query: &str, target: String, anchors: Vec<String>) -> ParsedQuery {
     let (mut relation, superlative, rank) = parse::modifiers(query);
     let offline = parse::parse(query).ok();
-    let clean = |phrase: &str| {
-        let words: Vec<String> = phrase
-            .to_lowercase()
-            .split(|c: char| !c.is_alphanumeric())
-            .filter(|w| !w.is_empty() && !["the", "a", "an"].contains(w))
-            .map(String::from)
-            .collect();
-        words.join(" ")
-    };
+    let clean = parse::clean_phrase;
     let mut target = clean(&target);
     if superlative.is_some() {
         // The offline parse's Target has the superlative word removed; so must the VLM's.
@@ -120,15 +96,7 @@ fn combine(query: &str, target: String, anchors: Vec<String>) -> ParsedQuery {
 /// Reads `{"Target": "…", "Anchor": "…" | ["…", …] | ""}`, alone or in one ```json fence. The error
 /// completes the sentence "the reply …".
 pub fn parse_phrases(answer: &str) -> Result<(String, Vec<String>), String> {
-    let trimmed = answer.trim();
-    let body = trimmed
-        .strip_prefix("```json")
-        .or_else(|| trimmed.strip_prefix("```"))
-        .and_then(|rest| rest.strip_suffix("```"))
-        .unwrap_or(trimmed)
-        .trim();
-    let value: serde_json::Value = serde_json::from_str(body).map_err(|_| "is not a JSON object".to_string())?;
-    let object = value.as_object().ok_or("is JSON but not an object")?;
+    let object = reply_object(answer)?;
     let field = |name: &str| object.iter().find(|(k, _)| k.eq_ignore_ascii_case(name)).map(|(_, v)| v);
     let target = field("target")
         .ok_or("has no \"Target\" field")?

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use dgsg_components::image::ColorImage;
 use dgsg_systems::mind::{Answer, MindNode};
 
+use super::reply::{ask_until_read, reply_object, unread_why};
 use super::{ChatMessage, ChatRole, ContentPart, VlmClient};
 
 /// What the VLM is shown besides text (the paper's input ablation).
@@ -88,31 +89,16 @@ impl VlmReasoner {
             parts.push(ContentPart::Text(format!("View of Target candidate {target}:")));
             parts.push(ContentPart::Image(Arc::new(image.clone())));
         }
-        let mut messages = vec![ChatMessage::system(SYSTEM_PROMPT), ChatMessage::new(ChatRole::User, parts)];
-        let attempts = self.json_retries.saturating_add(1);
-        let mut why = String::new();
-        for attempt in 1..=attempts {
-            let answer = match self.client.chat(&messages) {
-                Ok(a) => a,
-                Err(e) => {
-                    why = format!("the request failed: {e}");
-                    break;
-                }
-            };
-            match parse_answer(&answer, &allowed) {
-                Ok((node, reason)) => {
-                    return Reasoned { node, reason, source: format!("vlm:{}", self.client.model()) };
-                }
-                Err(problem) => {
-                    why = format!("attempt {attempt}: the reply {problem}");
-                    messages.push(ChatMessage::assistant(answer));
-                    messages.push(ChatMessage::user(format!(
-                        "That reply could not be used: it {problem}. Reply with only the JSON object \
-                         {{\"node\": <one of {allowed:?}>, \"reason\": \"<one sentence>\"}} and nothing else."
-                    )));
-                }
-            }
-        }
+        let messages = vec![ChatMessage::system(SYSTEM_PROMPT), ChatMessage::new(ChatRole::User, parts)];
+        let format = format!(
+            "Reply with only the JSON object {{\"node\": <one of {allowed:?}>, \"reason\": \"<one sentence>\"}} and \
+             nothing else."
+        );
+        let read = |answer: &str| parse_answer(answer, &allowed);
+        let why = match ask_until_read(&self.client, messages, self.json_retries, None, &format, read) {
+            Ok((node, reason)) => return Reasoned { node, reason, source: format!("vlm:{}", self.client.model()) },
+            Err(unread) => unread_why(unread),
+        };
         tracing::warn!(query = %offline.query, "VLM reasoning unavailable, using the offline answer: {why}");
         Reasoned { node: offline.node, reason: offline.reason.clone(), source: "offline (fallback)".into() }
     }
@@ -145,15 +131,7 @@ fn request_text(nodes: &[MindNode], graph_json: &str, offline: &Answer) -> Strin
 /// Reads `{"node": <id>, "reason": "…"}`, alone or in one ```json fence; the node must be one of
 /// `allowed`. The error completes the sentence "the reply …".
 pub fn parse_answer(answer: &str, allowed: &[u32]) -> Result<(u32, String), String> {
-    let trimmed = answer.trim();
-    let body = trimmed
-        .strip_prefix("```json")
-        .or_else(|| trimmed.strip_prefix("```"))
-        .and_then(|rest| rest.strip_suffix("```"))
-        .unwrap_or(trimmed)
-        .trim();
-    let value: serde_json::Value = serde_json::from_str(body).map_err(|_| "is not a JSON object".to_string())?;
-    let object = value.as_object().ok_or("is JSON but not an object")?;
+    let object = reply_object(answer)?;
     let node = object.get("node").ok_or("has no \"node\" field")?;
     let node = node
         .as_u64()

@@ -289,3 +289,39 @@ pub fn write_native_frames(dir: &Path, frames: &[dgsg_components::Frame]) {
     };
     sequence::write_manifest(dir, &manifest).unwrap();
 }
+
+/// Generates the committed `scenarios/tiny.toml` (default noise, every session) into `dir/tiny`.
+pub fn generate_tiny(dir: &Path) -> std::path::PathBuf {
+    let toml = Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml");
+    let seq = dir.join("tiny");
+    dgsg::scenario::write::generate_file(&toml, &seq, false).unwrap();
+    seq
+}
+
+/// An engine with the scenario oracle that replayed only the mapping session of `options.source` under
+/// `config`, and the replay's report.
+pub fn map_with_oracle(
+    mut config: Config,
+    options: &dgsg::run::RunOptions,
+) -> (dgsg::engine::Engine, dgsg::run::RunReport) {
+    config.source.sessions = vec!["mapping".into()];
+    let mut engine = dgsg::engine::Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &options.source).unwrap());
+    let report = dgsg::run::replay(&mut engine, options).unwrap();
+    (engine, report)
+}
+
+/// Runs the Rerun CLI (`DGSG_RERUN_CLI`, else `rerun` on PATH; scripts/setup.sh installs it) with `args`.
+pub fn rerun_cli(args: &[&str]) -> std::process::Output {
+    let cli = std::env::var("DGSG_RERUN_CLI").unwrap_or_else(|_| "rerun".into());
+    std::process::Command::new(&cli).args(args).env("RERUN_ANALYTICS", "false").output().unwrap_or_else(|e| {
+        panic!("cannot run the Rerun CLI `{cli}` ({e}); run scripts/setup.sh or set DGSG_RERUN_CLI")
+    })
+}
+
+/// `rerun rrd print -vv` of a recording, which must succeed.
+pub fn rrd_print(rrd: &Path) -> String {
+    let print = rerun_cli(&["rrd", "print", "-vv", rrd.to_str().unwrap()]);
+    assert!(print.status.success(), "{}", String::from_utf8_lossy(&print.stderr));
+    String::from_utf8_lossy(&print.stdout).into_owned()
+}

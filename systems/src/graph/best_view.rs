@@ -159,17 +159,23 @@ mod tests {
         assert_eq!((best, q), (1, 0.5 * 0.75));
     }
 
+    /// A square camera at the origin looking down +z, `size` pixels wide with a focal length of `size`,
+    /// its depth sampled every `stride` pixels at `depth`.
+    fn view_at_origin(size: u32, stride: u32, depth: f32) -> ArchivedView {
+        let (f, c) = (size as f32, size as f32 / 2.0);
+        ArchivedView {
+            world_from_camera: Affine3A::IDENTITY,
+            intrinsics: Intrinsics { width: size, height: size, fx: f, fy: f, cx: c, cy: c },
+            depth: DepthImage::filled(size / stride, size / stride, depth),
+            depth_stride: stride,
+            color_jpeg: Vec::new(),
+        }
+    }
+
     #[test]
     fn occluded_and_out_of_frame_points_are_not_visible() {
-        let intrinsics = Intrinsics { width: 40, height: 40, fx: 40.0, fy: 40.0, cx: 20.0, cy: 20.0 };
         // A wall 2 m in front of the camera, depth sampled every 4 pixels.
-        let view = ArchivedView {
-            world_from_camera: Affine3A::IDENTITY,
-            intrinsics,
-            depth: DepthImage::filled(10, 10, 2.0),
-            depth_stride: 4,
-            color_jpeg: Vec::new(),
-        };
+        let view = view_at_origin(40, 4, 2.0);
         let points = [
             Vec3::new(0.0, 0.0, 2.0),  // on the wall
             Vec3::new(0.1, 0.0, 1.5),  // in front of it
@@ -182,14 +188,7 @@ mod tests {
 
     #[test]
     fn a_box_covers_its_mask_and_a_fragment_does_not() {
-        let intrinsics = Intrinsics { width: 100, height: 100, fx: 100.0, fy: 100.0, cx: 50.0, cy: 50.0 };
-        let view = ArchivedView {
-            world_from_camera: Affine3A::IDENTITY,
-            intrinsics,
-            depth: DepthImage::filled(1, 1, 0.0),
-            depth_stride: 100,
-            color_jpeg: Vec::new(),
-        };
+        let view = view_at_origin(100, 100, 0.0);
         // A 0.4 m cube 2 m ahead: its front face projects to 20 × 20 pixels, its back one to about 18 × 18.
         let (min, max) = (Vec3::new(-0.2, -0.2, 2.0), Vec3::new(0.2, 0.2, 2.4));
         let whole = box_mask_coverage(min, max, &view, 400).unwrap();

@@ -49,6 +49,9 @@ pub struct GraphState {
     /// Builds so far (the Log stage logs the graph when this changes).
     pub builds: u32,
     descriptions: HashMap<u32, CachedDescription>,
+    /// The colour each instance's mask showed in a view (`None`: too few pixels), kept across builds: a
+    /// node keeps its best view for many builds, and decoding the view's JPEG each time is the cost.
+    observed_colors: HashMap<(u32, ViewKey), Option<[f32; 3]>>,
 }
 
 /// Run condition of the graph build: every `graph.every_frames` ingested frames, and at a session's end.
@@ -331,7 +334,8 @@ pub fn build_scene_graph(
         .collect();
 
     let k = config.graph.top_k_views as usize;
-    // Best views decoded once per build: several nodes often share one.
+    // Best views decoded at most once per build (several nodes often share one), and only for colours not
+    // kept from an earlier build.
     let mut decoded_views: HashMap<ViewKey, Option<image::RgbImage>> = HashMap::new();
     let mut drafts: Vec<Draft> = Vec::new();
     let mut jobs: Vec<CaptionJob> = Vec::new();
@@ -415,10 +419,12 @@ pub fn build_scene_graph(
                     color: best
                         .and_then(|(i, _)| {
                             let view = &observations.0[i];
-                            let decoded = decoded_views
-                                .entry(view.view)
-                                .or_insert_with(|| archive.0.get(&view.view).and_then(masked_view::decode_view));
-                            decoded.as_ref().and_then(|image| masked_view::observed_color(image, &view.mask))
+                            *state.observed_colors.entry((id.0, view.view)).or_insert_with(|| {
+                                let decoded = decoded_views
+                                    .entry(view.view)
+                                    .or_insert_with(|| archive.0.get(&view.view).and_then(masked_view::decode_view));
+                                decoded.as_ref().and_then(|image| masked_view::observed_color(image, &view.mask))
+                            })
                         })
                         .unwrap_or_else(|| (owned.color_sum / owned.voted.len().max(1) as f32).to_array()),
                     size: (max - min).to_array(),

@@ -136,8 +136,7 @@ const ORDINALS: [(&str, usize); 4] = [("second", 2), ("third", 3), ("fourth", 4)
 /// Parses a query (any case, any punctuation).
 pub fn parse(query: &str) -> Result<ParsedQuery, ParseError> {
     let lowered = query.to_lowercase();
-    let mut words: Vec<&str> =
-        lowered.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty() && !FILLER.contains(w)).collect();
+    let mut words = words_of(&lowered);
     for opening in OPENINGS {
         if words.starts_with(opening) {
             words.drain(..opening.len());
@@ -159,14 +158,7 @@ pub fn parse(query: &str) -> Result<ParsedQuery, ParseError> {
             words.remove(0);
         }
     }
-    let relation_at = |at: usize| {
-        RELATIONS
-            .iter()
-            .copied()
-            .chain(std::iter::once((RIGHT_OF, SpatialRelation::RightOf)))
-            .find(|(phrase, _)| words[at..].starts_with(phrase))
-            .map(|(phrase, relation)| (at, phrase.len(), relation))
-    };
+    let relation_at = |at: usize| relation_at(&words, at);
     // A relation before any word of the Target ("on the table"): nothing is named to look for.
     if !words.is_empty() && relation_at(0).is_some() {
         return Err(ParseError::Empty(query.to_string()));
@@ -224,18 +216,8 @@ pub fn parse(query: &str) -> Result<ParsedQuery, ParseError> {
 /// in [`parse`]; none found is [`SpatialRelation::None`].
 pub fn modifiers(query: &str) -> (SpatialRelation, Option<Superlative>, usize) {
     let lowered = query.to_lowercase();
-    let words: Vec<&str> =
-        lowered.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty() && !FILLER.contains(w)).collect();
-    let relation = (0..words.len())
-        .find_map(|at| {
-            RELATIONS
-                .iter()
-                .copied()
-                .chain(std::iter::once((RIGHT_OF, SpatialRelation::RightOf)))
-                .find(|(phrase, _)| words[at..].starts_with(phrase))
-                .map(|(_, relation)| relation)
-        })
-        .unwrap_or(SpatialRelation::None);
+    let words = words_of(&lowered);
+    let relation = (0..words.len()).find_map(|at| relation_at(&words, at)).map_or(SpatialRelation::None, |(_, _, r)| r);
     for (i, w) in words.iter().enumerate() {
         if let Some(&(_, s)) = SUPERLATIVES.iter().find(|(x, _)| x == w) {
             let rank =
@@ -244,6 +226,26 @@ pub fn modifiers(query: &str) -> (SpatialRelation, Option<Superlative>, usize) {
         }
     }
     (relation, None, 1)
+}
+
+/// The words of lower-cased text without punctuation and [`FILLER`].
+fn words_of(lowered: &str) -> Vec<&str> {
+    lowered.split(|c: char| !c.is_alphanumeric()).filter(|w| !w.is_empty() && !FILLER.contains(w)).collect()
+}
+
+/// A phrase as the parser's Target and Anchor phrases are: lower case, without punctuation and [`FILLER`].
+pub fn clean_phrase(phrase: &str) -> String {
+    words_of(&phrase.to_lowercase()).join(" ")
+}
+
+/// The relation phrase starting at word `at`, as (at, its length in words, the relation).
+fn relation_at(words: &[&str], at: usize) -> Option<(usize, usize, SpatialRelation)> {
+    RELATIONS
+        .iter()
+        .copied()
+        .chain(std::iter::once((RIGHT_OF, SpatialRelation::RightOf)))
+        .find(|(phrase, _)| words[at..].starts_with(phrase))
+        .map(|(phrase, relation)| (at, phrase.len(), relation))
 }
 
 /// The words of a phrase without trailing posture verbs ("the mug sitting" before "on").
