@@ -12,6 +12,7 @@ pub mod graph;
 pub mod grounding;
 #[cfg(feature = "rerun")]
 pub mod logging;
+pub mod map;
 pub mod metrics;
 pub mod onnx;
 pub mod oracle;

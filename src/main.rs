@@ -42,6 +42,79 @@ enum Command {
         /// With --out: write the held-out views (ground truth | render | error ×4) to OUT/renders/.
         #[arg(long)]
         renders: bool,
+        /// Save the map into this map folder at the end (a new generation when it holds one).
+        #[arg(long)]
+        map: Option<PathBuf>,
+    },
+    /// The mapping session(s) of a recording, then save the map (continues the map when DIR holds one).
+    Map {
+        /// A recording, as for `dgsg run`; only its mapping sessions are replayed.
+        recording: PathBuf,
+        /// The map folder.
+        #[arg(long)]
+        map: PathBuf,
+        /// Parameters (default: a continued map's own configuration, else the defaults).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        rerun: Option<RerunSink>,
+        /// Also write the run's outputs (run.json, metrics.json, …) into this folder.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Apply a revisit to a saved map (relocalization, change detection, refinement), then save a new generation.
+    Update {
+        /// The map folder.
+        map: PathBuf,
+        /// A recording with revisit sessions (a dgsg sequence or scenario).
+        recording: PathBuf,
+        /// Only this revisit session (default: every revisit session of the recording, in order).
+        #[arg(long)]
+        session: Vec<String>,
+        /// Parameters (default: the map's own configuration).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        #[arg(long)]
+        rerun: Option<RerunSink>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[arg(long)]
+        quiet: bool,
+    },
+    /// Render a saved map from a pose or from one of its views.
+    Render {
+        /// The map folder.
+        map: PathBuf,
+        /// A camera-to-world pose: 16 numbers (a row-major 4×4) or 7 (tx ty tz qx qy qz qw), OpenCV camera.
+        #[arg(long)]
+        pose: Option<PathBuf>,
+        /// The pose and camera of this frame of the map's keyframes or archived views.
+        #[arg(long)]
+        frame: Option<usize>,
+        /// With --frame: the session (its ordinal in the map, 0 the first; default: the latest that has the frame).
+        #[arg(long)]
+        session: Option<u32>,
+        /// The camera as `W,H,FX,FY,CX,CY` (default: the map's first view's).
+        #[arg(long)]
+        intrinsics: Option<String>,
+        /// The PNG to write.
+        #[arg(short = 'o', long = "out")]
+        out: PathBuf,
+    },
+    /// Write a saved map's Gaussians as a 3DGS PLY (INRIA layout + instance_id).
+    Export {
+        map: PathBuf,
+        #[arg(long)]
+        ply: PathBuf,
+    },
+    /// Make an (uninstanced) map from another tool's 3DGS PLY.
+    Import {
+        ply: PathBuf,
+        /// The new map folder (absent or empty).
+        #[arg(long)]
+        map: PathBuf,
     },
     /// Print the scene graph of a run (its graph.json) as an indented tree.
     Graph {
@@ -51,9 +124,9 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
-    /// Answer a language query on a run's scene graph (its graph.json and instances.json).
+    /// Answer a language query on a run's or a map's scene graph (its graph.json and instances.json).
     Query {
-        /// A run folder (`dgsg run ... --out DIR`).
+        /// A run folder (`dgsg run ... --out DIR`) or a map folder.
         run: PathBuf,
         /// The query, e.g. "the mug on the coffee table".
         query: Option<String>,
@@ -167,6 +240,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             Ok(())
         }
         Command::Query { run, query, queries, json, vlm_inputs, parser, config } => {
+            // A map folder is queried on its current generation, which holds the same two files.
+            let run = if dgsg::map::is_map(&run) { dgsg::map::current_generation(&run)? } else { run };
             use dgsg::components::config::MindStepKind;
             // Flags win; without them a --config's [mind] decides (its views are not available on a run
             // folder, so its reasoner is shown text).
@@ -222,7 +297,76 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou, renders } => {
+        Command::Map { recording, map, config, rerun, out, quiet } => {
+            let continued = dgsg::map::is_map(&map);
+            let config = match (&config, continued) {
+                (Some(path), _) => load_config(Some(path))?,
+                (None, true) => dgsg::map::map_config(&map)?,
+                (None, false) => Config::default(),
+            };
+            let source = resolve_recording(recording)?;
+            let mut engine = engine_for(&config, &source)?;
+            if continued {
+                let loaded = dgsg::map::load(&mut engine.world, &map)?;
+                eprintln!("continuing the map in {} ({} Gaussians, {} instances)", map.display(), loaded.counts.gaussians, loaded.counts.instances);
+            }
+            let options = RunOptions {
+                source: source.clone(),
+                rerun,
+                out: out.clone(),
+                progress: !quiet,
+                stop: Some(stop_on_interrupt()),
+                map: Some(map.clone()),
+                only_mode: Some(dgsg::components::SessionMode::Mapping),
+                ..Default::default()
+            };
+            finish_replay(&mut engine, &options, out.as_deref(), Some(&map))
+        }
+        Command::Update { map, recording, session, config, rerun, out, quiet } => {
+            if !dgsg::map::is_map(&map) {
+                anyhow::bail!("{}: not a map folder (no {}); make one with `dgsg map`", map.display(), dgsg::map::MANIFEST_FILE);
+            }
+            let config = match &config {
+                Some(path) => load_config(Some(path))?,
+                None => dgsg::map::map_config(&map)?,
+            };
+            let source = resolve_recording(recording)?;
+            let mut engine = engine_for(&config, &source)?;
+            let loaded = dgsg::map::load(&mut engine.world, &map)?;
+            for name in &session {
+                if loaded.history.sessions.iter().any(|s| &s.name == name && s.source == source.display().to_string()) {
+                    tracing::warn!("the map has already seen session {name} of {}; applying it again", source.display());
+                }
+            }
+            let options = RunOptions {
+                source: source.clone(),
+                rerun,
+                out: out.clone(),
+                progress: !quiet,
+                stop: Some(stop_on_interrupt()),
+                map: Some(map.clone()),
+                only_mode: Some(dgsg::components::SessionMode::Revisit),
+                only_sessions: session,
+                ..Default::default()
+            };
+            finish_replay(&mut engine, &options, out.as_deref(), Some(&map))
+        }
+        Command::Render { map, pose, frame, session, intrinsics, out } => {
+            dgsg::map::commands::render(&map, pose.as_deref(), frame, session, intrinsics.as_deref(), &out)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+        Command::Export { map, ply } => {
+            let n = dgsg::map::commands::export(&map, &ply)?;
+            println!("wrote {} ({n} Gaussians)", ply.display());
+            Ok(())
+        }
+        Command::Import { ply, map } => {
+            let report = dgsg::map::commands::import(&ply, &map)?;
+            println!("wrote the map {} ({} Gaussians, {} bytes)", map.display(), report.counts.gaussians, report.bytes());
+            Ok(())
+        }
+        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou, renders, map } => {
             if renders && out.is_none() {
                 anyhow::bail!("--renders writes into the output folder: give --out DIR too");
             }
@@ -231,24 +375,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 config.association.lambda_iou = 0.0;
             }
             // A scenario file replays its generated sequence, rendered once per file content.
-            let source = if source.extension().is_some_and(|e| e == "toml") {
-                dgsg::scenario::ensure_generated(&source)?
-            } else {
-                source
-            };
-            let mut engine = Engine::new(config.clone());
-            let backend = config.perception.backend;
-            let oracle = matches!(backend, PerceptionKind::Auto | PerceptionKind::Oracle)
-                && dgsg::oracle::install_oracle(&mut engine, &source)?;
-            if backend == PerceptionKind::Oracle && !oracle {
-                anyhow::bail!(
-                    "perception.backend = \"oracle\" needs a dgsg sequence with ground-truth instance images; {} has none",
-                    source.display()
-                );
-            }
-            dgsg::vlm::install_captioner(&mut engine)
-                .context("setting up the VLM captioner (see [vlm] in the config)")?;
-            dgsg::onnx::install_localizer(&mut engine)?;
+            let source = resolve_recording(source)?;
+            let mut engine = engine_for(&config, &source)?;
             let options = RunOptions {
                 source: source.clone(),
                 rerun,
@@ -256,23 +384,61 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 progress: !quiet,
                 renders,
                 stop: Some(stop_on_interrupt()),
+                map: map.clone(),
+                ..Default::default()
             };
-            let report = match replay(&mut engine, &options) {
-                Ok(report) => report,
-                Err(e) => {
-                    if let Some(incomplete) = e.downcast_ref::<IncompleteRun>() {
-                        print_report(&incomplete.report, out.as_deref());
-                        if let Some(out) = &out {
-                            println!("the outputs in {} hold what was computed, marked incomplete", out.display());
-                        }
-                    }
-                    return Err(e).with_context(|| format!("replaying {}", source.display()));
-                }
-            };
-            print_report(&report, out.as_deref());
-            Ok(())
+            finish_replay(&mut engine, &options, out.as_deref(), map.as_deref())
         }
     }
+}
+
+/// A scenario file replays its generated sequence, rendered once per file content.
+fn resolve_recording(source: PathBuf) -> anyhow::Result<PathBuf> {
+    if source.extension().is_some_and(|e| e == "toml") { dgsg::scenario::ensure_generated(&source) } else { Ok(source) }
+}
+
+/// The engine with the configured perception (the scenario oracle where the recording has one), captioner
+/// and coarse localizer.
+fn engine_for(config: &Config, source: &std::path::Path) -> anyhow::Result<Engine> {
+    let mut engine = Engine::new(config.clone());
+    let backend = config.perception.backend;
+    let oracle = matches!(backend, PerceptionKind::Auto | PerceptionKind::Oracle)
+        && dgsg::oracle::install_oracle(&mut engine, source)?;
+    if backend == PerceptionKind::Oracle && !oracle {
+        anyhow::bail!(
+            "perception.backend = \"oracle\" needs a dgsg sequence with ground-truth instance images; {} has none",
+            source.display()
+        );
+    }
+    dgsg::vlm::install_captioner(&mut engine).context("setting up the VLM captioner (see [vlm] in the config)")?;
+    dgsg::onnx::install_localizer(&mut engine)?;
+    Ok(engine)
+}
+
+/// Replays, then prints the timings and metrics (also of a run that stopped early).
+fn finish_replay(
+    engine: &mut Engine,
+    options: &RunOptions,
+    out: Option<&std::path::Path>,
+    map: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    let report = match replay(engine, options) {
+        Ok(report) => report,
+        Err(e) => {
+            if let Some(incomplete) = e.downcast_ref::<IncompleteRun>() {
+                print_report(&incomplete.report, out);
+                if let Some(out) = out {
+                    println!("the outputs in {} hold what was computed, marked incomplete", out.display());
+                }
+            }
+            return Err(e).with_context(|| format!("replaying {}", options.source.display()));
+        }
+    };
+    print_report(&report, out);
+    if let Some(map) = map {
+        println!("saved the map in {}", map.display());
+    }
+    Ok(())
 }
 
 /// `dgsg query`: each answer as a line (node, category, caption, box, score and the reason), or JSON.

@@ -17,9 +17,6 @@ use crate::engine::Engine;
 use crate::run::RunReport;
 use crate::sequence::{GtRole, SceneGroundTruth};
 
-/// Bytes per Gaussian in the standard 3DGS PLY layout plus an instance id: 17 f32 properties and a u32.
-pub const PLY_BYTES_PER_GAUSSIAN: usize = 17 * 4 + 4;
-
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Metrics(pub BTreeMap<String, Value>);
 
@@ -370,7 +367,6 @@ pub fn collect_run(engine: &mut Engine, report: &RunReport) -> Metrics {
     let blocks = world.query::<&VoxelBlock>().iter(world).count();
     m.set("map.gaussians", gaussians);
     m.set("map.voxel_blocks", blocks);
-    m.set("map.bytes", gaussians * PLY_BYTES_PER_GAUSSIAN);
 
     if let Some(reloc) = world.get_resource::<dgsg_components::reloc::Relocalization>() {
         m.extend(relocalization(&reloc.records));

@@ -58,6 +58,12 @@ pub struct RunOptions {
     pub renders: bool,
     /// Set (by a Ctrl-C handler, say) to stop after the current frame and write what was computed.
     pub stop: Option<Arc<AtomicBool>>,
+    /// Save the map into this map folder when the replay ends (`crate::map`).
+    pub map: Option<PathBuf>,
+    /// Replay only the sessions of this mode (`dgsg map`: mapping, `dgsg update`: revisits).
+    pub only_mode: Option<SessionMode>,
+    /// Replay only the sessions of these names (empty: all that `only_mode` lets through).
+    pub only_sessions: Vec<String>,
 }
 
 impl RunOptions {
@@ -142,7 +148,32 @@ impl Stop {
 /// incomplete in run.json, and the call returns an [`IncompleteRun`] error.
 pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunReport> {
     let config = engine.config().clone();
-    let sessions = sources::open(&options.source, &config.source)?;
+    let mut sessions = sources::open(&options.source, &config.source)?;
+    if let Some(mode) = options.only_mode {
+        sessions.retain(|s| s.mode == mode);
+    }
+    for name in &options.only_sessions {
+        if !sessions.iter().any(|s| &s.name == name) {
+            anyhow::bail!(
+                "{} has no {}session `{name}`",
+                options.source.display(),
+                options.only_mode.map_or(String::new(), |m| format!("{} ", m.name()))
+            );
+        }
+    }
+    if !options.only_sessions.is_empty() {
+        sessions.retain(|s| options.only_sessions.contains(&s.name));
+    }
+    if sessions.is_empty() {
+        anyhow::bail!(
+            "{}: no {}session to replay",
+            options.source.display(),
+            options.only_mode.map_or(String::new(), |m| format!("{} ", m.name()))
+        );
+    }
+    if let Some(map) = &options.map {
+        crate::map::check_map_target(map)?;
+    }
     if options.renders && options.out.is_none() {
         anyhow::bail!("--renders writes into the output folder: give --out DIR too");
     }
@@ -189,6 +220,15 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     let mut dynamic = crate::dynamic::DynamicScores::default();
     let mut revisit_metrics = crate::metrics::Metrics::default();
     let mut grounding_metrics = crate::metrics::Metrics::default();
+    // A map loaded from a map folder: its last session's node → object match is the baseline of the first
+    // revisit here, as the match taken at that session's end is in a replay of the whole recording.
+    engine.world.init_resource::<crate::map::MapHistory>();
+    if let Some(scene) = scene.as_ref()
+        && let Some(last) = engine.world.resource::<crate::map::MapHistory>().sessions.last().map(|s| s.name.clone())
+        && let Some(cloud) = crate::metrics::load_cloud_logged(Some(scene), &last, &options.source)
+    {
+        matches.push(crate::dynamic::session_match(&mut engine.world, &cloud, &last));
+    }
     let mut stop = None;
     let never = AtomicBool::new(false);
     let stop_flag = options.stop.as_deref().unwrap_or(&never);
@@ -208,6 +248,14 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         let _ = reader.handle.join();
         let after = engine.world.resource::<FeedStatus>().clone();
         let ended = matches!(result, Ok(FeedEnd::Ended));
+        engine.world.resource_mut::<crate::map::MapHistory>().sessions.push(crate::map::SessionRecord {
+            name: session.name.clone(),
+            mode: session.mode,
+            source: options.source.display().to_string(),
+            frames: after.frames - before.frames,
+            complete: ended,
+            origin: None,
+        });
         reports.push(SessionReport {
             name: session.name.clone(),
             mode: session.mode,
@@ -322,6 +370,21 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         let update = per_frame("detect_change") + at_end("refine") + at_end("graph");
         metrics.set("dynamic.update_s", update);
         metrics.set("dynamic.update_s_per_change", update / dynamic.total() as f64);
+    }
+    // The map: saved into its folder, or measured as the folder it would be.
+    if let Some(map) = options.map.as_ref().filter(|_| !matches!(stop, Some(Stop::Failed(_)))) {
+        let saved = crate::map::save(&mut engine.world, map)?;
+        tracing::info!("saved the map as {} in {} ({:.2} s)", saved.generation, map.display(), saved.seconds);
+        metrics.set("map.bytes", crate::map::folder_bytes(map)?);
+        for (part, bytes) in &saved.bytes_by_part {
+            metrics.set(&format!("map.part_bytes.{part}"), *bytes);
+        }
+        metrics.set("map.save_s", saved.seconds);
+    } else if let Ok((bytes, parts)) = crate::map::snapshot_bytes(&mut engine.world) {
+        metrics.set("map.bytes", bytes);
+        for (part, bytes) in &parts {
+            metrics.set(&format!("map.part_bytes.{part}"), *bytes);
+        }
     }
     report.metrics = metrics;
     // An interrupt is a deliberate stop: its recording replaces an earlier one, as a finished run's does.

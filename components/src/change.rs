@@ -7,7 +7,7 @@ use bevy_ecs::resource::Resource;
 use std::collections::VecDeque;
 
 /// The joint consistency of one instance in one frame: S_change = λ10·S_geo + λ11·S_app + λ12·S_sem.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ConsistencyScores {
     /// Share of the instance's visible, valid-depth pixels whose rendered depth is within τd of the observed.
     pub geo: f32,
@@ -22,7 +22,7 @@ pub struct ConsistencyScores {
 }
 
 /// One frame's check of one instance.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ConsistencyCheck {
     pub session: u32,
     pub frame: usize,
@@ -51,7 +51,7 @@ impl ChangeEvidence {
 }
 
 /// What a change did to the map.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ChangeKind {
     Removed,
@@ -60,7 +60,7 @@ pub enum ChangeKind {
 }
 
 /// One change applied to the map.
-#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ChangeRecord {
     pub session: u32,
     pub frame: usize,

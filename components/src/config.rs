@@ -524,6 +524,9 @@ pub struct SourceConfig {
     pub stride: u32,
     /// Stop after this many frames (0: all).
     pub max_frames: u32,
+    /// Pass over this many frames at the start of each session (with `max_frames`, a recording can be
+    /// mapped in parts: `dgsg map` on the first part, then again with `first_frame` on the rest).
+    pub first_frame: u32,
     /// Override the intrinsics of a source (Replica and TUM recordings carry none).
     pub intrinsics: Option<Intrinsics>,
     /// Override the depth scale (stored units per metre).
@@ -539,6 +542,7 @@ impl Default for SourceConfig {
             read_ahead: 8,
             stride: 1,
             max_frames: 0,
+            first_frame: 0,
             intrinsics: None,
             depth_scale: None,
             tum_max_dt: 0.08,

@@ -47,7 +47,7 @@ pub struct ArchivedView {
 
 /// A view of the run: the session it belongs to (its ordinal among the feeds replayed so far) and its frame
 /// index in that session's recording. Frame indices restart with every session, so the pair is the key.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord, serde::Serialize, serde::Deserialize)]
 pub struct ViewKey {
     pub session: u32,
     pub frame: usize,

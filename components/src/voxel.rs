@@ -72,19 +72,40 @@ pub struct VoxelIndex {
     pub blocks: HashMap<IVec3, Entity>,
     /// The blocks each instance id has voted in, so that merging, removing or measuring an instance visits
     /// those blocks and not every voxel of the map. A superset: an instance evicted from every voxel of a
-    /// block keeps the block listed (it costs one block's scan). Ordered, so walks are deterministic.
-    blocks_of_instance: HashMap<u32, BTreeSet<Entity>>,
+    /// block keeps the block listed (it costs one block's scan). Kept by coordinate (z, y, x), so walks are
+    /// deterministic whatever entities the blocks got: a map loaded from disk walks them as the map in
+    /// memory did.
+    blocks_of_instance: HashMap<u32, BTreeSet<[i32; 3]>>,
+}
+
+fn ordered(block: IVec3) -> [i32; 3] {
+    [block.z, block.y, block.x]
 }
 
 impl VoxelIndex {
-    /// Notes that `instance` voted in `block`.
-    pub fn note_vote(&mut self, instance: u32, block: Entity) {
-        self.blocks_of_instance.entry(instance).or_default().insert(block);
+    /// Notes that `instance` voted in the block at `block`.
+    pub fn note_vote(&mut self, instance: u32, block: IVec3) {
+        self.blocks_of_instance.entry(instance).or_default().insert(ordered(block));
     }
 
-    /// The blocks `instance` has voted in, in entity order.
+    /// The blocks `instance` has voted in, in coordinate order (z, then y, then x).
     pub fn blocks_of(&self, instance: u32) -> Vec<Entity> {
-        self.blocks_of_instance.get(&instance).map(|b| b.iter().copied().collect()).unwrap_or_default()
+        self.blocks_of_instance
+            .get(&instance)
+            .map(|b| b.iter().filter_map(|&[z, y, x]| self.blocks.get(&IVec3::new(x, y, z)).copied()).collect())
+            .unwrap_or_default()
+    }
+
+    /// Every instance with the coordinates of the blocks it has voted in, in id order (what a saved map
+    /// keeps).
+    pub fn blocks_by_instance(&self) -> Vec<(u32, Vec<IVec3>)> {
+        let mut out: Vec<(u32, Vec<IVec3>)> = self
+            .blocks_of_instance
+            .iter()
+            .map(|(&id, b)| (id, b.iter().map(|&[z, y, x]| IVec3::new(x, y, z)).collect()))
+            .collect();
+        out.sort_by_key(|(id, _)| *id);
+        out
     }
 
     /// `gone`'s votes moved to `keep`: its blocks are `keep`'s now.

@@ -115,19 +115,26 @@ pub struct Reader {
     pub handle: JoinHandle<()>,
 }
 
-/// Reads `source` on a worker thread, `read_ahead` frames ahead of the loop, keeping every `stride`-th
-/// frame and stopping after `max_frames` kept frames (0: all). The thread ends when the source ends, fails
+/// Reads `source` on a worker thread, `read_ahead` frames ahead of the loop, passing over the first
+/// `first_frame` entries, keeping every `stride`-th frame after them and stopping after `max_frames` kept
+/// frames (0: all). The thread ends when the source ends, fails
 /// or the receiving side is dropped.
 pub fn spawn_reader(mut source: Box<dyn FrameSource>, config: &SourceConfig) -> Reader {
     let (sender, receiver) = crossbeam_channel::bounded(config.read_ahead.max(1) as usize);
     let stride = config.stride.max(1) as usize;
     let max_frames = config.max_frames as usize;
+    let first_frame = config.first_frame as usize;
     let handle = std::thread::Builder::new()
         .name("dgsg-reader".into())
         .spawn(move || {
             let mut position = 0usize;
             let mut kept = 0usize;
+            let mut passed = 0usize;
             while let Some(item) = source.next_item() {
+                if passed < first_frame && item.is_ok() {
+                    passed += 1;
+                    continue;
+                }
                 let keep = position.is_multiple_of(stride);
                 position += 1;
                 let message = match item {

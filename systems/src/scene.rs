@@ -20,6 +20,11 @@ pub type GaussianItem<'a> = (Entity, &'a Gaussian, Option<&'a OfInstance>);
 /// Mirrors what changed since its last run: despawned Gaussians leave (swap-remove), new and changed ones
 /// are written, re-labelled ones change instance. Unchanged Gaussians are not visited beyond bevy's
 /// change-tick test.
+///
+/// New rows and instance changes are applied in the order of the Gaussians' parameters, not in the order
+/// the query visits them: that order follows the ECS tables' history (moves between archetypes swap-remove),
+/// which differs between a world that mapped and the same map loaded from disk. With a canonical order, the
+/// rows and each instance's row list come out the same in both, and so does everything computed over them.
 pub fn extract_splat_scene(
     mut scene: ResMut<SplatScene>,
     mut despawned: RemovedComponents<Gaussian>,
@@ -35,12 +40,47 @@ pub fn extract_splat_scene(
     for entity in gone {
         scene.remove(entity);
     }
+    let mut ordered: Vec<(Entity, GaussianRow, Option<Entity>)> = Vec::new();
     for entity in unlabelled {
-        scene.set_instance(entity, None);
+        if scene.row(entity).is_some_and(|r| scene.instance(r).is_some()) {
+            let row = scene.row(entity).expect("checked");
+            ordered.push((entity, scene.gaussian(row), None));
+        }
     }
+    // An entity both re-labelled and changed is written once, as the query sees it now.
+    let mut seen: bevy_ecs::entity::EntityHashMap<usize> = ordered.iter().enumerate().map(|(i, o)| (o.0, i)).collect();
     for (entity, gaussian, of) in &changed {
-        scene.upsert(entity, gaussian.row(), of.map(|o| o.0));
+        let instance = of.map(|o| o.0);
+        let entry = (entity, gaussian.row(), instance);
+        if let Some(&i) = seen.get(&entity) {
+            ordered[i] = entry;
+            continue;
+        }
+        match scene.row(entity) {
+            // A value change in place: order does not matter.
+            Some(row) if scene.instance(row) == instance => {
+                scene.upsert(entity, gaussian.row(), instance);
+            }
+            _ => {
+                seen.insert(entity, ordered.len());
+                ordered.push(entry);
+            }
+        }
     }
+    ordered.sort_by(|a, b| row_order_key(&a.1).cmp(&row_order_key(&b.1)));
+    for (entity, row, instance) in ordered {
+        scene.upsert(entity, row, instance);
+    }
+}
+
+/// The parameters' bits, mean first: two Gaussians with the same key are the same Gaussian.
+fn row_order_key(row: &GaussianRow) -> [u32; 14] {
+    let mut key = [0u32; 14];
+    let values = row.mean.iter().chain(&row.log_scale).chain(&row.rotation).chain(&row.sh0).chain([&row.opacity_logit]);
+    for (k, v) in key.iter_mut().zip(values) {
+        *k = v.to_bits();
+    }
+    key
 }
 
 /// Brings the renderer's copy of the scene up to date.

@@ -77,8 +77,10 @@ pub fn apply_removals(
         }
         let gaussians: EntityHashSet = rows.iter().map(|&r| scene.entity(r)).collect();
         clear_voxels(&mut blocks, &mut voxel_index, id, &gaussians);
-        for &g in &gaussians {
-            commands.entity(g).despawn();
+        // In row order, not the set's hash order: despawns swap-remove rows, and the order they come in
+        // decides the rows' layout (which must not depend on the entities' ids).
+        for &r in rows {
+            commands.entity(scene.entity(r)).despawn();
         }
         commands.entity(entity).despawn();
         index.entities.remove(&id);

@@ -54,6 +54,53 @@ pub struct GraphState {
     observed_colors: HashMap<(u32, ViewKey), Option<[f32; 3]>>,
 }
 
+/// A node's cached description as a saved map keeps it: the configured captioner (a VLM, say) is not asked
+/// again after a load for a node whose best view did not change.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SavedDescription {
+    pub id: u32,
+    pub best_frame: Option<ViewKey>,
+    pub by_configured: bool,
+    pub description: Description,
+}
+
+impl GraphState {
+    /// The cached descriptions, in id order.
+    pub fn saved_descriptions(&self) -> Vec<SavedDescription> {
+        let mut out: Vec<SavedDescription> = self
+            .descriptions
+            .iter()
+            .map(|(&id, c)| SavedDescription {
+                id,
+                best_frame: c.best_frame,
+                by_configured: c.by_configured,
+                description: c.description.clone(),
+            })
+            .collect();
+        out.sort_by_key(|d| d.id);
+        out
+    }
+
+    /// The state of a loaded map: its build count and cached descriptions (observed colours are recomputed).
+    pub fn restored(builds: u32, descriptions: Vec<SavedDescription>) -> Self {
+        Self {
+            builds,
+            descriptions: descriptions
+                .into_iter()
+                .map(|d| {
+                    let cached = CachedDescription {
+                        best_frame: d.best_frame,
+                        by_configured: d.by_configured,
+                        description: d.description,
+                    };
+                    (d.id, cached)
+                })
+                .collect(),
+            observed_colors: HashMap::new(),
+        }
+    }
+}
+
 /// Run condition of the graph build: every `graph.every_frames` ingested frames, and at a session's end.
 pub fn graph_build_due(config: Res<Config>, current: Res<CurrentFrame>, status: Res<FeedStatus>) -> bool {
     if status.ended {

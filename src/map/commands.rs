@@ -1,0 +1,179 @@
+//! `dgsg render`, `dgsg export` and `dgsg import` on map folders.
+
+use anyhow::{Context, bail};
+use dgsg_components::Intrinsics;
+use dgsg_components::backend::SplatRenderer;
+use dgsg_components::gaussian::Gaussian;
+use dgsg_components::keyframe::{Keyframe, ViewArchive};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{SplatCamera, Subset};
+use glam::Affine3A;
+use std::path::Path;
+
+use super::{MapHistory, SaveReport, SessionRecord};
+
+/// A camera pose file: 16 numbers (a row-major 4×4 camera-to-world) or 7 (`tx ty tz qx qy qz qw`, TUM's
+/// order), whitespace- or comma-separated; `#` starts a comment.
+pub fn read_pose(path: &Path) -> anyhow::Result<Affine3A> {
+    let text = dgsg_components::textfile::read_text_file(path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let mut numbers = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("");
+        for word in line.split(|c: char| c.is_whitespace() || c == ',').filter(|w| !w.is_empty()) {
+            let v: f64 = word
+                .parse()
+                .map_err(|_| anyhow::anyhow!("{}:{}: `{word}` is not a number", path.display(), i + 1))?;
+            numbers.push(v);
+        }
+    }
+    match numbers.len() {
+        16 => crate::sources::read::pose_from_row_major(&numbers).map_err(|e| anyhow::anyhow!("{}: {e}", path.display())),
+        7 => {
+            let q = glam::DQuat::from_xyzw(numbers[3], numbers[4], numbers[5], numbers[6]);
+            if (q.length() - 1.0).abs() >= 1e-3 {
+                bail!("{}: the quaternion (qx qy qz qw) has length {:.4}, expected 1", path.display(), q.length());
+            }
+            Ok(Affine3A::from_rotation_translation(
+                q.normalize().as_quat(),
+                glam::Vec3::new(numbers[0] as f32, numbers[1] as f32, numbers[2] as f32),
+            ))
+        }
+        n => bail!(
+            "{}: {n} numbers, expected 16 (a row-major 4×4 camera-to-world pose) or 7 (tx ty tz qx qy qz qw)",
+            path.display()
+        ),
+    }
+}
+
+fn parse_intrinsics(text: &str) -> anyhow::Result<Intrinsics> {
+    let v: Vec<f64> = text
+        .split(',')
+        .map(|w| w.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--intrinsics {text}: expected W,H,FX,FY,CX,CY (numbers)"))?;
+    let [w, h, fx, fy, cx, cy] = v[..] else {
+        bail!("--intrinsics {text}: expected six numbers W,H,FX,FY,CX,CY, found {}", v.len());
+    };
+    let intrinsics =
+        Intrinsics { width: w as u32, height: h as u32, fx: fx as f32, fy: fy as f32, cx: cx as f32, cy: cy as f32 };
+    if !intrinsics.is_valid() || w.fract() != 0.0 || h.fract() != 0.0 || w > 16384.0 || h > 16384.0 {
+        bail!("--intrinsics {text}: not a usable camera (whole sizes up to 16384, positive focal lengths)");
+    }
+    Ok(intrinsics)
+}
+
+/// Renders the map in `dir` and writes the colour as a PNG.
+pub fn render(
+    dir: &Path,
+    pose: Option<&Path>,
+    frame: Option<usize>,
+    session: Option<u32>,
+    intrinsics: Option<&str>,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let config = super::map_config(dir)?;
+    let mut engine = crate::engine::Engine::bare(config);
+    super::load(&mut engine.world, dir)?;
+    let world = &mut engine.world;
+    let views: Vec<(u32, usize, Affine3A, Intrinsics)> = {
+        let mut v: Vec<_> = world
+            .resource::<ViewArchive>()
+            .0
+            .iter()
+            .map(|(k, a)| (k.session, k.frame, a.world_from_camera, a.intrinsics))
+            .collect();
+        // Keyframes carry no session: they are found by frame index only when no archived view has it.
+        let mut keyframes = world.query::<&Keyframe>();
+        v.extend(keyframes.iter(world).map(|k| (u32::MAX, k.frame_index, k.world_from_camera, k.intrinsics)));
+        v
+    };
+    let (pose, default_intrinsics) = match (pose, frame) {
+        (Some(_), Some(_)) => bail!("give --pose or --frame, not both"),
+        (None, None) => bail!("give the camera: --pose FILE or --frame N"),
+        (Some(file), None) => (read_pose(file)?, views.first().map(|v| v.3)),
+        (None, Some(n)) => {
+            let found = views
+                .iter()
+                .filter(|v| v.1 == n && session.is_none_or(|s| v.0 == s))
+                .max_by_key(|v| if v.0 == u32::MAX { 0 } else { v.0 as u64 + 1 })
+                .ok_or_else(|| {
+                    anyhow::anyhow!(
+                        "{}: no archived view or keyframe of frame {n}{}",
+                        dir.display(),
+                        session.map_or(String::new(), |s| format!(" in session {s}"))
+                    )
+                })?;
+            (found.2, Some(found.3))
+        }
+    };
+    let intrinsics = match intrinsics {
+        Some(text) => parse_intrinsics(text)?,
+        None => default_intrinsics.ok_or_else(|| {
+            anyhow::anyhow!("{}: the map has no views to take a camera from; give --intrinsics W,H,FX,FY,CX,CY", dir.display())
+        })?,
+    };
+    let options = world.resource::<dgsg_components::Config>().raster.options();
+    let camera = SplatCamera { intrinsics, world_from_camera: pose };
+    let rendered = world
+        .resource::<SplatRenderer>()
+        .0
+        .render(world.resource::<SplatScene>(), Subset::All, &camera, &options)
+        .map_err(|e| anyhow::anyhow!("rendering {}: {e}", dir.display()))?;
+    let bytes: Vec<u8> = rendered
+        .images
+        .color
+        .iter()
+        .flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+        .collect();
+    let mut png = Vec::new();
+    let encoder = image::codecs::png::PngEncoder::new(&mut png);
+    image::ImageEncoder::write_image(encoder, &bytes, intrinsics.width, intrinsics.height, image::ExtendedColorType::Rgb8)
+        .context("encoding the render")?;
+    crate::atomic::write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
+}
+
+/// Copies the map's Gaussians (checked against the generation's contents list) to `ply`.
+pub fn export(dir: &Path, ply: &Path) -> anyhow::Result<usize> {
+    let gen_dir = super::current_generation(dir)?;
+    super::verify_generation(&gen_dir)?;
+    let path = gen_dir.join(super::ply::PLY_NAME);
+    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    let n = super::ply::read(&path, &bytes)?.rows.len();
+    crate::atomic::write_atomic(ply, &bytes).with_context(|| format!("writing {}", ply.display()))?;
+    Ok(n)
+}
+
+/// A new map from a 3DGS PLY: its Gaussians, uninstanced (instance ids in the file are kept only as the
+/// PLY's; no instance exists to own them), with the default configuration.
+pub fn import(ply: &Path, dir: &Path) -> anyhow::Result<SaveReport> {
+    if super::is_map(dir) {
+        bail!("--map {}: already a map; import into a new folder (nothing was written)", dir.display());
+    }
+    super::check_map_target(dir)?;
+    let gaussians = super::ply::read_file(ply)?;
+    if gaussians.dropped_sh_rest > 0 {
+        tracing::warn!(
+            "{}: {} higher-band SH properties (f_rest_*) dropped: dgsg renders the degree-0 colour",
+            ply.display(),
+            gaussians.dropped_sh_rest
+        );
+    }
+    let mut engine = crate::engine::Engine::new(dgsg_components::Config::default());
+    let world = &mut engine.world;
+    for row in &gaussians.rows {
+        world.spawn(Gaussian::from_row(row));
+    }
+    world.insert_resource(MapHistory {
+        sessions: vec![SessionRecord {
+            name: "import".into(),
+            mode: dgsg_components::SessionMode::Mapping,
+            source: ply.display().to_string(),
+            frames: 0,
+            complete: true,
+            origin: Some("import".into()),
+        }],
+    });
+    crate::systems::scene::resync_splat_scene(world);
+    super::save(world, dir)
+}

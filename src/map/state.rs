@@ -1,0 +1,1115 @@
+//! The world as a map generation's files, and back: [`snapshot`] reads every entity and resource that a
+//! later session depends on into named file contents; [`restore`] spawns them into a fresh engine's world.
+//!
+//! What is kept is what makes a loaded map continue exactly as the map in memory would: the Gaussians in
+//! the scene's row order with their instance, the session that spawned them, the voxel that seeded them and
+//! their Adam moments; every instance with its fused feature, votes, detections, observations (masks
+//! included) and change evidence; the voxel grid with its voxel→Gaussian table and each instance's blocks;
+//! the keyframes with their images (lossless) and the keyframe policy's memory; the view archive; the
+//! graph's nodes and cached descriptions; the change log and what removals remember; the feed's counters.
+//! What a frame or a session makes and drops (the current frame, per-frame voxels, a revisit's held-out
+//! views) is not kept. Entities are saved in their query order and spawned back in it, so that the loaded
+//! world walks them in the same order.
+
+use anyhow::{Context, bail};
+use bevy_ecs::entity::Entity;
+use bevy_ecs::world::World;
+use dgsg_components::change::{ChangeEvidence, ChangeLog, ConsistencyCheck, ConsistencyScores};
+use dgsg_components::frame::FeedStatus;
+use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn};
+use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation, Relation, Role};
+use dgsg_components::instance::{
+    Born, DetectionCount, FusedFeature, InstanceId, InstanceIndex, MaskCrop, Observations, ViewObservation, VoxelCount,
+};
+use dgsg_components::keyframe::{ArchivedView, Keyframe, KeyframeImages, KeyframeState, ViewArchive, ViewKey};
+use dgsg_components::scene::{GaussianRow, SplatScene};
+use dgsg_components::splat::{GaussianMoments, GaussianParams};
+use dgsg_components::voxel::{BLOCK_VOXELS, BlockCoord, CANDIDATE_SLOTS, Voxel, VoxelBlock, VoxelIndex};
+use dgsg_components::{Config, Intrinsics};
+use dgsg_systems::change::identity::{RemovedInstance, RemovedInstances, SettledAdditions};
+use dgsg_systems::graph::{GraphState, SavedDescription};
+use glam::{Affine3A, IVec3, Vec3};
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+
+use super::bin::{ByteReader, ByteWriter, decode_part, encode_part};
+use super::images::{self, DepthEncoding};
+use super::{MapHistory, ply};
+use crate::graph::GraphDocument;
+
+pub const GAUSSIAN_STATE_FILE: &str = "gaussian_state.bin";
+pub const VOXELS_FILE: &str = "voxels.bin";
+pub const INSTANCES_FILE: &str = crate::grounding::INSTANCES_FILE;
+pub const OBSERVATIONS_FILE: &str = "observations.bin";
+pub const KEYFRAMES_FILE: &str = "keyframes.json";
+pub const KEYFRAMES_DIR: &str = "keyframes";
+pub const VIEWS_FILE: &str = "views.json";
+pub const VIEWS_DIR: &str = "views";
+pub const GRAPH_FILE: &str = crate::graph::GRAPH_FILE;
+pub const CHANGES_FILE: &str = "changes.json";
+pub const REMOVED_FILE: &str = "removed.bin";
+pub const STATE_FILE: &str = "state.json";
+pub const CONFIG_FILE: &str = "config.toml";
+
+const GAUSSIAN_STATE_MAGIC: &[u8; 8] = b"DGSGGSTA";
+const VOXELS_MAGIC: &[u8; 8] = b"DGSGVOXL";
+const OBSERVATIONS_MAGIC: &[u8; 8] = b"DGSGOBSV";
+const REMOVED_MAGIC: &[u8; 8] = b"DGSGRMVD";
+/// Version of every binary part; each reads versions up to its own.
+pub const PART_VERSION: u32 = 1;
+
+/// A generation's files: relative path → bytes, in a fixed order.
+pub type Files = BTreeMap<String, Vec<u8>>;
+
+fn pose_array(pose: &Affine3A) -> [f32; 12] {
+    pose.to_cols_array()
+}
+
+fn pose_from(a: [f32; 12]) -> Affine3A {
+    Affine3A::from_cols_array(&a)
+}
+
+fn json<T: Serialize>(value: &T) -> Vec<u8> {
+    let mut text = serde_json::to_string_pretty(value).expect("serializing map state");
+    text.push('\n');
+    text.into_bytes()
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Documents
+
+/// `instances.json` of a map: every instance (not only graph nodes), a superset of a run folder's file that
+/// the same reader takes (`crate::grounding::InstancesDocument`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapInstancesDocument {
+    pub format: String,
+    pub version: u32,
+    pub text_encoder: String,
+    pub instances: Vec<MapInstanceRecord>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapInstanceRecord {
+    pub id: u32,
+    pub detections: u32,
+    pub feature: Vec<f32>,
+    /// The fused feature's accumulated weight W.
+    pub weight: f32,
+    /// Voxels voting for it.
+    pub voxels: u32,
+    pub born: Option<BornRecord>,
+    /// Its graph node, when it has one: category, caption, role, box and best view.
+    pub node: Option<NodeState>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BornRecord {
+    pub session: u32,
+    pub frame: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NodeState {
+    pub category: String,
+    pub caption: String,
+    pub role: Role,
+    pub center: [f32; 3],
+    pub box_min: [f32; 3],
+    pub box_max: [f32; 3],
+    pub parent: Option<u32>,
+    pub relation: Option<Relation>,
+    pub best_view: Option<BestViewState>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BestViewState {
+    pub session: u32,
+    pub frame: usize,
+    /// Camera-to-world, glam's column order (x axis, y axis, z axis, translation).
+    pub world_from_camera: [f32; 12],
+    pub quality: f32,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeyframeRecord {
+    pub frame: usize,
+    pub world_from_camera: [f32; 12],
+    pub intrinsics: Intrinsics,
+    pub color: String,
+    pub depth: String,
+    pub depth_encoding: DepthEncoding,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct KeyframesDocument {
+    pub format: String,
+    pub keyframes: Vec<KeyframeRecord>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewRecord {
+    pub session: u32,
+    pub frame: usize,
+    pub world_from_camera: [f32; 12],
+    pub intrinsics: Intrinsics,
+    pub depth_stride: u32,
+    /// The colour JPEG (absent when the archive could not encode it).
+    pub color: Option<String>,
+    pub depth: String,
+    pub depth_encoding: DepthEncoding,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ViewsDocument {
+    pub format: String,
+    pub views: Vec<ViewRecord>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ChangesState {
+    pub format: String,
+    pub changes: Vec<dgsg_components::change::ChangeRecord>,
+    pub checks: Vec<(u32, ConsistencyCheck)>,
+    pub occluded: Vec<(u32, usize, u32)>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DescriptionRecord {
+    pub id: u32,
+    pub best_frame: Option<ViewKey>,
+    pub by_configured: bool,
+    pub caption: String,
+    pub category: String,
+    pub role: Role,
+    pub source: String,
+}
+
+/// `state.json`: the counters and small memories of the stages.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StateDocument {
+    pub format: String,
+    /// Frames ingested and skipped so far, and feeds (sessions) attached: a loaded map's next session
+    /// continues the numbering.
+    pub frames: usize,
+    pub skipped: usize,
+    pub feeds: u32,
+    pub next_instance_id: u32,
+    pub keyframe_last: Option<(usize, [f32; 12])>,
+    pub keyframe_updates: u32,
+    /// `None` for NaN (no update ran), which JSON cannot hold.
+    pub keyframe_last_loss: Option<f32>,
+    pub graph_builds: u32,
+    pub descriptions: Vec<DescriptionRecord>,
+    pub settled_added: Vec<u32>,
+    pub settled_moved: Vec<u32>,
+    pub voxel_size: f32,
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Snapshot
+
+/// Every file of a generation, from the world as it is.
+pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files> {
+    crate::systems::scene::resync_splat_scene(world);
+    let mut files = Files::new();
+    let id_of_instance: HashMap<Entity, u32> =
+        world.query::<(Entity, &InstanceId)>().iter(world).map(|(e, id)| (e, id.0)).collect();
+
+    // Blocks in query order (spawned back in it, a loaded world iterates them as this one does).
+    let blocks: Vec<(Entity, IVec3)> =
+        world.query::<(Entity, &BlockCoord)>().iter(world).map(|(e, c)| (e, c.0)).collect();
+    let ordinal_of_coord: HashMap<IVec3, usize> = blocks.iter().enumerate().map(|(i, (_, c))| (*c, i)).collect();
+    let block_ordinal: HashMap<Entity, usize> = blocks.iter().enumerate().map(|(i, (e, _))| (*e, i)).collect();
+
+    // Gaussians in the scene's row order.
+    let scene = world.resource::<SplatScene>();
+    let n = scene.len();
+    let row_of: HashMap<Entity, u32> = scene.entities().iter().enumerate().map(|(r, e)| (*e, r as u32)).collect();
+    let rows: Vec<GaussianRow> = (0..n as u32).map(|r| scene.gaussian(r)).collect();
+    let moments = scene.moments().clone();
+    let entities: Vec<Entity> = scene.entities().to_vec();
+    let instance_ids: Vec<u32> = scene
+        .instances_of_rows()
+        .iter()
+        .map(|i| i.and_then(|e| id_of_instance.get(&e).copied()).unwrap_or(0))
+        .collect();
+    files.insert(ply::PLY_NAME.into(), ply::write(&rows, &instance_ids));
+
+    let mut w = ByteWriter::default();
+    w.var(n as u64);
+    for entity in &entities {
+        let spawned = world.get::<SpawnedIn>(*entity).map_or(0, |s| s.0);
+        w.var(u64::from(spawned));
+        match world.get::<SeededBy>(*entity).and_then(|s| Some((block_ordinal.get(&s.block)?, s.voxel))) {
+            Some((&block, voxel)) => {
+                w.var(block as u64 + 1);
+                w.u16(voxel);
+            }
+            None => w.var(0),
+        }
+    }
+    write_moments(&mut w, &moments);
+    // Each instance's rows in the order the scene lists them (its history of joins and swap-removes):
+    // walks over an instance's Gaussians (its mean colour, its extent) then sum in the same order.
+    let mut listed: Vec<(u32, Vec<u32>)> = world
+        .resource::<SplatScene>()
+        .instances()
+        .filter_map(|(e, rows)| Some((*id_of_instance.get(&e)?, rows.to_vec())))
+        .collect();
+    listed.sort_by_key(|(id, _)| *id);
+    w.var(listed.len() as u64);
+    for (id, rows) in listed {
+        w.var(u64::from(id));
+        w.var(rows.len() as u64);
+        for r in rows {
+            w.var(u64::from(r));
+        }
+    }
+    // The rows in the world's query order: spawned back in it, the Gaussians' tables hold them as here.
+    let spawn_order: Vec<u32> = world
+        .query_filtered::<Entity, bevy_ecs::query::With<Gaussian>>()
+        .iter(world)
+        .filter_map(|e| row_of.get(&e).copied())
+        .collect();
+    w.var(spawn_order.len() as u64);
+    for r in spawn_order {
+        w.var(u64::from(r));
+    }
+    files.insert(GAUSSIAN_STATE_FILE.into(), encode_part(GAUSSIAN_STATE_MAGIC, PART_VERSION, &w.bytes));
+
+    // Voxel grid.
+    let voxel_size = world.resource::<Config>().voxel.size;
+    let mut w = ByteWriter::default();
+    w.f32(voxel_size);
+    w.var(blocks.len() as u64);
+    for (entity, coord) in &blocks {
+        for c in coord.to_array() {
+            w.var_i(i64::from(c));
+        }
+        let block = world.get::<VoxelBlock>(*entity).context("a voxel block without voxels")?;
+        let mut occupied = [0u64; BLOCK_VOXELS / 64];
+        for (i, v) in block.voxels.iter().enumerate() {
+            if *v != Voxel::default() {
+                occupied[i / 64] |= 1 << (i % 64);
+            }
+        }
+        for word in occupied {
+            w.u64(word);
+        }
+        for v in block.voxels.iter().filter(|v| **v != Voxel::default()) {
+            for slot in 0..CANDIDATE_SLOTS {
+                w.var(u64::from(v.candidate_ids[slot]));
+                w.var(u64::from(v.candidate_hits[slot]));
+            }
+            w.var(u64::from(v.total_hits));
+            w.var(u64::from(v.seen));
+            // 0: never seeded; 1: seeded a Gaussian the optimizer pruned (the voxel keeps the dead link so
+            // that it is not seeded again); r + 2: row r.
+            w.var(match v.gaussian {
+                None => 0,
+                Some(g) => row_of.get(&g).map_or(1, |&r| u64::from(r) + 2),
+            });
+        }
+    }
+    let by_instance = world.resource::<VoxelIndex>().blocks_by_instance();
+    w.var(by_instance.len() as u64);
+    for (id, list) in by_instance {
+        w.var(u64::from(id));
+        let ordinals: Vec<usize> = list.iter().filter_map(|c| ordinal_of_coord.get(c).copied()).collect();
+        w.var(ordinals.len() as u64);
+        for o in ordinals {
+            w.var(o as u64);
+        }
+    }
+    files.insert(VOXELS_FILE.into(), encode_part(VOXELS_MAGIC, PART_VERSION, &w.bytes));
+
+    // Instances, their nodes, observations and evidence.
+    let graph = GraphDocument::from_world(world);
+    let parents: HashMap<u32, (Option<u32>, Option<Relation>)> =
+        graph.nodes.iter().map(|n| (n.id, (n.parent, n.relation))).collect();
+    let mut nodes = world.query::<(&GraphNode, &NodeOf)>();
+    let node_of: HashMap<Entity, GraphNode> = nodes.iter(world).map(|(node, of)| (of.0, node.clone())).collect();
+    let mut instances = world.query::<(
+        Entity,
+        &InstanceId,
+        &FusedFeature,
+        Option<&VoxelCount>,
+        Option<&DetectionCount>,
+        Option<&Born>,
+        Option<&Observations>,
+        Option<&ChangeEvidence>,
+    )>();
+    // observations.bin lists the instances in query order (the order they are spawned back in), the
+    // document by id.
+    let rows_of_instances: Vec<_> = instances.iter(world).collect();
+    let mut instance_records = Vec::new();
+    let mut w = ByteWriter::default();
+    w.var(rows_of_instances.len() as u64);
+    for (entity, id, fused, voxels, detections, born, observations, evidence) in rows_of_instances {
+        instance_records.push(MapInstanceRecord {
+            id: id.0,
+            detections: detections.map_or(0, |d| d.0),
+            feature: fused.feature.clone(),
+            weight: fused.weight,
+            voxels: voxels.map_or(0, |v| v.0),
+            born: born.map(|b| BornRecord { session: b.session, frame: b.frame }),
+            node: node_of.get(&entity).map(|node| {
+                let (parent, relation) = parents.get(&id.0).copied().unwrap_or((None, None));
+                NodeState {
+                    category: node.category.clone(),
+                    caption: node.caption.clone(),
+                    role: node.role,
+                    center: node.center.to_array(),
+                    box_min: node.aabb_min.to_array(),
+                    box_max: node.aabb_max.to_array(),
+                    parent,
+                    relation,
+                    best_view: node.best_view.map(|b| BestViewState {
+                        session: b.view.session,
+                        frame: b.view.frame,
+                        world_from_camera: pose_array(&b.world_from_camera),
+                        quality: b.quality,
+                    }),
+                }
+            }),
+        });
+        w.var(u64::from(id.0));
+        write_observations(&mut w, observations.map_or(&[][..], |o| &o.0));
+        match evidence {
+            Some(e) => {
+                w.u8(1);
+                w.var(e.checks.len() as u64);
+                for c in &e.checks {
+                    write_check(&mut w, c);
+                }
+            }
+            None => w.u8(0),
+        }
+    }
+    files.insert(OBSERVATIONS_FILE.into(), encode_part(OBSERVATIONS_MAGIC, PART_VERSION, &w.bytes));
+    let text_encoder = world
+        .get_resource::<dgsg_components::backend::TextEncoderBackend>()
+        .map_or("none".to_string(), |e| e.0.name().to_string());
+    files.insert(
+        INSTANCES_FILE.into(),
+        json(&MapInstancesDocument {
+            format: crate::grounding::INSTANCES_FORMAT.into(),
+            version: crate::grounding::INSTANCES_VERSION,
+            text_encoder,
+            instances: {
+                instance_records.sort_by_key(|r| r.id);
+                instance_records
+            },
+        }),
+    );
+    files.insert(GRAPH_FILE.into(), json(&graph));
+
+    // Keyframes, in query order (the order the optimizer samples earlier keyframes from).
+    let mut keyframes = world.query::<(&Keyframe, &KeyframeImages)>();
+    let mut records = Vec::new();
+    for (i, (kf, images)) in keyframes.iter(world).enumerate() {
+        let color = format!("{KEYFRAMES_DIR}/kf-{i:05}.png");
+        let (depth_bytes, depth_encoding) = images::encode_depth(&images.depth);
+        let depth = format!("{KEYFRAMES_DIR}/kf-{i:05}.{}", depth_encoding.extension());
+        files.insert(color.clone(), images::encode_color_png(&images.color));
+        files.insert(depth.clone(), depth_bytes);
+        records.push(KeyframeRecord {
+            frame: kf.frame_index,
+            world_from_camera: pose_array(&kf.world_from_camera),
+            intrinsics: kf.intrinsics,
+            color,
+            depth,
+            depth_encoding,
+        });
+    }
+    files.insert(KEYFRAMES_FILE.into(), json(&KeyframesDocument { format: "dgsg-keyframes".into(), keyframes: records }));
+
+    // The view archive.
+    let mut records = Vec::new();
+    for (key, view) in &world.resource::<ViewArchive>().0 {
+        let stem = format!("{VIEWS_DIR}/s{}-f{:06}", key.session, key.frame);
+        let color = (!view.color_jpeg.is_empty()).then(|| format!("{stem}.jpg"));
+        if let Some(color) = &color {
+            files.insert(color.clone(), view.color_jpeg.clone());
+        }
+        let (depth_bytes, depth_encoding) = images::encode_depth(&view.depth);
+        let depth = format!("{stem}.{}", depth_encoding.extension());
+        files.insert(depth.clone(), depth_bytes);
+        records.push(ViewRecord {
+            session: key.session,
+            frame: key.frame,
+            world_from_camera: pose_array(&view.world_from_camera),
+            intrinsics: view.intrinsics,
+            depth_stride: view.depth_stride,
+            color,
+            depth,
+            depth_encoding,
+        });
+    }
+    files.insert(VIEWS_FILE.into(), json(&ViewsDocument { format: "dgsg-views".into(), views: records }));
+
+    // The change log and what removals remember.
+    let log = world.get_resource::<ChangeLog>();
+    files.insert(
+        CHANGES_FILE.into(),
+        json(&ChangesState {
+            format: "dgsg-changes".into(),
+            changes: log.map(|l| l.records.clone()).unwrap_or_default(),
+            checks: log.map(|l| l.checks.clone()).unwrap_or_default(),
+            occluded: log.map(|l| l.occluded.clone()).unwrap_or_default(),
+        }),
+    );
+    let mut w = ByteWriter::default();
+    let removed = world.get_resource::<RemovedInstances>().map(|r| r.0.as_slice()).unwrap_or(&[]);
+    w.var(removed.len() as u64);
+    for r in removed {
+        write_removed(&mut w, r);
+    }
+    files.insert(REMOVED_FILE.into(), encode_part(REMOVED_MAGIC, PART_VERSION, &w.bytes));
+
+    // Counters and small memories.
+    let status = world.resource::<FeedStatus>();
+    let keyframe = world.get_resource::<KeyframeState>().cloned().unwrap_or_default();
+    let graph_state = world.get_resource::<GraphState>();
+    let settled = world.get_resource::<SettledAdditions>();
+    let state = StateDocument {
+        format: "dgsg-map-state".into(),
+        frames: status.frames,
+        skipped: status.skipped,
+        feeds: status.feeds,
+        next_instance_id: world.get_resource::<InstanceIndex>().map_or(1, |i| i.next_id),
+        keyframe_last: keyframe.last.map(|(i, p)| (i, pose_array(&p))),
+        keyframe_updates: keyframe.updates,
+        keyframe_last_loss: keyframe.last_loss.is_finite().then_some(keyframe.last_loss),
+        graph_builds: graph_state.map_or(0, |g| g.builds),
+        descriptions: graph_state
+            .map(|g| g.saved_descriptions())
+            .unwrap_or_default()
+            .into_iter()
+            .map(|d| DescriptionRecord {
+                id: d.id,
+                best_frame: d.best_frame,
+                by_configured: d.by_configured,
+                caption: d.description.caption,
+                category: d.description.category,
+                role: d.description.role,
+                source: d.description.source,
+            })
+            .collect(),
+        settled_added: settled.map(|s| s.added.iter().copied().collect()).unwrap_or_default(),
+        settled_moved: settled.map(|s| s.moved.iter().copied().collect()).unwrap_or_default(),
+        voxel_size,
+    };
+    files.insert(STATE_FILE.into(), json(&state));
+    files.insert(CONFIG_FILE.into(), world.resource::<Config>().to_toml().into_bytes());
+    files.insert(super::HISTORY_FILE.into(), json(history));
+    Ok(files)
+}
+
+fn write_moments(w: &mut ByteWriter, m: &GaussianMoments) {
+    for grads in [&m.first, &m.second] {
+        w.shuffled_f32s(&grads.v_means.concat());
+        w.shuffled_f32s(&grads.v_log_scales.concat());
+        w.shuffled_f32s(&grads.v_rotations.concat());
+        w.shuffled_f32s(&grads.v_sh0.concat());
+        w.shuffled_f32s(&grads.v_opacity_logits);
+    }
+    w.var(m.steps.len() as u64);
+    for s in &m.steps {
+        w.var(u64::from(*s));
+    }
+}
+
+fn write_observations(w: &mut ByteWriter, observations: &[ViewObservation]) {
+    w.var(observations.len() as u64);
+    for o in observations {
+        w.var(u64::from(o.view.session));
+        w.var(o.view.frame as u64);
+        w.f32s(&pose_array(&o.world_from_camera));
+        w.var(u64::from(o.mask_pixels));
+        w.var(u64::from(o.image_pixels));
+        match &o.label {
+            Some(label) => {
+                w.u8(1);
+                w.str(label);
+            }
+            None => w.u8(0),
+        }
+        for b in o.mask.bbox {
+            w.var(u64::from(b));
+        }
+        w.var(o.mask.bits.len() as u64);
+        for word in &o.mask.bits {
+            w.u64(*word);
+        }
+    }
+}
+
+fn write_check(w: &mut ByteWriter, c: &ConsistencyCheck) {
+    w.var(u64::from(c.session));
+    w.var(c.frame as u64);
+    w.f32(c.scores.geo);
+    w.f32(c.scores.app);
+    match c.scores.sem {
+        Some(s) => {
+            w.u8(1);
+            w.f32(s);
+        }
+        None => w.u8(0),
+    }
+    w.f32(c.scores.total);
+    w.var(u64::from(c.scores.pixels));
+    w.u8(u8::from(c.inconsistent));
+}
+
+fn write_removed(w: &mut ByteWriter, r: &RemovedInstance) {
+    w.var(u64::from(r.id));
+    w.var(u64::from(r.session));
+    w.var(r.frame as u64);
+    match &r.category {
+        Some(c) => {
+            w.u8(1);
+            w.str(c);
+        }
+        None => w.u8(0),
+    }
+    w.shuffled_f32s(&r.feature);
+    w.f32s(&r.size.to_array());
+    w.f32s(&r.center.to_array());
+    w.f32s(&r.color.to_array());
+    write_observations(w, &r.observations);
+    w.var(u64::from(r.detections));
+    w.u8(u8::from(r.adopted));
+    let g = &r.gaussians;
+    w.shuffled_f32s(&g.means.concat());
+    w.shuffled_f32s(&g.log_scales.concat());
+    w.shuffled_f32s(&g.rotations.concat());
+    w.shuffled_f32s(&g.sh0.concat());
+    w.shuffled_f32s(&g.opacity_logits);
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Restore
+
+/// Reads a generation's files from `dir` (already checked against its contents list).
+pub struct GenerationReader<'a> {
+    pub dir: &'a Path,
+}
+
+impl GenerationReader<'_> {
+    pub fn path(&self, name: &str) -> std::path::PathBuf {
+        self.dir.join(name)
+    }
+
+    pub fn bytes(&self, name: &str) -> anyhow::Result<Vec<u8>> {
+        let path = self.path(name);
+        std::fs::read(&path).with_context(|| format!("reading {}", path.display()))
+    }
+
+    pub fn json<T: serde::de::DeserializeOwned>(&self, name: &str) -> anyhow::Result<T> {
+        let path = self.path(name);
+        let bytes = self.bytes(name)?;
+        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
+    }
+
+    fn part(&self, name: &str, magic: &[u8; 8]) -> anyhow::Result<Vec<u8>> {
+        let bytes = self.bytes(name)?;
+        Ok(decode_part(&self.path(name), &bytes, magic, PART_VERSION)?)
+    }
+}
+
+fn chunks<const N: usize>(flat: Vec<f32>, n: usize, path: &Path, what: &str) -> anyhow::Result<Vec<[f32; N]>> {
+    if flat.len() != n * N {
+        bail!("{}: `{what}` holds {} values, expected {} ({n} × {N})", path.display(), flat.len(), n * N);
+    }
+    Ok(flat.chunks_exact(N).map(|c| c.try_into().expect("exact chunks")).collect())
+}
+
+fn read_params(r: &mut ByteReader, path: &Path, what: &str) -> anyhow::Result<GaussianParams> {
+    let means = r.shuffled_f32s(what)?;
+    let n = means.len() / 3;
+    Ok(GaussianParams {
+        means: chunks(means, n, path, what)?,
+        log_scales: chunks(r.shuffled_f32s(what)?, n, path, what)?,
+        rotations: chunks(r.shuffled_f32s(what)?, n, path, what)?,
+        sh0: chunks(r.shuffled_f32s(what)?, n, path, what)?,
+        opacity_logits: chunks::<1>(r.shuffled_f32s(what)?, n, path, what)?.into_iter().map(|[v]| v).collect(),
+    })
+}
+
+fn read_moments(r: &mut ByteReader, path: &Path, n: usize) -> anyhow::Result<GaussianMoments> {
+    let mut m = GaussianMoments::new(0);
+    for which in 0..2 {
+        let p = read_params(r, path, "Adam moments")?;
+        if p.means.len() != n {
+            bail!("{}: Adam moments of {} Gaussians, the map has {n}", path.display(), p.means.len());
+        }
+        let grads = if which == 0 { &mut m.first } else { &mut m.second };
+        grads.v_means = p.means;
+        grads.v_log_scales = p.log_scales;
+        grads.v_rotations = p.rotations;
+        grads.v_sh0 = p.sh0;
+        grads.v_opacity_logits = p.opacity_logits;
+    }
+    let count = r.count("Adam steps", 1)?;
+    if count != n {
+        bail!("{}: Adam steps of {count} Gaussians, the map has {n}", path.display());
+    }
+    m.steps = (0..count).map(|_| r.var_u32("Adam step")).collect::<Result<_, _>>()?;
+    Ok(m)
+}
+
+fn read_observations(r: &mut ByteReader) -> anyhow::Result<Vec<ViewObservation>> {
+    let n = r.count("observations", 60)?;
+    let mut out = Vec::with_capacity(n);
+    for _ in 0..n {
+        let session = r.var_u32("observation session")?;
+        let frame = r.var("observation frame")? as usize;
+        let pose = pose_from(r.f32s::<12>("observation pose")?);
+        let mask_pixels = r.var_u32("mask pixels")?;
+        let image_pixels = r.var_u32("image pixels")?;
+        let label = match r.u8("label flag")? {
+            0 => None,
+            1 => Some(r.str("label")?),
+            f => return Err(r.error("label flag", format!("{f}, expected 0 or 1")).into()),
+        };
+        let bbox = [r.var_u32("mask box")?, r.var_u32("mask box")?, r.var_u32("mask box")?, r.var_u32("mask box")?];
+        if bbox[0] > bbox[2] || bbox[1] > bbox[3] {
+            return Err(r.error("mask box", format!("{bbox:?} is not min then max")).into());
+        }
+        let words = r.count("mask words", 8)?;
+        let area = u64::from(bbox[2] - bbox[0]) * u64::from(bbox[3] - bbox[1]);
+        if words as u64 != area.div_ceil(64) {
+            return Err(r.error("mask words", format!("{words} words for a box of {area} pixels")).into());
+        }
+        let bits = (0..words).map(|_| r.u64("mask bits")).collect::<Result<Vec<_>, _>>()?;
+        out.push(ViewObservation {
+            view: ViewKey { session, frame },
+            world_from_camera: pose,
+            mask_pixels,
+            image_pixels,
+            label,
+            mask: MaskCrop { bbox, bits },
+        });
+    }
+    Ok(out)
+}
+
+fn read_check(r: &mut ByteReader) -> anyhow::Result<ConsistencyCheck> {
+    let session = r.var_u32("check session")?;
+    let frame = r.var("check frame")? as usize;
+    let geo = r.f32("S_geo")?;
+    let app = r.f32("S_app")?;
+    let sem = match r.u8("S_sem flag")? {
+        0 => None,
+        _ => Some(r.f32("S_sem")?),
+    };
+    let total = r.f32("S_change")?;
+    let pixels = r.var_u32("check pixels")?;
+    let inconsistent = r.u8("verdict")? != 0;
+    Ok(ConsistencyCheck { session, frame, scores: ConsistencyScores { geo, app, sem, total, pixels }, inconsistent })
+}
+
+fn read_removed(r: &mut ByteReader, path: &Path) -> anyhow::Result<RemovedInstance> {
+    let id = r.var_u32("removed id")?;
+    let session = r.var_u32("removed session")?;
+    let frame = r.var("removed frame")? as usize;
+    let category = match r.u8("category flag")? {
+        0 => None,
+        _ => Some(r.str("category")?),
+    };
+    let feature = r.shuffled_f32s("feature")?;
+    let size = Vec3::from(r.f32s::<3>("size")?);
+    let center = Vec3::from(r.f32s::<3>("center")?);
+    let color = Vec3::from(r.f32s::<3>("colour")?);
+    let observations = read_observations(r)?;
+    let detections = r.var_u32("detections")?;
+    let adopted = r.u8("adopted")? != 0;
+    let gaussians = read_params(r, path, "removed Gaussians")?;
+    Ok(RemovedInstance {
+        id,
+        session,
+        frame,
+        category,
+        feature,
+        size,
+        center,
+        color,
+        observations,
+        detections,
+        adopted,
+        gaussians,
+    })
+}
+
+/// What [`restore`] put into the world.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Counts {
+    pub gaussians: usize,
+    pub instances: usize,
+    pub nodes: usize,
+    pub voxel_blocks: usize,
+    pub keyframes: usize,
+    pub views: usize,
+    pub changes: usize,
+}
+
+/// Spawns a generation into `world` (a fresh engine's: no map entities yet). The world's configuration
+/// must be the one the map was made with in what shapes the data (the voxel size).
+pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Counts, MapHistory)> {
+    let state: StateDocument = g.json(STATE_FILE)?;
+    let config_voxel = world.resource::<Config>().voxel.size;
+    if state.voxel_size != config_voxel {
+        bail!(
+            "{}: the map's voxel size is {} m, the configuration's `voxel.size` is {config_voxel} m; use the map's \
+             configuration ({})",
+            g.path(STATE_FILE).display(),
+            state.voxel_size,
+            g.path(CONFIG_FILE).display()
+        );
+    }
+    let history: MapHistory = g.json(super::HISTORY_FILE)?;
+
+    // Instances first: Gaussians and nodes refer to them.
+    let doc: MapInstancesDocument = g.json(INSTANCES_FILE)?;
+    let obs_path = g.path(OBSERVATIONS_FILE);
+    let obs_body = g.part(OBSERVATIONS_FILE, OBSERVATIONS_MAGIC)?;
+    let mut r = ByteReader::new(&obs_path, &obs_body);
+    let count = r.count("instances", 3)?;
+    if count != doc.instances.len() {
+        bail!("{}: {count} instances, {} has {}", obs_path.display(), INSTANCES_FILE, doc.instances.len());
+    }
+    let mut entity_of_id: HashMap<u32, Entity> = HashMap::new();
+    let mut index = InstanceIndex { next_id: state.next_instance_id, ..Default::default() };
+    let record_of: HashMap<u32, &MapInstanceRecord> = doc.instances.iter().map(|r| (r.id, r)).collect();
+    if record_of.len() != doc.instances.len() {
+        bail!("{}: an instance id appears twice", g.path(INSTANCES_FILE).display());
+    }
+    for _ in 0..count {
+        let id = r.var_u32("instance id")?;
+        let Some(&record) = record_of.get(&id) else {
+            bail!("{}: instance {id}, which {INSTANCES_FILE} does not list", obs_path.display());
+        };
+        if entity_of_id.contains_key(&id) {
+            bail!("{}: instance {id} appears twice", obs_path.display());
+        }
+        let observations = read_observations(&mut r)?;
+        let evidence = match r.u8("evidence flag")? {
+            0 => None,
+            _ => {
+                let n = r.count("checks", 14)?;
+                let checks = (0..n).map(|_| read_check(&mut r)).collect::<anyhow::Result<_>>()?;
+                Some(ChangeEvidence { checks })
+            }
+        };
+        let mut e = world.spawn((
+            InstanceId(id),
+            FusedFeature { feature: record.feature.clone(), weight: record.weight },
+            VoxelCount(record.voxels),
+            DetectionCount(record.detections),
+            Observations(observations),
+        ));
+        if let Some(b) = record.born {
+            e.insert(Born { session: b.session, frame: b.frame });
+        }
+        if let Some(evidence) = evidence {
+            e.insert(evidence);
+        }
+        entity_of_id.insert(id, e.id());
+        index.entities.insert(id, e.id());
+    }
+    r.finish(OBSERVATIONS_FILE)?;
+    if let Some(&max) = entity_of_id.keys().max()
+        && index.next_id <= max
+    {
+        bail!("{}: `next_instance_id` {} is not above the largest id {max}", g.path(STATE_FILE).display(), index.next_id);
+    }
+
+    // Voxel blocks (their Gaussian links after the Gaussians exist).
+    let vox_path = g.path(VOXELS_FILE);
+    let vox_body = g.part(VOXELS_FILE, VOXELS_MAGIC)?;
+    let mut r = ByteReader::new(&vox_path, &vox_body);
+    let size = r.f32("voxel size")?;
+    if size != state.voxel_size {
+        return Err(r.error("voxel size", format!("{size}, state.json says {}", state.voxel_size)).into());
+    }
+    let n_blocks = r.count("blocks", 67)?;
+    let mut voxel_index = VoxelIndex::default();
+    let mut block_entities = Vec::with_capacity(n_blocks);
+    let mut block_coords: Vec<(Entity, IVec3)> = Vec::with_capacity(n_blocks);
+    let mut gaussian_links: Vec<(Entity, usize, u32)> = Vec::new();
+    for _ in 0..n_blocks {
+        let coord = IVec3::new(r.var_i32("block x")?, r.var_i32("block y")?, r.var_i32("block z")?);
+        let mut occupied = [0u64; BLOCK_VOXELS / 64];
+        for word in &mut occupied {
+            *word = r.u64("occupancy")?;
+        }
+        let mut block = VoxelBlock::default();
+        let mut links = Vec::new();
+        for (i, voxel) in block.voxels.iter_mut().enumerate() {
+            if occupied[i / 64] >> (i % 64) & 1 == 0 {
+                continue;
+            }
+            for slot in 0..CANDIDATE_SLOTS {
+                voxel.candidate_ids[slot] = r.var_u32("candidate id")?;
+                voxel.candidate_hits[slot] = r.var_u32("candidate hits")?;
+            }
+            voxel.total_hits = r.var_u32("total hits")?;
+            voxel.seen = r.var_u32("seen")?;
+            match r.var_u32("gaussian row")? {
+                0 => {}
+                1 => voxel.gaussian = Some(Entity::PLACEHOLDER),
+                link => links.push((i, link - 2)),
+            }
+        }
+        if voxel_index.blocks.contains_key(&coord) {
+            return Err(r.error("block", format!("block {coord} appears twice")).into());
+        }
+        let entity = world.spawn((BlockCoord(coord), block)).id();
+        voxel_index.blocks.insert(coord, entity);
+        block_entities.push(entity);
+        block_coords.push((entity, coord));
+        gaussian_links.extend(links.into_iter().map(|(i, row)| (entity, i, row)));
+    }
+    let n_lists = r.count("instance block lists", 2)?;
+    for _ in 0..n_lists {
+        let id = r.var_u32("instance id")?;
+        let n = r.count("instance blocks", 1)?;
+        for _ in 0..n {
+            let o = r.var("block ordinal")? as usize;
+            let &(_, coord) =
+                block_coords.get(o).ok_or_else(|| r.error("block ordinal", format!("{o} of {n_blocks} blocks")))?;
+            voxel_index.note_vote(id, coord);
+        }
+    }
+    r.finish(VOXELS_FILE)?;
+
+    // Gaussians, in row order, then the scene mirrored in that order.
+    let ply_path = g.path(ply::PLY_NAME);
+    let gaussians = ply::read(&ply_path, &g.bytes(ply::PLY_NAME)?)?;
+    let n = gaussians.rows.len();
+    let ids = gaussians.instance_ids.unwrap_or_else(|| vec![0; n]);
+    let state_path = g.path(GAUSSIAN_STATE_FILE);
+    let state_body = g.part(GAUSSIAN_STATE_FILE, GAUSSIAN_STATE_MAGIC)?;
+    let mut r = ByteReader::new(&state_path, &state_body);
+    let count = r.count("Gaussians", 1)?;
+    if count != n {
+        bail!("{}: {count} Gaussians, {} has {n}", state_path.display(), ply::PLY_NAME);
+    }
+    let mut links = Vec::with_capacity(n);
+    for _ in 0..n {
+        let spawned = r.var_u32("spawned in")?;
+        let seed = match r.var("seed block")? {
+            0 => None,
+            b => {
+                let voxel = r.u16("seed voxel")?;
+                let block = *block_entities
+                    .get(b as usize - 1)
+                    .ok_or_else(|| r.error("seed block", format!("block {} of {n_blocks}", b - 1)))?;
+                if usize::from(voxel) >= BLOCK_VOXELS {
+                    return Err(r.error("seed voxel", format!("{voxel}, a block has {BLOCK_VOXELS}")).into());
+                }
+                Some(SeededBy { block, voxel })
+            }
+        };
+        links.push((spawned, seed));
+    }
+    let moments = read_moments(&mut r, &state_path, n)?;
+    let n_lists = r.count("instance row lists", 2)?;
+    let mut lists: Vec<(Entity, Vec<u32>)> = Vec::with_capacity(n_lists);
+    for _ in 0..n_lists {
+        let id = r.var_u32("instance id")?;
+        let &instance = entity_of_id.get(&id).ok_or_else(|| r.error("instance id", format!("{id} is not an instance")))?;
+        let count = r.count("instance rows", 1)?;
+        let mut rows = Vec::with_capacity(count);
+        for _ in 0..count {
+            let row = r.var_u32("instance row")?;
+            if row as usize >= n || ids[row as usize] != id {
+                return Err(r.error("instance row", format!("row {row} is not a Gaussian of instance {id}")).into());
+            }
+            rows.push(row);
+        }
+        lists.push((instance, rows));
+    }
+    let order_len = r.count("spawn order", 1)?;
+    if order_len != n {
+        return Err(r.error("spawn order", format!("{order_len} rows, the map has {n}")).into());
+    }
+    let mut row_entities = vec![Entity::PLACEHOLDER; n];
+    for _ in 0..n {
+        let row = r.var_u32("spawn order")? as usize;
+        if row >= n || row_entities[row] != Entity::PLACEHOLDER {
+            return Err(r.error("spawn order", format!("row {row} out of range or listed twice")).into());
+        }
+        let (spawned, seed) = links[row];
+        let mut e = world.spawn((Gaussian::from_row(&gaussians.rows[row]), SpawnedIn(spawned)));
+        if let Some(seed) = seed {
+            e.insert(seed);
+        }
+        let id = ids[row];
+        if id != 0 {
+            let &instance = entity_of_id.get(&id).ok_or_else(|| {
+                anyhow::anyhow!("{}: a Gaussian of instance {id}, which {INSTANCES_FILE} does not list", ply_path.display())
+            })?;
+            e.insert(OfInstance(instance));
+        }
+        row_entities[row] = e.id();
+    }
+    r.finish(GAUSSIAN_STATE_FILE)?;
+    let listed: usize = lists.iter().map(|(_, rows)| rows.len()).sum();
+    if listed != ids.iter().filter(|&&id| id != 0).count() {
+        bail!("{}: the instances list {listed} rows, {} has {} instanced Gaussians", state_path.display(), ply::PLY_NAME, ids.iter().filter(|&&id| id != 0).count());
+    }
+    for (block, voxel, row) in gaussian_links {
+        let &gaussian = row_entities
+            .get(row as usize)
+            .ok_or_else(|| anyhow::anyhow!("{}: a voxel links Gaussian {row} of {n}", vox_path.display()))?;
+        world.get_mut::<VoxelBlock>(block).expect("spawned above").voxels[voxel].gaussian = Some(gaussian);
+    }
+    {
+        // Rows in their order, then each instance's rows joined in its saved order.
+        let mut scene = SplatScene::default();
+        for (entity, row) in row_entities.iter().zip(&gaussians.rows) {
+            scene.upsert(*entity, *row, None);
+        }
+        for (instance, rows) in &lists {
+            for &row in rows {
+                scene.set_instance(row_entities[row as usize], Some(*instance));
+            }
+        }
+        *scene.params_and_moments_mut().1 = moments;
+        world.insert_resource(scene);
+    }
+
+    // Graph nodes, then their parents.
+    let mut node_of_id: HashMap<u32, Entity> = HashMap::new();
+    let mut edges = Vec::new();
+    for record in &doc.instances {
+        let Some(node) = &record.node else { continue };
+        let entity = world
+            .spawn((
+                GraphNode {
+                    center: Vec3::from(node.center),
+                    aabb_min: Vec3::from(node.box_min),
+                    aabb_max: Vec3::from(node.box_max),
+                    category: node.category.clone(),
+                    caption: node.caption.clone(),
+                    role: node.role,
+                    best_view: node.best_view.map(|b| BestView {
+                        view: ViewKey { session: b.session, frame: b.frame },
+                        world_from_camera: pose_from(b.world_from_camera),
+                        quality: b.quality,
+                    }),
+                },
+                NodeOf(entity_of_id[&record.id]),
+            ))
+            .id();
+        node_of_id.insert(record.id, entity);
+        if let Some(parent) = node.parent {
+            edges.push((entity, parent, node.relation.unwrap_or(Relation::Supported), record.id));
+        }
+    }
+    for (child, parent, relation, id) in edges {
+        let &p = node_of_id.get(&parent).ok_or_else(|| {
+            anyhow::anyhow!("{}: node {id}'s parent {parent} is not a node", g.path(INSTANCES_FILE).display())
+        })?;
+        world.entity_mut(child).insert((GraphParent(p), ParentRelation(relation)));
+    }
+
+    // Keyframes.
+    let keyframes: KeyframesDocument = g.json(KEYFRAMES_FILE)?;
+    for k in &keyframes.keyframes {
+        let i = k.intrinsics;
+        let color = images::decode_color(&g.path(&k.color), &g.bytes(&k.color)?, i.width, i.height)?;
+        let depth = images::decode_depth(&g.path(&k.depth), &g.bytes(&k.depth)?, k.depth_encoding, i.width, i.height)?;
+        world.spawn((
+            Keyframe { frame_index: k.frame, world_from_camera: pose_from(k.world_from_camera), intrinsics: i },
+            KeyframeImages { color, depth },
+        ));
+    }
+
+    // The view archive.
+    let views: ViewsDocument = g.json(VIEWS_FILE)?;
+    let mut archive = ViewArchive::default();
+    for v in &views.views {
+        if v.depth_stride == 0 {
+            bail!("{}: view {}/{} has depth stride 0", g.path(VIEWS_FILE).display(), v.session, v.frame);
+        }
+        let (w, h) = (v.intrinsics.width.div_ceil(v.depth_stride), v.intrinsics.height.div_ceil(v.depth_stride));
+        let depth = images::decode_depth(&g.path(&v.depth), &g.bytes(&v.depth)?, v.depth_encoding, w, h)?;
+        let color_jpeg = match &v.color {
+            Some(c) => g.bytes(c)?,
+            None => Vec::new(),
+        };
+        archive.0.insert(
+            ViewKey { session: v.session, frame: v.frame },
+            ArchivedView {
+                world_from_camera: pose_from(v.world_from_camera),
+                intrinsics: v.intrinsics,
+                depth,
+                depth_stride: v.depth_stride,
+                color_jpeg,
+            },
+        );
+    }
+
+    let changes: ChangesState = g.json(CHANGES_FILE)?;
+    let rm_path = g.path(REMOVED_FILE);
+    let rm_body = g.part(REMOVED_FILE, REMOVED_MAGIC)?;
+    let mut r = ByteReader::new(&rm_path, &rm_body);
+    let n_removed = r.count("removed instances", 10)?;
+    let removed = (0..n_removed).map(|_| read_removed(&mut r, &rm_path)).collect::<anyhow::Result<Vec<_>>>()?;
+    r.finish(REMOVED_FILE)?;
+
+    let counts = Counts {
+        gaussians: n,
+        instances: entity_of_id.len(),
+        nodes: node_of_id.len(),
+        voxel_blocks: n_blocks,
+        keyframes: keyframes.keyframes.len(),
+        views: archive.0.len(),
+        changes: changes.changes.len(),
+    };
+    world.insert_resource(index);
+    world.insert_resource(voxel_index);
+    world.insert_resource(archive);
+    world.insert_resource(KeyframeState {
+        last: state.keyframe_last.map(|(i, p)| (i, pose_from(p))),
+        updates: state.keyframe_updates,
+        last_loss: state.keyframe_last_loss.unwrap_or(f32::NAN),
+    });
+    world.insert_resource(GraphState::restored(
+        state.graph_builds,
+        state
+            .descriptions
+            .into_iter()
+            .map(|d| SavedDescription {
+                id: d.id,
+                best_frame: d.best_frame,
+                by_configured: d.by_configured,
+                description: dgsg_components::backend::Description {
+                    caption: d.caption,
+                    category: d.category,
+                    role: d.role,
+                    source: d.source,
+                },
+            })
+            .collect(),
+    ));
+    world.insert_resource(ChangeLog { records: changes.changes, checks: changes.checks, occluded: changes.occluded });
+    world.insert_resource(RemovedInstances(removed));
+    world.insert_resource(SettledAdditions {
+        added: state.settled_added.into_iter().collect(),
+        moved: state.settled_moved.into_iter().collect(),
+    });
+    {
+        let mut status = world.resource_mut::<FeedStatus>();
+        status.frames = state.frames;
+        status.skipped = state.skipped;
+        status.feeds = state.feeds;
+    }
+    // The extract sees every restored Gaussian once and updates its row in place (the order stays).
+    crate::systems::scene::sync_splat_scene(world);
+    Ok((counts, history))
+}
