@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what dgsg's tests and tools need beyond cargo, idempotently:
-#   - a Python virtual environment with the Rerun CLI (rerun-sdk), the ONNX Runtime library (onnxruntime) and
-#     the onnx package (scripts/make_test_models.py writes the tests' tiny models with it);
+#   - a Python virtual environment with the Rerun CLI (rerun-sdk), the ONNX Runtime library (onnxruntime),
+#     the onnx package (scripts/make_test_models.py writes the tests' tiny models with it) and plyfile (the
+#     map tests read and write 3DGS PLY files with it, as other tools do);
 #   - Mesa's lavapipe Vulkan driver, for the GPU backend's tests on machines without a GPU (root only).
 # Prints nothing to do when everything is present. Writes $DGSG_TOOLS/env.sh, which scripts/test.sh sources.
 set -euo pipefail
@@ -9,6 +10,7 @@ set -euo pipefail
 RERUN_VERSION=0.36.3
 ORT_VERSION=1.31.1
 ONNX_VERSION=1.23.2
+PLYFILE_VERSION=1.1.5
 DGSG_TOOLS="${DGSG_TOOLS:-$HOME/.cache/dgsg/tools}"
 venv="$DGSG_TOOLS/venv"
 
@@ -34,6 +36,7 @@ missing=()
 have rerun-sdk "$RERUN_VERSION" || missing+=("rerun-sdk==$RERUN_VERSION")
 have onnxruntime "$ORT_VERSION" || missing+=("onnxruntime==$ORT_VERSION")
 have onnx "$ONNX_VERSION" || missing+=("onnx==$ONNX_VERSION")
+have plyfile "$PLYFILE_VERSION" || missing+=("plyfile==$PLYFILE_VERSION")
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing ${missing[*]}"
   "$venv/bin/python" -m pip install --quiet --disable-pip-version-check "${missing[@]}"

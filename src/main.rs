@@ -137,10 +137,15 @@ enum Command {
         #[arg(long)]
         json: bool,
         /// Let the VLM of the configuration's `[vlm]` choose among the candidates, shown `text` (the graph
-        /// and the candidates; `bestview` and `roi` need the map's Gaussians, which a run folder does not
-        /// hold). Without it the offline reasoner answers.
+        /// and the candidates), `bestview` (each Target candidate rendered at its best view) or `roi`
+        /// (Algorithm S1's views); the last two render the map's Gaussians, so they need a map folder.
+        /// Without it the offline reasoner answers.
         #[arg(long, value_name = "INPUTS")]
         vlm_inputs: Option<String>,
+        /// Write each answer's annotated RoI views (Target candidates in red, Anchors in blue) as PNGs into
+        /// this folder (a map folder only: they are rendered from its Gaussians).
+        #[arg(long)]
+        views: Option<PathBuf>,
         /// Who reads the query into Target and Anchor phrases: `offline` (the built-in parser) or `vlm`
         /// (the paper's parse prompt to the configuration's `[vlm]`; the offline parse when it fails).
         /// Without it, the configuration's `mind.parser` (offline by default).
@@ -151,6 +156,11 @@ enum Command {
         #[arg(long)]
         config: Option<PathBuf>,
     },
+    /// Benchmarks of what no criterion bench can set up (a saved map of a committed scenario).
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// Print the effective configuration as TOML.
     Config {
         #[arg(long)]
@@ -160,6 +170,17 @@ enum Command {
     Scenario {
         #[command(subcommand)]
         command: ScenarioCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Load a map folder and save it into a scratch folder, `--repeat` times each; print the times and the
+    /// size of each part.
+    Map {
+        map: PathBuf,
+        #[arg(long, default_value_t = 5)]
+        repeat: u32,
     },
 }
 
@@ -239,9 +260,22 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Query { run, query, queries, json, vlm_inputs, parser, config } => {
-            // A map folder is queried on its current generation, which holds the same two files.
-            let run = if dgsg::map::is_map(&run) { dgsg::map::current_generation(&run)? } else { run };
+        Command::Query { run, query, queries, json, vlm_inputs, parser, config, views } => {
+            // A map folder is loaded (its Gaussians render the views); a run folder has the graph only.
+            let mut map_engine = match dgsg::map::is_map(&run) {
+                true => {
+                    let mut engine = Engine::new(dgsg::map::map_config(&run)?);
+                    dgsg::map::load(&mut engine.world, &run)?;
+                    Some(engine)
+                }
+                false => None,
+            };
+            if views.is_some() && map_engine.is_none() {
+                anyhow::bail!(
+                    "--views renders the map's Gaussians: give a map folder (`dgsg map … --map DIR`), not a run folder"
+                );
+            }
+            let run = if map_engine.is_some() { dgsg::map::current_generation(&run)? } else { run };
             use dgsg::components::config::MindStepKind;
             // Flags win; without them a --config's [mind] decides (its views are not available on a run
             // folder, so its reasoner is shown text).
@@ -253,18 +287,22 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 Some("vlm") => true,
                 Some(other) => anyhow::bail!("--parser {other}: expected `offline` or `vlm`"),
             };
-            let use_vlm_reasoner = match vlm_inputs.as_deref() {
-                None => mind.reasoner == MindStepKind::Vlm,
+            let (use_vlm_reasoner, inputs) = match vlm_inputs.as_deref() {
+                // A --config's reasoner sees what its [mind] says where the map can render it, else text.
+                None => {
+                    let inputs = if map_engine.is_some() { vlm_inputs_of(&mind) } else { dgsg::vlm::VlmInputs::Text };
+                    (mind.reasoner == MindStepKind::Vlm, inputs)
+                }
                 Some(name) => {
                     let inputs = dgsg::vlm::VlmInputs::from_name(name)
                         .ok_or_else(|| anyhow::anyhow!("--vlm-inputs {name}: expected `text`, `bestview` or `roi`"))?;
-                    if inputs != dgsg::vlm::VlmInputs::Text {
+                    if inputs != dgsg::vlm::VlmInputs::Text && map_engine.is_none() {
                         anyhow::bail!(
                             "--vlm-inputs {name}: the views are rendered from the map's Gaussians, which a run folder \
-                             does not hold; use `text`"
+                             does not hold; give a map folder or use `text`"
                         );
                     }
-                    true
+                    (true, inputs)
                 }
             };
             let vlm = loaded.map(|c| c.vlm).unwrap_or_default();
@@ -277,7 +315,14 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 true => Some(dgsg::vlm::VlmReasoner::new(client()?, vlm.json_retries)),
                 false => None,
             };
-            query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref())
+            let map = map_engine.as_mut().map(|e| &mut e.world);
+            let shown = QueryViews { world: map, inputs, views: views.as_deref() };
+            query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref(), shown)
+        }
+        Command::Bench { command: BenchCommand::Map { map, repeat } } => {
+            let bench = dgsg::map::commands::bench(&map, repeat.max(1))?;
+            println!("{bench}");
+            Ok(())
         }
         Command::Config { config } => {
             print!("{}", load_config(config.as_ref())?.to_toml());
@@ -441,6 +486,44 @@ fn finish_replay(
     Ok(())
 }
 
+/// What `dgsg query` renders on a map folder: the reasoner's images and the `--views` folder.
+struct QueryViews<'a> {
+    world: Option<&'a mut bevy_ecs::world::World>,
+    inputs: dgsg::vlm::VlmInputs,
+    views: Option<&'a std::path::Path>,
+}
+
+fn vlm_inputs_of(mind: &dgsg::components::config::MindConfig) -> dgsg::vlm::VlmInputs {
+    use dgsg::components::config::VlmInputsKind;
+    match mind.vlm_inputs {
+        VlmInputsKind::Text => dgsg::vlm::VlmInputs::Text,
+        VlmInputsKind::BestView => dgsg::vlm::VlmInputs::BestView,
+        VlmInputsKind::Roi => dgsg::vlm::VlmInputs::Roi,
+    }
+}
+
+/// Writes `answer`'s RoI views as `DIR/qNN-target-ID.png`.
+fn write_roi_views(
+    world: &mut bevy_ecs::world::World,
+    nodes: &[dgsg::systems::mind::MindNode],
+    answer: &dgsg::systems::mind::Answer,
+    dir: &std::path::Path,
+    query_index: usize,
+) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut written = Vec::new();
+    for (view, image) in dgsg::grounding::roi_images(world, nodes, answer)? {
+        let path = dir.join(format!("q{query_index:02}-target-{}.png", view.target));
+        let bytes: Vec<u8> = image.pixels.iter().flatten().copied().collect();
+        let mut png = Vec::new();
+        let encoder = image::codecs::png::PngEncoder::new(&mut png);
+        image::ImageEncoder::write_image(encoder, &bytes, image.width, image.height, image::ExtendedColorType::Rgb8)?;
+        dgsg::atomic::write_atomic(&path, &png).with_context(|| format!("writing {}", path.display()))?;
+        written.push(path);
+    }
+    Ok(written)
+}
+
 /// `dgsg query`: each answer as a line (node, category, caption, box, score and the reason), or JSON.
 fn query_command(
     run: &std::path::Path,
@@ -449,6 +532,7 @@ fn query_command(
     json: bool,
     parser: Option<&dgsg::vlm::VlmParser>,
     reasoner: Option<&dgsg::vlm::VlmReasoner>,
+    mut shown: QueryViews,
 ) -> anyhow::Result<()> {
     use anyhow::Context;
     let (nodes, encoder_name, dim) = dgsg::grounding::nodes_from_run(run)?;
@@ -475,7 +559,7 @@ fn query_command(
     }
     let mut answers = Vec::new();
     let mut failed = 0;
-    for text in &texts {
+    for (query_index, text) in texts.iter().enumerate() {
         let grounded = match parser {
             None => dgsg::systems::mind::ground(text, &nodes, encoder.as_ref()),
             Some(parser) => match parser.parse(text) {
@@ -486,11 +570,19 @@ fn query_command(
         match grounded {
             Ok(mut a) => {
                 if let Some(reasoner) = reasoner {
-                    let r = reasoner.reason(&nodes, &graph_json, &a, &[]);
+                    let images = match shown.world.as_deref_mut() {
+                        Some(world) => dgsg::grounding::vlm_images(world, &nodes, &a, shown.inputs)?,
+                        None => Vec::new(),
+                    };
+                    let r = reasoner.reason(&nodes, &graph_json, &a, &images);
                     if let Some(node) = nodes.iter().find(|n| n.id == r.node) {
                         a.choose(node, r.reason, r.source);
                     }
                 }
+                let written = match (shown.world.as_deref_mut(), shown.views) {
+                    (Some(world), Some(dir)) => write_roi_views(world, &nodes, &a, dir, query_index)?,
+                    _ => Vec::new(),
+                };
                 if !json {
                     println!(
                         "{text}\n  → #{} {} ({}) at [{:.2}, {:.2}, {:.2}], {:.0} × {:.0} × {:.0} cm, score {:.2}: {}",
@@ -506,8 +598,15 @@ fn query_command(
                         a.score,
                         a.reason
                     );
+                    for path in &written {
+                        println!("  view: {}", path.display());
+                    }
                 }
-                answers.push(serde_json::to_value(&a)?);
+                let mut value = serde_json::to_value(&a)?;
+                if !written.is_empty() {
+                    value["views"] = serde_json::json!(written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>());
+                }
+                answers.push(value);
             }
             Err(e) => {
                 failed += 1;

@@ -177,3 +177,46 @@ pub fn import(ply: &Path, dir: &Path) -> anyhow::Result<SaveReport> {
     crate::systems::scene::resync_splat_scene(world);
     super::save(world, dir)
 }
+
+/// `dgsg bench map`: load and save times of a map folder (the save goes to a scratch folder beside the
+/// map's parent, removed afterwards), with the size of each part.
+pub fn bench(dir: &Path, repeat: u32) -> anyhow::Result<String> {
+    let config = super::map_config(dir)?;
+    let mut loads = Vec::new();
+    let mut saves = Vec::new();
+    let mut last = None;
+    let scratch = tempfile::Builder::new().prefix(".dgsg-bench-").tempdir_in(std::env::temp_dir())?;
+    for i in 0..repeat {
+        let mut engine = crate::engine::Engine::new(config.clone());
+        let t = std::time::Instant::now();
+        let loaded = super::load(&mut engine.world, dir)?;
+        loads.push(t.elapsed().as_secs_f64());
+        let target = scratch.path().join(format!("map{i}"));
+        let report = super::save(&mut engine.world, &target)?;
+        saves.push(report.seconds);
+        last = Some((loaded, report));
+    }
+    let (loaded, report) = last.expect("repeat ≥ 1");
+    let stats = |v: &[f64]| {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        format!("mean {:.3} s, min {:.3} s, max {:.3} s", s.iter().sum::<f64>() / s.len() as f64, s[0], s[s.len() - 1])
+    };
+    let mut out = format!(
+        "{}: {} Gaussians, {} instances, {} voxel blocks, {} keyframes, {} views\nload  ({repeat}×): {}\nsave  ({repeat}×): {}\n\
+         size: {:.2} MB\n",
+        dir.display(),
+        loaded.counts.gaussians,
+        loaded.counts.instances,
+        loaded.counts.voxel_blocks,
+        loaded.counts.keyframes,
+        loaded.counts.views,
+        stats(&loads),
+        stats(&saves),
+        report.bytes() as f64 / 1e6
+    );
+    for (part, bytes) in &report.bytes_by_part {
+        out.push_str(&format!("  {part:<16} {:>9.3} MB\n", *bytes as f64 / 1e6));
+    }
+    Ok(out)
+}

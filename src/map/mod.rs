@@ -219,6 +219,12 @@ pub fn load(world: &mut World, dir: &Path) -> anyhow::Result<Loaded> {
     Ok(Loaded { manifest, counts, history, seconds: started.elapsed().as_secs_f64() })
 }
 
+/// Spawns a generation folder into `world` without checking its files against the contents list: for the
+/// fuzz tests, which hand each part's decoder damaged bytes that a CRC would otherwise stop first.
+pub fn restore_unverified(world: &mut World, gen_dir: &Path) -> anyhow::Result<Counts> {
+    Ok(state::restore(world, &state::GenerationReader { dir: gen_dir })?.0)
+}
+
 fn fsync_dir(dir: &Path) -> std::io::Result<()> {
     // Directories are fsynced through a read-only handle on Unix; elsewhere this is a no-op.
     #[cfg(unix)]

@@ -282,6 +282,11 @@ pub fn read(path: &Path, bytes: &[u8]) -> Result<PlyGaussians, PlyError> {
         if e > vertex_at {
             break;
         }
+        // An element without properties takes no bytes: nothing to read past (and a forged count of
+        // billions must not spin).
+        if element.properties.is_empty() {
+            continue;
+        }
         if e == vertex_at {
             // The records cannot outnumber the bytes left (a binary record takes at least one byte, an
             // ASCII one at least two), so a forged count fails before the allocation.

@@ -1,0 +1,124 @@
+//! Fuzzing the map loaders (issue 15): the PLY reader, `manifest.json`, and every file of a map generation
+//! handed to its decoder damaged (past the CRC check, which would otherwise refuse them first). No case may
+//! panic; every failure is an error that names the file. `DGSG_FUZZ_CASES` runs more cases.
+
+mod common;
+
+use dgsg::fuzz::{cases_from_env, fuzz_cases, seed_from_env};
+use dgsg_components::Config;
+use std::path::{Path, PathBuf};
+
+/// A small map: one frame of the tiny scenario on 10 cm voxels (a few hundred Gaussians), so that a case
+/// costs milliseconds.
+fn small_map(dir: &Path) -> PathBuf {
+    let seq = common::generate_tiny(dir);
+    let mut config = Config::default();
+    config.source.max_frames = 2;
+    config.voxel.size = 0.1;
+    let map = dir.join("map");
+    let mut engine = dgsg::engine::Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let options = dgsg::run::RunOptions {
+        map: Some(map.clone()),
+        only_mode: Some(dgsg_components::SessionMode::Mapping),
+        ..dgsg::run::RunOptions::new(&seq)
+    };
+    dgsg::run::replay(&mut engine, &options).unwrap();
+    map
+}
+
+fn relative_files(dir: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let p = entry.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().display().to_string());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn ply_reader_never_panics() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = small_map(dir.path());
+    let ply = dgsg::map::current_generation(&map).unwrap().join("gaussians.ply");
+    let binary = std::fs::read(&ply).unwrap();
+    let gaussians = dgsg::map::ply::read(&ply, &binary).unwrap();
+    assert!(gaussians.rows.len() > 50, "{} Gaussians", gaussians.rows.len());
+    // The same Gaussians as ASCII, the other format tools write.
+    let mut ascii = String::from("ply\nformat ascii 1.0\nelement vertex 40\n");
+    for name in dgsg::map::ply::INRIA_PROPERTIES {
+        ascii.push_str(&format!("property float {name}\n"));
+    }
+    ascii.push_str("property uint instance_id\nend_header\n");
+    for g in gaussians.rows.iter().take(40) {
+        let v = [g.mean, [0.0; 3], g.sh0].concat();
+        let w = [vec![g.opacity_logit], g.log_scale.to_vec(), g.rotation.to_vec()].concat();
+        let words: Vec<String> = v.iter().chain(&w).map(|x| x.to_string()).collect();
+        ascii.push_str(&format!("{} 3\n", words.join(" ")));
+    }
+    assert_eq!(dgsg::map::ply::read(Path::new("a.ply"), ascii.as_bytes()).unwrap().rows.len(), 40);
+    let seed = seed_from_env(15);
+    let cases = cases_from_env(400);
+    for (name, valid) in [("binary", &binary[..binary.len().min(8000)]), ("ascii", ascii.as_bytes())] {
+        let report = fuzz_cases(seed, cases, valid, |bytes| {
+            if let Err(e) = dgsg::map::ply::read(Path::new("fuzz.ply"), bytes) {
+                assert!(e.to_string().contains("fuzz.ply"), "{e}");
+            }
+        });
+        report.assert_no_failures(&format!("PLY reader ({name})"));
+    }
+}
+
+#[test]
+fn map_loaders_never_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let map = small_map(dir.path());
+    let gen_dir = dgsg::map::current_generation(&map).unwrap();
+    let config = dgsg::map::map_config(&map).unwrap();
+    // The valid generation loads through the same entry point the cases use.
+    let mut engine = dgsg::engine::Engine::bare(config.clone());
+    dgsg::map::restore_unverified(&mut engine.world, &gen_dir).unwrap();
+    let seed = seed_from_env(1515);
+    // Large files get fewer cases: each case rewrites the file.
+    let files = relative_files(&gen_dir);
+    assert!(files.iter().any(|f| f == "voxels.bin") && files.iter().any(|f| f.starts_with("keyframes/")));
+    let scratch = dir.path().join("scratch");
+    copy(&gen_dir, &scratch);
+    for file in files.iter().filter(|f| !f.ends_with("config.toml")) {
+        let valid = std::fs::read(gen_dir.join(file)).unwrap();
+        let cases = cases_from_env(if valid.len() > 200_000 { 20 } else { 60 });
+        let target = scratch.join(file);
+        let report = fuzz_cases(seed, cases, &valid, |bytes| {
+            std::fs::write(&target, bytes).unwrap();
+            let mut engine = dgsg::engine::Engine::bare(config.clone());
+            if let Err(e) = dgsg::map::restore_unverified(&mut engine.world, &scratch) {
+                let message = format!("{e:#}");
+                assert!(message.contains(".json") || message.contains(".bin") || message.contains(".ply") || message.contains(".png") || message.contains(".jpg") || message.contains(".toml"), "{file}: {message}");
+            }
+        });
+        std::fs::write(&target, &valid).unwrap();
+        report.assert_no_failures(&format!("map loader ({file})"));
+    }
+    // The manifest, through the public loader (a damaged manifest must not be trusted to name a folder).
+    let manifest = std::fs::read(map.join("manifest.json")).unwrap();
+    let report = fuzz_cases(seed, cases_from_env(200), &manifest, |bytes| {
+        std::fs::write(map.join("manifest.json"), bytes).unwrap();
+        let mut engine = dgsg::engine::Engine::bare(config.clone());
+        if let Err(e) = dgsg::map::load(&mut engine.world, &map) {
+            assert!(format!("{e:#}").contains("manifest.json") || format!("{e:#}").contains("gen-"), "{e:#}");
+        }
+    });
+    report.assert_no_failures("map manifest");
+}
+
+fn copy(from: &Path, to: &Path) {
+    assert!(std::process::Command::new("cp").arg("-r").arg(from).arg(to).status().unwrap().success());
+}
