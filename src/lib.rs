@@ -8,6 +8,7 @@ pub mod atomic;
 pub mod dynamic;
 pub use dgsg_systems::engine;
 pub mod failpoint;
+pub mod fuzz;
 pub mod graph;
 pub mod grounding;
 #[cfg(feature = "rerun")]

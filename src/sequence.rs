@@ -232,18 +232,34 @@ pub fn write_poses(path: &Path, poses: &[(usize, f64, Affine3A)]) -> std::io::Re
 }
 
 /// A pose from a translation and a Hamilton quaternion of any norm, or why it is unusable (non-finite
-/// values, a zero-length quaternion).
+/// values, a zero-length quaternion, a translation beyond the range of `f32`).
 pub fn pose_from_parts(t: [f64; 3], q: [f64; 4]) -> Result<Affine3A, String> {
     if !t.iter().chain(q.iter()).all(|v| v.is_finite()) {
         return Err("non-finite pose (inf or NaN)".into());
     }
     let quat = Quat::from_xyzw(q[0] as f32, q[1] as f32, q[2] as f32, q[3] as f32);
     let norm = quat.length();
-    // 1e-6: recorded quaternions are unit length to a few decimals; one this short holds no rotation.
-    if norm.is_nan() || norm <= 1e-6 {
-        return Err(format!("zero-length quaternion ({}, {}, {}, {})", q[0], q[1], q[2], q[3]));
+    let rotation = if norm.is_finite() {
+        // 1e-6: recorded quaternions are unit length to a few decimals; one this short holds no rotation.
+        if norm <= 1e-6 {
+            return Err(format!("zero-length quaternion ({}, {}, {}, {})", q[0], q[1], q[2], q[3]));
+        }
+        quat / norm
+    } else {
+        // The squared norm overflows f32 (a component beyond about 1e19): normalized in f64 instead, after
+        // dividing by the largest component so that not even f64 overflows.
+        let largest = q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let scaled = q.map(|v| v / largest);
+        let scaled_norm = scaled.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let [x, y, z, w] = scaled.map(|v| (v / scaled_norm) as f32);
+        Quat::from_xyzw(x, y, z, w)
+    };
+    let translation = Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32);
+    if !translation.is_finite() {
+        // Debug, not Display: 1e308 as Display is 309 digits.
+        return Err(format!("translation ({:?}, {:?}, {:?}) beyond the range of f32 (±3.4e38 m)", t[0], t[1], t[2]));
     }
-    Ok(Affine3A::from_rotation_translation(quat / norm, Vec3::new(t[0] as f32, t[1] as f32, t[2] as f32)))
+    Ok(Affine3A::from_rotation_translation(rotation, translation))
 }
 
 /// Writes a colour PNG atomically.

@@ -601,3 +601,206 @@ fn invalid_intrinsics_are_shown_as_numbers() {
     assert_mentions(&e, &["sessions[0].intrinsics", "32×24, fx 0, fy 30"]);
     assert!(!e.contains("Intrinsics {"), "{e}");
 }
+
+// ---- recordings with zero configuration (issue 15, point 7) ----
+
+/// NICE-SLAM's camera file; `wrapped` puts the fields inside `{"camera": …}` as the download has them.
+fn cam_params(k: &dgsg_components::Intrinsics, scale: f32, wrapped: bool) -> String {
+    let fields = format!(
+        "\"w\": {}, \"h\": {}, \"fx\": {:.1}, \"fy\": {:.1}, \"cx\": {}, \"cy\": {}, \"scale\": {}",
+        k.width, k.height, k.fx, k.fy, k.cx, k.cy, scale
+    );
+    if wrapped { format!("{{\"camera\": {{{fields}}}}}\n") } else { format!("{{{fields}}}\n") }
+}
+
+/// A 640×360 camera, not NICE-SLAM's 1200×680, with its depth in millimetres instead of 1/6553.5 m.
+fn small_replica_camera() -> dgsg_components::Intrinsics {
+    dgsg_components::Intrinsics { width: 640, height: 360, fx: 320.0, fy: 321.0, cx: 319.5, cy: 179.5 }
+}
+
+/// Opens the single-session source at `dir` and reads it; its intrinsics and frames.
+fn open_and_read(dir: &Path, config: &SourceConfig) -> (dgsg_components::Intrinsics, Vec<Frame>) {
+    let sessions = sources::open(dir, config).unwrap_or_else(|e| panic!("{e}"));
+    let k = sessions[0].source.intrinsics();
+    (k, frames(read_all(dir, config).unwrap()))
+}
+
+fn assert_depth_scale(frames: &[Frame], (w, h): (u32, u32), unit: f32) {
+    for (i, f) in frames.iter().enumerate() {
+        let want = depth(i, w, h);
+        for (g, w) in f.depth.pixels.iter().zip(&want) {
+            assert!((g - w).abs() <= unit + 1e-6, "frame {i}: depth {g} vs {w}");
+        }
+    }
+}
+
+#[test]
+fn replica_reads_the_camera_from_cam_params_in_the_dataset_folder() {
+    let dataset = tempfile::tempdir().unwrap();
+    let room = dataset.path().join("room0");
+    let k = small_replica_camera();
+    write_replica_sized(&room, 2, (640, 360), 1000.0);
+    std::fs::write(dataset.path().join("cam_params.json"), cam_params(&k, 1000.0, true)).unwrap();
+    let (found, frames) = open_and_read(&room, &SourceConfig::default());
+    assert_eq!(found, k);
+    assert_eq!(frames.len(), 2);
+    for f in &frames {
+        assert_eq!(f.intrinsics, k);
+        assert_eq!((f.color.width, f.color.height), (640, 360));
+    }
+    assert_depth_scale(&frames, (640, 360), 1e-3);
+    let sessions = sources::open(&room, &SourceConfig::default()).unwrap();
+    assert!(sessions[0].source.describe().contains("cam_params.json"), "{}", sessions[0].source.describe());
+}
+
+#[test]
+fn replica_cam_params_in_the_sequence_folder_wins_and_needs_no_wrapper() {
+    let dataset = tempfile::tempdir().unwrap();
+    let room = dataset.path().join("office3");
+    let k = small_replica_camera();
+    write_replica_sized(&room, 2, (640, 360), 1000.0);
+    // The dataset's file describes another camera; the room's own copy is the one that fits its images.
+    let other = dgsg::sources::replica::REPLICA_INTRINSICS;
+    std::fs::write(dataset.path().join("cam_params.json"), cam_params(&other, 6553.5, true)).unwrap();
+    std::fs::write(room.join("cam_params.json"), cam_params(&k, 1000.0, false)).unwrap();
+    let (found, frames) = open_and_read(&room, &SourceConfig::default());
+    assert_eq!(found, k);
+    assert_eq!(frames.len(), 2);
+    assert_depth_scale(&frames, (640, 360), 1e-3);
+}
+
+#[test]
+fn replica_configuration_overrides_cam_params_part_by_part() {
+    let dataset = tempfile::tempdir().unwrap();
+    let room = dataset.path().join("room0");
+    write_replica(&room, 2);
+    let file_camera = dgsg_components::Intrinsics { fx: 31.0, ..intrinsics() };
+    std::fs::write(dataset.path().join("cam_params.json"), cam_params(&file_camera, 1000.0, true)).unwrap();
+
+    // The depth scale overridden, the camera from the file.
+    let config = SourceConfig { depth_scale: Some(6553.5), ..SourceConfig::default() };
+    let (found, frames) = open_and_read(&room, &config);
+    assert_eq!(found, file_camera);
+    assert_depth_scale(&frames, (W, H), 1.0 / 6553.5);
+
+    // The camera overridden, the depth scale from the file (the images hold 1/6553.5 m units, read as mm).
+    let (found, frames) = open_and_read(&room, &source_config());
+    assert_eq!(found, intrinsics());
+    let ratio = frames[0].depth.pixels[1] / depth(0, W, H)[1];
+    assert!((ratio - 6.5535).abs() < 1e-2, "depth read at the file's scale: ratio {ratio}");
+
+    // Both overridden: the file is not needed, so even a broken one does not matter.
+    std::fs::write(dataset.path().join("cam_params.json"), "{ broken").unwrap();
+    let config = SourceConfig { depth_scale: Some(6553.5), ..source_config() };
+    let (found, frames) = open_and_read(&room, &config);
+    assert_eq!((found, frames.len()), (intrinsics(), 2));
+}
+
+#[test]
+fn replica_without_cam_params_assumes_the_nice_slam_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let room = dir.path().join("room0");
+    write_replica(&room, 1);
+    let sessions = sources::open(&room, &SourceConfig::default()).unwrap();
+    assert_eq!(sessions[0].source.intrinsics(), dgsg::sources::replica::REPLICA_INTRINSICS);
+    let e = error_of(&room, &SourceConfig::default());
+    assert!(e.contains("depth000000.png") && e.contains("1200×680") && e.contains(&format!("{W}×{H}")), "{e}");
+}
+
+#[test]
+fn a_malformed_cam_params_is_an_error_naming_it_and_the_field() {
+    let dataset = tempfile::tempdir().unwrap();
+    let room = dataset.path().join("room0");
+    write_replica(&room, 1);
+    let file = dataset.path().join("cam_params.json");
+    let valid = cam_params(&intrinsics(), 6553.5, true);
+    for (text, parts) in [
+        (valid.replace("\"fx\": 30.0", "\"fx\": \"thirty\""), &["camera.fx", "\"thirty\"", "focal length"][..]),
+        (valid.replace("\"h\": 24, ", ""), &["camera.h", "absent"]),
+        (valid.replace("\"w\": 32", "\"w\": 32.5"), &["camera.w", "32.5", "whole number"]),
+        (valid.replace("\"w\": 32", "\"w\": -32"), &["camera.w", "-32"]),
+        (valid.replace("\"fy\": 30.0", "\"fy\": 0"), &["camera.fy", "> 0"]),
+        (valid.replace("\"scale\": 6553.5", "\"scale\": 1e39"), &["camera.scale", "1e+39", "> 0"]),
+        (valid.replace("\"scale\": 6553.5", "\"scale\": null"), &["camera.scale", "null"]),
+        ("{\"camera\": [600, 600]}".to_string(), &["`camera`", "[600,600]", "an object"]),
+        ("{\"camera\": {\"w\": 32,\n".to_string(), &["cam_params.json:2", "EOF"]),
+    ] {
+        std::fs::write(&file, &text).unwrap();
+        let e = sources::open(&room, &SourceConfig::default()).err().expect("refused").to_string();
+        assert!(e.starts_with(&file.canonicalize().unwrap().display().to_string()), "{text}: {e}");
+        for part in parts {
+            assert!(e.contains(part), "{text}: `{part}` missing in: {e}");
+        }
+    }
+}
+
+#[test]
+fn scannet_scales_the_colour_camera_when_the_depth_camera_file_is_missing() {
+    let dir = tempfile::tempdir().unwrap();
+    write_scannet(dir.path(), 2);
+    let intrinsic = dir.path().join("intrinsic");
+    std::fs::remove_file(intrinsic.join("intrinsic_depth.txt")).unwrap();
+    // The colour images are twice the depth images' size, and so is their camera.
+    let k = intrinsics();
+    let color_k = format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", 2.0 * k.fx, 2.0 * k.cx, 2.0 * k.fy, 2.0 * k.cy);
+    std::fs::write(intrinsic.join("intrinsic_color.txt"), color_k).unwrap();
+    let (found, frames) = open_and_read(dir.path(), &SourceConfig::default());
+    assert_eq!(found, k);
+    assert_eq!(frames.len(), 2);
+    let sessions = sources::open(dir.path(), &SourceConfig::default()).unwrap();
+    let describe = sessions[0].source.describe();
+    assert!(describe.contains("intrinsic_color.txt scaled from 64×48 to the depth images' 32×24"), "{describe}");
+
+    // The depth camera's file, when there, wins.
+    let depth_k = format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", 29.0, k.cx, 29.0, k.cy);
+    std::fs::write(intrinsic.join("intrinsic_depth.txt"), depth_k).unwrap();
+    let (found, _) = open_and_read(dir.path(), &SourceConfig::default());
+    assert_eq!((found.fx, found.fy), (29.0, 29.0));
+
+    // Neither: an error naming the depth camera's file and the alternatives.
+    std::fs::remove_file(intrinsic.join("intrinsic_depth.txt")).unwrap();
+    std::fs::remove_file(intrinsic.join("intrinsic_color.txt")).unwrap();
+    let e = sources::open(dir.path(), &SourceConfig::default()).err().expect("refused").to_string();
+    assert!(e.contains("intrinsic/intrinsic_depth.txt: missing") && e.contains("intrinsic_color.txt"), "{e}");
+    assert!(e.contains("[source.intrinsics]"), "{e}");
+    // … which the configuration makes unnecessary.
+    let (found, _) = open_and_read(dir.path(), &source_config());
+    assert_eq!(found, intrinsics());
+}
+
+#[test]
+fn tum_picks_the_freiburg_camera_by_folder_name_and_the_configuration_overrides_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("rgbd_dataset_freiburg2_xyz");
+    write_tum(&root, 2);
+    let sessions = sources::open(&root, &SourceConfig::default()).unwrap();
+    let k = sessions[0].source.intrinsics();
+    assert_eq!((k.width, k.height, k.fx, k.fy, k.cx, k.cy), (640, 480, 520.9, 521.0, 325.1, 249.7));
+    assert!(sessions[0].source.describe().contains("freiburg2"), "{}", sessions[0].source.describe());
+
+    // The override: the fixture's camera and another depth scale.
+    let config = SourceConfig { depth_scale: Some(1000.0), ..source_config() };
+    let (found, frames) = open_and_read(&root, &config);
+    assert_eq!((found, frames.len()), (intrinsics(), 2));
+    let ratio = frames[0].depth.pixels[1] / depth(0, W, H)[1];
+    assert!((ratio - 5.0).abs() < 1e-2, "depth read at the configured scale: ratio {ratio}");
+}
+
+#[test]
+fn tum_camera_names_follow_the_innermost_folder() {
+    use dgsg::sources::tum::{tum_camera, tum_intrinsics};
+    for (path, camera) in [
+        ("/data/rgbd_dataset_freiburg1_xyz", Some(1)),
+        ("/data/rgbd_dataset_freiburg2_pioneer_360/", Some(2)),
+        ("/data/rgbd_dataset_freiburg3_walking_xyz_validation", Some(3)),
+        ("/data/tum/fr2_desk", Some(2)),
+        ("/data/freiburg1_runs/rgbd_dataset_freiburg3_long_office_household", Some(3)),
+        ("/data/freiburg1_runs/evening", Some(1)),
+        ("/data/my_recording", None),
+        ("/data/frame_2", None),
+    ] {
+        assert_eq!(tum_camera(Path::new(path)), camera, "{path}");
+    }
+    let k = tum_intrinsics(Path::new("/data/my_recording"));
+    assert_eq!((k.fx, k.fy, k.cx, k.cy), (525.0, 525.0, 319.5, 239.5));
+}

@@ -12,12 +12,14 @@ fn open_image(path: &Path) -> Result<image::DynamicImage, SourceError> {
     if !path.is_file() {
         return Err(SourceError::Missing { path: path.to_path_buf(), what: "image file".into() });
     }
-    image::ImageReader::open(path)
+    let mut reader = image::ImageReader::open(path)
         .map_err(|error| SourceError::Io { path: path.to_path_buf(), error })?
         .with_guessed_format()
-        .map_err(|error| SourceError::Io { path: path.to_path_buf(), error })?
-        .decode()
-        .map_err(|e| SourceError::Image { path: path.to_path_buf(), message: e.to_string() })
+        .map_err(|error| SourceError::Io { path: path.to_path_buf(), error })?;
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some(MAX_IMAGE_BYTES);
+    reader.limits(limits);
+    reader.decode().map_err(|e| SourceError::Image { path: path.to_path_buf(), message: e.to_string() })
 }
 
 fn check_size(path: &Path, what: &str, found: (u32, u32), expected: (u32, u32)) -> Result<(), SourceError> {
@@ -32,10 +34,31 @@ fn check_size(path: &Path, what: &str, found: (u32, u32), expected: (u32, u32)) 
     Ok(())
 }
 
+/// Most memory decoding or resizing one image may take: the `image` crate's default decoding limit, which
+/// [`open_image`] applies. A corrupt header can claim any size; beyond this it is an error, not an
+/// allocation that aborts the process.
+pub const MAX_IMAGE_BYTES: u64 = 512 << 20;
+
 /// An 8-bit colour image; resized to `resize_to` when given, else it must have the `expected` size.
 pub fn read_color(path: &Path, expected: (u32, u32), resize_to: bool) -> Result<ColorImage, SourceError> {
     let mut rgb = open_image(path)?.to_rgb8();
     if resize_to && rgb.dimensions() != expected {
+        // The resize works in four f32 channels (16 bytes a pixel) at the larger of the two sizes.
+        let (width, height) = rgb.dimensions();
+        let working = width.max(expected.0) as u64 * height.max(expected.1) as u64 * 16;
+        if working > MAX_IMAGE_BYTES {
+            return Err(SourceError::Format {
+                path: path.to_path_buf(),
+                field: "colour image size".into(),
+                found: format!("{width}×{height}"),
+                expected: format!(
+                    "a size that resizes to {}×{} within {} MiB (check the intrinsics' size)",
+                    expected.0,
+                    expected.1,
+                    MAX_IMAGE_BYTES >> 20
+                ),
+            });
+        }
         // Triangle filtering: colour exports (ScanNet) are larger than depth, and a box-like filter avoids
         // the aliasing of nearest-neighbour decimation.
         rgb = image::imageops::resize(&rgb, expected.0, expected.1, image::imageops::FilterType::Triangle);
@@ -101,12 +124,16 @@ pub fn pose_from_row_major(m: &[f64]) -> Result<Affine3A, String> {
     if !m[..12].iter().all(|v| v.is_finite()) {
         return Err("non-finite pose (inf or NaN)".into());
     }
+    // Finite as f64 but not as f32 (beyond ±3.4e38) would be an infinite pose once converted.
+    if !m[..12].iter().all(|&v| (v as f32).is_finite()) {
+        return Err("a pose value beyond the range of f32 (±3.4e38)".into());
+    }
     let col = |c: usize| Vec3A::new(m[c] as f32, m[4 + c] as f32, m[8 + c] as f32);
     let rotation = Mat3A::from_cols(col(0), col(1), col(2));
     let det = rotation.determinant();
     // Recorded poses carry a few decimals of rounding; 1e-2 tolerates that but rejects scaled or
-    // mirrored matrices.
-    if (det - 1.0).abs() > 1e-2 {
+    // mirrored matrices. Written so that a NaN determinant (an overflowing product) is rejected too.
+    if det.is_nan() || (det - 1.0).abs() > 1e-2 {
         return Err(format!("the rotation block has determinant {det:.4}, not 1 (not a rotation)"));
     }
     Ok(Affine3A::from_mat3_translation(rotation.into(), glam::Vec3::new(m[3] as f32, m[7] as f32, m[11] as f32)))

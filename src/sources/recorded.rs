@@ -73,8 +73,10 @@ impl RecordedSource {
 
     fn read_frame(&self, entry: &FrameEntry, pose: Affine3A) -> Result<Frame, SourceError> {
         let size = size_of(&self.intrinsics);
-        let color = read_color(&entry.color, size, self.resize_color)?;
+        // Depth first: its decoding is bounded and its size checked, so colour is never resized to a size
+        // only a corrupt header claims (ScanNet takes its resolution from the first depth image's header).
         let depth = read_depth(&entry.depth, size, self.depth_scale)?;
+        let color = read_color(&entry.color, size, self.resize_color)?;
         let gt_instances = match &entry.instance {
             Some(path) => Some(read_labels(path, size)?),
             None => None,

@@ -1,6 +1,7 @@
 //! ScanNet export (the SensReader layout): `color/<i>.jpg`, `depth/<i>.png` (millimetres), `pose/<i>.txt`
-//! (camera-to-world 4×4; frames whose pose holds `-inf` are skipped), `intrinsic/intrinsic_depth.txt`.
-//! Colour is resized to the depth resolution, which the depth intrinsics describe.
+//! (camera-to-world 4×4; frames whose pose holds `-inf` are skipped), `intrinsic/intrinsic_depth.txt`
+//! (else `intrinsic/intrinsic_color.txt`, scaled). Colour is resized to the depth resolution, which the
+//! depth intrinsics describe.
 //!
 //! The frames are every id any of `color/`, `depth/` and `pose/` has a file for; a frame missing one of the
 //! three is skipped (counted, with the reason), so a lost image cannot pass unnoticed.
@@ -79,9 +80,9 @@ pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, Source
             what: "frames: no color/<i>.jpg, depth/<i>.png or pose/<i>.txt".into(),
         });
     }
-    let intrinsics = match config.intrinsics {
-        Some(k) => k,
-        None => read_intrinsics(root, &depths)?,
+    let (intrinsics, intrinsics_origin) = match config.intrinsics {
+        Some(k) => (k, "[source.intrinsics]".to_string()),
+        None => read_intrinsics(root, &colors, &depths)?,
     };
     let entries = ids
         .into_iter()
@@ -104,7 +105,7 @@ pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, Source
         })
         .collect();
     Ok(RecordedSource::new(
-        format!("ScanNet export {}", root.display()),
+        format!("ScanNet export {} (camera from {intrinsics_origin})", root.display()),
         intrinsics,
         config.depth_scale.unwrap_or(SCANNET_DEPTH_SCALE),
         true,
@@ -112,27 +113,80 @@ pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, Source
     ))
 }
 
-/// The depth camera from `intrinsic/intrinsic_depth.txt`; its resolution, which that file does not hold,
-/// from the first depth image.
-fn read_intrinsics(root: &Path, depths: &BTreeMap<usize, PathBuf>) -> Result<Intrinsics, SourceError> {
-    let k_path = root.join("intrinsic").join("intrinsic_depth.txt");
-    let k = read_matrix(&k_path, "depth intrinsics")?;
-    let Some(first_depth) = depths.values().next() else {
-        return Err(SourceError::Missing {
-            path: root.join("depth"),
-            what: "depth images <i>.png (their size is the camera's resolution)".into(),
-        });
-    };
-    let (width, height) = image::image_dimensions(first_depth)
-        .map_err(|e| SourceError::Image { path: first_depth.clone(), message: e.to_string() })?;
+/// The depth camera: `intrinsic/intrinsic_depth.txt` at the size of the first depth image (the file holds
+/// no resolution), and where it came from. An export without that file but with
+/// `intrinsic/intrinsic_color.txt` gets the colour camera, at the size of the first colour image, scaled to
+/// the depth images' size: colour is resized to that size anyway, and a ScanNet sensor's two cameras are
+/// close enough to start from (the depth file, when present, is the better calibration).
+fn read_intrinsics(
+    root: &Path,
+    colors: &BTreeMap<usize, PathBuf>,
+    depths: &BTreeMap<usize, PathBuf>,
+) -> Result<(Intrinsics, String), SourceError> {
+    let depth_k = root.join("intrinsic").join("intrinsic_depth.txt");
+    let color_k = root.join("intrinsic").join("intrinsic_color.txt");
+    let depth_size =
+        first_image_size(root, "depth", depths, "depth images <i>.png (their size is the camera's resolution)")?;
+    if depth_k.is_file() || !color_k.is_file() {
+        let what = "depth intrinsics (intrinsic/intrinsic_depth.txt, or intrinsic/intrinsic_color.txt to scale; or [source.intrinsics])";
+        let intrinsics = read_camera_matrix(&depth_k, what, depth_size)?;
+        return Ok((intrinsics, depth_k.display().to_string()));
+    }
+    let color_size = first_image_size(
+        root,
+        "color",
+        colors,
+        "colour images <i>.jpg (their size is the colour camera's resolution)",
+    )?;
+    let color_camera = read_camera_matrix(&color_k, "colour intrinsics", color_size)?;
+    let intrinsics = color_camera.scaled_to(depth_size.0, depth_size.1);
+    let origin = format!(
+        "{} scaled from {}×{} to the depth images' {}×{}",
+        color_k.display(),
+        color_size.0,
+        color_size.1,
+        depth_size.0,
+        depth_size.1
+    );
+    Ok((intrinsics, origin))
+}
+
+/// The camera of a 4×4 matrix file (focal lengths and principal point) for images of `size`.
+fn read_camera_matrix(path: &Path, what: &str, (width, height): (u32, u32)) -> Result<Intrinsics, SourceError> {
+    let k = read_matrix(path, what)?;
     let intrinsics = Intrinsics { width, height, fx: k[0] as f32, fy: k[5] as f32, cx: k[2] as f32, cy: k[6] as f32 };
+    // Checked after the cast: a number beyond f32's range would be infinite.
     if !intrinsics.is_valid() {
         return Err(SourceError::Format {
-            path: k_path,
-            field: "fx, fy".into(),
-            found: format!("{}, {}", k[0], k[5]),
-            expected: "finite focal lengths > 0".into(),
+            path: path.to_path_buf(),
+            field: "fx, fy, cx, cy".into(),
+            found: format!("{}, {}, {}, {}", k[0], k[5], k[2], k[6]),
+            expected: "finite focal lengths > 0 and a finite principal point".into(),
         });
     }
     Ok(intrinsics)
+}
+
+/// The size of the first image of `images` (by id), from its header alone; `dir` and `what` name them when
+/// there is none.
+fn first_image_size(
+    root: &Path,
+    dir: &str,
+    images: &BTreeMap<usize, PathBuf>,
+    what: &str,
+) -> Result<(u32, u32), SourceError> {
+    let Some(first) = images.values().next() else {
+        return Err(SourceError::Missing { path: root.join(dir), what: what.into() });
+    };
+    let size = image::image_dimensions(first)
+        .map_err(|e| SourceError::Image { path: first.clone(), message: e.to_string() })?;
+    if size.0 == 0 || size.1 == 0 {
+        return Err(SourceError::Format {
+            path: first.clone(),
+            field: "image size".into(),
+            found: format!("{}×{}", size.0, size.1),
+            expected: "at least 1×1 (its size is the camera's resolution)".into(),
+        });
+    }
+    Ok(size)
 }

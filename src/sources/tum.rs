@@ -8,7 +8,7 @@
 use dgsg_components::Intrinsics;
 use dgsg_components::config::SourceConfig;
 use glam::Affine3A;
-use std::path::Path;
+use std::path::{Component, Path};
 
 use super::SourceError;
 use super::read::{non_empty_data_lines, parse_floats, read_text};
@@ -17,18 +17,33 @@ use crate::sequence::pose_from_parts;
 
 pub const TUM_DEPTH_SCALE: f32 = 5000.0;
 
-/// Calibrations published with the dataset, chosen by the `freiburgN` in the folder name; the ROS default
-/// otherwise.
+/// Which of the dataset's three cameras recorded the sequence at `root`: the `freiburgN` (or `frN`, as
+/// SLAM codebases abbreviate it) in the folder's name, as in `rgbd_dataset_freiburg2_xyz`. The innermost
+/// folder that names one wins, so `tum/freiburg1_runs/rgbd_dataset_freiburg3_office` is a freiburg3
+/// sequence; the resolved path is searched, so `.` inside a sequence folder works too.
+pub fn tum_camera(root: &Path) -> Option<u8> {
+    let resolved = root.canonicalize().unwrap_or_else(|_| root.to_path_buf());
+    resolved.components().rev().find_map(|component| camera_in_name(&component.as_os_str().to_string_lossy()))
+}
+
+fn camera_in_name(name: &str) -> Option<u8> {
+    let name = name.to_ascii_lowercase();
+    let by_word = |word: &str| (1..=3u8).find(|n| word == format!("fr{n}") || word.contains(&format!("freiburg{n}")));
+    name.split(|c: char| !c.is_ascii_alphanumeric()).find_map(by_word)
+}
+
+/// Calibrations published with the dataset for its three cameras ([`tum_camera`]); the ROS default
+/// otherwise. All are 640×480.
 pub fn tum_intrinsics(root: &Path) -> Intrinsics {
-    let name = root.to_string_lossy();
-    let (fx, fy, cx, cy) = if name.contains("freiburg1") {
-        (517.3, 516.5, 318.6, 255.3)
-    } else if name.contains("freiburg2") {
-        (520.9, 521.0, 325.1, 249.7)
-    } else if name.contains("freiburg3") {
-        (535.4, 539.2, 320.1, 247.6)
-    } else {
-        (525.0, 525.0, 319.5, 239.5)
+    freiburg_intrinsics(tum_camera(root))
+}
+
+fn freiburg_intrinsics(camera: Option<u8>) -> Intrinsics {
+    let (fx, fy, cx, cy) = match camera {
+        Some(1) => (517.3, 516.5, 318.6, 255.3),
+        Some(2) => (520.9, 521.0, 325.1, 249.7),
+        Some(3) => (535.4, 539.2, 320.1, 247.6),
+        _ => (525.0, 525.0, 319.5, 239.5),
     };
     Intrinsics { width: 640, height: 480, fx, fy, cx, cy }
 }
@@ -55,6 +70,16 @@ fn read_list(path: &Path) -> Result<Vec<Stamped>, SourceError> {
             line: line_no,
             message: format!("timestamp `{t}` is not a finite number"),
         })?;
+        // TUM's lists name files relative to the folder (`rgb/1305031102.175304.png`); an absolute path or
+        // `..` would read images of another recording, or any file, without a word.
+        let relative = Path::new(file).components().all(|c| matches!(c, Component::Normal(_) | Component::CurDir));
+        if !relative {
+            return Err(SourceError::Parse {
+                path: path.to_path_buf(),
+                line: line_no,
+                message: format!("`{file}` is not a path inside the folder (relative, without `..`)"),
+            });
+        }
         out.push(Stamped { t, file: file.to_string() });
     }
     Ok(out)
@@ -109,6 +134,11 @@ pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, Source
     let gt = read_groundtruth(&root.join("groundtruth.txt"))?;
     let gt_t: Vec<f64> = gt.iter().map(|g| g.0).collect();
     let max_dt = config.tum_max_dt;
+    let (intrinsics, camera_origin) = match (config.intrinsics, tum_camera(root)) {
+        (Some(k), _) => (k, "[source.intrinsics]".to_string()),
+        (None, Some(n)) => (freiburg_intrinsics(Some(n)), format!("the published freiburg{n} calibration")),
+        (None, None) => (freiburg_intrinsics(None), "the ROS default, no freiburg1/2/3 in the folder name".to_string()),
+    };
     let entries = colors
         .iter()
         .enumerate()
@@ -132,8 +162,8 @@ pub fn open(root: &Path, config: &SourceConfig) -> Result<RecordedSource, Source
         })
         .collect();
     Ok(RecordedSource::new(
-        format!("TUM RGB-D {}", root.display()),
-        config.intrinsics.unwrap_or_else(|| tum_intrinsics(root)),
+        format!("TUM RGB-D {} (camera: {camera_origin})", root.display()),
+        intrinsics,
         config.depth_scale.unwrap_or(TUM_DEPTH_SCALE),
         false,
         entries,

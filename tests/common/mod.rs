@@ -65,11 +65,18 @@ pub fn write_depth_png(path: &Path, depth: &[f32], w: u32, h: u32, scale: f32) {
 
 /// Replica (NICE-SLAM layout) with `n` frames.
 pub fn write_replica(dir: &Path, n: usize) {
+    write_replica_sized(dir, n, (W, H), 6553.5);
+}
+
+/// Replica (NICE-SLAM layout) with `n` frames of `width`×`height`, depth stored at `depth_scale` units per
+/// metre.
+pub fn write_replica_sized(dir: &Path, n: usize, (width, height): (u32, u32), depth_scale: f32) {
     let results = dir.join("results");
     let mut traj = String::new();
     for i in 0..n {
-        write_color_jpg(&results.join(format!("frame{i:06}.jpg")), &color(i, W, H));
-        write_depth_png(&results.join(format!("depth{i:06}.png")), &depth(i, W, H), W, H, 6553.5);
+        write_color_jpg(&results.join(format!("frame{i:06}.jpg")), &color(i, width, height));
+        let depth = depth(i, width, height);
+        write_depth_png(&results.join(format!("depth{i:06}.png")), &depth, width, height, depth_scale);
         traj.push_str(&row_major(&pose(i)));
         traj.push('\n');
     }
