@@ -4,7 +4,7 @@
 
 mod common;
 
-use dgsg::fuzz::{cases_from_env, fuzz_cases, seed_from_env};
+use dgsg::fuzz::{cases_from_env, fuzz_cases, fuzz_cases_repaired, repair_png_checksums, seed_from_env};
 use dgsg_components::Config;
 use std::path::{Path, PathBuf};
 
@@ -67,7 +67,10 @@ fn ply_reader_never_panics() {
     assert_eq!(dgsg::map::ply::read(Path::new("a.ply"), ascii.as_bytes()).unwrap().rows.len(), 40);
     let seed = seed_from_env(15);
     let cases = cases_from_env(400);
-    for (name, valid) in [("binary", &binary[..binary.len().min(8000)]), ("ascii", ascii.as_bytes())] {
+    // A whole file of 60 Gaussians, so that the cases reach every record and the file's end.
+    let ids: Vec<u32> = gaussians.instance_ids.as_ref().unwrap().iter().take(60).copied().collect();
+    let small = dgsg::map::ply::write(&gaussians.rows[..60], &ids);
+    for (name, valid) in [("binary", &small[..]), ("ascii", ascii.as_bytes())] {
         let report = fuzz_cases(seed, cases, valid, |bytes| {
             if let Err(e) = dgsg::map::ply::read(Path::new("fuzz.ply"), bytes) {
                 assert!(e.to_string().contains("fuzz.ply"), "{e}");
@@ -96,12 +99,15 @@ fn map_loaders_never_panic() {
         let valid = std::fs::read(gen_dir.join(file)).unwrap();
         let cases = cases_from_env(if valid.len() > 200_000 { 20 } else { 60 });
         let target = scratch.join(file);
-        let report = fuzz_cases(seed, cases, &valid, |bytes| {
+        // PNG chunks carry CRCs: repaired, the damaged pixels reach the decoder and the size checks.
+        let repair: dgsg::fuzz::Repair = if file.ends_with(".png") { repair_png_checksums } else { |_| {} };
+        let report = fuzz_cases_repaired(seed, cases, &valid, repair, |bytes| {
             std::fs::write(&target, bytes).unwrap();
             let mut engine = dgsg::engine::Engine::bare(config.clone());
             if let Err(e) = dgsg::map::restore_unverified(&mut engine.world, &scratch) {
+                // Every error names the generation's folder (the file it read, or the name it refused).
                 let message = format!("{e:#}");
-                assert!(message.contains(".json") || message.contains(".bin") || message.contains(".ply") || message.contains(".png") || message.contains(".jpg") || message.contains(".toml"), "{file}: {message}");
+                assert!(message.contains(&*scratch.to_string_lossy()), "{file}: {message}");
             }
         });
         std::fs::write(&target, &valid).unwrap();

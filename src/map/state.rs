@@ -604,6 +604,11 @@ impl GenerationReader<'_> {
 
     pub fn bytes(&self, name: &str) -> anyhow::Result<Vec<u8>> {
         let path = self.path(name);
+        // Names come from the generation's own documents: never a path out of the generation.
+        let inside = Path::new(name).components().all(|c| matches!(c, std::path::Component::Normal(_)));
+        if !inside {
+            bail!("{}: `{name}` is not a file name inside the generation", self.dir.display());
+        }
         std::fs::read(&path).with_context(|| format!("reading {}", path.display()))
     }
 
