@@ -251,9 +251,13 @@ fn a_merge_moves_votes_through_the_index_and_counts_shared_voxels_once() {
     elsewhere.voxels[0] = voxel([2, 0, 0], [5, 0, 0]); // 2, in a block the index does not list for it
     let blocks = [world.spawn(shared).id(), world.spawn(only_two).id(), world.spawn(elsewhere).id()];
     let mut index = VoxelIndex::default();
-    index.note_vote(1, blocks[0]);
-    index.note_vote(2, blocks[0]);
-    index.note_vote(2, blocks[1]);
+    let coords = [glam::IVec3::new(0, 0, 0), glam::IVec3::new(1, 0, 0), glam::IVec3::new(0, 1, 0)];
+    for (coord, block) in coords.iter().zip(blocks) {
+        index.blocks.insert(*coord, block);
+    }
+    index.note_vote(1, coords[0]);
+    index.note_vote(2, coords[0]);
+    index.note_vote(2, coords[1]);
     let instance = |world: &mut World, id: u32, voxels: u32| {
         world
             .spawn((
