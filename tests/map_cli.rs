@@ -114,6 +114,18 @@ fn commands_on_a_saved_map() {
     let gen_dir = dgsg::map::current_generation(&map).unwrap();
     assert_eq!(std::fs::read(&ply).unwrap(), std::fs::read(gen_dir.join("gaussians.ply")).unwrap());
 
+    // The exported PLY imported as an uninstanced map takes a revisit with the prior localizer (no view
+    // archive to retrieve from): every frame relocalized, and the revisit's detections become instances.
+    let imported = dir.path().join("imported");
+    ok(dgsg(&[&"import", &ply, &"--map", &imported]));
+    let prior = dir.path().join("prior.toml");
+    std::fs::write(&prior, "[reloc]\nlocalizer = \"prior\"\n").unwrap();
+    let out = dir.path().join("imported_out");
+    ok(dgsg(&[&"update", &imported, &seq, &"--config", &prior, &"--out", &out, &"--quiet"]));
+    let metrics: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(metrics["reloc.success"], 1.0, "{metrics}");
+    assert!(dgsg::map::read_manifest(&imported).unwrap().counts.instances > 0);
+
     // An update is a new generation; the previous one is kept, the manifest lists both sessions.
     ok(dgsg(&[&"update", &map, &seq, &"--quiet"]));
     assert_eq!(generation(&map), 2);
