@@ -67,7 +67,7 @@ pub fn extract_splat_scene(
             }
         }
     }
-    ordered.sort_by(|a, b| row_order_key(&a.1).cmp(&row_order_key(&b.1)));
+    ordered.sort_by_key(|o| row_order_key(&o.1));
     for (entity, row, instance) in ordered {
         scene.upsert(entity, row, instance);
     }

@@ -33,6 +33,8 @@ pub fn robust_box(points: &[Vec3], q: f32) -> Option<(Vec3, Vec3)> {
 pub const MIN_NODE_EXTENT: f32 = 0.02;
 
 /// Whether a box of extent `size` is degenerate (see [`MIN_NODE_EXTENT`]).
+// `!(e >= min)` and not `e < min`: a NaN extent is degenerate too.
+#[allow(clippy::neg_cmp_op_on_partial_ord)]
 pub fn is_degenerate(size: Vec3) -> bool {
     size.to_array().iter().filter(|&&e| !(e >= MIN_NODE_EXTENT)).count() >= 2
 }

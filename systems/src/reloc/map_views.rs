@@ -63,7 +63,7 @@ pub fn sample_poses(map: &MapAccess, cameras: &[Affine3A]) -> Vec<Affine3A> {
         return Vec::new();
     }
     let mut heights: Vec<f32> = cameras.iter().map(|c| c.translation.z).collect();
-    let mut pitches: Vec<f32> = cameras.iter().map(|c| pitch_of(c)).collect();
+    let mut pitches: Vec<f32> = cameras.iter().map(pitch_of).collect();
     let height = median(&mut heights);
     let pitch = median(&mut pitches);
     let pitches = [pitch, (pitch - STEEPER_DEG.to_radians()).max(-80f32.to_radians())];
