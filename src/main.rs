@@ -181,6 +181,10 @@ enum BenchCommand {
         map: PathBuf,
         #[arg(long, default_value_t = 5)]
         repeat: u32,
+        /// Save without the optimizer state and the keyframes (`[map] optimizer_state = false`,
+        /// `keyframes = false`).
+        #[arg(long)]
+        compact: bool,
     },
 }
 
@@ -319,8 +323,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             let shown = QueryViews { world: map, inputs, views: views.as_deref() };
             query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref(), shown)
         }
-        Command::Bench { command: BenchCommand::Map { map, repeat } } => {
-            let bench = dgsg::map::commands::bench(&map, repeat.max(1))?;
+        Command::Bench { command: BenchCommand::Map { map, repeat, compact } } => {
+            let bench = dgsg::map::commands::bench(&map, repeat.max(1), compact)?;
             println!("{bench}");
             Ok(())
         }

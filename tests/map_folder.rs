@@ -254,3 +254,52 @@ fn update_on_a_saved_map_scores_the_revisit_as_run_does() {
     assert!(report.metrics.0.contains_key("dynamic.success"));
     assert_same_map(&whole, &map);
 }
+
+#[test]
+fn a_compact_map_is_smaller_and_takes_the_same_revisit_decisions() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = common::generate_tiny(dir.path());
+    let mut compact = Config::default();
+    compact.map.optimizer_state = false;
+    compact.map.keyframes = false;
+    let mut revisits = Vec::new();
+    let mut sizes = Vec::new();
+    for (name, config) in [("full", Config::default()), ("compact", compact)] {
+        let map = dir.path().join(name);
+        let mut engine = engine_with_oracle(config.clone(), &seq);
+        let mapped = replay(
+            &mut engine,
+            &RunOptions { map: Some(map.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) },
+        )
+        .unwrap();
+        sizes.push(mapped.metrics.0["map.bytes"].as_f64().unwrap());
+        drop(engine);
+        let mut engine = engine_with_oracle(dgsg::map::map_config(&map).unwrap(), &seq);
+        let loaded = dgsg::map::load(&mut engine.world, &map).unwrap();
+        let moments = engine.world.resource::<dgsg_components::scene::SplatScene>().moments().steps.clone();
+        if name == "compact" {
+            assert_eq!(loaded.counts.keyframes, 0);
+            assert!(moments.iter().all(|&s| s == 0));
+        } else {
+            assert!(loaded.counts.keyframes > 0 && moments.iter().any(|&s| s > 0));
+        }
+        let updated =
+            replay(&mut engine, &RunOptions { only_mode: Some(SessionMode::Revisit), ..RunOptions::new(&seq) }).unwrap();
+        revisits.push(updated.metrics);
+    }
+    assert!(sizes[1] < 0.6 * sizes[0], "compact {} B, full {} B", sizes[1], sizes[0]);
+    // Relocalization and the change decisions (made frame by frame, before the session's refinement) are
+    // the same; the refinement then starts the older Gaussians it moves from zero moments.
+    let timed = |k: &str| k.contains("_ms") || k.ends_with("_s") || k.contains("_s_") || k.contains("latency");
+    let mut compared = 0;
+    for (key, value) in &revisits[0].0 {
+        if (key.starts_with("reloc.") || key.contains(".dynamic.") || key.starts_with("dynamic.")) && !timed(key) {
+            assert_eq!(revisits[1].0.get(key), Some(value), "{key}");
+            compared += 1;
+        }
+    }
+    assert!(compared > 20, "{compared} metrics compared");
+    let fmiou = |m: &dgsg::metrics::Metrics| m.0["revisit.revisit.semseg.fmiou"].as_f64().unwrap();
+    let (full, small) = (fmiou(&revisits[0]), fmiou(&revisits[1]));
+    assert!((full - small).abs() < 0.01, "segmentation after the revisit: {full} (full) against {small} (compact)");
+}

@@ -43,6 +43,8 @@ pub struct Config {
     pub source: SourceConfig,
     pub perception: PerceptionConfig,
     pub log: LogConfig,
+    /// What a saved map folder keeps (`dgsg map`, `dgsg update`, `dgsg run --map`).
+    pub map: MapConfig,
 }
 
 /// Sparse probabilistic voxel grid (Sec. III-B).
@@ -590,6 +592,26 @@ pub enum ColorBy {
     Rgb,
     /// A colour per instance.
     Instance,
+}
+
+/// What a saved map keeps besides the map itself (docs/FORMATS.md, "The map folder").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MapConfig {
+    /// The optimizer's state (each Gaussian's Adam moments): with it, mapping and a revisit's refinement
+    /// continued on a loaded map optimize exactly as they would have in memory; without it the moments
+    /// restart from zero after a load (relocalization and the change decisions are unaffected). About 40 %
+    /// of a folder.
+    pub optimizer_state: bool,
+    /// The keyframes with their lossless images: with them, mapping continued on a loaded map samples its
+    /// optimization window among the earlier sessions' keyframes too; without them only among its own.
+    /// Revisits refine against their own keyframes.
+    pub keyframes: bool,
+}
+impl Default for MapConfig {
+    fn default() -> Self {
+        Self { optimizer_state: true, keyframes: true }
+    }
 }
 
 /// What the Log stage sends to Rerun besides the frame.

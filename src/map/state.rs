@@ -249,7 +249,12 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             None => w.var(0),
         }
     }
-    write_moments(&mut w, &moments);
+    let keep = world.resource::<Config>().map.clone();
+    // A flag, then the moments when the configuration keeps them.
+    w.u8(u8::from(keep.optimizer_state));
+    if keep.optimizer_state {
+        write_moments(&mut w, &moments);
+    }
     // Each instance's rows in the order the scene lists them (its history of joins and swap-removes):
     // walks over an instance's Gaussians (its mean colour, its extent) then sum in the same order.
     let mut listed: Vec<(u32, Vec<u32>)> = world
@@ -408,7 +413,7 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     // Keyframes, in query order (the order the optimizer samples earlier keyframes from).
     let mut keyframes = world.query::<(&Keyframe, &KeyframeImages)>();
     let mut records = Vec::new();
-    for (i, (kf, images)) in keyframes.iter(world).enumerate() {
+    for (i, (kf, images)) in keyframes.iter(world).enumerate().filter(|_| keep.keyframes) {
         let color = format!("{KEYFRAMES_DIR}/kf-{i:05}.png");
         let (depth_bytes, depth_encoding) = images::encode_depth(&images.depth);
         let depth = format!("{KEYFRAMES_DIR}/kf-{i:05}.{}", depth_encoding.extension());
@@ -920,7 +925,11 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         };
         links.push((spawned, seed));
     }
-    let moments = read_moments(&mut r, &state_path, n)?;
+    let moments = match r.u8("optimizer state flag")? {
+        0 => GaussianMoments::new(n),
+        1 => read_moments(&mut r, &state_path, n)?,
+        f => return Err(r.error("optimizer state flag", format!("{f}, expected 0 or 1")).into()),
+    };
     let n_lists = r.count("instance row lists", 2)?;
     let mut lists: Vec<(Entity, Vec<u32>)> = Vec::with_capacity(n_lists);
     for _ in 0..n_lists {
