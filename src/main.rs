@@ -357,6 +357,15 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             let mut engine = engine_for(&config, &source)?;
             if continued {
                 let loaded = dgsg::map::load(&mut engine.world, &map)?;
+                let shown = source.display().to_string();
+                if !loaded.history.sessions.iter().any(|s| s.source == shown) {
+                    tracing::warn!(
+                        "the map in {} was made from other recordings ({}); mapping {shown} into it assumes the same \
+                         room in the same world frame",
+                        map.display(),
+                        loaded.history.sessions.iter().map(|s| s.source.as_str()).collect::<Vec<_>>().join(", ")
+                    );
+                }
                 eprintln!("continuing the map in {} ({} Gaussians, {} instances)", map.display(), loaded.counts.gaussians, loaded.counts.instances);
             }
             let options = RunOptions {
