@@ -21,15 +21,17 @@ pub const INSTANCES_FILE: &str = "instances.json";
 pub const INSTANCES_FORMAT: &str = "dgsg-instances";
 pub const INSTANCES_VERSION: u32 = 1;
 
-/// `instances.json`: each graph node's fused feature, so that a run folder can be queried later.
+/// `instances.json`: each graph node's fused feature, so that a run folder can be queried later. A map
+/// folder's `instances.json` has the same header and richer records (`crate::map::state::MapInstanceRecord`);
+/// each reader takes its own record type, and `read` of the plain records takes both files.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct InstancesDocument {
+pub struct InstancesDocument<R = InstanceRecord> {
     pub format: String,
     pub version: u32,
     /// The text encoder whose space the features live in (`oracle-text`, …): a query must be encoded by
     /// the same one.
     pub text_encoder: String,
-    pub instances: Vec<InstanceRecord>,
+    pub instances: Vec<R>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -42,7 +44,6 @@ pub struct InstanceRecord {
 impl InstancesDocument {
     /// The features of the instances that are graph nodes.
     pub fn from_world(world: &mut World, graph: &GraphDocument) -> Self {
-        let encoder = world.get_resource::<TextEncoderBackend>().map_or("none".to_string(), |e| e.0.name().to_string());
         let in_graph: std::collections::HashSet<u32> = graph.nodes.iter().map(|n| n.id).collect();
         let mut query = world.query::<(&InstanceId, &FusedFeature, Option<&DetectionCount>)>();
         let mut instances: Vec<InstanceRecord> = query
@@ -51,13 +52,26 @@ impl InstancesDocument {
             .map(|(id, f, d)| InstanceRecord { id: id.0, detections: d.map_or(0, |d| d.0), feature: f.feature.clone() })
             .collect();
         instances.sort_by_key(|r| r.id);
+        Self::new(world, instances)
+    }
+}
+
+impl<R: serde::de::DeserializeOwned> InstancesDocument<R> {
+    /// The document of `instances`, with the world's text encoder named.
+    pub fn new(world: &World, instances: Vec<R>) -> Self {
+        let encoder = world.get_resource::<TextEncoderBackend>().map_or("none".to_string(), |e| e.0.name().to_string());
         Self { format: INSTANCES_FORMAT.into(), version: INSTANCES_VERSION, text_encoder: encoder, instances }
     }
 
     pub fn read(path: &Path) -> anyhow::Result<Self> {
         let text = dgsg_components::textfile::read_text_file(path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
             .with_context(|| format!("reading {}", path.display()))?;
-        let doc: Self = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        Self::parse(path, text.as_bytes())
+    }
+
+    /// The document in `bytes` (read from `path`), its format and version checked.
+    pub fn parse(path: &Path, bytes: &[u8]) -> anyhow::Result<Self> {
+        let doc: Self = serde_json::from_slice(bytes).with_context(|| format!("parsing {}", path.display()))?;
         if doc.format != INSTANCES_FORMAT {
             bail!("{}: `format` is `{}`, expected `{INSTANCES_FORMAT}`", path.display(), doc.format);
         }
@@ -108,7 +122,7 @@ pub fn nodes_from_run(dir: &Path) -> anyhow::Result<(Vec<MindNode>, String, usiz
     if !path.is_file() {
         bail!("{} is missing: the run folder was written by a dgsg without grounding; run it again", path.display());
     }
-    let instances = InstancesDocument::read(&path)?;
+    let instances: InstancesDocument = InstancesDocument::read(&path)?;
     let dim = instances.instances.first().map_or(0, |r| r.feature.len());
     if let Some(bad) = instances.instances.iter().find(|r| r.feature.len() != dim) {
         bail!(

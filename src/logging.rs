@@ -588,7 +588,7 @@ fn log_rendered_view(world: &mut World, rec: &RecordingStream) -> anyhow::Result
     let scene = world.resource::<dgsg_components::scene::SplatScene>();
     let renderer = world.resource::<dgsg_components::backend::SplatRenderer>();
     let out = renderer.0.render(scene, Subset::All, &camera, &options)?.images;
-    let rgb: Vec<u8> = out.color.iter().flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
+    let rgb: Vec<u8> = out.color_u8().into_flattened();
     rec.log("world/camera/image/render", &rerun::Image::from_rgb24(rgb, [out.width, out.height]))?;
     Ok(())
 }

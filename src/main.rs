@@ -24,18 +24,8 @@ enum Command {
         /// A dgsg sequence folder, a scenario file (.toml, generated once into the cache), a Replica (NICE-SLAM
         /// layout) folder, a ScanNet export or a TUM RGB-D folder.
         source: PathBuf,
-        /// TOML file overriding parameters (see `dgsg config`).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Log to Rerun: save:FILE.rrd, spawn, connect or connect:URL.
-        #[arg(long)]
-        rerun: Option<RerunSink>,
-        /// Write run.json (and later metrics, map and graph) into this folder.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        replay: ReplayArgs,
         /// The paper's ablation: association without the rendered-mask IoU term (λ2 = 0).
         #[arg(long)]
         ablate_mask_iou: bool,
@@ -53,16 +43,8 @@ enum Command {
         /// The map folder.
         #[arg(long)]
         map: PathBuf,
-        /// Parameters (default: a continued map's own configuration, else the defaults).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        rerun: Option<RerunSink>,
-        /// Also write the run's outputs (run.json, metrics.json, …) into this folder.
-        #[arg(long)]
-        out: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        replay: ReplayArgs,
     },
     /// Apply a revisit to a saved map (relocalization, change detection, refinement), then save a new generation.
     Update {
@@ -73,15 +55,8 @@ enum Command {
         /// Only this revisit session (default: every revisit session of the recording, in order).
         #[arg(long)]
         session: Vec<String>,
-        /// Parameters (default: the map's own configuration).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        #[arg(long)]
-        rerun: Option<RerunSink>,
-        #[arg(long)]
-        out: Option<PathBuf>,
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        replay: ReplayArgs,
     },
     /// Render a saved map from a pose or from one of its views.
     Render {
@@ -171,6 +146,37 @@ enum Command {
         #[command(subcommand)]
         command: ScenarioCommand,
     },
+}
+
+/// What every replaying command takes (`run`, `map`, `update`).
+#[derive(clap::Args)]
+struct ReplayArgs {
+    /// TOML file overriding parameters (see `dgsg config`); on a saved map, by default the map's own.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Log to Rerun: save:FILE.rrd, spawn, connect or connect:URL.
+    #[arg(long)]
+    rerun: Option<RerunSink>,
+    /// Write the run's outputs (run.json, metrics.json, graph.json, …) into this folder.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl ReplayArgs {
+    /// The replay of `source` these arguments ask for, stopped cleanly by Ctrl-C.
+    fn options(&self, source: PathBuf) -> RunOptions {
+        RunOptions {
+            source,
+            rerun: self.rerun.clone(),
+            out: self.out.clone(),
+            progress: !self.quiet,
+            stop: Some(stop_on_interrupt()),
+            ..Default::default()
+        }
+    }
 }
 
 #[derive(Subcommand)]
@@ -346,68 +352,18 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             );
             Ok(())
         }
-        Command::Map { recording, map, config, rerun, out, quiet } => {
-            let continued = dgsg::map::is_map(&map);
-            let config = match (&config, continued) {
-                (Some(path), _) => load_config(Some(path))?,
-                (None, true) => dgsg::map::map_config(&map)?,
-                (None, false) => Config::default(),
-            };
-            let source = resolve_recording(recording)?;
-            let mut engine = engine_for(&config, &source)?;
-            if continued {
-                let loaded = dgsg::map::load(&mut engine.world, &map)?;
-                let shown = source.display().to_string();
-                if !loaded.history.sessions.iter().any(|s| s.source == shown) {
-                    tracing::warn!(
-                        "the map in {} was made from other recordings ({}); mapping {shown} into it assumes the same \
-                         room in the same world frame",
-                        map.display(),
-                        loaded.history.sessions.iter().map(|s| s.source.as_str()).collect::<Vec<_>>().join(", ")
-                    );
-                }
-                eprintln!("continuing the map in {} ({} Gaussians, {} instances)", map.display(), loaded.counts.gaussians, loaded.counts.instances);
-            }
-            let options = RunOptions {
-                source: source.clone(),
-                rerun,
-                out: out.clone(),
-                progress: !quiet,
-                stop: Some(stop_on_interrupt()),
-                map: Some(map.clone()),
-                only_mode: Some(dgsg::components::SessionMode::Mapping),
-                ..Default::default()
-            };
-            finish_replay(&mut engine, &options, out.as_deref(), Some(&map))
+        Command::Map { recording, map, replay } => {
+            replay_into_map(&map, recording, &replay, dgsg::components::SessionMode::Mapping, Vec::new())
         }
-        Command::Update { map, recording, session, config, rerun, out, quiet } => {
+        Command::Update { map, recording, session, replay } => {
             if !dgsg::map::is_map(&map) {
-                anyhow::bail!("{}: not a map folder (no {}); make one with `dgsg map`", map.display(), dgsg::map::MANIFEST_FILE);
+                anyhow::bail!(
+                    "{}: not a map folder (no {}); make one with `dgsg map`",
+                    map.display(),
+                    dgsg::map::MANIFEST_FILE
+                );
             }
-            let config = match &config {
-                Some(path) => load_config(Some(path))?,
-                None => dgsg::map::map_config(&map)?,
-            };
-            let source = resolve_recording(recording)?;
-            let mut engine = engine_for(&config, &source)?;
-            let loaded = dgsg::map::load(&mut engine.world, &map)?;
-            for name in &session {
-                if loaded.history.sessions.iter().any(|s| &s.name == name && s.source == source.display().to_string()) {
-                    tracing::warn!("the map has already seen session {name} of {}; applying it again", source.display());
-                }
-            }
-            let options = RunOptions {
-                source: source.clone(),
-                rerun,
-                out: out.clone(),
-                progress: !quiet,
-                stop: Some(stop_on_interrupt()),
-                map: Some(map.clone()),
-                only_mode: Some(dgsg::components::SessionMode::Revisit),
-                only_sessions: session,
-                ..Default::default()
-            };
-            finish_replay(&mut engine, &options, out.as_deref(), Some(&map))
+            replay_into_map(&map, recording, &replay, dgsg::components::SessionMode::Revisit, session)
         }
         Command::Render { map, pose, frame, session, intrinsics, out } => {
             dgsg::map::commands::render(&map, pose.as_deref(), frame, session, intrinsics.as_deref(), &out)?;
@@ -421,33 +377,80 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Import { ply, map } => {
             let report = dgsg::map::commands::import(&ply, &map)?;
-            println!("wrote the map {} ({} Gaussians, {} bytes)", map.display(), report.counts.gaussians, report.bytes());
+            println!(
+                "wrote the map {} ({} Gaussians, {} bytes)",
+                map.display(),
+                report.counts.gaussians,
+                report.bytes()
+            );
             Ok(())
         }
-        Command::Run { source, config, rerun, out, quiet, ablate_mask_iou, renders, map } => {
-            if renders && out.is_none() {
+        Command::Run { source, replay, ablate_mask_iou, renders, map } => {
+            if renders && replay.out.is_none() {
                 anyhow::bail!("--renders writes into the output folder: give --out DIR too");
             }
-            let mut config = load_config(config.as_ref())?;
+            let mut config = load_config(replay.config.as_ref())?;
             if ablate_mask_iou {
                 config.association.lambda_iou = 0.0;
             }
             // A scenario file replays its generated sequence, rendered once per file content.
             let source = resolve_recording(source)?;
             let mut engine = engine_for(&config, &source)?;
-            let options = RunOptions {
-                source: source.clone(),
-                rerun,
-                out: out.clone(),
-                progress: !quiet,
-                renders,
-                stop: Some(stop_on_interrupt()),
-                map: map.clone(),
-                ..Default::default()
-            };
-            finish_replay(&mut engine, &options, out.as_deref(), map.as_deref())
+            let options = RunOptions { renders, map: map.clone(), ..replay.options(source) };
+            finish_replay(&mut engine, &options, replay.out.as_deref(), map.as_deref())
         }
     }
+}
+
+/// `dgsg map` and `dgsg update`: the sessions of `mode` (those named, when any are) replayed into the map in
+/// `map` (loaded when it holds one, with its own configuration unless `--config` names another), then saved
+/// as its next generation.
+fn replay_into_map(
+    map: &std::path::Path,
+    recording: PathBuf,
+    replay: &ReplayArgs,
+    mode: dgsg::components::SessionMode,
+    sessions: Vec<String>,
+) -> anyhow::Result<()> {
+    let continued = dgsg::map::is_map(map);
+    let config = match (&replay.config, continued) {
+        (Some(path), _) => load_config(Some(path))?,
+        (None, true) => dgsg::map::map_config(map)?,
+        (None, false) => Config::default(),
+    };
+    let source = resolve_recording(recording)?;
+    let mut engine = engine_for(&config, &source)?;
+    if continued {
+        let loaded = dgsg::map::load(&mut engine.world, map)?;
+        let shown = source.display().to_string();
+        let seen = &loaded.history.sessions;
+        if mode == dgsg::components::SessionMode::Mapping {
+            if !seen.iter().any(|s| s.source == shown) {
+                tracing::warn!(
+                    "the map in {} was made from other recordings ({}); mapping {shown} into it assumes the same room \
+                     in the same world frame",
+                    map.display(),
+                    seen.iter().map(|s| s.source.as_str()).collect::<Vec<_>>().join(", ")
+                );
+            }
+            eprintln!(
+                "continuing the map in {} ({} Gaussians, {} instances)",
+                map.display(),
+                loaded.counts.gaussians,
+                loaded.counts.instances
+            );
+        }
+        for name in sessions.iter().filter(|n| seen.iter().any(|s| &s.name == *n && s.source == shown)) {
+            tracing::warn!("the map has already seen session {name} of {shown}; applying it again");
+        }
+    }
+    let options = RunOptions {
+        map: Some(map.to_path_buf()),
+        only_mode: Some(mode),
+        only_sessions: sessions,
+        ..replay.options(source)
+    };
+    finish_replay(&mut engine, &options, replay.out.as_deref(), Some(map))
 }
 
 /// A scenario file replays its generated sequence, rendered once per file content.
@@ -527,11 +530,10 @@ fn write_roi_views(
     let mut written = Vec::new();
     for (view, image) in dgsg::grounding::roi_images(world, nodes, answer)? {
         let path = dir.join(format!("q{query_index:02}-target-{}.png", view.target));
-        let bytes: Vec<u8> = image.pixels.iter().flatten().copied().collect();
-        let mut png = Vec::new();
-        let encoder = image::codecs::png::PngEncoder::new(&mut png);
-        image::ImageEncoder::write_image(encoder, &bytes, image.width, image.height, image::ExtendedColorType::Rgb8)?;
-        dgsg::atomic::write_atomic(&path, &png).with_context(|| format!("writing {}", path.display()))?;
+        let color =
+            dgsg::components::image::ColorImage { width: image.width, height: image.height, pixels: image.pixels };
+        dgsg::atomic::write_atomic(&path, &dgsg::map::images::encode_color_png(&color))
+            .with_context(|| format!("writing {}", path.display()))?;
         written.push(path);
     }
     Ok(written)
@@ -617,7 +619,8 @@ fn query_command(
                 }
                 let mut value = serde_json::to_value(&a)?;
                 if !written.is_empty() {
-                    value["views"] = serde_json::json!(written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>());
+                    value["views"] =
+                        serde_json::json!(written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>());
                 }
                 answers.push(value);
             }

@@ -62,7 +62,7 @@ pub struct RunOptions {
     pub map: Option<PathBuf>,
     /// Replay only the sessions of this mode (`dgsg map`: mapping, `dgsg update`: revisits).
     pub only_mode: Option<SessionMode>,
-    /// Replay only the sessions of these names (empty: all that `only_mode` lets through).
+    /// Replay only the sessions of these names, as `source.sessions` would (empty: the configuration's).
     pub only_sessions: Vec<String>,
 }
 
@@ -148,21 +148,15 @@ impl Stop {
 /// incomplete in run.json, and the call returns an [`IncompleteRun`] error.
 pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunReport> {
     let config = engine.config().clone();
-    let mut sessions = sources::open(&options.source, &config.source)?;
+    // `only_sessions` stands for `source.sessions` in this replay alone: a saved map's configuration must
+    // not keep one command's choice of sessions.
+    let mut source_config = config.source.clone();
+    if !options.only_sessions.is_empty() {
+        source_config.sessions = options.only_sessions.clone();
+    }
+    let mut sessions = sources::open(&options.source, &source_config)?;
     if let Some(mode) = options.only_mode {
         sessions.retain(|s| s.mode == mode);
-    }
-    for name in &options.only_sessions {
-        if !sessions.iter().any(|s| &s.name == name) {
-            anyhow::bail!(
-                "{} has no {}session `{name}`",
-                options.source.display(),
-                options.only_mode.map_or(String::new(), |m| format!("{} ", m.name()))
-            );
-        }
-    }
-    if !options.only_sessions.is_empty() {
-        sessions.retain(|s| options.only_sessions.contains(&s.name));
     }
     if sessions.is_empty() {
         anyhow::bail!(
@@ -375,7 +369,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     if let Some(map) = options.map.as_ref().filter(|_| !matches!(stop, Some(Stop::Failed(_)))) {
         let saved = crate::map::save(&mut engine.world, map)?;
         tracing::info!("saved the map as {} in {} ({:.2} s)", saved.generation, map.display(), saved.seconds);
-        metrics.set("map.bytes", crate::map::folder_bytes(map)?);
+        metrics.set("map.bytes", saved.bytes());
         for (part, bytes) in &saved.bytes_by_part {
             metrics.set(&format!("map.part_bytes.{part}"), *bytes);
         }

@@ -16,8 +16,7 @@ fn small_map(dir: &Path) -> PathBuf {
     config.source.max_frames = 2;
     config.voxel.size = 0.1;
     let map = dir.join("map");
-    let mut engine = dgsg::engine::Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let mut engine = common::engine_with_oracle(config, &seq);
     let options = dgsg::run::RunOptions {
         map: Some(map.clone()),
         only_mode: Some(dgsg_components::SessionMode::Mapping),
@@ -25,23 +24,6 @@ fn small_map(dir: &Path) -> PathBuf {
     };
     dgsg::run::replay(&mut engine, &options).unwrap();
     map
-}
-
-fn relative_files(dir: &Path) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let p = entry.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(dir).unwrap().display().to_string());
-            }
-        }
-    }
-    out.sort();
-    out
 }
 
 #[test]
@@ -91,17 +73,17 @@ fn map_loaders_never_panic() {
     dgsg::map::restore_unverified(&mut engine.world, &gen_dir).unwrap();
     let seed = seed_from_env(1515);
     // Large files get fewer cases: each case rewrites the file.
-    let files = relative_files(&gen_dir);
-    assert!(files.iter().any(|f| f == "voxels.bin") && files.iter().any(|f| f.starts_with("keyframes/")));
+    let files = common::files_under(&gen_dir);
+    assert!(files.contains_key(Path::new("voxels.bin")) && files.keys().any(|f| f.starts_with("keyframes")));
     let scratch = dir.path().join("scratch");
-    copy(&gen_dir, &scratch);
-    for file in files.iter().filter(|f| !f.ends_with("config.toml")) {
-        let valid = std::fs::read(gen_dir.join(file)).unwrap();
+    common::copy_dir(&gen_dir, &scratch);
+    for (file, valid) in files.iter().filter(|(f, _)| !f.ends_with("config.toml")) {
+        let file = file.display().to_string();
         let cases = cases_from_env(if valid.len() > 200_000 { 20 } else { 60 });
-        let target = scratch.join(file);
+        let target = scratch.join(&file);
         // PNG chunks carry CRCs: repaired, the damaged pixels reach the decoder and the size checks.
         let repair: dgsg::fuzz::Repair = if file.ends_with(".png") { repair_png_checksums } else { |_| {} };
-        let report = fuzz_cases_repaired(seed, cases, &valid, repair, |bytes| {
+        let report = fuzz_cases_repaired(seed, cases, valid, repair, |bytes| {
             std::fs::write(&target, bytes).unwrap();
             let mut engine = dgsg::engine::Engine::bare(config.clone());
             if let Err(e) = dgsg::map::restore_unverified(&mut engine.world, &scratch) {
@@ -110,7 +92,7 @@ fn map_loaders_never_panic() {
                 assert!(message.contains(&*scratch.to_string_lossy()), "{file}: {message}");
             }
         });
-        std::fs::write(&target, &valid).unwrap();
+        std::fs::write(&target, valid).unwrap();
         report.assert_no_failures(&format!("map loader ({file})"));
     }
     // The manifest, through the public loader (a damaged manifest must not be trusted to name a folder).
@@ -123,8 +105,4 @@ fn map_loaders_never_panic() {
         }
     });
     report.assert_no_failures("map manifest");
-}
-
-fn copy(from: &Path, to: &Path) {
-    assert!(std::process::Command::new("cp").arg("-r").arg(from).arg(to).status().unwrap().success());
 }

@@ -36,28 +36,6 @@ fn python() -> String {
     std::env::var("DGSG_PYTHON").unwrap_or_else(|_| "python3".into())
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    assert!(Command::new("cp").arg("-r").arg(from).arg(to).status().unwrap().success());
-}
-
-/// Every file under `dir` with its bytes (to show that nothing was overwritten).
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for entry in std::fs::read_dir(&d).unwrap() {
-            let p = entry.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push((p.clone(), std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
-}
-
 fn generation(map: &Path) -> u64 {
     dgsg::map::read_manifest(map).unwrap().generation
 }
@@ -172,7 +150,7 @@ fn corrupt_truncated_and_newer_maps_are_clear_errors_and_nothing_is_overwritten(
     ];
     for (name, damage, expected) in cases {
         let m = dir.path().join(name);
-        copy_dir(&map, &m);
+        common::copy_dir(&map, &m);
         damage(&generation_dir(&m));
         if name == "newer" {
             let path = m.join("manifest.json");
@@ -182,14 +160,14 @@ fn corrupt_truncated_and_newer_maps_are_clear_errors_and_nothing_is_overwritten(
         if name == "garbled" {
             std::fs::write(m.join("manifest.json"), "{\"format\": \"dgsg-map\", \"vers").unwrap();
         }
-        let before = snapshot(&m);
+        let before = common::files_under(&m);
         let err = loads(&m).err().unwrap_or_else(|| panic!("{name}: the damaged map loaded"));
         for word in expected {
             assert!(err.contains(word), "{name}: {err}");
         }
         let err = failed(dgsg(&[&"update", &m, &seq, &"--quiet"]));
         assert!(err.contains(expected[0]), "{name}: {err}");
-        assert!(snapshot(&m) == before, "{name}: a failed update changed the map folder");
+        assert!(common::files_under(&m) == before, "{name}: a failed update changed the map folder");
     }
 }
 
@@ -228,7 +206,7 @@ fn a_save_killed_anywhere_leaves_the_previous_or_the_new_generation() {
     ];
     for (i, (point, expected)) in points.iter().enumerate() {
         let m = dir.path().join(format!("fp{i}"));
-        copy_dir(&map, &m);
+        common::copy_dir(&map, &m);
         let status = update(&m).env(dgsg::failpoint::ENV, point).status().unwrap();
         assert!(!status.success(), "{point}: the update did not die");
         loads(&m).unwrap_or_else(|e| panic!("after a kill at {point}: {e}"));
@@ -245,7 +223,7 @@ fn a_save_killed_anywhere_leaves_the_previous_or_the_new_generation() {
     }
     // SIGKILL at moments spread over a whole update (most land in the replay, the last ones in the save).
     let m = dir.path().join("timed");
-    copy_dir(&map, &m);
+    common::copy_dir(&map, &m);
     let started = Instant::now();
     assert!(update(&m).status().unwrap().success());
     let duration = started.elapsed();
@@ -299,8 +277,23 @@ print(json.dumps({"names": names, "count": int(v.count), "types": [str(v[n].dtyp
         let i = k * 97;
         let g = &ours.rows[i];
         let want = [
-            g.mean[0], g.mean[1], g.mean[2], 0.0, 0.0, 0.0, g.sh0[0], g.sh0[1], g.sh0[2], g.opacity_logit,
-            g.log_scale[0], g.log_scale[1], g.log_scale[2], g.rotation[0], g.rotation[1], g.rotation[2], g.rotation[3],
+            g.mean[0],
+            g.mean[1],
+            g.mean[2],
+            0.0,
+            0.0,
+            0.0,
+            g.sh0[0],
+            g.sh0[1],
+            g.sh0[2],
+            g.opacity_logit,
+            g.log_scale[0],
+            g.log_scale[1],
+            g.log_scale[2],
+            g.rotation[0],
+            g.rotation[1],
+            g.rotation[2],
+            g.rotation[3],
         ];
         let got: Vec<u32> = row.as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32).collect();
         for (p, (a, b)) in want.iter().zip(&got).enumerate() {
@@ -331,7 +324,8 @@ plyfile.PlyData([plyfile.PlyElement.describe(a, "vertex")]).write(sys.argv[1])
     ok(dgsg(&[&"import", &written, &"--map", &imported]));
     let loaded = loads(&imported).unwrap();
     assert_eq!((loaded.counts.gaussians, loaded.counts.instances), (500, 0));
-    let back = dgsg::map::ply::read_file(&dgsg::map::current_generation(&imported).unwrap().join("gaussians.ply")).unwrap();
+    let back =
+        dgsg::map::ply::read_file(&dgsg::map::current_generation(&imported).unwrap().join("gaussians.ply")).unwrap();
     let source = dgsg::map::ply::read_file(&written).unwrap();
     assert_eq!(back.rows, source.rows);
     assert_eq!(source.dropped_sh_rest, 45);

@@ -3,47 +3,22 @@
 
 mod common;
 
+use common::engine_with_oracle;
 use dgsg::engine::Engine;
 use dgsg::run::{RunOptions, replay};
 use dgsg_components::{Config, SessionMode};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Every file of a map's current generation, by path.
-fn generation_files(map: &Path) -> BTreeMap<String, Vec<u8>> {
-    let gen_dir = dgsg::map::current_generation(map).unwrap();
-    let mut out = BTreeMap::new();
-    fn walk(base: &Path, dir: &Path, out: &mut BTreeMap<String, Vec<u8>>) {
-        for entry in std::fs::read_dir(dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                walk(base, &path, out);
-            } else {
-                out.insert(path.strip_prefix(base).unwrap().display().to_string(), std::fs::read(&path).unwrap());
-            }
-        }
-    }
-    walk(&gen_dir, &gen_dir, &mut out);
-    out
-}
-
-fn engine_with_oracle(config: Config, source: &Path) -> Engine {
-    let mut engine = Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, source).unwrap());
-    engine
+fn generation_files(map: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
+    common::files_under(&dgsg::map::current_generation(map).unwrap())
 }
 
 fn assert_same_files(a: &Path, b: &Path) {
     let (fa, fb) = (generation_files(a), generation_files(b));
     assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
-    let differing: Vec<&String> = fa.iter().filter(|(name, bytes)| *bytes != &fb[*name]).map(|(n, _)| n).collect();
-    if let Ok(keep) = std::env::var("DGSG_KEEP_MAPS") {
-        let _ = std::fs::remove_dir_all(&keep);
-        std::fs::create_dir_all(&keep).unwrap();
-        for (m, name) in [(a, "a"), (b, "b")] {
-            std::process::Command::new("cp").arg("-r").arg(m).arg(Path::new(&keep).join(name)).status().unwrap();
-        }
-    }
+    let differing: Vec<&PathBuf> = fa.iter().filter(|(name, bytes)| *bytes != &fb[*name]).map(|(n, _)| n).collect();
     assert!(differing.is_empty(), "{differing:?} differ between {} and {}", a.display(), b.display());
 }
 
@@ -52,13 +27,18 @@ fn save_load_save_is_byte_identical() {
     let dir = tempfile::tempdir().unwrap();
     let seq = common::generate_tiny(dir.path());
     let first = dir.path().join("first");
-    let options = RunOptions { map: Some(first.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) };
+    let options =
+        RunOptions { map: Some(first.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) };
     let mut engine = engine_with_oracle(Config::default(), &seq);
     replay(&mut engine, &options).unwrap();
 
     let mut loaded = engine_with_oracle(Config::default(), &seq);
     let info = dgsg::map::load(&mut loaded.world, &first).unwrap();
-    assert!(info.counts.gaussians > 1000 && info.counts.instances > 3 && info.counts.keyframes > 0, "{:?}", info.counts);
+    assert!(
+        info.counts.gaussians > 1000 && info.counts.instances > 3 && info.counts.keyframes > 0,
+        "{:?}",
+        info.counts
+    );
     let second = dir.path().join("second");
     dgsg::map::save(&mut loaded.world, &second).unwrap();
     assert_same_files(&first, &second);
@@ -73,7 +53,7 @@ fn save_load_save_is_byte_identical() {
 struct Canonical {
     gaussians: Vec<Vec<u32>>,
     voxels: Vec<Vec<u32>>,
-    documents: BTreeMap<String, Vec<u8>>,
+    documents: BTreeMap<PathBuf, Vec<u8>>,
 }
 
 fn canonical(map: &Path) -> Canonical {
@@ -140,7 +120,7 @@ fn canonical(map: &Path) -> Canonical {
     voxels.sort();
     let mut documents = generation_files(map);
     for row_ordered in ["contents.json", "gaussians.ply", "gaussian_state.bin", "voxels.bin"] {
-        documents.remove(row_ordered);
+        documents.remove(Path::new(row_ordered));
     }
     Canonical { gaussians, voxels, documents }
 }
@@ -176,7 +156,7 @@ fn assert_same_map(a: &Path, b: &Path) {
         );
     }
     assert!(ca.voxels == cb.voxels, "the voxel grids differ");
-    let differing: Vec<&String> =
+    let differing: Vec<&PathBuf> =
         ca.documents.iter().filter(|(name, bytes)| cb.documents.get(*name) != Some(*bytes)).map(|(n, _)| n).collect();
     assert!(differing.is_empty(), "{differing:?} differ");
     assert_eq!(ca.documents.len(), cb.documents.len());
@@ -224,13 +204,18 @@ fn update_on_a_saved_map_scores_the_revisit_as_run_does() {
     let whole = dir.path().join("whole");
     let out_whole = dir.path().join("out_whole");
     let mut engine = engine_with_oracle(Config::default(), &seq);
-    let report = replay(&mut engine, &RunOptions { map: Some(whole.clone()), out: Some(out_whole), ..RunOptions::new(&seq) }).unwrap();
+    let report =
+        replay(&mut engine, &RunOptions { map: Some(whole.clone()), out: Some(out_whole), ..RunOptions::new(&seq) })
+            .unwrap();
     drop(engine);
 
     let map = dir.path().join("map");
     let mut engine = engine_with_oracle(Config::default(), &seq);
-    replay(&mut engine, &RunOptions { map: Some(map.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) })
-        .unwrap();
+    replay(
+        &mut engine,
+        &RunOptions { map: Some(map.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) },
+    )
+    .unwrap();
     drop(engine);
     let mut engine = engine_with_oracle(dgsg::map::map_config(&map).unwrap(), &seq);
     dgsg::map::load(&mut engine.world, &map).unwrap();
@@ -284,7 +269,8 @@ fn a_compact_map_is_smaller_and_takes_the_same_revisit_decisions() {
             assert!(loaded.counts.keyframes > 0 && moments.iter().any(|&s| s > 0));
         }
         let updated =
-            replay(&mut engine, &RunOptions { only_mode: Some(SessionMode::Revisit), ..RunOptions::new(&seq) }).unwrap();
+            replay(&mut engine, &RunOptions { only_mode: Some(SessionMode::Revisit), ..RunOptions::new(&seq) })
+                .unwrap();
         revisits.push(updated.metrics);
     }
     assert!(sizes[1] < 0.6 * sizes[0], "compact {} B, full {} B", sizes[1], sizes[0]);

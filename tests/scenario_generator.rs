@@ -1,6 +1,8 @@
 //! The generator end to end on the tiny scenario: reproducible bytes, a round trip through the native
 //! reader, the ground-truth files, and the command line (`scenario generate`, `run scenario.toml`).
 
+mod common;
+
 use dgsg::scenario::pointcloud::read_ply;
 use dgsg::scenario::render::RenderScene;
 use dgsg::scenario::{self, queries};
@@ -20,29 +22,13 @@ fn generate(out: &Path) {
     scenario::write::generate_file(&tiny(), out, false).unwrap_or_else(|e| panic!("{e}"));
 }
 
-fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut out = BTreeMap::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(dir) = stack.pop() {
-        for entry in std::fs::read_dir(&dir).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                stack.push(path);
-            } else {
-                out.insert(path.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&path).unwrap());
-            }
-        }
-    }
-    out
-}
-
 #[test]
 fn the_same_file_gives_the_same_bytes_and_another_seed_does_not() {
     let tmp = tempfile::tempdir().unwrap();
     let (a, b) = (tmp.path().join("a"), tmp.path().join("b"));
     generate(&a);
     generate(&b);
-    let (fa, fb) = (files(&a), files(&b));
+    let (fa, fb) = (common::files_under(&a), common::files_under(&b));
     assert!(fa.len() > 16 * 3 + 5, "{} files", fa.len());
     assert_eq!(fa.keys().collect::<Vec<_>>(), fb.keys().collect::<Vec<_>>());
     for (path, bytes) in &fa {
@@ -53,7 +39,7 @@ fn the_same_file_gives_the_same_bytes_and_another_seed_does_not() {
     let other = scenario::from_toml_str(&text, "tiny-12.toml").unwrap();
     let c = tmp.path().join("c");
     scenario::write::generate(&other, &c, None, false).unwrap();
-    let fc = files(&c);
+    let fc = common::files_under(&c);
     let name = PathBuf::from("sessions/revisit/odometry.txt");
     assert_ne!(fa[&name], fc[&name]);
     assert_ne!(fa[&PathBuf::from("perception.json")], fc[&PathBuf::from("perception.json")]);

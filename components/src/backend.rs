@@ -64,7 +64,7 @@ pub struct CaptionRequest<'a> {
 }
 
 /// A node's caption, category and role.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Description {
     pub caption: String,
     pub category: String,

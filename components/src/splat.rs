@@ -334,6 +334,11 @@ impl RenderOutput {
     pub fn label_image(&self, label_of_gaussian: &[u32], no_label: u32) -> Vec<u32> {
         self.dominant.iter().map(|&g| label_of_gaussian.get(g as usize).copied().unwrap_or(no_label)).collect()
     }
+
+    /// The colour as 8-bit sRGB, clamped to [0, 1] first (the render is not clamped).
+    pub fn color_u8(&self) -> Vec<[u8; 3]> {
+        self.color.iter().map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect()
+    }
 }
 
 /// ∂L/∂(render images), one entry per pixel, laid out like [`RenderOutput`].

@@ -40,9 +40,6 @@ impl ByteWriter {
     pub fn u32(&mut self, v: u32) {
         self.bytes.extend_from_slice(&v.to_le_bytes());
     }
-    pub fn i32(&mut self, v: i32) {
-        self.bytes.extend_from_slice(&v.to_le_bytes());
-    }
     pub fn u64(&mut self, v: u64) {
         self.bytes.extend_from_slice(&v.to_le_bytes());
     }
@@ -73,10 +70,6 @@ impl ByteWriter {
     pub fn str(&mut self, s: &str) {
         self.var(s.len() as u64);
         self.bytes.extend_from_slice(s.as_bytes());
-    }
-    pub fn bytes(&mut self, b: &[u8]) {
-        self.var(b.len() as u64);
-        self.bytes.extend_from_slice(b);
     }
     /// A float array, byte-shuffled (see the module documentation).
     pub fn shuffled_f32s(&mut self, values: &[f32]) {
@@ -136,9 +129,6 @@ impl<'a> ByteReader<'a> {
     pub fn u32(&mut self, what: &str) -> Result<u32, BinError> {
         Ok(u32::from_le_bytes(self.array(what)?))
     }
-    pub fn i32(&mut self, what: &str) -> Result<i32, BinError> {
-        Ok(i32::from_le_bytes(self.array(what)?))
-    }
     pub fn u64(&mut self, what: &str) -> Result<u64, BinError> {
         Ok(u64::from_le_bytes(self.array(what)?))
     }
@@ -188,14 +178,12 @@ impl<'a> ByteReader<'a> {
         let s = self.take(n, what)?;
         String::from_utf8(s.to_vec()).map_err(|_| self.error(what, "not UTF-8"))
     }
-    pub fn bytes(&mut self, what: &str) -> Result<Vec<u8>, BinError> {
-        let n = self.count(what, 1)?;
-        Ok(self.take(n, what)?.to_vec())
-    }
     pub fn shuffled_f32s(&mut self, what: &str) -> Result<Vec<f32>, BinError> {
         let n = self.count(what, 4)?;
         let planes = self.take(4 * n, what)?;
-        Ok((0..n).map(|i| f32::from_le_bytes([planes[i], planes[n + i], planes[2 * n + i], planes[3 * n + i]])).collect())
+        Ok((0..n)
+            .map(|i| f32::from_le_bytes([planes[i], planes[n + i], planes[2 * n + i], planes[3 * n + i]]))
+            .collect())
     }
     pub fn finish(&self, what: &str) -> Result<(), BinError> {
         match self.left() {
@@ -246,10 +234,12 @@ pub fn decode_part(path: &Path, bytes: &[u8], magic: &[u8; 8], max_version: u32)
     }
     let packed = r.take(r.left(), "body")?;
     let mut body = Vec::with_capacity(length.min(1 << 28) as usize);
-    flate2::read::ZlibDecoder::new(packed)
-        .take(length + 1)
-        .read_to_end(&mut body)
-        .map_err(|e| BinError::Bad { path: path.to_path_buf(), what: "body".into(), offset: 20, why: e.to_string() })?;
+    flate2::read::ZlibDecoder::new(packed).take(length + 1).read_to_end(&mut body).map_err(|e| BinError::Bad {
+        path: path.to_path_buf(),
+        what: "body".into(),
+        offset: 20,
+        why: e.to_string(),
+    })?;
     if body.len() as u64 != length {
         return Err(BinError::Bad {
             path: path.to_path_buf(),
@@ -287,7 +277,10 @@ mod tests {
             assert_eq!(r.var_i("v").unwrap(), v);
         }
         let floats = r.shuffled_f32s("f").unwrap();
-        assert_eq!(floats.iter().map(|f| f.to_bits()).collect::<Vec<_>>(), [1.5f32, -0.0, f32::MIN_POSITIVE, 3.25e7].map(f32::to_bits));
+        assert_eq!(
+            floats.iter().map(|f| f.to_bits()).collect::<Vec<_>>(),
+            [1.5f32, -0.0, f32::MIN_POSITIVE, 3.25e7].map(f32::to_bits)
+        );
         assert_eq!(r.str("s").unwrap(), "tv stand");
         r.finish("end").unwrap();
     }

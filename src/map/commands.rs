@@ -4,6 +4,7 @@ use anyhow::{Context, bail};
 use dgsg_components::Intrinsics;
 use dgsg_components::backend::SplatRenderer;
 use dgsg_components::gaussian::Gaussian;
+use dgsg_components::image::ColorImage;
 use dgsg_components::keyframe::{Keyframe, ViewArchive};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatCamera, Subset};
@@ -21,14 +22,15 @@ pub fn read_pose(path: &Path) -> anyhow::Result<Affine3A> {
     for (i, line) in text.lines().enumerate() {
         let line = line.split('#').next().unwrap_or("");
         for word in line.split(|c: char| c.is_whitespace() || c == ',').filter(|w| !w.is_empty()) {
-            let v: f64 = word
-                .parse()
-                .map_err(|_| anyhow::anyhow!("{}:{}: `{word}` is not a number", path.display(), i + 1))?;
+            let v: f64 =
+                word.parse().map_err(|_| anyhow::anyhow!("{}:{}: `{word}` is not a number", path.display(), i + 1))?;
             numbers.push(v);
         }
     }
     match numbers.len() {
-        16 => crate::sources::read::pose_from_row_major(&numbers).map_err(|e| anyhow::anyhow!("{}: {e}", path.display())),
+        16 => {
+            crate::sources::read::pose_from_row_major(&numbers).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+        }
         7 => {
             let q = glam::DQuat::from_xyzw(numbers[3], numbers[4], numbers[5], numbers[6]);
             if (q.length() - 1.0).abs() >= 1e-3 {
@@ -110,7 +112,10 @@ pub fn render(
     let intrinsics = match intrinsics {
         Some(text) => parse_intrinsics(text)?,
         None => default_intrinsics.ok_or_else(|| {
-            anyhow::anyhow!("{}: the map has no views to take a camera from; give --intrinsics W,H,FX,FY,CX,CY", dir.display())
+            anyhow::anyhow!(
+                "{}: the map has no views to take a camera from; give --intrinsics W,H,FX,FY,CX,CY",
+                dir.display()
+            )
         })?,
     };
     let options = world.resource::<dgsg_components::Config>().raster.options();
@@ -120,25 +125,14 @@ pub fn render(
         .0
         .render(world.resource::<SplatScene>(), Subset::All, &camera, &options)
         .map_err(|e| anyhow::anyhow!("rendering {}: {e}", dir.display()))?;
-    let bytes: Vec<u8> = rendered
-        .images
-        .color
-        .iter()
-        .flat_map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
-        .collect();
-    let mut png = Vec::new();
-    let encoder = image::codecs::png::PngEncoder::new(&mut png);
-    image::ImageEncoder::write_image(encoder, &bytes, intrinsics.width, intrinsics.height, image::ExtendedColorType::Rgb8)
-        .context("encoding the render")?;
-    crate::atomic::write_atomic(out, &png).with_context(|| format!("writing {}", out.display()))
+    let image = ColorImage { width: intrinsics.width, height: intrinsics.height, pixels: rendered.images.color_u8() };
+    crate::atomic::write_atomic(out, &super::images::encode_color_png(&image))
+        .with_context(|| format!("writing {}", out.display()))
 }
 
 /// Copies the map's Gaussians (checked against the generation's contents list) to `ply`.
 pub fn export(dir: &Path, ply: &Path) -> anyhow::Result<usize> {
-    let gen_dir = super::current_generation(dir)?;
-    super::verify_generation(&gen_dir)?;
-    let path = gen_dir.join(super::ply::PLY_NAME);
-    let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+    let (path, bytes) = super::verified_ply(dir)?;
     let n = super::ply::read(&path, &bytes)?.rows.len();
     crate::atomic::write_atomic(ply, &bytes).with_context(|| format!("writing {}", ply.display()))?;
     Ok(n)
@@ -147,10 +141,9 @@ pub fn export(dir: &Path, ply: &Path) -> anyhow::Result<usize> {
 /// A new map from a 3DGS PLY: its Gaussians, uninstanced (instance ids in the file are kept only as the
 /// PLY's; no instance exists to own them), with the default configuration.
 pub fn import(ply: &Path, dir: &Path) -> anyhow::Result<SaveReport> {
-    if super::is_map(dir) {
+    if super::check_map_target(dir)?.is_some() {
         bail!("--map {}: already a map; import into a new folder (nothing was written)", dir.display());
     }
-    super::check_map_target(dir)?;
     let gaussians = super::ply::read_file(ply)?;
     if gaussians.dropped_sh_rest > 0 {
         tracing::warn!(
@@ -174,7 +167,7 @@ pub fn import(ply: &Path, dir: &Path) -> anyhow::Result<SaveReport> {
             origin: Some("import".into()),
         }],
     });
-    crate::systems::scene::resync_splat_scene(world);
+    // The save mirrors the new Gaussians into the scene before it reads it.
     super::save(world, dir)
 }
 

@@ -69,7 +69,10 @@ pub fn encode_depth(depth: &DepthImage) -> (Vec<u8>, DepthEncoding) {
         if let Some(values) = exact(scale) {
             // The encoder takes 16-bit samples in native byte order (it writes PNG's big-endian itself).
             let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_ne_bytes()).collect();
-            return (png(&bytes, depth.width, depth.height, image::ExtendedColorType::L16), DepthEncoding::Png16 { scale });
+            return (
+                png(&bytes, depth.width, depth.height, image::ExtendedColorType::L16),
+                DepthEncoding::Png16 { scale },
+            );
         }
     }
     let mut w = ByteWriter::default();
@@ -132,12 +135,7 @@ pub fn decode_depth(
         }
     };
     if (image.width, image.height) != (width, height) {
-        anyhow::bail!(
-            "{}: {}×{} pixels, expected {width}×{height}",
-            path.display(),
-            image.width,
-            image.height
-        );
+        anyhow::bail!("{}: {}×{} pixels, expected {width}×{height}", path.display(), image.width, image.height);
     }
     Ok(image)
 }
@@ -148,11 +146,18 @@ mod tests {
 
     #[test]
     fn depth_round_trips_bit_for_bit_in_both_encodings() {
-        let recorded = DepthImage { width: 3, height: 2, pixels: [0u16, 1, 1234, 65535, 800, 7].map(|d| d as f32 / 5000.0).to_vec() };
+        let recorded = DepthImage {
+            width: 3,
+            height: 2,
+            pixels: [0u16, 1, 1234, 65535, 800, 7].map(|d| d as f32 / 5000.0).to_vec(),
+        };
         let (bytes, encoding) = encode_depth(&recorded);
         assert_eq!(encoding, DepthEncoding::Png16 { scale: 5000.0 });
         let back = decode_depth(Path::new("d.png"), &bytes, encoding, 3, 2).unwrap();
-        assert_eq!(back.pixels.iter().map(|d| d.to_bits()).collect::<Vec<_>>(), recorded.pixels.iter().map(|d| d.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            back.pixels.iter().map(|d| d.to_bits()).collect::<Vec<_>>(),
+            recorded.pixels.iter().map(|d| d.to_bits()).collect::<Vec<_>>()
+        );
 
         let computed = DepthImage { width: 2, height: 1, pixels: vec![1.0 / 3.0, std::f32::consts::PI] };
         let (bytes, encoding) = encode_depth(&computed);

@@ -100,10 +100,10 @@ fn crc_hex(bytes: &[u8]) -> String {
 /// What a save wrote.
 #[derive(Clone, Debug)]
 pub struct SaveReport {
-    pub dir: PathBuf,
     pub generation: String,
     pub counts: Counts,
-    /// Bytes on disk of the new generation, by part (the map's size: `map.bytes`).
+    /// Bytes on disk of the new generation and the manifest, by part; their sum is the map's size
+    /// (`map.bytes`).
     pub bytes_by_part: Vec<(String, u64)>,
     pub seconds: f64,
 }
@@ -135,7 +135,11 @@ pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
     let value: serde_json::Value =
         serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
     if value.get("format").and_then(|f| f.as_str()) != Some(MAP_FORMAT) {
-        bail!("{}: `format` is {}, expected \"{MAP_FORMAT}\"", path.display(), value.get("format").unwrap_or(&serde_json::Value::Null));
+        bail!(
+            "{}: `format` is {}, expected \"{MAP_FORMAT}\"",
+            path.display(),
+            value.get("format").unwrap_or(&serde_json::Value::Null)
+        );
     }
     match value.get("version").and_then(|v| v.as_u64()) {
         Some(v) if v > u64::from(MAP_VERSION) => bail!(
@@ -147,7 +151,12 @@ pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
     }
     let manifest: Manifest = serde_json::from_value(value).with_context(|| format!("parsing {}", path.display()))?;
     if manifest.current != generation_name(manifest.generation) {
-        bail!("{}: `current` is {:?}, expected {:?}", path.display(), manifest.current, generation_name(manifest.generation));
+        bail!(
+            "{}: `current` is {:?}, expected {:?}",
+            path.display(),
+            manifest.current,
+            generation_name(manifest.generation)
+        );
     }
     Ok(manifest)
 }
@@ -157,18 +166,21 @@ pub fn current_generation(dir: &Path) -> anyhow::Result<PathBuf> {
     Ok(dir.join(read_manifest(dir)?.current))
 }
 
-/// Checks every file of a generation against its contents list: present, the listed size, the listed CRC.
-fn verify_generation(gen_dir: &Path) -> anyhow::Result<Contents> {
+/// Reads every file of a generation, each checked against its contents list (present, the listed size,
+/// the listed CRC): what `state::restore` decodes.
+fn read_verified(gen_dir: &Path) -> anyhow::Result<state::Files> {
     let path = gen_dir.join(CONTENTS_FILE);
     let text = dgsg_components::textfile::read_text_file(&path, dgsg_components::textfile::MAX_DOCUMENT_BYTES)
         .with_context(|| format!("reading {}", path.display()))?;
     let contents: Contents = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-    for entry in &contents.files {
-        if entry.path.contains("..") || entry.path.starts_with('/') {
+    let mut files = state::Files::new();
+    for entry in contents.files {
+        if !state::inside_generation(&entry.path) {
             bail!("{}: `{}` is not a path inside the generation", path.display(), entry.path);
         }
         let file = gen_dir.join(&entry.path);
-        let bytes = std::fs::read(&file).with_context(|| format!("reading {} (listed in {})", file.display(), path.display()))?;
+        let bytes = std::fs::read(&file)
+            .with_context(|| format!("reading {} (listed in {})", file.display(), path.display()))?;
         if bytes.len() as u64 != entry.bytes {
             bail!(
                 "{}: {} bytes, {} lists {} (truncated or replaced)",
@@ -182,8 +194,30 @@ fn verify_generation(gen_dir: &Path) -> anyhow::Result<Contents> {
         if crc != entry.crc32 {
             bail!("{}: CRC-32 {crc}, {} lists {} (the file is corrupt)", file.display(), CONTENTS_FILE, entry.crc32);
         }
+        files.insert(entry.path, bytes);
     }
-    Ok(contents)
+    Ok(files)
+}
+
+/// Every file under `gen_dir` but the contents list, unchecked.
+fn read_unverified(gen_dir: &Path) -> anyhow::Result<state::Files> {
+    let mut files = state::Files::new();
+    let mut stack = vec![gen_dir.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).with_context(|| format!("reading {}", dir.display()))? {
+            let path = entry?.path();
+            if path.is_dir() {
+                stack.push(path);
+                continue;
+            }
+            let name = path.strip_prefix(gen_dir).expect("under the generation").to_string_lossy().into_owned();
+            if name != CONTENTS_FILE {
+                let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+                files.insert(name, bytes);
+            }
+        }
+    }
+    Ok(files)
 }
 
 /// A loaded map's description.
@@ -192,7 +226,6 @@ pub struct Loaded {
     pub manifest: Manifest,
     pub counts: Counts,
     pub history: MapHistory,
-    pub seconds: f64,
 }
 
 /// The configuration a map was made with (its `config.toml`).
@@ -204,25 +237,39 @@ pub fn map_config(dir: &Path) -> anyhow::Result<dgsg_components::Config> {
 /// Loads the map in `dir` into `world` (a fresh engine's). Every file is checked before anything is
 /// spawned; an error names the file and what is wrong with it.
 pub fn load(world: &mut World, dir: &Path) -> anyhow::Result<Loaded> {
-    let started = std::time::Instant::now();
     if !dir.is_dir() {
         bail!("{}: no such map folder", dir.display());
     }
     let manifest = read_manifest(dir)?;
     let gen_dir = dir.join(&manifest.current);
     if !gen_dir.is_dir() {
-        bail!("{}: the manifest names generation {}, which is missing", dir.join(MANIFEST_FILE).display(), manifest.current);
+        bail!(
+            "{}: the manifest names generation {}, which is missing",
+            dir.join(MANIFEST_FILE).display(),
+            manifest.current
+        );
     }
-    verify_generation(&gen_dir)?;
-    let (counts, history) = state::restore(world, &state::GenerationReader { dir: &gen_dir })?;
+    let files = read_verified(&gen_dir)?;
+    let (counts, history) = state::restore(world, &state::GenerationReader { dir: &gen_dir, files })?;
     world.insert_resource(history.clone());
-    Ok(Loaded { manifest, counts, history, seconds: started.elapsed().as_secs_f64() })
+    Ok(Loaded { manifest, counts, history })
+}
+
+/// The current generation's PLY, checked against the contents list.
+pub fn verified_ply(dir: &Path) -> anyhow::Result<(PathBuf, Vec<u8>)> {
+    let gen_dir = current_generation(dir)?;
+    let path = gen_dir.join(ply::PLY_NAME);
+    let bytes = read_verified(&gen_dir)?
+        .remove(ply::PLY_NAME)
+        .ok_or_else(|| anyhow::anyhow!("{}: not listed in {CONTENTS_FILE}", path.display()))?;
+    Ok((path, bytes))
 }
 
 /// Spawns a generation folder into `world` without checking its files against the contents list: for the
 /// fuzz tests, which hand each part's decoder damaged bytes that a CRC would otherwise stop first.
 pub fn restore_unverified(world: &mut World, gen_dir: &Path) -> anyhow::Result<Counts> {
-    Ok(state::restore(world, &state::GenerationReader { dir: gen_dir })?.0)
+    let files = read_unverified(gen_dir)?;
+    Ok(state::restore(world, &state::GenerationReader { dir: gen_dir, files })?.0)
 }
 
 fn fsync_dir(dir: &Path) -> std::io::Result<()> {
@@ -239,44 +286,48 @@ fn write_synced(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     file.sync_all()
 }
 
-/// Checks that `dir` may hold a map: absent, an empty folder, or a map folder.
-pub fn check_map_target(dir: &Path) -> anyhow::Result<()> {
+/// Checks that `dir` may hold a map: absent, an empty folder, or a map folder (its manifest returned).
+pub fn check_map_target(dir: &Path) -> anyhow::Result<Option<Manifest>> {
     if !dir.exists() {
-        return Ok(());
+        return Ok(None);
     }
     if !dir.is_dir() {
         bail!("--map {}: exists and is not a folder", dir.display());
     }
     if is_map(dir) {
-        read_manifest(dir)?;
-        return Ok(());
+        return Ok(Some(read_manifest(dir)?));
     }
     let mut entries = std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
     if entries.next().is_some() {
-        bail!("--map {}: the folder holds files but no {MANIFEST_FILE}: not a dgsg map, so nothing is written there", dir.display());
+        bail!(
+            "--map {}: the folder holds files but no {MANIFEST_FILE}: not a dgsg map, so nothing is written there",
+            dir.display()
+        );
     }
-    Ok(())
+    Ok(None)
 }
 
 /// Saves the world as the next generation of the map in `dir` (created when absent).
 pub fn save(world: &mut World, dir: &Path) -> anyhow::Result<SaveReport> {
     let started = std::time::Instant::now();
-    check_map_target(dir)?;
-    let previous = if is_map(dir) { Some(read_manifest(dir)?) } else { None };
+    let previous = check_map_target(dir)?;
     let history = world.get_resource::<MapHistory>().cloned().unwrap_or_default();
     let files = state::snapshot(world, &history)?;
     let counts = counts_of(world);
     let generation = previous.as_ref().map_or(1, |m| m.generation + 1);
     let name = generation_name(generation);
     std::fs::create_dir_all(dir).with_context(|| format!("creating the map folder {}", dir.display()))?;
-    clean_map_leftovers(dir, previous.as_ref());
     let target = dir.join(&name);
+    let manifest_path = dir.join(MANIFEST_FILE);
+    // What a killed save left: its staging folder beside the generation it was writing (the next save
+    // writes the same generation), its temporary manifest.
+    crate::atomic::clean_leftovers_logged(&target);
+    crate::atomic::clean_leftovers_logged(&manifest_path);
     if target.exists() {
         // A generation no manifest names: what a save killed after its rename left. It is replaced.
         std::fs::remove_dir_all(&target).with_context(|| format!("removing the unfinished {}", target.display()))?;
     }
-    let staging = dir.join(format!(".{name}.partial-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&staging);
+    let staging = crate::atomic::sibling(&target, crate::atomic::PARTIAL);
     let written = (|| -> anyhow::Result<Vec<(String, u64)>> {
         std::fs::create_dir(&staging)?;
         let mut entries = Vec::new();
@@ -306,12 +357,8 @@ pub fn save(world: &mut World, dir: &Path) -> anyhow::Result<SaveReport> {
         std::fs::rename(&staging, &target)?;
         fsync_dir(dir)?;
         crate::failpoint::hit("map:save_before_manifest");
-        let mut by_part: std::collections::BTreeMap<String, u64> = Default::default();
-        for e in &contents.files {
-            *by_part.entry(part_of(&e.path)).or_default() += e.bytes;
-        }
-        *by_part.entry("contents".into()).or_default() += text.len() as u64;
-        Ok(by_part.into_iter().collect())
+        let written = contents.files.iter().map(|e| (e.path.as_str(), e.bytes));
+        Ok(sizes_by_part(written.chain([("contents", text.len() as u64)])))
     })();
     let mut bytes_by_part = match written {
         Ok(b) => b,
@@ -332,8 +379,7 @@ pub fn save(world: &mut World, dir: &Path) -> anyhow::Result<SaveReport> {
     };
     let mut text = serde_json::to_string_pretty(&manifest)?;
     text.push('\n');
-    let manifest_path = dir.join(MANIFEST_FILE);
-    let tmp = dir.join(format!(".{MANIFEST_FILE}.tmp-{}", std::process::id()));
+    let tmp = crate::atomic::sibling(&manifest_path, crate::atomic::TMP);
     (|| -> std::io::Result<()> {
         write_synced(&tmp, text.as_bytes())?;
         crate::failpoint::hit("map:save_before_manifest_rename");
@@ -344,18 +390,24 @@ pub fn save(world: &mut World, dir: &Path) -> anyhow::Result<SaveReport> {
     crate::failpoint::hit("map:save_after_manifest");
     bytes_by_part.push(("manifest".into(), text.len() as u64));
     retire_old_generations(dir, generation);
-    Ok(SaveReport { dir: dir.to_path_buf(), generation: name, counts, bytes_by_part, seconds: started.elapsed().as_secs_f64() })
+    Ok(SaveReport { generation: name, counts, bytes_by_part, seconds: started.elapsed().as_secs_f64() })
 }
 
 /// The size the map's files would take, by part, without writing them (a run without `--map`).
 pub fn snapshot_bytes(world: &mut World) -> anyhow::Result<(u64, Vec<(String, u64)>)> {
     let history = world.get_resource::<MapHistory>().cloned().unwrap_or_default();
     let files = state::snapshot(world, &history)?;
+    let parts = sizes_by_part(files.iter().map(|(path, bytes)| (path.as_str(), bytes.len() as u64)));
+    Ok((parts.iter().map(|(_, b)| b).sum(), parts))
+}
+
+/// Bytes summed by the part each file belongs to ([`part_of`]), in part order.
+fn sizes_by_part<'a>(files: impl IntoIterator<Item = (&'a str, u64)>) -> Vec<(String, u64)> {
     let mut by_part: std::collections::BTreeMap<String, u64> = Default::default();
-    for (path, bytes) in &files {
-        *by_part.entry(part_of(path)).or_default() += bytes.len() as u64;
+    for (path, bytes) in files {
+        *by_part.entry(part_of(path)).or_default() += bytes;
     }
-    Ok((by_part.values().sum(), by_part.into_iter().collect()))
+    by_part.into_iter().collect()
 }
 
 fn counts_of(world: &mut World) -> Counts {
@@ -374,23 +426,6 @@ fn counts_of(world: &mut World) -> Counts {
     }
 }
 
-/// Removes staging folders of saves that are no longer running and temporary manifests.
-fn clean_map_leftovers(dir: &Path, manifest: Option<&Manifest>) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    for entry in entries.flatten() {
-        let name = entry.file_name().to_string_lossy().into_owned();
-        let Some((_, pid)) = name.rsplit_once("-") else { continue };
-        let leftover = (name.starts_with(".gen-") && name.contains(".partial-"))
-            || name.starts_with(&format!(".{MANIFEST_FILE}.tmp-"));
-        let alive = pid.parse::<u32>().is_ok_and(|p| p != std::process::id() && crate::atomic::process_alive(p));
-        if leftover && !alive {
-            let path = entry.path();
-            let _ = if path.is_dir() { std::fs::remove_dir_all(&path) } else { std::fs::remove_file(&path) };
-        }
-    }
-    let _ = manifest;
-}
-
 /// Removes generations older than the last [`KEEP_GENERATIONS`].
 fn retire_old_generations(dir: &Path, current: u64) {
     let Ok(entries) = std::fs::read_dir(dir) else { return };
@@ -402,19 +437,4 @@ fn retire_old_generations(dir: &Path, current: u64) {
             let _ = std::fs::remove_dir_all(entry.path());
         }
     }
-}
-
-/// The size on disk of the map folder (every file of the current generation and the manifest).
-pub fn folder_bytes(dir: &Path) -> anyhow::Result<u64> {
-    let gen_dir = current_generation(dir)?;
-    fn walk(p: &Path) -> std::io::Result<u64> {
-        let mut total = 0;
-        for entry in std::fs::read_dir(p)? {
-            let entry = entry?;
-            let meta = entry.metadata()?;
-            total += if meta.is_dir() { walk(&entry.path())? } else { meta.len() };
-        }
-        Ok(total)
-    }
-    Ok(walk(&gen_dir)? + std::fs::metadata(dir.join(MANIFEST_FILE))?.len())
 }

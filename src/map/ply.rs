@@ -13,8 +13,8 @@ use std::path::Path;
 
 /// The INRIA properties, in their order.
 pub const INRIA_PROPERTIES: [&str; 17] = [
-    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
-    "rot_0", "rot_1", "rot_2", "rot_3",
+    "x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2", "rot_0",
+    "rot_1", "rot_2", "rot_3",
 ];
 pub const INSTANCE_PROPERTY: &str = "instance_id";
 /// The file's name in a map generation.
@@ -150,9 +150,16 @@ impl Scalar {
 
 #[derive(Clone, Debug)]
 enum Property {
-    Scalar { name: String, kind: Scalar },
+    Scalar {
+        name: String,
+        kind: Scalar,
+    },
     /// A list: its count type and element type (read past, never used for Gaussians).
-    List { name: String, count: Scalar, item: Scalar },
+    List {
+        name: String,
+        count: Scalar,
+        item: Scalar,
+    },
 }
 
 impl Property {
@@ -220,18 +227,18 @@ fn parse_header(path: &Path, bytes: &[u8]) -> Result<Header, PlyError> {
                 elements.push(Element { name: name.to_string(), count, properties: Vec::new() });
             }
             ["property", "list", count, item, name] => {
-                let element = elements.last_mut().ok_or_else(|| {
-                    err(path, format!("header line {line_no}: a property before any element"))
-                })?;
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| err(path, format!("header line {line_no}: a property before any element")))?;
                 let (Some(count), Some(item)) = (Scalar::parse(count), Scalar::parse(item)) else {
                     return Err(err(path, format!("header line {line_no}: unknown type in `{line}`")));
                 };
                 element.properties.push(Property::List { name: name.to_string(), count, item });
             }
             ["property", kind, name] => {
-                let element = elements.last_mut().ok_or_else(|| {
-                    err(path, format!("header line {line_no}: a property before any element"))
-                })?;
+                let element = elements
+                    .last_mut()
+                    .ok_or_else(|| err(path, format!("header line {line_no}: a property before any element")))?;
                 let kind = Scalar::parse(kind)
                     .ok_or_else(|| err(path, format!("header line {line_no}: unknown property type `{kind}`")))?;
                 element.properties.push(Property::Scalar { name: name.to_string(), kind });
@@ -254,7 +261,10 @@ pub fn read(path: &Path, bytes: &[u8]) -> Result<PlyGaussians, PlyError> {
     let vertex = &header.elements[vertex_at];
     let column = |name: &str| -> Option<usize> { vertex.properties.iter().position(|p| p.name() == name) };
     if column("f_dc_0").is_none() && column("red").is_some() {
-        return Err(err(path, "the vertices have `red green blue` and no `f_dc_0`: a coloured point cloud, not 3D Gaussians"));
+        return Err(err(
+            path,
+            "the vertices have `red green blue` and no `f_dc_0`: a coloured point cloud, not 3D Gaussians",
+        ));
     }
     let mut columns = [0usize; 17];
     for (slot, name) in columns.iter_mut().zip(INRIA_PROPERTIES) {
@@ -319,7 +329,10 @@ pub fn read(path: &Path, bytes: &[u8]) -> Result<PlyGaussians, PlyError> {
             if let (Some(ids), Some(c)) = (ids.as_mut(), instance_column) {
                 let id = values[c];
                 if !(0.0..=f64::from(u32::MAX)).contains(&id) || id.fract() != 0.0 {
-                    return Err(err(path, format!("vertex {index}: `instance_id` is {id}, expected a whole number ≥ 0")));
+                    return Err(err(
+                        path,
+                        format!("vertex {index}: `instance_id` is {id}, expected a whole number ≥ 0"),
+                    ));
                 }
                 ids.push(id as u32);
             }
@@ -337,9 +350,8 @@ struct Body<'a> {
 
 impl Body<'_> {
     fn record(&mut self, element: &Element, index: usize, values: &mut [f64]) -> Result<(), PlyError> {
-        let truncated = |what: &str| {
-            err(self.path, format!("the file ends inside {} {index} (`{what}`): truncated", element.name))
-        };
+        let truncated =
+            |what: &str| err(self.path, format!("the file ends inside {} {index} (`{what}`): truncated", element.name));
         match self.format {
             Format::Ascii => {
                 for (p, property) in element.properties.iter().enumerate() {
@@ -353,7 +365,14 @@ impl Body<'_> {
                         let text = std::str::from_utf8(&rest[skip..skip + len]).unwrap_or("");
                         self.at += skip + len;
                         text.parse::<f64>().map_err(|_| {
-                            err(self.path, format!("{} {index}: `{}` is `{text}`, expected a number", element.name, property.name()))
+                            err(
+                                self.path,
+                                format!(
+                                    "{} {index}: `{}` is `{text}`, expected a number",
+                                    element.name,
+                                    property.name()
+                                ),
+                            )
                         })
                     };
                     match property {
@@ -361,7 +380,10 @@ impl Body<'_> {
                         Property::List { .. } => {
                             let n = word()?;
                             if !(0.0..=1e6).contains(&n) {
-                                return Err(err(self.path, format!("{} {index}: list `{}` has length {n}", element.name, property.name())));
+                                return Err(err(
+                                    self.path,
+                                    format!("{} {index}: list `{}` has length {n}", element.name, property.name()),
+                                ));
                             }
                             for _ in 0..n as usize {
                                 word()?;
@@ -383,7 +405,10 @@ impl Body<'_> {
                             let n = count.read(b, self.format);
                             self.at += count.size();
                             if !(0.0..=1e9).contains(&n) {
-                                return Err(err(self.path, format!("{} {index}: list `{name}` has length {n}", element.name)));
+                                return Err(err(
+                                    self.path,
+                                    format!("{} {index}: list `{name}` has length {n}", element.name),
+                                ));
                             }
                             let skip = n as usize * item.size();
                             if self.at + skip > self.bytes.len() {

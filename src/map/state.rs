@@ -8,11 +8,13 @@
 //! the keyframes with their images (lossless) and the keyframe policy's memory; the view archive; the
 //! graph's nodes and cached descriptions; the change log and what removals remember; the feed's counters.
 //! What a frame or a session makes and drops (the current frame, per-frame voxels, a revisit's held-out
-//! views) is not kept. Entities are saved in their query order and spawned back in it, so that the loaded
-//! world walks them in the same order.
+//! views) is not kept. Blocks, instances and keyframes are saved in their query order and spawned back in
+//! it, the Gaussians in the scene's row order with each instance's row list, so that the loaded world walks
+//! them in the same order.
 
 use anyhow::{Context, bail};
 use bevy_ecs::entity::Entity;
+use bevy_ecs::query::With;
 use bevy_ecs::world::World;
 use dgsg_components::change::{ChangeEvidence, ChangeLog, ConsistencyCheck, ConsistencyScores};
 use dgsg_components::frame::FeedStatus;
@@ -79,15 +81,9 @@ fn json<T: Serialize>(value: &T) -> Vec<u8> {
 // ---------------------------------------------------------------------------------------------------------
 // Documents
 
-/// `instances.json` of a map: every instance (not only graph nodes), a superset of a run folder's file that
-/// the same reader takes (`crate::grounding::InstancesDocument`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct MapInstancesDocument {
-    pub format: String,
-    pub version: u32,
-    pub text_encoder: String,
-    pub instances: Vec<MapInstanceRecord>,
-}
+/// `instances.json` of a map: every instance (not only graph nodes), under the header of a run folder's
+/// file (the same reader takes both).
+pub type MapInstancesDocument = crate::grounding::InstancesDocument<MapInstanceRecord>;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MapInstanceRecord {
@@ -174,17 +170,6 @@ pub struct ChangesState {
     pub occluded: Vec<(u32, usize, u32)>,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DescriptionRecord {
-    pub id: u32,
-    pub best_frame: Option<ViewKey>,
-    pub by_configured: bool,
-    pub caption: String,
-    pub category: String,
-    pub role: Role,
-    pub source: String,
-}
-
 /// `state.json`: the counters and small memories of the stages.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StateDocument {
@@ -200,7 +185,7 @@ pub struct StateDocument {
     /// `None` for NaN (no update ran), which JSON cannot hold.
     pub keyframe_last_loss: Option<f32>,
     pub graph_builds: u32,
-    pub descriptions: Vec<DescriptionRecord>,
+    pub descriptions: Vec<SavedDescription>,
     pub settled_added: Vec<u32>,
     pub settled_moved: Vec<u32>,
     pub voxel_size: f32,
@@ -217,18 +202,15 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
         world.query::<(Entity, &InstanceId)>().iter(world).map(|(e, id)| (e, id.0)).collect();
 
     // Blocks in query order (spawned back in it, a loaded world iterates them as this one does).
-    let blocks: Vec<(Entity, IVec3)> =
-        world.query::<(Entity, &BlockCoord)>().iter(world).map(|(e, c)| (e, c.0)).collect();
-    let ordinal_of_coord: HashMap<IVec3, usize> = blocks.iter().enumerate().map(|(i, (_, c))| (*c, i)).collect();
-    let block_ordinal: HashMap<Entity, usize> = blocks.iter().enumerate().map(|(i, (e, _))| (*e, i)).collect();
+    let mut block_query = world.query::<(Entity, &BlockCoord, &VoxelBlock)>();
+    let mut gaussian_query = world.query_filtered::<(Entity, Option<&SpawnedIn>, Option<&SeededBy>), With<Gaussian>>();
+    let block_ordinal: HashMap<Entity, usize> =
+        block_query.iter(world).enumerate().map(|(i, (e, ..))| (e, i)).collect();
 
     // Gaussians in the scene's row order.
     let scene = world.resource::<SplatScene>();
     let n = scene.len();
-    let row_of: HashMap<Entity, u32> = scene.entities().iter().enumerate().map(|(r, e)| (*e, r as u32)).collect();
     let rows: Vec<GaussianRow> = (0..n as u32).map(|r| scene.gaussian(r)).collect();
-    let moments = scene.moments().clone();
-    let entities: Vec<Entity> = scene.entities().to_vec();
     let instance_ids: Vec<u32> = scene
         .instances_of_rows()
         .iter()
@@ -236,13 +218,20 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
         .collect();
     files.insert(ply::PLY_NAME.into(), ply::write(&rows, &instance_ids));
 
+    // Each row's session and seeding voxel, from one pass over the Gaussians.
+    let mut links: Vec<(u32, Option<(usize, u16)>)> = vec![(0, None); n];
+    for (entity, spawned, seed) in gaussian_query.iter(world) {
+        if let Some(row) = scene.row(entity) {
+            let seed = seed.and_then(|s| Some((*block_ordinal.get(&s.block)?, s.voxel)));
+            links[row as usize] = (spawned.map_or(0, |s| s.0), seed);
+        }
+    }
     let mut w = ByteWriter::default();
     w.var(n as u64);
-    for entity in &entities {
-        let spawned = world.get::<SpawnedIn>(*entity).map_or(0, |s| s.0);
+    for (spawned, seed) in links {
         w.var(u64::from(spawned));
-        match world.get::<SeededBy>(*entity).and_then(|s| Some((block_ordinal.get(&s.block)?, s.voxel))) {
-            Some((&block, voxel)) => {
+        match seed {
+            Some((block, voxel)) => {
                 w.var(block as u64 + 1);
                 w.u16(voxel);
             }
@@ -253,15 +242,12 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     // A flag, then the moments when the configuration keeps them.
     w.u8(u8::from(keep.optimizer_state));
     if keep.optimizer_state {
-        write_moments(&mut w, &moments);
+        write_moments(&mut w, scene.moments());
     }
     // Each instance's rows in the order the scene lists them (its history of joins and swap-removes):
     // walks over an instance's Gaussians (its mean colour, its extent) then sum in the same order.
-    let mut listed: Vec<(u32, Vec<u32>)> = world
-        .resource::<SplatScene>()
-        .instances()
-        .filter_map(|(e, rows)| Some((*id_of_instance.get(&e)?, rows.to_vec())))
-        .collect();
+    let mut listed: Vec<(u32, Vec<u32>)> =
+        scene.instances().filter_map(|(e, rows)| Some((*id_of_instance.get(&e)?, rows.to_vec()))).collect();
     listed.sort_by_key(|(id, _)| *id);
     w.var(listed.len() as u64);
     for (id, rows) in listed {
@@ -271,28 +257,17 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             w.var(u64::from(r));
         }
     }
-    // The rows in the world's query order: spawned back in it, the Gaussians' tables hold them as here.
-    let spawn_order: Vec<u32> = world
-        .query_filtered::<Entity, bevy_ecs::query::With<Gaussian>>()
-        .iter(world)
-        .filter_map(|e| row_of.get(&e).copied())
-        .collect();
-    w.var(spawn_order.len() as u64);
-    for r in spawn_order {
-        w.var(u64::from(r));
-    }
     files.insert(GAUSSIAN_STATE_FILE.into(), encode_part(GAUSSIAN_STATE_MAGIC, PART_VERSION, &w.bytes));
 
     // Voxel grid.
     let voxel_size = world.resource::<Config>().voxel.size;
     let mut w = ByteWriter::default();
     w.f32(voxel_size);
-    w.var(blocks.len() as u64);
-    for (entity, coord) in &blocks {
-        for c in coord.to_array() {
+    w.var(block_ordinal.len() as u64);
+    for (_, coord, block) in block_query.iter(world) {
+        for c in coord.0.to_array() {
             w.var_i(i64::from(c));
         }
-        let block = world.get::<VoxelBlock>(*entity).context("a voxel block without voxels")?;
         let mut occupied = [0u64; BLOCK_VOXELS / 64];
         for (i, v) in block.voxels.iter().enumerate() {
             if *v != Voxel::default() {
@@ -313,15 +288,17 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             // that it is not seeded again); r + 2: row r.
             w.var(match v.gaussian {
                 None => 0,
-                Some(g) => row_of.get(&g).map_or(1, |&r| u64::from(r) + 2),
+                Some(g) => scene.row(g).map_or(1, |r| u64::from(r) + 2),
             });
         }
     }
-    let by_instance = world.resource::<VoxelIndex>().blocks_by_instance();
+    let voxel_index = world.resource::<VoxelIndex>();
+    let by_instance = voxel_index.blocks_by_instance();
     w.var(by_instance.len() as u64);
     for (id, list) in by_instance {
         w.var(u64::from(id));
-        let ordinals: Vec<usize> = list.iter().filter_map(|c| ordinal_of_coord.get(c).copied()).collect();
+        let ordinals: Vec<usize> =
+            list.iter().filter_map(|c| voxel_index.blocks.get(c).and_then(|e| block_ordinal.get(e)).copied()).collect();
         w.var(ordinals.len() as u64);
         for o in ordinals {
             w.var(o as u64);
@@ -393,21 +370,8 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
         }
     }
     files.insert(OBSERVATIONS_FILE.into(), encode_part(OBSERVATIONS_MAGIC, PART_VERSION, &w.bytes));
-    let text_encoder = world
-        .get_resource::<dgsg_components::backend::TextEncoderBackend>()
-        .map_or("none".to_string(), |e| e.0.name().to_string());
-    files.insert(
-        INSTANCES_FILE.into(),
-        json(&MapInstancesDocument {
-            format: crate::grounding::INSTANCES_FORMAT.into(),
-            version: crate::grounding::INSTANCES_VERSION,
-            text_encoder,
-            instances: {
-                instance_records.sort_by_key(|r| r.id);
-                instance_records
-            },
-        }),
-    );
+    instance_records.sort_by_key(|r| r.id);
+    files.insert(INSTANCES_FILE.into(), json(&MapInstancesDocument::new(world, instance_records)));
     files.insert(GRAPH_FILE.into(), json(&graph));
 
     // Keyframes, in query order (the order the optimizer samples earlier keyframes from).
@@ -428,7 +392,10 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             depth_encoding,
         });
     }
-    files.insert(KEYFRAMES_FILE.into(), json(&KeyframesDocument { format: "dgsg-keyframes".into(), keyframes: records }));
+    files.insert(
+        KEYFRAMES_FILE.into(),
+        json(&KeyframesDocument { format: "dgsg-keyframes".into(), keyframes: records }),
+    );
 
     // The view archive.
     let mut records = Vec::new();
@@ -488,20 +455,7 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
         keyframe_updates: keyframe.updates,
         keyframe_last_loss: keyframe.last_loss.is_finite().then_some(keyframe.last_loss),
         graph_builds: graph_state.map_or(0, |g| g.builds),
-        descriptions: graph_state
-            .map(|g| g.saved_descriptions())
-            .unwrap_or_default()
-            .into_iter()
-            .map(|d| DescriptionRecord {
-                id: d.id,
-                best_frame: d.best_frame,
-                by_configured: d.by_configured,
-                caption: d.description.caption,
-                category: d.description.category,
-                role: d.description.role,
-                source: d.description.source,
-            })
-            .collect(),
+        descriptions: graph_state.map(|g| g.saved_descriptions()).unwrap_or_default(),
         settled_added: settled.map(|s| s.added.iter().copied().collect()).unwrap_or_default(),
         settled_moved: settled.map(|s| s.moved.iter().copied().collect()).unwrap_or_default(),
         voxel_size,
@@ -597,9 +551,17 @@ fn write_removed(w: &mut ByteWriter, r: &RemovedInstance) {
 // ---------------------------------------------------------------------------------------------------------
 // Restore
 
-/// Reads a generation's files from `dir` (already checked against its contents list).
+/// Whether `name` (from a generation's own documents) names a file inside the generation: relative, no
+/// `..`, never a path out of it.
+pub fn inside_generation(name: &str) -> bool {
+    Path::new(name).components().all(|c| matches!(c, std::path::Component::Normal(_)))
+}
+
+/// A generation's files, read once (and checked against its contents list by `super::load`), handed to
+/// the decoders by name.
 pub struct GenerationReader<'a> {
     pub dir: &'a Path,
+    pub files: Files,
 }
 
 impl GenerationReader<'_> {
@@ -607,25 +569,22 @@ impl GenerationReader<'_> {
         self.dir.join(name)
     }
 
-    pub fn bytes(&self, name: &str) -> anyhow::Result<Vec<u8>> {
-        let path = self.path(name);
-        // Names come from the generation's own documents: never a path out of the generation.
-        let inside = Path::new(name).components().all(|c| matches!(c, std::path::Component::Normal(_)));
-        if !inside {
+    pub fn bytes(&self, name: &str) -> anyhow::Result<&[u8]> {
+        if !inside_generation(name) {
             bail!("{}: `{name}` is not a file name inside the generation", self.dir.display());
         }
-        std::fs::read(&path).with_context(|| format!("reading {}", path.display()))
+        match self.files.get(name) {
+            Some(bytes) => Ok(bytes),
+            None => bail!("{}: missing from the generation", self.path(name).display()),
+        }
     }
 
     pub fn json<T: serde::de::DeserializeOwned>(&self, name: &str) -> anyhow::Result<T> {
-        let path = self.path(name);
-        let bytes = self.bytes(name)?;
-        serde_json::from_slice(&bytes).with_context(|| format!("parsing {}", path.display()))
+        serde_json::from_slice(self.bytes(name)?).with_context(|| format!("parsing {}", self.path(name).display()))
     }
 
     fn part(&self, name: &str, magic: &[u8; 8]) -> anyhow::Result<Vec<u8>> {
-        let bytes = self.bytes(name)?;
-        Ok(decode_part(&self.path(name), &bytes, magic, PART_VERSION)?)
+        Ok(decode_part(&self.path(name), self.bytes(name)?, magic, PART_VERSION)?)
     }
 }
 
@@ -782,7 +741,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let history: MapHistory = g.json(super::HISTORY_FILE)?;
 
     // Instances first: Gaussians and nodes refer to them.
-    let doc: MapInstancesDocument = g.json(INSTANCES_FILE)?;
+    let doc = MapInstancesDocument::parse(&g.path(INSTANCES_FILE), g.bytes(INSTANCES_FILE)?)?;
     let obs_path = g.path(OBSERVATIONS_FILE);
     let obs_body = g.part(OBSERVATIONS_FILE, OBSERVATIONS_MAGIC)?;
     let mut r = ByteReader::new(&obs_path, &obs_body);
@@ -833,7 +792,11 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     if let Some(&max) = entity_of_id.keys().max()
         && index.next_id <= max
     {
-        bail!("{}: `next_instance_id` {} is not above the largest id {max}", g.path(STATE_FILE).display(), index.next_id);
+        bail!(
+            "{}: `next_instance_id` {} is not above the largest id {max}",
+            g.path(STATE_FILE).display(),
+            index.next_id
+        );
     }
 
     // Voxel blocks (their Gaussian links after the Gaussians exist).
@@ -848,7 +811,8 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let mut voxel_index = VoxelIndex::default();
     let mut block_entities = Vec::with_capacity(n_blocks);
     let mut block_coords: Vec<(Entity, IVec3)> = Vec::with_capacity(n_blocks);
-    let mut gaussian_links: Vec<(Entity, usize, u32)> = Vec::new();
+    // Per block, its voxels' links to Gaussian rows (set once the Gaussians exist).
+    let mut gaussian_links: Vec<(Entity, Vec<(usize, u32)>)> = Vec::new();
     for _ in 0..n_blocks {
         let coord = IVec3::new(r.var_i32("block x")?, r.var_i32("block y")?, r.var_i32("block z")?);
         let mut occupied = [0u64; BLOCK_VOXELS / 64];
@@ -880,7 +844,9 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         voxel_index.blocks.insert(coord, entity);
         block_entities.push(entity);
         block_coords.push((entity, coord));
-        gaussian_links.extend(links.into_iter().map(|(i, row)| (entity, i, row)));
+        if !links.is_empty() {
+            gaussian_links.push((entity, links));
+        }
     }
     let n_lists = r.count("instance block lists", 2)?;
     for _ in 0..n_lists {
@@ -897,7 +863,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
 
     // Gaussians, in row order, then the scene mirrored in that order.
     let ply_path = g.path(ply::PLY_NAME);
-    let gaussians = ply::read(&ply_path, &g.bytes(ply::PLY_NAME)?)?;
+    let gaussians = ply::read(&ply_path, g.bytes(ply::PLY_NAME)?)?;
     let n = gaussians.rows.len();
     let ids = gaussians.instance_ids.unwrap_or_else(|| vec![0; n]);
     let state_path = g.path(GAUSSIAN_STATE_FILE);
@@ -934,7 +900,8 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let mut lists: Vec<(Entity, Vec<u32>)> = Vec::with_capacity(n_lists);
     for _ in 0..n_lists {
         let id = r.var_u32("instance id")?;
-        let &instance = entity_of_id.get(&id).ok_or_else(|| r.error("instance id", format!("{id} is not an instance")))?;
+        let &instance =
+            entity_of_id.get(&id).ok_or_else(|| r.error("instance id", format!("{id} is not an instance")))?;
         let count = r.count("instance rows", 1)?;
         let mut rows = Vec::with_capacity(count);
         for _ in 0..count {
@@ -946,40 +913,45 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         }
         lists.push((instance, rows));
     }
-    let order_len = r.count("spawn order", 1)?;
-    if order_len != n {
-        return Err(r.error("spawn order", format!("{order_len} rows, the map has {n}")).into());
-    }
-    let mut row_entities = vec![Entity::PLACEHOLDER; n];
-    for _ in 0..n {
-        let row = r.var_u32("spawn order")? as usize;
-        if row >= n || row_entities[row] != Entity::PLACEHOLDER {
-            return Err(r.error("spawn order", format!("row {row} out of range or listed twice")).into());
-        }
-        let (spawned, seed) = links[row];
-        let mut e = world.spawn((Gaussian::from_row(&gaussians.rows[row]), SpawnedIn(spawned)));
-        if let Some(seed) = seed {
-            e.insert(seed);
-        }
-        let id = ids[row];
-        if id != 0 {
-            let &instance = entity_of_id.get(&id).ok_or_else(|| {
-                anyhow::anyhow!("{}: a Gaussian of instance {id}, which {INSTANCES_FILE} does not list", ply_path.display())
-            })?;
-            e.insert(OfInstance(instance));
-        }
-        row_entities[row] = e.id();
-    }
     r.finish(GAUSSIAN_STATE_FILE)?;
+    // Each Gaussian spawned with all its components at once (no archetype move per Gaussian).
+    let mut row_entities = Vec::with_capacity(n);
+    for ((row, &(spawned, seed)), &id) in gaussians.rows.iter().zip(&links).zip(&ids) {
+        let instance = match id {
+            0 => None,
+            id => Some(*entity_of_id.get(&id).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: a Gaussian of instance {id}, which {INSTANCES_FILE} does not list",
+                    ply_path.display()
+                )
+            })?),
+        };
+        let core = (Gaussian::from_row(row), SpawnedIn(spawned));
+        let entity = match (seed, instance) {
+            (Some(seed), Some(instance)) => world.spawn((core, seed, OfInstance(instance))).id(),
+            (Some(seed), None) => world.spawn((core, seed)).id(),
+            (None, Some(instance)) => world.spawn((core, OfInstance(instance))).id(),
+            (None, None) => world.spawn(core).id(),
+        };
+        row_entities.push(entity);
+    }
     let listed: usize = lists.iter().map(|(_, rows)| rows.len()).sum();
     if listed != ids.iter().filter(|&&id| id != 0).count() {
-        bail!("{}: the instances list {listed} rows, {} has {} instanced Gaussians", state_path.display(), ply::PLY_NAME, ids.iter().filter(|&&id| id != 0).count());
+        bail!(
+            "{}: the instances list {listed} rows, {} has {} instanced Gaussians",
+            state_path.display(),
+            ply::PLY_NAME,
+            ids.iter().filter(|&&id| id != 0).count()
+        );
     }
-    for (block, voxel, row) in gaussian_links {
-        let &gaussian = row_entities
-            .get(row as usize)
-            .ok_or_else(|| anyhow::anyhow!("{}: a voxel links Gaussian {row} of {n}", vox_path.display()))?;
-        world.get_mut::<VoxelBlock>(block).expect("spawned above").voxels[voxel].gaussian = Some(gaussian);
+    for (block, links) in gaussian_links {
+        let mut block = world.get_mut::<VoxelBlock>(block).expect("spawned above");
+        for (voxel, row) in links {
+            let &gaussian = row_entities
+                .get(row as usize)
+                .ok_or_else(|| anyhow::anyhow!("{}: a voxel links Gaussian {row} of {n}", vox_path.display()))?;
+            block.voxels[voxel].gaussian = Some(gaussian);
+        }
     }
     {
         // Rows in their order, then each instance's rows joined in its saved order.
@@ -1035,8 +1007,8 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let keyframes: KeyframesDocument = g.json(KEYFRAMES_FILE)?;
     for k in &keyframes.keyframes {
         let i = k.intrinsics;
-        let color = images::decode_color(&g.path(&k.color), &g.bytes(&k.color)?, i.width, i.height)?;
-        let depth = images::decode_depth(&g.path(&k.depth), &g.bytes(&k.depth)?, k.depth_encoding, i.width, i.height)?;
+        let color = images::decode_color(&g.path(&k.color), g.bytes(&k.color)?, i.width, i.height)?;
+        let depth = images::decode_depth(&g.path(&k.depth), g.bytes(&k.depth)?, k.depth_encoding, i.width, i.height)?;
         world.spawn((
             Keyframe { frame_index: k.frame, world_from_camera: pose_from(k.world_from_camera), intrinsics: i },
             KeyframeImages { color, depth },
@@ -1051,9 +1023,9 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
             bail!("{}: view {}/{} has depth stride 0", g.path(VIEWS_FILE).display(), v.session, v.frame);
         }
         let (w, h) = (v.intrinsics.width.div_ceil(v.depth_stride), v.intrinsics.height.div_ceil(v.depth_stride));
-        let depth = images::decode_depth(&g.path(&v.depth), &g.bytes(&v.depth)?, v.depth_encoding, w, h)?;
+        let depth = images::decode_depth(&g.path(&v.depth), g.bytes(&v.depth)?, v.depth_encoding, w, h)?;
         let color_jpeg = match &v.color {
-            Some(c) => g.bytes(c)?,
+            Some(c) => g.bytes(c)?.to_vec(),
             None => Vec::new(),
         };
         archive.0.insert(
@@ -1093,24 +1065,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         updates: state.keyframe_updates,
         last_loss: state.keyframe_last_loss.unwrap_or(f32::NAN),
     });
-    world.insert_resource(GraphState::restored(
-        state.graph_builds,
-        state
-            .descriptions
-            .into_iter()
-            .map(|d| SavedDescription {
-                id: d.id,
-                best_frame: d.best_frame,
-                by_configured: d.by_configured,
-                description: dgsg_components::backend::Description {
-                    caption: d.caption,
-                    category: d.category,
-                    role: d.role,
-                    source: d.source,
-                },
-            })
-            .collect(),
-    ));
+    world.insert_resource(GraphState::restored(state.graph_builds, state.descriptions));
     world.insert_resource(ChangeLog { records: changes.changes, checks: changes.checks, occluded: changes.occluded });
     world.insert_resource(RemovedInstances(removed));
     world.insert_resource(SettledAdditions {

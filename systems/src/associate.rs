@@ -388,9 +388,7 @@ fn apply_votes(
     while i < by_block.len() {
         let block = by_block[i].0;
         let end = i + by_block[i..].iter().take_while(|(b, _)| *b == block).count();
-        if let Some(mut voxels) =
-            index.blocks.get(&block).and_then(|&e| blocks.get_mut(e).ok())
-        {
+        if let Some(mut voxels) = index.blocks.get(&block).and_then(|&e| blocks.get_mut(e).ok()) {
             index.note_vote(instance_id, block);
             for &(_, local) in &by_block[i..end] {
                 let (g, l) = vote(&mut voxels.voxels[local], instance_id);

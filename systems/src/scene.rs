@@ -22,8 +22,8 @@ pub type GaussianItem<'a> = (Entity, &'a Gaussian, Option<&'a OfInstance>);
 /// change-tick test.
 ///
 /// New rows and instance changes are applied in the order of the Gaussians' parameters, not in the order
-/// the query visits them: that order follows the ECS tables' history (moves between archetypes swap-remove),
-/// which differs between a world that mapped and the same map loaded from disk. With a canonical order, the
+/// the change query visits them: that order follows the ECS tables' history (moves between archetypes
+/// swap-remove), which differs between a world that mapped and the same map loaded from disk. With a canonical order, the
 /// rows and each instance's row list come out the same in both, and so does everything computed over them.
 pub fn extract_splat_scene(
     mut scene: ResMut<SplatScene>,
@@ -40,31 +40,19 @@ pub fn extract_splat_scene(
     for entity in gone {
         scene.remove(entity);
     }
-    let mut ordered: Vec<(Entity, GaussianRow, Option<Entity>)> = Vec::new();
+    // Removals come in the order their commands ran, which does not depend on the tables.
     for entity in unlabelled {
-        if scene.row(entity).is_some_and(|r| scene.instance(r).is_some()) {
-            let row = scene.row(entity).expect("checked");
-            ordered.push((entity, scene.gaussian(row), None));
-        }
+        scene.set_instance(entity, None);
     }
-    // An entity both re-labelled and changed is written once, as the query sees it now.
-    let mut seen: bevy_ecs::entity::EntityHashMap<usize> = ordered.iter().enumerate().map(|(i, o)| (o.0, i)).collect();
+    let mut ordered: Vec<(Entity, GaussianRow, Option<Entity>)> = Vec::new();
     for (entity, gaussian, of) in &changed {
         let instance = of.map(|o| o.0);
-        let entry = (entity, gaussian.row(), instance);
-        if let Some(&i) = seen.get(&entity) {
-            ordered[i] = entry;
-            continue;
-        }
         match scene.row(entity) {
             // A value change in place: order does not matter.
             Some(row) if scene.instance(row) == instance => {
                 scene.upsert(entity, gaussian.row(), instance);
             }
-            _ => {
-                seen.insert(entity, ordered.len());
-                ordered.push(entry);
-            }
+            _ => ordered.push((entity, gaussian.row(), instance)),
         }
     }
     ordered.sort_by_key(|o| row_order_key(&o.1));

@@ -305,6 +305,13 @@ pub fn generate_tiny(dir: &Path) -> std::path::PathBuf {
     seq
 }
 
+/// The default pipeline under `config` with the scenario oracle of the dgsg sequence `source`.
+pub fn engine_with_oracle(config: Config, source: &Path) -> dgsg::engine::Engine {
+    let mut engine = dgsg::engine::Engine::new(config);
+    assert!(dgsg::oracle::install_oracle(&mut engine, source).unwrap());
+    engine
+}
+
 /// An engine with the scenario oracle that replayed only the mapping session of `options.source` under
 /// `config`, and the replay's report.
 pub fn map_with_oracle(
@@ -312,10 +319,31 @@ pub fn map_with_oracle(
     options: &dgsg::run::RunOptions,
 ) -> (dgsg::engine::Engine, dgsg::run::RunReport) {
     config.source.sessions = vec!["mapping".into()];
-    let mut engine = dgsg::engine::Engine::new(config);
-    assert!(dgsg::oracle::install_oracle(&mut engine, &options.source).unwrap());
+    let mut engine = engine_with_oracle(config, &options.source);
     let report = dgsg::run::replay(&mut engine, options).unwrap();
     (engine, report)
+}
+
+/// Every file under `root` with its bytes, by path relative to `root`.
+pub fn files_under(root: &Path) -> std::collections::BTreeMap<std::path::PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(dir) = stack.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                out.insert(path.strip_prefix(root).unwrap().to_path_buf(), std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// `cp -r from to`.
+pub fn copy_dir(from: &Path, to: &Path) {
+    assert!(std::process::Command::new("cp").arg("-r").arg(from).arg(to).status().unwrap().success());
 }
 
 /// Runs the Rerun CLI (`DGSG_RERUN_CLI`, else `rerun` on PATH; scripts/setup.sh installs it) with `args`.

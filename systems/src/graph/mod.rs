@@ -56,11 +56,12 @@ pub struct GraphState {
 
 /// A node's cached description as a saved map keeps it: the configured captioner (a VLM, say) is not asked
 /// again after a load for a node whose best view did not change.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct SavedDescription {
     pub id: u32,
     pub best_frame: Option<ViewKey>,
     pub by_configured: bool,
+    #[serde(flatten)]
     pub description: Description,
 }
 

@@ -54,7 +54,7 @@ pub fn render_roi(
 ) -> Result<RoiImage, SplatError> {
     let camera = SplatCamera { intrinsics, world_from_camera: view.world_from_camera };
     let rendered = renderer.render(scene, Subset::All, &camera, options)?.images;
-    let pixels = rendered.color.iter().map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
+    let pixels = rendered.color_u8();
     let mut image = RoiImage { width: intrinsics.width, height: intrinsics.height, pixels, labels: Vec::new() };
     let camera_from_world = view.world_from_camera.inverse();
     let project = |p: Vec3| {

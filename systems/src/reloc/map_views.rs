@@ -106,7 +106,7 @@ pub fn render_views(map: &MapAccess, intrinsics: Intrinsics, poses: &[Affine3A])
             if (valid.len() as f32) < MIN_VALID_SHARE * depth.len() as f32 || median(&mut valid) < MIN_MEDIAN_DEPTH {
                 return None;
             }
-            let color = images.color.iter().map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8)).collect();
+            let color = images.color_u8();
             let (width, height) = (intrinsics.width, intrinsics.height);
             Some(RenderedView {
                 world_from_camera: *pose,
