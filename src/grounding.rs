@@ -136,13 +136,44 @@ pub fn nodes_from_run(dir: &Path) -> anyhow::Result<(Vec<MindNode>, String, usiz
     Ok((nodes_of(&graph, &features), instances.text_encoder, dim))
 }
 
-/// The text encoder a run's features were made with, when this build can make it without the recording.
-pub fn text_encoder_named(name: &str, dim: usize) -> anyhow::Result<Box<dyn TextEncoder>> {
+/// The text encoder a run's features were made with, when this build can make it without the recording:
+/// the oracle's, or CLIP's through ONNX from `config`'s `[perception.onnx.clip]` (a map folder's own
+/// configuration, or the one `dgsg query --config` names).
+pub fn text_encoder_named(
+    name: &str,
+    dim: usize,
+    config: Option<&dgsg_components::Config>,
+) -> anyhow::Result<Box<dyn TextEncoder>> {
     match name {
         "oracle-text" => Ok(Box::new(crate::oracle::OracleTextEncoder::new(dim))),
+        crate::onnx::clip::ENCODER_NAME => {
+            let Some(config) = config else {
+                bail!(
+                    "the features come from CLIP through ONNX (`{name}`): pass --config with the [perception.onnx] that \
+                     made them, so the query is encoded by the same text model"
+                );
+            };
+            let onnx = &config.perception.onnx;
+            let path = |value: &Option<std::path::PathBuf>, field: &str| -> anyhow::Result<std::path::PathBuf> {
+                let p = value.as_deref().with_context(|| format!("{field} is unset; the features were made with CLIP"))?;
+                Ok(crate::onnx::perception::resolve(onnx, p))
+            };
+            let model = path(&onnx.clip.text, "perception.onnx.clip.text")?;
+            let vocab = path(&onnx.clip.vocab, "perception.onnx.clip.vocab")?;
+            let text = crate::onnx::clip::ClipText::load(&model, &vocab, &onnx.clip, onnx.runtime.as_deref(), onnx.threads)?;
+            if dim != 0 && text.dim() != dim {
+                bail!(
+                    "the features have {dim} dimensions and the CLIP text encoder {} gives {}: not the CLIP that made them",
+                    model.display(),
+                    text.dim()
+                );
+            }
+            Ok(Box::new(text))
+        }
         other => bail!(
             "the run's features come from the text encoder `{other}`, which `dgsg query` cannot load on its own \
-             (it knows `oracle-text`)"
+             (it knows `oracle-text` and `{}`)",
+            crate::onnx::clip::ENCODER_NAME
         ),
     }
 }

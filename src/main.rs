@@ -136,6 +136,11 @@ enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// ONNX models: `dgsg models check` loads each configured model and checks it against its contract.
+    Models {
+        #[command(subcommand)]
+        command: ModelsCommand,
+    },
     /// Print the effective configuration as TOML.
     Config {
         #[arg(long)]
@@ -191,6 +196,27 @@ enum BenchCommand {
         /// `keyframes = false`).
         #[arg(long)]
         compact: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum ModelsCommand {
+    /// Load each model the configuration names ([perception.onnx], reloc.onnx.model), print its input and
+    /// output tensors, check them against the contracts of docs/MODELS.md, and time one frame through the
+    /// perception models.
+    Check {
+        /// The configuration that names the models.
+        #[arg(long)]
+        config: PathBuf,
+        /// A colour image (PNG or JPEG) to time; default a 640×480 test pattern.
+        #[arg(long)]
+        frame: Option<PathBuf>,
+        /// Runs of the frame (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Print the report as JSON.
+        #[arg(long)]
+        json: bool,
     },
 }
 
@@ -315,7 +341,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                     (true, inputs)
                 }
             };
-            let vlm = loaded.map(|c| c.vlm).unwrap_or_default();
+            let vlm = loaded.as_ref().map(|c| c.vlm.clone()).unwrap_or_default();
+            let loaded_config = loaded;
             let client = || dgsg::vlm::VlmClient::new(&vlm);
             let vlm_parser = match use_vlm_parser {
                 true => Some(dgsg::vlm::VlmParser::new(client()?, vlm.json_retries)),
@@ -325,13 +352,34 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 true => Some(dgsg::vlm::VlmReasoner::new(client()?, vlm.json_retries)),
                 false => None,
             };
+            // The text encoder's models: a --config's, else the map's own configuration.
+            let encoder_config = loaded_config.or_else(|| map_engine.as_ref().map(|e| e.config().clone()));
             let map = map_engine.as_mut().map(|e| &mut e.world);
             let shown = QueryViews { world: map, inputs, views: views.as_deref() };
-            query_command(&run, query, queries.as_deref(), json, vlm_parser.as_ref(), reasoner.as_ref(), shown)
+            let request = QueryRequest { query, file: queries.as_deref(), json, encoder_config: encoder_config.as_ref() };
+            query_command(&run, request, vlm_parser.as_ref(), reasoner.as_ref(), shown)
         }
         Command::Bench { command: BenchCommand::Map { map, repeat, compact } } => {
             let bench = dgsg::map::commands::bench(&map, repeat.max(1), compact)?;
             println!("{bench}");
+            Ok(())
+        }
+        Command::Models { command: ModelsCommand::Check { config, frame, repeat, json } } => {
+            let config = load_config(Some(&config))?;
+            let frame = frame
+                .map(|path| {
+                    let image = image::open(&path).with_context(|| format!("reading the frame {}", path.display()))?.to_rgb8();
+                    let (width, height) = image.dimensions();
+                    let pixels = image.pixels().map(|p| p.0).collect();
+                    anyhow::Ok(dgsg::components::image::ColorImage { width, height, pixels })
+                })
+                .transpose()?;
+            let report = dgsg::onnx::check::check_models(&config, frame.as_ref(), repeat)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                dgsg::onnx::check::print_report(&report);
+            }
             Ok(())
         }
         Command::Config { config } => {
@@ -465,6 +513,7 @@ fn engine_for(config: &Config, source: &std::path::Path) -> anyhow::Result<Engin
     let backend = config.perception.backend;
     let oracle = matches!(backend, PerceptionKind::Auto | PerceptionKind::Oracle)
         && dgsg::oracle::install_oracle(&mut engine, source)?;
+    dgsg::onnx::install_perception(&mut engine)?;
     if backend == PerceptionKind::Oracle && !oracle {
         anyhow::bail!(
             "perception.backend = \"oracle\" needs a dgsg sequence with ground-truth instance images; {} has none",
@@ -540,11 +589,17 @@ fn write_roi_views(
 }
 
 /// `dgsg query`: each answer as a line (node, category, caption, box, score and the reason), or JSON.
+/// What `dgsg query` was asked: the queries, the output form and the configuration of the text encoder.
+struct QueryRequest<'a> {
+    query: Option<String>,
+    file: Option<&'a std::path::Path>,
+    json: bool,
+    encoder_config: Option<&'a Config>,
+}
+
 fn query_command(
     run: &std::path::Path,
-    query: Option<String>,
-    file: Option<&std::path::Path>,
-    json: bool,
+    request: QueryRequest,
     parser: Option<&dgsg::vlm::VlmParser>,
     reasoner: Option<&dgsg::vlm::VlmReasoner>,
     mut shown: QueryViews,
@@ -555,7 +610,8 @@ fn query_command(
         Some(_) => serde_json::to_string(&dgsg::graph::GraphDocument::read(run)?)?,
         None => String::new(),
     };
-    let encoder = dgsg::grounding::text_encoder_named(&encoder_name, dim)?;
+    let QueryRequest { query, file, json, encoder_config } = request;
+    let encoder = dgsg::grounding::text_encoder_named(&encoder_name, dim, encoder_config)?;
     let mut texts: Vec<String> = query.into_iter().collect();
     if let Some(file) = file {
         let text = dgsg::components::textfile::read_text_file(file, dgsg::components::textfile::MAX_DOCUMENT_BYTES)

@@ -562,6 +562,9 @@ pub enum PerceptionKind {
     Auto,
     /// The scenario oracle (an error for sources without ground-truth instance images).
     Oracle,
+    /// ONNX models through ONNX Runtime: an open-vocabulary detector (YOLO-World), a box-prompted segmenter
+    /// (SAM) and CLIP's image and text encoders, configured in `[perception.onnx]` (docs/MODELS.md).
+    Onnx,
     /// No perception: an uninstanced map.
     None,
 }
@@ -570,6 +573,181 @@ pub enum PerceptionKind {
 #[serde(deny_unknown_fields, default)]
 pub struct PerceptionConfig {
     pub backend: PerceptionKind,
+    pub onnx: OnnxPerceptionConfig,
+}
+
+impl PerceptionConfig {
+    fn validate_onnx(&self, err: &dyn Fn(&str, String, &str) -> ConfigError) -> Result<(), ConfigError> {
+        let onnx = &self.onnx;
+        for (field, v, lo, hi) in [
+            ("perception.onnx.detector.score_threshold", onnx.detector.score_threshold, 0.0, 1.0),
+            ("perception.onnx.detector.iou_threshold", onnx.detector.iou_threshold, 0.0, 1.0),
+            // Beyond half the box's size on each side the crop is mostly the neighbours.
+            ("perception.onnx.clip.crop_margin", onnx.clip.crop_margin, 0.0, 0.5),
+        ] {
+            if !(v.is_finite() && v >= lo && v <= hi) {
+                return Err(err(field, v.to_string(), &format!("a number from {lo} to {hi}")));
+            }
+        }
+        for (field, v, lo, hi) in [
+            ("perception.onnx.threads", onnx.threads, 0, 256),
+            ("perception.onnx.detector.max_detections", onnx.detector.max_detections, 1, 10_000),
+            ("perception.onnx.clip.batch", onnx.clip.batch, 1, 1024),
+        ] {
+            if !(lo..=hi).contains(&v) {
+                return Err(err(field, v.to_string(), &format!("an integer from {lo} to {hi}")));
+            }
+        }
+        for (field, hash) in [
+            ("perception.onnx.detector.sha256", &onnx.detector.sha256),
+            ("perception.onnx.segmenter.encoder_sha256", &onnx.segmenter.encoder_sha256),
+            ("perception.onnx.segmenter.decoder_sha256", &onnx.segmenter.decoder_sha256),
+            ("perception.onnx.clip.image_sha256", &onnx.clip.image_sha256),
+            ("perception.onnx.clip.text_sha256", &onnx.clip.text_sha256),
+        ] {
+            if let Some(hash) = hash
+                && !(hash.len() == 64 && hash.bytes().all(|b| b.is_ascii_hexdigit()))
+            {
+                return Err(err(field, format!("{hash:?}"), "64 hexadecimal digits (a SHA-256)"));
+            }
+        }
+        if let Some((i, _)) = onnx.detector.classes.iter().enumerate().find(|(_, c)| c.trim().is_empty()) {
+            return Err(err(&format!("perception.onnx.detector.classes[{i}]"), "\"\"".into(), "a class name"));
+        }
+        if self.backend == PerceptionKind::Onnx {
+            for (field, value) in [
+                ("perception.onnx.detector.model", &onnx.detector.model),
+                ("perception.onnx.segmenter.encoder", &onnx.segmenter.encoder),
+                ("perception.onnx.segmenter.decoder", &onnx.segmenter.decoder),
+                ("perception.onnx.clip.image", &onnx.clip.image),
+                ("perception.onnx.clip.text", &onnx.clip.text),
+                ("perception.onnx.clip.vocab", &onnx.clip.vocab),
+            ] {
+                if value.is_none() {
+                    return Err(err(field, "unset".into(), "a model file when perception.backend = \"onnx\""));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The model set of `perception.backend = "onnx"` (each model's contract: docs/MODELS.md). Relative model
+/// paths are taken from `dir` when it is set, else from the working directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnnxPerceptionConfig {
+    /// The folder relative model paths are in.
+    pub dir: Option<std::path::PathBuf>,
+    /// The ONNX Runtime library (`libonnxruntime.so.1.31.1`); the env var ORT_DYLIB_PATH when unset.
+    pub runtime: Option<std::path::PathBuf>,
+    /// Intra-op threads of each model's session; 0 leaves ONNX Runtime's default (one per core).
+    pub threads: usize,
+    pub detector: DetectorConfig,
+    pub segmenter: SegmenterConfig,
+    pub clip: ClipConfig,
+}
+impl Default for OnnxPerceptionConfig {
+    fn default() -> Self {
+        Self {
+            dir: None,
+            runtime: None,
+            threads: 0,
+            detector: DetectorConfig::default(),
+            segmenter: SegmenterConfig::default(),
+            clip: ClipConfig::default(),
+        }
+    }
+}
+
+/// The class-prompted box detector (YOLO-World exported without NMS).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DetectorConfig {
+    pub model: Option<std::path::PathBuf>,
+    /// The hex SHA-256 of the model file, checked on load when set.
+    pub sha256: Option<String>,
+    /// The class names: in the model's class order for a model with its vocabulary baked in (empty: the
+    /// model's `names` metadata, which Ultralytics exports write), or the prompts whose CLIP text embeddings
+    /// are fed to a model that takes them as an input.
+    pub classes: Vec<String>,
+    /// Boxes whose best class score is below this are dropped.
+    pub score_threshold: f32,
+    /// Non-maximum suppression: a box overlapping a higher-scored kept box by more IoU than this is dropped.
+    pub iou_threshold: f32,
+    /// Suppression across classes: one object given two names is one observation, not two.
+    pub class_agnostic_nms: bool,
+    /// The most boxes kept per frame, best first.
+    pub max_detections: usize,
+}
+impl Default for DetectorConfig {
+    fn default() -> Self {
+        // 0.25 and 0.7: Ultralytics' predict defaults, the scores YOLO-World's exported heads are calibrated
+        // for; 0.7 keeps neighbouring objects whose boxes overlap (a mug in front of a book), where class-
+        // agnostic suppression at 0.5 would merge them. 100: more than a frame of a room shows.
+        Self {
+            model: None,
+            sha256: None,
+            classes: Vec::new(),
+            score_threshold: 0.25,
+            iou_threshold: 0.7,
+            class_agnostic_nms: true,
+            max_detections: 100,
+        }
+    }
+}
+
+/// The box-prompted segmenter: SAM's (or a SAM-family model's) image encoder and prompt decoder.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegmenterConfig {
+    pub encoder: Option<std::path::PathBuf>,
+    pub decoder: Option<std::path::PathBuf>,
+    pub encoder_sha256: Option<String>,
+    pub decoder_sha256: Option<String>,
+    /// Masks smaller than this many pixels are dropped (a sliver at a box's edge is no object).
+    pub min_mask_px: u32,
+}
+impl Default for SegmenterConfig {
+    fn default() -> Self {
+        // 64 px: an 8×8 patch, the smallest the mapping's voxels (5 cm at 2 m, about 10 px) can hold.
+        Self { encoder: None, decoder: None, encoder_sha256: None, decoder_sha256: None, min_mask_px: 64 }
+    }
+}
+
+/// CLIP's image and text towers and its BPE vocabulary.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClipConfig {
+    pub image: Option<std::path::PathBuf>,
+    pub text: Option<std::path::PathBuf>,
+    /// The BPE merges: `bpe_simple_vocab_16e6.txt.gz` (OpenAI CLIP, open_clip) or Hugging Face's merges.txt.
+    pub vocab: Option<std::path::PathBuf>,
+    pub image_sha256: Option<String>,
+    pub text_sha256: Option<String>,
+    /// Crops encoded per image-encoder run, for a model whose batch dimension is dynamic.
+    pub batch: usize,
+    /// The box around a mask grows by this share of its size on each side before it is cropped.
+    pub crop_margin: f32,
+    /// Pixels outside the mask are set to CLIP's mean colour (zero after normalization), so that the feature
+    /// is the object's and a render's crop reads like a frame's.
+    pub mask_background: bool,
+}
+impl Default for ClipConfig {
+    fn default() -> Self {
+        // 16 crops: about as many objects as a frame of a room shows, one run each; a 10 % margin gives CLIP
+        // the object's outline without its neighbours (ConceptGraphs pads by a few pixels, OpenMask3D by more).
+        Self {
+            image: None,
+            text: None,
+            vocab: None,
+            image_sha256: None,
+            text_sha256: None,
+            batch: 16,
+            crop_margin: 0.1,
+            mask_background: true,
+        }
+    }
 }
 
 /// How the Log stage draws Gaussians.
@@ -834,6 +1012,7 @@ impl Config {
                 return Err(err(field, v.to_string(), &format!("an integer from {lo} to {hi}")));
             }
         }
+        self.perception.validate_onnx(&err)?;
         if reloc.localizer == LocalizerKind::Onnx && reloc.onnx.model.is_none() {
             return Err(err(
                 "reloc.onnx.model",
@@ -937,6 +1116,29 @@ mod tests {
         assert!(e.contains("backend") && e.contains("yolo") && e.contains("oracle"), "{e}");
         let e = Config::from_toml_str("[association]\ntau = \"high\"\n", "p.toml").unwrap_err().to_string();
         assert!(e.contains("tau"), "{e}");
+    }
+
+    #[test]
+    fn onnx_perception_names_the_missing_model_and_the_bad_value() {
+        let e = Config::from_toml_str("[perception]\nbackend = \"onnx\"\n", "p.toml").unwrap_err().to_string();
+        assert!(e.contains("perception.onnx.detector.model") && e.contains("p.toml"), "{e}");
+        let full = "[perception]\nbackend = \"onnx\"\n[perception.onnx.detector]\nmodel = \"d.onnx\"\n\
+                    [perception.onnx.segmenter]\nencoder = \"e.onnx\"\ndecoder = \"m.onnx\"\n\
+                    [perception.onnx.clip]\nimage = \"i.onnx\"\ntext = \"t.onnx\"\nvocab = \"v.txt.gz\"\n";
+        let c = Config::from_toml_str(full, "p.toml").unwrap();
+        assert_eq!(c.perception.onnx.detector.iou_threshold, 0.7);
+        for (extra, field) in [
+            ("[perception.onnx.detector]\nsha256 = \"abc\"\n", "perception.onnx.detector.sha256"),
+            ("[perception.onnx.detector]\nscore_threshold = 1.5\n", "perception.onnx.detector.score_threshold"),
+            ("[perception.onnx.detector]\nclasses = [\"chair\", \" \"]\n", "perception.onnx.detector.classes[1]"),
+            ("[perception.onnx.clip]\nbatch = 0\n", "perception.onnx.clip.batch"),
+            ("[perception.onnx.clip]\ncrop_margin = 0.9\n", "perception.onnx.clip.crop_margin"),
+        ] {
+            let e = Config::from_toml_str(extra, "p.toml").unwrap_err().to_string();
+            assert!(e.contains(field), "{extra}: {e}");
+        }
+        let e = Config::from_toml_str("[perception.onnx]\nmodel = \"x\"\n", "p.toml").unwrap_err().to_string();
+        assert!(e.contains("model"), "{e}");
     }
 
     #[test]

@@ -27,6 +27,7 @@ use ort::session::Session;
 use ort::value::{Outlet, TensorElementType, TensorRef, ValueType};
 
 use super::runtime::session_from_file;
+use super::tensors::describe;
 
 /// What the contract asks of the first input and output, as error messages show it.
 pub const INPUT_CONTRACT: &str = "float32 [1, 3, H, W] (RGB in [0, 1])";
@@ -312,26 +313,6 @@ fn check_contract(session: &Session, model: &Path) -> anyhow::Result<Contract> {
         input_height,
         input_width,
     })
-}
-
-/// `float32 [1, 4, height_over_8, width_over_8]`: a tensor's type as error messages show it.
-fn describe(dtype: &ValueType) -> String {
-    match dtype {
-        ValueType::Tensor { ty, shape, dimension_symbols } => {
-            let ty = if *ty == TensorElementType::Float32 { "float32".to_string() } else { ty.to_string() };
-            let dims: Vec<String> = shape
-                .iter()
-                .enumerate()
-                .map(|(i, &d)| match (d, dimension_symbols.get(i)) {
-                    (-1, Some(symbol)) if !symbol.is_empty() => symbol.clone(),
-                    (-1, _) => "?".to_string(),
-                    (d, _) => d.to_string(),
-                })
-                .collect();
-            format!("{ty} [{}]", dims.join(", "))
-        }
-        other => format!("{other}"),
-    }
 }
 
 /// The frame's colour as the model's input: `[1, 3, height, width]`, RGB / 255, resized bilinearly when the

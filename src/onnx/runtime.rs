@@ -106,16 +106,53 @@ fn same_library(loaded: &Runtime, requested: Option<&Path>) -> anyhow::Result<()
 /// An inference session of the ONNX model in `model`, in the process's environment (see [`environment`]).
 /// Errors name the model file; a missing or unloadable runtime says how to install it.
 pub fn session_from_file(model: &Path, runtime: Option<&Path>) -> anyhow::Result<Session> {
+    session_with_threads(model, runtime, 0)
+}
+
+/// [`session_from_file`] with `threads` intra-op threads (0: ONNX Runtime's default, one per core).
+pub fn session_with_threads(model: &Path, runtime: Option<&Path>, threads: usize) -> anyhow::Result<Session> {
     if !model.is_file() {
         bail!("the ONNX model {} does not exist (or is not a file)", model.display());
     }
     let environment = environment(runtime)?;
     // ONNX Runtime's default session options (all graph optimizations, one intra-op thread per core) are what a
-    // CPU inference of a fixed model wants.
+    // CPU inference of a fixed model wants; a thread count is for sharing the cores with the mapping.
     let mut builder = Session::builder(environment)
         .map_err(|e| anyhow!("ONNX Runtime could not start a session for {}: {e}", model.display()))?;
+    if threads > 0 {
+        builder = builder
+            .with_intra_threads(threads)
+            .map_err(|e| anyhow!("ONNX Runtime refused {threads} intra-op threads for {}: {e}", model.display()))?;
+    }
     builder
         .commit_from_file(model)
         .map_err(|e| anyhow!("{e}"))
         .with_context(|| format!("ONNX Runtime cannot load the model {}", model.display()))
+}
+
+/// The hex SHA-256 of a file, streamed.
+pub fn sha256_of(path: &Path) -> anyhow::Result<String> {
+    use sha2::Digest;
+    use std::io::Read;
+    let mut file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut hasher = sha2::Sha256::new();
+    let mut buffer = vec![0u8; 1 << 20];
+    loop {
+        let n = file.read(&mut buffer).with_context(|| format!("reading {}", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        hasher.update(&buffer[..n]);
+    }
+    Ok(hasher.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Checks `path` against the configured SHA-256 (`field` names the key), when one is configured.
+pub fn verify_checksum(path: &Path, expected: Option<&str>, field: &str) -> anyhow::Result<()> {
+    let Some(expected) = expected else { return Ok(()) };
+    let actual = sha256_of(path)?;
+    if !actual.eq_ignore_ascii_case(expected) {
+        bail!("{}: SHA-256 is {actual}, but {field} = {expected}: not the file the configuration expects", path.display());
+    }
+    Ok(())
 }
