@@ -356,7 +356,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             let encoder_config = loaded_config.or_else(|| map_engine.as_ref().map(|e| e.config().clone()));
             let map = map_engine.as_mut().map(|e| &mut e.world);
             let shown = QueryViews { world: map, inputs, views: views.as_deref() };
-            let request = QueryRequest { query, file: queries.as_deref(), json, encoder_config: encoder_config.as_ref() };
+            let request =
+                QueryRequest { query, file: queries.as_deref(), json, encoder_config: encoder_config.as_ref() };
             query_command(&run, request, vlm_parser.as_ref(), reasoner.as_ref(), shown)
         }
         Command::Bench { command: BenchCommand::Map { map, repeat, compact } } => {
@@ -368,7 +369,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             let config = load_config(Some(&config))?;
             let frame = frame
                 .map(|path| {
-                    let image = image::open(&path).with_context(|| format!("reading the frame {}", path.display()))?.to_rgb8();
+                    let image =
+                        image::open(&path).with_context(|| format!("reading the frame {}", path.display()))?.to_rgb8();
                     let (width, height) = image.dimensions();
                     let pixels = image.pixels().map(|p| p.0).collect();
                     anyhow::Ok(dgsg::components::image::ColorImage { width, height, pixels })

@@ -77,11 +77,12 @@ fn expected_feature(spec: &Value, rgb: [u8; 3], (crop_w, crop_h): (u32, u32)) ->
     let scale = side / crop_w.max(crop_h) as f32;
     let covered = (crop_w as f32 * scale).round() * (crop_h as f32 * scale).round() / (side * side);
     let mean = [0.481_454_66f32, 0.457_827_5, 0.408_210_73];
-    let std = [0.268_629_54f32, 0.261_302_58, 0.275_777_11];
+    let std = [0.268_629_54f32, 0.261_302_6, 0.275_777_1];
     let weight: Vec<Vec<f32>> = serde_json::from_value(spec["clip_weight"].clone()).unwrap();
     let bias: Vec<f32> = serde_json::from_value(spec["clip_bias"].clone()).unwrap();
     let normalized: Vec<f32> = (0..3).map(|c| covered * (rgb[c] as f32 / 255.0 - mean[c]) / std[c]).collect();
-    let raw: Vec<f32> = (0..bias.len()).map(|d| bias[d] + (0..3).map(|c| normalized[c] * weight[c][d]).sum::<f32>()).collect();
+    let raw: Vec<f32> =
+        (0..bias.len()).map(|d| bias[d] + (0..3).map(|c| normalized[c] * weight[c][d]).sum::<f32>()).collect();
     let n = raw.iter().map(|v| v * v).sum::<f32>().sqrt();
     raw.iter().map(|v| v / n).collect()
 }
@@ -157,7 +158,9 @@ fn a_detector_taking_text_embeddings_scores_the_prompts_fed() {
         // Every box outside the padding, each with the class of its highest sigmoid(10 · t_c · f_n).
         assert_eq!(detections.len(), 5);
         for detection in &detections {
-            let n = (0..candidates.len()).find(|&n| frame_box(&candidates[n]).map(f32::round) == detection.bbox.map(f32::round)).unwrap();
+            let n = (0..candidates.len())
+                .find(|&n| frame_box(&candidates[n]).map(f32::round) == detection.bbox.map(f32::round))
+                .unwrap();
             let scores: Vec<f32> = embeddings
                 .iter()
                 .map(|t| 1.0 / (1.0 + (-10.0 * t.iter().zip(&features[n]).map(|(a, b)| a * b).sum::<f32>()).exp()))
@@ -173,7 +176,8 @@ fn a_detector_taking_text_embeddings_scores_the_prompts_fed() {
 fn every_malformed_model_is_refused_naming_the_model_and_the_tensor() {
     let Some(m) = models() else { return };
     for case in m.spec["malformed"].as_array().unwrap() {
-        let (file, key, named) = (case["file"].as_str().unwrap(), case["key"].as_str().unwrap(), case["names"].as_str().unwrap());
+        let (file, key, named) =
+            (case["file"].as_str().unwrap(), case["key"].as_str().unwrap(), case["names"].as_str().unwrap());
         let mut c = config(m);
         let slot = match key {
             "detector.model" => &mut c.detector.model,
@@ -228,7 +232,8 @@ fn models_check_lists_the_tensors_and_times_a_frame() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("models.toml");
     std::fs::write(&file, config_toml(m, "")).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["models", "check", "--config"]).arg(&file).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["models", "check", "--config"]).arg(&file).output().unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
     for expected in [
@@ -245,41 +250,111 @@ fn models_check_lists_the_tensors_and_times_a_frame() {
     ] {
         assert!(stdout.contains(expected), "missing `{expected}` in:\n{stdout}");
     }
-    let json = Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["models", "check", "--json", "--repeat", "1", "--config"]).arg(&file).output().unwrap();
+    let json = Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .args(["models", "check", "--json", "--repeat", "1", "--config"])
+        .arg(&file)
+        .output()
+        .unwrap();
     let report: Value = serde_json::from_slice(&json.stdout).unwrap();
     assert_eq!(report["models"].as_array().unwrap().len(), 5);
     assert_eq!(report["timing"]["observations"], 3);
 
     // A broken model: the command fails naming the file and the tensor.
     std::fs::write(&file, config_toml(m, "").replace("sam_decoder.onnx", "bad_decoder_inputs.onnx")).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["models", "check", "--config"]).arg(&file).output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_dgsg")).args(["models", "check", "--config"]).arg(&file).output().unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(stderr.contains("bad_decoder_inputs.onnx") && stderr.contains("point_coords"), "{stderr}");
 }
 
-/// The mapping session of the tiny scenario rewritten in the Replica (NICE-SLAM) layout, with its camera.
-fn tiny_as_replica(root: &Path) -> (PathBuf, dgsg_components::Intrinsics) {
+/// The mapping session's frames of the tiny scenario and its camera.
+fn tiny_frames(root: &Path) -> (Vec<dgsg_components::Frame>, dgsg_components::Intrinsics) {
     let tiny = common::generate_tiny(root);
-    let mut source = dgsg_components::config::SourceConfig::default();
-    source.sessions = vec!["mapping".into()];
+    let source = dgsg_components::config::SourceConfig { sessions: vec!["mapping".into()], ..Default::default() };
     let mut sessions = dgsg::sources::open(&tiny, &source).unwrap();
     let mut session = sessions.remove(0);
     let intrinsics = session.source.intrinsics();
+    let mut frames = Vec::new();
+    while let Some(item) = session.source.next_item() {
+        if let dgsg::sources::SourceItem::Frame(frame) = item.unwrap() {
+            frames.push(*frame);
+        }
+    }
+    (frames, intrinsics)
+}
+
+/// The tiny scenario's mapping session rewritten in the Replica (NICE-SLAM) layout, with its camera.
+fn tiny_as_replica(root: &Path) -> (PathBuf, dgsg_components::Intrinsics) {
+    let (frames, intrinsics) = tiny_frames(root);
     let replica = root.join("replica");
     let results = replica.join("results");
     let mut trajectory = String::new();
-    let mut i = 0;
-    while let Some(item) = session.source.next_item() {
-        let dgsg::sources::SourceItem::Frame(frame) = item.unwrap() else { continue };
+    for (i, frame) in frames.iter().enumerate() {
         common::write_color_jpg(&results.join(format!("frame{i:06}.jpg")), &frame.color);
-        common::write_depth_png(&results.join(format!("depth{i:06}.png")), &frame.depth.pixels, frame.depth.width, frame.depth.height, 6553.5);
+        common::write_depth_png(
+            &results.join(format!("depth{i:06}.png")),
+            &frame.depth.pixels,
+            frame.depth.width,
+            frame.depth.height,
+            6553.5,
+        );
         trajectory.push_str(&common::row_major(&frame.world_from_camera.unwrap()));
         trajectory.push('\n');
-        i += 1;
     }
     std::fs::write(replica.join("traj.txt"), trajectory).unwrap();
     (replica, intrinsics)
+}
+
+/// The same frames as a ScanNet export (colour, depth in millimetres, a pose file per frame, the depth
+/// camera's intrinsics), which carries its own camera.
+fn tiny_as_scannet(root: &Path) -> PathBuf {
+    let (frames, k) = tiny_frames(root);
+    let scannet = root.join("scannet");
+    for (i, frame) in frames.iter().enumerate() {
+        common::write_color_jpg(&scannet.join("color").join(format!("{i}.jpg")), &frame.color);
+        common::write_depth_png(
+            &scannet.join("depth").join(format!("{i}.png")),
+            &frame.depth.pixels,
+            frame.depth.width,
+            frame.depth.height,
+            1000.0,
+        );
+        let m = glam::Mat4::from(frame.world_from_camera.unwrap()).transpose().to_cols_array();
+        let rows: Vec<String> =
+            m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
+        std::fs::create_dir_all(scannet.join("pose")).unwrap();
+        std::fs::write(scannet.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
+    }
+    std::fs::create_dir_all(scannet.join("intrinsic")).unwrap();
+    std::fs::write(
+        scannet.join("intrinsic/intrinsic_depth.txt"),
+        format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy),
+    )
+    .unwrap();
+    scannet
+}
+
+#[test]
+fn a_scannet_export_runs_with_the_same_configuration() {
+    let Some(m) = models() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let scannet = tiny_as_scannet(dir.path());
+    let file = dir.path().join("onnx.toml");
+    std::fs::write(&file, config_toml(m, "[source]\nmax_frames = 8\n")).unwrap();
+    let out = dir.path().join("out");
+    let result = Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .args(["run", "--quiet", "--config"])
+        .arg(&file)
+        .arg(&scannet)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(result.status.success(), "{}", String::from_utf8_lossy(&result.stderr));
+    let instances: Value = serde_json::from_slice(&std::fs::read(out.join("instances.json")).unwrap()).unwrap();
+    assert_eq!(instances["text_encoder"], "clip-onnx");
+    assert!(!instances["instances"].as_array().unwrap().is_empty(), "no instances");
 }
 
 #[test]
@@ -319,12 +394,23 @@ fn a_replica_recording_maps_into_deterministic_instances() {
     assert!(nodes.iter().all(|n| ["chair", "table", "lamp"].contains(&n["category"].as_str().unwrap())), "{nodes:?}");
     assert!(a.join("metrics.json").is_file());
     for name in ["instances.json", "graph.json"] {
-        assert_eq!(std::fs::read(a.join(name)).unwrap(), std::fs::read(b.join(name)).unwrap(), "{name} differs between runs");
+        assert_eq!(
+            std::fs::read(a.join(name)).unwrap(),
+            std::fs::read(b.join(name)).unwrap(),
+            "{name} differs between runs"
+        );
     }
     // A query on the run is encoded by the same CLIP text model, loaded from the configuration.
     // (The stand-in towers share no meaning, so whether a node clears the retrieval threshold is chance: the
     // point is that the query gets encoded and scored, not refused for want of the encoder.)
-    let query = Command::new(env!("CARGO_BIN_EXE_dgsg")).arg("query").arg(&a).arg("the chair").arg("--config").arg(&file).output().unwrap();
+    let query = Command::new(env!("CARGO_BIN_EXE_dgsg"))
+        .arg("query")
+        .arg(&a)
+        .arg("the chair")
+        .arg("--config")
+        .arg(&file)
+        .output()
+        .unwrap();
     let stderr = String::from_utf8_lossy(&query.stderr);
     assert!(query.status.success() || stderr.contains("could be answered"), "{stderr}");
     let refused = Command::new(env!("CARGO_BIN_EXE_dgsg")).arg("query").arg(&a).arg("the chair").output().unwrap();

@@ -634,7 +634,7 @@ impl PerceptionConfig {
 
 /// The model set of `perception.backend = "onnx"` (each model's contract: docs/MODELS.md). Relative model
 /// paths are taken from `dir` when it is set, else from the working directory.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnnxPerceptionConfig {
     /// The folder relative model paths are in.
@@ -646,18 +646,6 @@ pub struct OnnxPerceptionConfig {
     pub detector: DetectorConfig,
     pub segmenter: SegmenterConfig,
     pub clip: ClipConfig,
-}
-impl Default for OnnxPerceptionConfig {
-    fn default() -> Self {
-        Self {
-            dir: None,
-            runtime: None,
-            threads: 0,
-            detector: DetectorConfig::default(),
-            segmenter: SegmenterConfig::default(),
-            clip: ClipConfig::default(),
-        }
-    }
 }
 
 /// The class-prompted box detector (YOLO-World exported without NMS).

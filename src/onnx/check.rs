@@ -82,10 +82,18 @@ pub fn check_models(config: &Config, frame: Option<&ColorImage>, repeat: usize) 
     let runtime = onnx.runtime.as_deref().or(config.reloc.onnx.runtime.as_deref());
     let mut models = Vec::new();
     for (key, path) in &files {
-        let session = super::runtime::session_with_threads(path, runtime, onnx.threads).with_context(|| format!("{key} = {}", path.display()))?;
+        let session = super::runtime::session_with_threads(path, runtime, onnx.threads)
+            .with_context(|| format!("{key} = {}", path.display()))?;
         let (inputs, outputs) = signature(&session);
         let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-        models.push(ModelReport { key: key.clone(), path: path.clone(), bytes, sha256: super::runtime::sha256_of(path)?, inputs, outputs });
+        models.push(ModelReport {
+            key: key.clone(),
+            path: path.clone(),
+            bytes,
+            sha256: super::runtime::sha256_of(path)?,
+            inputs,
+            outputs,
+        });
     }
     let perception_keys = files.iter().filter(|(k, _)| k.starts_with("perception.")).count();
     let mut report = CheckReport {
@@ -96,7 +104,8 @@ pub fn check_models(config: &Config, frame: Option<&ColorImage>, repeat: usize) 
         timing: None,
     };
     if let Some(model) = &config.reloc.onnx.model {
-        super::localizer::OnnxLocalizer::load(&config.reloc.onnx).with_context(|| format!("reloc.onnx.model = {}", model.display()))?;
+        super::localizer::OnnxLocalizer::load(&config.reloc.onnx)
+            .with_context(|| format!("reloc.onnx.model = {}", model.display()))?;
     }
     if perception_keys == 0 {
         return Ok(report);
@@ -150,7 +159,8 @@ pub fn check_models(config: &Config, frame: Option<&ColorImage>, repeat: usize) 
 
 /// A frame with something in it: colour bars over a grey floor, with a dark square.
 pub fn test_pattern(width: u32, height: u32) -> ColorImage {
-    const BARS: [[u8; 3]; 6] = [[200, 40, 40], [40, 180, 60], [50, 70, 200], [220, 200, 50], [180, 60, 180], [60, 190, 190]];
+    const BARS: [[u8; 3]; 6] =
+        [[200, 40, 40], [40, 180, 60], [50, 70, 200], [220, 200, 50], [180, 60, 180], [60, 190, 190]];
     let pixels = (0..height)
         .flat_map(|y| {
             (0..width).map(move |x| {
@@ -173,7 +183,13 @@ pub fn print_report(report: &CheckReport) {
         println!("ONNX Runtime: {}", runtime.display());
     }
     for model in &report.models {
-        println!("{} = {} ({:.1} MB, sha256 {})", model.key, model.path.display(), model.bytes as f64 / 1e6, model.sha256);
+        println!(
+            "{} = {} ({:.1} MB, sha256 {})",
+            model.key,
+            model.path.display(),
+            model.bytes as f64 / 1e6,
+            model.sha256
+        );
         for (side, tensors) in [("in ", &model.inputs), ("out", &model.outputs)] {
             for t in tensors {
                 println!("  {side} {:<24} {}", t.name, t.kind);
@@ -189,7 +205,16 @@ pub fn print_report(report: &CheckReport) {
     if let Some(t) = &report.timing {
         println!(
             "one {}×{} frame: {} boxes → {} observations in {:.1} ms (detector {:.1}, SAM encoder {:.1}, SAM decoder {:.1}, CLIP image {:.1}; CLIP text {:.1} ms per query)",
-            t.width, t.height, t.boxes, t.observations, t.total_ms, t.detector_ms, t.segmenter_encoder_ms, t.segmenter_decoder_ms, t.clip_image_ms, t.clip_text_ms
+            t.width,
+            t.height,
+            t.boxes,
+            t.observations,
+            t.total_ms,
+            t.detector_ms,
+            t.segmenter_encoder_ms,
+            t.segmenter_decoder_ms,
+            t.clip_image_ms,
+            t.clip_text_ms
         );
     }
     println!("all models load and match their contracts (docs/MODELS.md)");

@@ -23,7 +23,7 @@ use super::tokenizer::ClipTokenizer;
 
 /// CLIP's image normalization (OpenAI's preprocess), in 0–255 units.
 const CLIP_MEAN: [f32; 3] = [0.481_454_66 * 255.0, 0.457_827_5 * 255.0, 0.408_210_73 * 255.0];
-const CLIP_STD: [f32; 3] = [0.268_629_54 * 255.0, 0.261_302_58 * 255.0, 0.275_777_11 * 255.0];
+const CLIP_STD: [f32; 3] = [0.268_629_54 * 255.0, 0.261_302_6 * 255.0, 0.275_777_1 * 255.0];
 /// OpenAI CLIP's context length, for a text model whose sequence axis is dynamic.
 const DEFAULT_CONTEXT: usize = 77;
 
@@ -75,20 +75,29 @@ impl ClipText {
         threads: usize,
     ) -> anyhow::Result<Self> {
         super::runtime::verify_checksum(model, config.text_sha256.as_deref(), "perception.onnx.clip.text_sha256")?;
-        let tokenizer = ClipTokenizer::from_file(vocab).with_context(|| format!("perception.onnx.clip.vocab = {}", vocab.display()))?;
+        let tokenizer = ClipTokenizer::from_file(vocab)
+            .with_context(|| format!("perception.onnx.clip.vocab = {}", vocab.display()))?;
         let session = super::runtime::session_with_threads(model, runtime, threads)
             .with_context(|| format!("perception.onnx.clip.text = {}", model.display()))?;
         let shown = model.display();
-        let ids = input_named(&session, "input_ids").or_else(|| session.inputs().first()).ok_or_else(|| {
-            anyhow::anyhow!("CLIP text encoder {shown}: no input; expected {TEXT_CONTRACT}")
-        })?;
+        let ids = input_named(&session, "input_ids")
+            .or_else(|| session.inputs().first())
+            .ok_or_else(|| anyhow::anyhow!("CLIP text encoder {shown}: no input; expected {TEXT_CONTRACT}"))?;
         let ids_int32 = match element_type(ids) {
             Some(TensorElementType::Int64) => false,
             Some(TensorElementType::Int32) => true,
-            _ => bail!("CLIP text encoder {shown}: input `{}` is {}; expected {TEXT_CONTRACT}", ids.name(), describe(ids.dtype())),
+            _ => bail!(
+                "CLIP text encoder {shown}: input `{}` is {}; expected {TEXT_CONTRACT}",
+                ids.name(),
+                describe(ids.dtype())
+            ),
         };
         let dims = dims_of(ids, element_type(ids).expect("checked"), 2).ok_or_else(|| {
-            anyhow::anyhow!("CLIP text encoder {shown}: input `{}` is {}; expected {TEXT_CONTRACT}", ids.name(), describe(ids.dtype()))
+            anyhow::anyhow!(
+                "CLIP text encoder {shown}: input `{}` is {}; expected {TEXT_CONTRACT}",
+                ids.name(),
+                describe(ids.dtype())
+            )
         })?;
         let context = fixed(dims[1]).unwrap_or(DEFAULT_CONTEXT);
         let mut mask_name = None;
@@ -104,7 +113,10 @@ impl ClipText {
             mask_name = Some(other.name().to_string());
         }
         let Some((output, _)) = first_embedding_output(&session) else {
-            bail!("CLIP text encoder {shown}: no float32 [B, D] output (outputs: {}); expected {TEXT_CONTRACT}", names(session.outputs()));
+            bail!(
+                "CLIP text encoder {shown}: no float32 [B, D] output (outputs: {}); expected {TEXT_CONTRACT}",
+                names(session.outputs())
+            );
         };
         let mut text = Self {
             ids_name: ids.name().to_string(),
@@ -195,8 +207,9 @@ impl ClipText {
     pub fn embed(&self, text: &str) -> anyhow::Result<Vec<f32>> {
         let ids = self.tokenizer.tokenize(text, self.context);
         let raw = self.run_ids(&[ids]).with_context(|| format!("CLIP text encoder {}", self.model.display()))?;
-        unit(raw.into_iter().next().unwrap_or_default())
-            .with_context(|| format!("CLIP text encoder {}: a zero or non-finite embedding of `{text}`", self.model.display()))
+        unit(raw.into_iter().next().unwrap_or_default()).with_context(|| {
+            format!("CLIP text encoder {}: a zero or non-finite embedding of `{text}`", self.model.display())
+        })
     }
 }
 
@@ -241,20 +254,34 @@ impl ClipImage {
             .with_context(|| format!("perception.onnx.clip.image = {}", model.display()))?;
         let shown = model.display();
         let [input] = session.inputs() else {
-            bail!("CLIP image encoder {shown}: {} inputs ({}); expected {IMAGE_CONTRACT}", session.inputs().len(), names(session.inputs()));
+            bail!(
+                "CLIP image encoder {shown}: {} inputs ({}); expected {IMAGE_CONTRACT}",
+                session.inputs().len(),
+                names(session.inputs())
+            );
         };
         let dims = dims_of(input, TensorElementType::Float32, 4)
             .filter(|d| d[1] == 3 && d[2] == d[3] && fixed(d[2]).is_some() && (d[0] == -1 || d[0] >= 1))
             .ok_or_else(|| {
-                anyhow::anyhow!("CLIP image encoder {shown}: input `{}` is {}; expected {IMAGE_CONTRACT}", input.name(), describe(input.dtype()))
+                anyhow::anyhow!(
+                    "CLIP image encoder {shown}: input `{}` is {}; expected {IMAGE_CONTRACT}",
+                    input.name(),
+                    describe(input.dtype())
+                )
             })?;
         let batch = match fixed(dims[0]) {
             Some(1) => 1,
-            Some(n) => bail!("CLIP image encoder {shown}: input `{}` has a fixed batch of {n}; export it with a batch of 1 or dynamic", input.name()),
+            Some(n) => bail!(
+                "CLIP image encoder {shown}: input `{}` has a fixed batch of {n}; export it with a batch of 1 or dynamic",
+                input.name()
+            ),
             None => config.batch,
         };
         let Some((output, _)) = first_embedding_output(&session) else {
-            bail!("CLIP image encoder {shown}: no float32 [B, D] output (outputs: {}); expected {IMAGE_CONTRACT}", names(session.outputs()));
+            bail!(
+                "CLIP image encoder {shown}: no float32 [B, D] output (outputs: {}); expected {IMAGE_CONTRACT}",
+                names(session.outputs())
+            );
         };
         let mut image = Self {
             input_name: input.name().to_string(),
@@ -267,7 +294,9 @@ impl ClipImage {
             mask_background: config.mask_background,
         };
         let grey = vec![[128.0f32; 3]; 4];
-        let probe = image.run(&[image.planes(&RgbView { width: 2, height: 2, rgb: &grey, mask: None })]).with_context(|| format!("CLIP image encoder {shown}: a probe run"))?;
+        let probe = image
+            .run(&[image.planes(&RgbView { width: 2, height: 2, rgb: &grey, mask: None })])
+            .with_context(|| format!("CLIP image encoder {shown}: a probe run"))?;
         image.dim = probe[0].len();
         Ok(image)
     }
@@ -323,11 +352,18 @@ impl ImageEncoder for ClipImage {
         let fail = |message: String| BackendError::Failed { backend: "clip-onnx-image".into(), message };
         let n = crop.width as usize * crop.height as usize;
         if crop.rgb.len() != n || crop.mask.len() != n || n == 0 {
-            return Err(fail(format!("a {}×{} crop with {} pixels and {} mask values", crop.width, crop.height, crop.rgb.len(), crop.mask.len())));
+            return Err(fail(format!(
+                "a {}×{} crop with {} pixels and {} mask values",
+                crop.width,
+                crop.height,
+                crop.rgb.len(),
+                crop.mask.len()
+            )));
         }
         // The crop is sRGB in [0, 1]; the model's input is in 0–255 before normalization.
         let rgb: Vec<[f32; 3]> = crop.rgb.iter().map(|p| [p[0] * 255.0, p[1] * 255.0, p[2] * 255.0]).collect();
-        let view = RgbView { width: crop.width as usize, height: crop.height as usize, rgb: &rgb, mask: Some(crop.mask) };
+        let view =
+            RgbView { width: crop.width as usize, height: crop.height as usize, rgb: &rgb, mask: Some(crop.mask) };
         let planes = self.planes(&view);
         let mut features = self.embed_planes(&[planes]).map_err(|e| fail(format!("{e:#}")))?;
         Ok(features.pop().flatten())

@@ -146,7 +146,10 @@ impl Detector {
                         )
                     })?;
                 let Some(text) = text else {
-                    bail!("detector {shown}: input `{}` takes CLIP text embeddings, and no CLIP text encoder is configured (perception.onnx.clip.text)", outlet.name());
+                    bail!(
+                        "detector {shown}: input `{}` takes CLIP text embeddings, and no CLIP text encoder is configured (perception.onnx.clip.text)",
+                        outlet.name()
+                    );
                 };
                 let (count_dim, dim_dim) = (dims[dims.len() - 2], dims[dims.len() - 1]);
                 if fixed(count_dim).is_some_and(|c| c != classes.len()) {
@@ -214,9 +217,9 @@ impl Detector {
             feed.push((name.clone(), tensor.into()));
         }
         let outputs = self.session.run(feed).map_err(|e| anyhow::anyhow!("detector {shown}: run: {e}"))?;
-        let (shape, values) = outputs[0]
-            .try_extract_tensor::<f32>()
-            .map_err(|e| anyhow::anyhow!("detector {shown}: the first output is not float32 ({e}); expected {OUTPUT_CONTRACT}"))?;
+        let (shape, values) = outputs[0].try_extract_tensor::<f32>().map_err(|e| {
+            anyhow::anyhow!("detector {shown}: the first output is not float32 ({e}); expected {OUTPUT_CONTRACT}")
+        })?;
         let candidates = candidates_from_output(shape, values, self.classes.len()).map_err(|m| {
             anyhow::anyhow!("detector {shown}: {m}; expected {OUTPUT_CONTRACT} with C = {} classes", self.classes.len())
         })?;
@@ -261,12 +264,8 @@ pub fn candidates_from_output(shape: &[i64], values: &[f32], classes: usize) -> 
                 best = (s, c);
             }
         }
-        let candidate = Candidate {
-            center: [at(n, 0), at(n, 1)],
-            size: [at(n, 2), at(n, 3)],
-            score: best.0,
-            class: best.1,
-        };
+        let candidate =
+            Candidate { center: [at(n, 0), at(n, 1)], size: [at(n, 2), at(n, 3)], score: best.0, class: best.1 };
         if candidate.center.iter().chain(&candidate.size).all(|v| v.is_finite()) && best.0.is_finite() {
             out.push(candidate);
         }
@@ -303,7 +302,9 @@ pub fn select(
         .collect();
     // Best first; ties by position so the order never depends on the model's candidate order.
     boxes.sort_by(|a, b| {
-        b.score.total_cmp(&a.score).then_with(|| a.bbox.iter().zip(&b.bbox).fold(std::cmp::Ordering::Equal, |o, (x, y)| o.then(x.total_cmp(y))))
+        b.score.total_cmp(&a.score).then_with(|| {
+            a.bbox.iter().zip(&b.bbox).fold(std::cmp::Ordering::Equal, |o, (x, y)| o.then(x.total_cmp(y)))
+        })
     });
     let mut kept: Vec<Detection> = Vec::new();
     for candidate in boxes {
@@ -311,7 +312,8 @@ pub fn select(
             break;
         }
         let suppressed = kept.iter().any(|k| {
-            (config.class_agnostic_nms || k.class == candidate.class) && iou(&k.bbox, &candidate.bbox) > config.iou_threshold
+            (config.class_agnostic_nms || k.class == candidate.class)
+                && iou(&k.bbox, &candidate.bbox) > config.iou_threshold
         });
         if !suppressed {
             kept.push(candidate);
@@ -433,10 +435,14 @@ mod tests {
     fn suppression_threshold_and_cap() {
         let lb = Letterbox { scale: 1.0, pad_x: 0.0, pad_y: 0.0 };
         let c = |x: f32, score: f32, class: usize| Candidate { center: [x, 50.0], size: [40.0, 40.0], score, class };
-        let mut config = DetectorConfig::default();
-        config.iou_threshold = 0.5;
+        let mut config = DetectorConfig { iou_threshold: 0.5, ..Default::default() };
         // 50 and 55 overlap with IoU 0.78: the weaker goes; 150 stays; 0.1 is under the threshold.
-        let picked = select(vec![c(55.0, 0.8, 1), c(50.0, 0.9, 0), c(150.0, 0.7, 0), c(250.0, 0.1, 0)], &lb, (400.0, 100.0), &config);
+        let picked = select(
+            vec![c(55.0, 0.8, 1), c(50.0, 0.9, 0), c(150.0, 0.7, 0), c(250.0, 0.1, 0)],
+            &lb,
+            (400.0, 100.0),
+            &config,
+        );
         assert_eq!(picked.iter().map(|d| d.score).collect::<Vec<_>>(), [0.9, 0.7]);
         config.class_agnostic_nms = false;
         let picked = select(vec![c(55.0, 0.8, 1), c(50.0, 0.9, 0)], &lb, (400.0, 100.0), &config);

@@ -55,7 +55,8 @@ pub fn fit_square(
         return (out, 1.0, [0.0; 2]);
     }
     let scale = side as f32 / w.max(h) as f32;
-    let (inner_w, inner_h) = (((w as f32 * scale).round() as usize).clamp(1, side), ((h as f32 * scale).round() as usize).clamp(1, side));
+    let (inner_w, inner_h) =
+        (((w as f32 * scale).round() as usize).clamp(1, side), ((h as f32 * scale).round() as usize).clamp(1, side));
     let offset = if centred { [((side - inner_w) / 2) as f32, ((side - inner_h) / 2) as f32] } else { [0.0; 2] };
     for y in 0..inner_h {
         let sy = ((y as f32 + 0.5) / scale - 0.5).clamp(0.0, (h - 1) as f32);
@@ -85,7 +86,8 @@ mod tests {
     #[test]
     fn fit_square_scales_the_long_side_and_fills_the_rest() {
         // A 4×2 image, left half red, right half blue, into 8×8: 8×4 at the top, the bottom filled.
-        let rgb: Vec<[f32; 3]> = (0..8).map(|i| if i % 4 < 2 { [255.0, 0.0, 0.0] } else { [0.0, 0.0, 255.0] }).collect();
+        let rgb: Vec<[f32; 3]> =
+            (0..8).map(|i| if i % 4 < 2 { [255.0, 0.0, 0.0] } else { [0.0, 0.0, 255.0] }).collect();
         let view = RgbView { width: 4, height: 2, rgb: &rgb, mask: None };
         let (out, scale, offset) = fit_square(&view, 8, false, [0.0; 3], [1.0; 3], [7.0; 3]);
         assert_eq!((scale, offset), (2.0, [0.0, 0.0]));

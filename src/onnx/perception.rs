@@ -37,7 +37,9 @@ pub fn resolve(config: &OnnxPerceptionConfig, path: &Path) -> PathBuf {
 }
 
 fn required<'a>(value: &'a Option<PathBuf>, field: &str) -> anyhow::Result<&'a Path> {
-    value.as_deref().with_context(|| format!("{field} is unset: perception.backend = \"onnx\" needs it (docs/MODELS.md)"))
+    value
+        .as_deref()
+        .with_context(|| format!("{field} is unset: perception.backend = \"onnx\" needs it (docs/MODELS.md)"))
 }
 
 impl OnnxModels {
@@ -155,7 +157,8 @@ impl OnnxPerception {
         let crops: Vec<Vec<f32>> = masked
             .iter()
             .map(|(_, mask, bbox, _)| {
-                let (crop_rgb, crop_mask, w, h) = crop(&rgb, &mask.pixels, color.width, color.height, *bbox, self.crop_margin);
+                let (crop_rgb, crop_mask, w, h) =
+                    crop(&rgb, &mask.pixels, color.width, color.height, *bbox, self.crop_margin);
                 self.image.planes(&RgbView { width: w, height: h, rgb: &crop_rgb, mask: Some(&crop_mask) })
             })
             .collect();

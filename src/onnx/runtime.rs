@@ -119,6 +119,11 @@ pub fn session_with_threads(model: &Path, runtime: Option<&Path>, threads: usize
     // CPU inference of a fixed model wants; a thread count is for sharing the cores with the mapping.
     let mut builder = Session::builder(environment)
         .map_err(|e| anyhow!("ONNX Runtime could not start a session for {}: {e}", model.display()))?;
+    // A failed run's message comes back in the error, which dgsg reports with the model and the tensor; ONNX
+    // Runtime's own log line of it would only repeat it on stderr.
+    builder = builder
+        .with_log_level(ort::logging::LogLevel::Fatal)
+        .map_err(|e| anyhow!("ONNX Runtime refused the log level for {}: {e}", model.display()))?;
     if threads > 0 {
         builder = builder
             .with_intra_threads(threads)
@@ -152,7 +157,10 @@ pub fn verify_checksum(path: &Path, expected: Option<&str>, field: &str) -> anyh
     let Some(expected) = expected else { return Ok(()) };
     let actual = sha256_of(path)?;
     if !actual.eq_ignore_ascii_case(expected) {
-        bail!("{}: SHA-256 is {actual}, but {field} = {expected}: not the file the configuration expects", path.display());
+        bail!(
+            "{}: SHA-256 is {actual}, but {field} = {expected}: not the file the configuration expects",
+            path.display()
+        );
     }
     Ok(())
 }

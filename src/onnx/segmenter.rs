@@ -32,7 +32,8 @@ const MASK_THRESHOLD: f32 = 0.0;
 const TOP_LEFT: f32 = 2.0;
 const BOTTOM_RIGHT: f32 = 3.0;
 
-pub const ENCODER_CONTRACT: &str = "input float32 [1, 3, S, S] (SAM-normalized, S fixed), output float32 image embeddings";
+pub const ENCODER_CONTRACT: &str =
+    "input float32 [1, 3, S, S] (SAM-normalized, S fixed), output float32 image embeddings";
 const DECODER_INPUTS: [&str; 6] =
     ["image_embeddings", "point_coords", "point_labels", "mask_input", "has_mask_input", "orig_im_size"];
 
@@ -84,7 +85,9 @@ impl Segmenter {
             .with_context(|| format!("perception.onnx.segmenter.decoder = {}", decoder_model.display()))?;
         let (enc, dec) = (encoder_model.display(), decoder_model.display());
 
-        let Some(input) = encoder.inputs().first() else { bail!("segmenter encoder {enc}: no input; expected {ENCODER_CONTRACT}") };
+        let Some(input) = encoder.inputs().first() else {
+            bail!("segmenter encoder {enc}: no input; expected {ENCODER_CONTRACT}")
+        };
         let side = dims_of(input, TensorElementType::Float32, 4)
             .filter(|d| matches!(d[0], 1 | -1) && d[1] == 3 && d[2] == d[3])
             .and_then(|d| fixed(d[2]))
@@ -95,9 +98,15 @@ impl Segmenter {
                     describe(input.dtype())
                 )
             })?;
-        let Some(embedding) = encoder.outputs().first() else { bail!("segmenter encoder {enc}: no output; expected {ENCODER_CONTRACT}") };
+        let Some(embedding) = encoder.outputs().first() else {
+            bail!("segmenter encoder {enc}: no output; expected {ENCODER_CONTRACT}")
+        };
         if element_type(embedding) != Some(TensorElementType::Float32) {
-            bail!("segmenter encoder {enc}: output `{}` is {}; expected float32 image embeddings", embedding.name(), describe(embedding.dtype()));
+            bail!(
+                "segmenter encoder {enc}: output `{}` is {}; expected float32 image embeddings",
+                embedding.name(),
+                describe(embedding.dtype())
+            );
         }
 
         for outlet in decoder.inputs() {
@@ -111,7 +120,11 @@ impl Segmenter {
                 );
             }
             if element_type(outlet) != Some(TensorElementType::Float32) {
-                bail!("segmenter decoder {dec}: input `{}` is {}; expected float32", outlet.name(), describe(outlet.dtype()));
+                bail!(
+                    "segmenter decoder {dec}: input `{}` is {}; expected float32",
+                    outlet.name(),
+                    describe(outlet.dtype())
+                );
             }
         }
         for required in &DECODER_INPUTS[..3] {
@@ -136,7 +149,10 @@ impl Segmenter {
             match input_named(&decoder, name) {
                 None => Ok(None),
                 Some(o) => dims_of(o, TensorElementType::Float32, rank).map(Some).ok_or_else(|| {
-                    anyhow::anyhow!("segmenter decoder {dec}: input `{name}` is {}; expected rank {rank}", describe(o.dtype()))
+                    anyhow::anyhow!(
+                        "segmenter decoder {dec}: input `{name}` is {}; expected rank {rank}",
+                        describe(o.dtype())
+                    )
                 }),
             }
         };
@@ -154,7 +170,11 @@ impl Segmenter {
             anyhow::anyhow!("segmenter decoder {dec}: no output; expected `masks` float32 [1, M, H, W]")
         })?;
         if dims_of(masks, TensorElementType::Float32, 4).is_none() {
-            bail!("segmenter decoder {dec}: output `{}` is {}; expected float32 [1, M, H, W] mask logits", masks.name(), describe(masks.dtype()));
+            bail!(
+                "segmenter decoder {dec}: output `{}` is {}; expected float32 [1, M, H, W] mask logits",
+                masks.name(),
+                describe(masks.dtype())
+            );
         }
         let iou_output = output_named(&decoder, "iou_predictions").map(|o| o.name().to_string());
         Ok(Self {
@@ -204,25 +224,40 @@ impl Segmenter {
         let mut feed: Vec<(String, SessionInputValue)> = vec![
             (
                 "image_embeddings".into(),
-                Tensor::from_array((embedding.shape.clone(), embedding.values.clone())).map_err(|e| fault("image_embeddings", e))?.into(),
+                Tensor::from_array((embedding.shape.clone(), embedding.values.clone()))
+                    .map_err(|e| fault("image_embeddings", e))?
+                    .into(),
             ),
-            ("point_coords".into(), Tensor::from_array((vec![1i64, 2, 2], corners)).map_err(|e| fault("point_coords", e))?.into()),
+            (
+                "point_coords".into(),
+                Tensor::from_array((vec![1i64, 2, 2], corners)).map_err(|e| fault("point_coords", e))?.into(),
+            ),
             (
                 "point_labels".into(),
-                Tensor::from_array((vec![1i64, 2], vec![TOP_LEFT, BOTTOM_RIGHT])).map_err(|e| fault("point_labels", e))?.into(),
+                Tensor::from_array((vec![1i64, 2], vec![TOP_LEFT, BOTTOM_RIGHT]))
+                    .map_err(|e| fault("point_labels", e))?
+                    .into(),
             ),
         ];
         if let Some(shape) = &self.mask_input {
             let n = shape.iter().product::<i64>() as usize;
-            feed.push(("mask_input".into(), Tensor::from_array((shape.clone(), vec![0.0f32; n])).map_err(|e| fault("mask_input", e))?.into()));
+            feed.push((
+                "mask_input".into(),
+                Tensor::from_array((shape.clone(), vec![0.0f32; n])).map_err(|e| fault("mask_input", e))?.into(),
+            ));
         }
         if self.has_mask_input {
-            feed.push(("has_mask_input".into(), Tensor::from_array((vec![1i64], vec![0.0f32])).map_err(|e| fault("has_mask_input", e))?.into()));
+            feed.push((
+                "has_mask_input".into(),
+                Tensor::from_array((vec![1i64], vec![0.0f32])).map_err(|e| fault("has_mask_input", e))?.into(),
+            ));
         }
         if self.orig_im_size {
             feed.push((
                 "orig_im_size".into(),
-                Tensor::from_array((vec![2i64], vec![fh as f32, fw as f32])).map_err(|e| fault("orig_im_size", e))?.into(),
+                Tensor::from_array((vec![2i64], vec![fh as f32, fw as f32]))
+                    .map_err(|e| fault("orig_im_size", e))?
+                    .into(),
             ));
         }
         let outputs = self.decoder.run(feed).map_err(|e| fault("run", e))?;
@@ -234,7 +269,12 @@ impl Segmenter {
         };
         let (count, mh, mw) = (count as usize, mh as usize, mw as usize);
         if count == 0 || mh == 0 || mw == 0 || logits.len() != count * mh * mw {
-            bail!("segmenter decoder {dec}: output `{}` is {:?} with {} values", self.masks_output, &shape[..], logits.len());
+            bail!(
+                "segmenter decoder {dec}: output `{}` is {:?} with {} values",
+                self.masks_output,
+                &shape[..],
+                logits.len()
+            );
         }
         let best = match &self.iou_output {
             Some(name) => {
@@ -251,7 +291,12 @@ impl Segmenter {
 /// The frame-sized mask of `logits` (`mw`×`mh`): at the frame's size they are read as they are; otherwise
 /// they cover the encoder's square input, whose side is `square_in_frame` frame pixels, and are sampled
 /// bilinearly at each frame pixel's centre.
-pub fn mask_from_logits(logits: &[f32], (mw, mh): (usize, usize), (fw, fh): (u32, u32), square_in_frame: f32) -> MaskImage {
+pub fn mask_from_logits(
+    logits: &[f32],
+    (mw, mh): (usize, usize),
+    (fw, fh): (u32, u32),
+    square_in_frame: f32,
+) -> MaskImage {
     let mut mask = MaskImage::filled(fw, fh, false);
     if (mw, mh) == (fw as usize, fh as usize) {
         for (m, &l) in mask.pixels.iter_mut().zip(logits) {
@@ -269,7 +314,8 @@ pub fn mask_from_logits(logits: &[f32], (mw, mh): (usize, usize), (fw, fh): (u32
             let (x0, fx) = (gx.floor() as usize, gx - gx.floor());
             let x1 = (x0 + 1).min(mw - 1);
             let at = |xx: usize, yy: usize| logits[yy * mw + xx];
-            let v = (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy) + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy;
+            let v = (at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx) * (1.0 - fy)
+                + (at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx) * fy;
             mask.pixels[y * fw as usize + x] = v > MASK_THRESHOLD;
         }
     }
