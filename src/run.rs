@@ -106,9 +106,26 @@ pub struct RunReport {
     pub recording: Option<String>,
     /// Renders that failed, by the stage that asked (each went on without that render, with a warning).
     pub render_failures: std::collections::BTreeMap<String, u64>,
+    /// Milliseconds per perceived frame in each model of the perception backend (the ONNX models), within
+    /// the Perceive stage's time; absent for a backend without models.
+    #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub perception_ms: std::collections::BTreeMap<String, f64>,
     /// Written to `metrics.json`, not to `run.json`.
     #[serde(skip)]
     pub metrics: crate::metrics::Metrics,
+}
+
+/// Each perception model's mean time per perceived frame, in milliseconds.
+fn perception_ms(engine: &Engine) -> std::collections::BTreeMap<String, f64> {
+    let Some(backend) = engine.world.get_resource::<dgsg_components::backend::PerceptionBackend>() else {
+        return Default::default();
+    };
+    match backend.0.model_times() {
+        Some((frames, models)) if frames > 0 => {
+            models.into_iter().map(|(name, seconds)| (name, seconds * 1e3 / frames as f64)).collect()
+        }
+        _ => Default::default(),
+    }
 }
 
 /// `run.json`'s version.
@@ -346,6 +363,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             .get_resource::<dgsg_components::backend::RenderFailures>()
             .map(|f| f.by_stage.clone())
             .unwrap_or_default(),
+        perception_ms: perception_ms(engine),
         metrics: Default::default(),
     };
     let mut metrics = session_metrics.unwrap_or_default();

@@ -393,6 +393,12 @@ fn a_replica_recording_maps_into_deterministic_instances() {
     // The detector's class names become the nodes' categories.
     assert!(nodes.iter().all(|n| ["chair", "table", "lamp"].contains(&n["category"].as_str().unwrap())), "{nodes:?}");
     assert!(a.join("metrics.json").is_file());
+    // run.json times each perception model per frame.
+    let report: Value = serde_json::from_slice(&std::fs::read(a.join("run.json")).unwrap()).unwrap();
+    for model in ["detector", "segmenter_encoder", "segmenter_decoder", "clip_image"] {
+        let ms = report["perception_ms"][model].as_f64().unwrap_or(-1.0);
+        assert!(ms > 0.0 && ms < 10_000.0, "{model}: {ms}");
+    }
     for name in ["instances.json", "graph.json"] {
         assert_eq!(
             std::fs::read(a.join(name)).unwrap(),

@@ -16,6 +16,11 @@ pub enum BackendError {
 pub trait Perception: Send + Sync {
     fn name(&self) -> &str;
     fn detect(&mut self, frame: &Frame) -> Result<Vec<Observation>, BackendError>;
+    /// The frames perceived so far and the seconds spent in each of the backend's models over them, for
+    /// `run.json`; `None` for a backend without models.
+    fn model_times(&self) -> Option<(u64, Vec<(String, f64)>)> {
+        None
+    }
 }
 
 /// Text to a unit feature in the same space as `Observation::feature`.

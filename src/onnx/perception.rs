@@ -187,6 +187,17 @@ impl Perception for OnnxPerception {
         "onnx"
     }
 
+    fn model_times(&self) -> Option<(u64, Vec<(String, f64)>)> {
+        let t = &self.times;
+        let models = [
+            ("detector", t.detector),
+            ("segmenter_encoder", t.encoder),
+            ("segmenter_decoder", t.decoder),
+            ("clip_image", t.clip),
+        ];
+        Some((t.frames, models.iter().map(|(name, d)| (name.to_string(), d.as_secs_f64())).collect()))
+    }
+
     fn detect(&mut self, frame: &Frame) -> Result<Vec<Observation>, BackendError> {
         self.observe(&frame.color).map_err(|e| BackendError::Failed {
             backend: "onnx".into(),
