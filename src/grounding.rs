@@ -153,16 +153,8 @@ pub fn text_encoder_named(
                      made them, so the query is encoded by the same text model"
                 );
             };
-            let onnx = &config.perception.onnx;
-            let path = |value: &Option<std::path::PathBuf>, field: &str| -> anyhow::Result<std::path::PathBuf> {
-                let p =
-                    value.as_deref().with_context(|| format!("{field} is unset; the features were made with CLIP"))?;
-                Ok(crate::onnx::perception::resolve(onnx, p))
-            };
-            let model = path(&onnx.clip.text, "perception.onnx.clip.text")?;
-            let vocab = path(&onnx.clip.vocab, "perception.onnx.clip.vocab")?;
-            let text =
-                crate::onnx::clip::ClipText::load(&model, &vocab, &onnx.clip, onnx.runtime.as_deref(), onnx.threads)?;
+            let text = crate::onnx::clip::ClipText::configured(&config.perception.onnx)?;
+            let model = &text.model;
             if dim != 0 && text.dim() != dim {
                 bail!(
                     "the features have {dim} dimensions and the CLIP text encoder {} gives {}: not the CLIP that made them",

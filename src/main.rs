@@ -367,15 +367,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Models { command: ModelsCommand::Check { config, frame, repeat, json } } => {
             let config = load_config(Some(&config))?;
-            let frame = frame
-                .map(|path| {
-                    let image =
-                        image::open(&path).with_context(|| format!("reading the frame {}", path.display()))?.to_rgb8();
-                    let (width, height) = image.dimensions();
-                    let pixels = image.pixels().map(|p| p.0).collect();
-                    anyhow::Ok(dgsg::components::image::ColorImage { width, height, pixels })
-                })
-                .transpose()?;
+            let frame = frame.map(|path| dgsg::sources::read::read_color_as_is(&path)).transpose()?;
             let report = dgsg::onnx::check::check_models(&config, frame.as_ref(), repeat)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&report)?);

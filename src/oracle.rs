@@ -351,22 +351,6 @@ impl dgsg_components::backend::ImageEncoder for OracleImageEncoder {
     }
 }
 
-/// Pixel box of a mask, [x0, y0, x1, y1) and its area.
-fn mask_extent(mask: &MaskImage) -> Option<([u32; 4], u32)> {
-    let (w, h) = (mask.width, mask.height);
-    let mut b = [u32::MAX, u32::MAX, 0, 0];
-    let mut area = 0;
-    for y in 0..h {
-        for x in 0..w {
-            if mask.pixels[(y * w + x) as usize] {
-                area += 1;
-                b = [b[0].min(x), b[1].min(y), b[2].max(x + 1), b[3].max(y + 1)];
-            }
-        }
-    }
-    (area > 0).then_some((b, area))
-}
-
 /// Dilates (r > 0) or erodes (r < 0) a mask with a (2|r| + 1)² square, separably. Pixels outside the image
 /// are ignored rather than treated as background, so objects cut by the border do not erode there.
 fn morph(mask: &MaskImage, bbox: [u32; 4], r: i32) -> MaskImage {
@@ -522,7 +506,7 @@ impl Perception for OraclePerception {
             let b = self.noise.boundary_px as i32;
             let radius = rng.range_i32(-b, b);
             let mask = morph(&mask, bbox, radius);
-            let Some((_, area)) = mask_extent(&mask) else {
+            let Some((_, area)) = mask.extent() else {
                 self.stats.eroded_away += 1;
                 continue;
             };
@@ -539,7 +523,7 @@ impl Perception for OraclePerception {
                 pieces = vec![a, b];
             }
             for piece in pieces {
-                let (bbox, area) = mask_extent(&piece).expect("pieces are non-empty");
+                let (bbox, area) = piece.extent().expect("pieces are non-empty");
                 let feature = self.noisy_feature(&category, &mut rng);
                 let score = 0.7 + 0.3 * rng.next_f32();
                 observations.push(Observation {
@@ -568,7 +552,7 @@ impl Perception for OraclePerception {
                     }
                 }
             }
-            let Some((bbox, area)) = mask_extent(&mask) else { continue };
+            let Some((bbox, area)) = mask.extent() else { continue };
             let category = if self.vocabulary.is_empty() {
                 "object".to_string()
             } else {
@@ -712,9 +696,9 @@ mod tests {
             }
         }
         let bbox = [5, 5, 15, 15];
-        assert_eq!(mask_extent(&morph(&m, bbox, 2)).unwrap(), ([3, 3, 17, 17], 196));
-        assert_eq!(mask_extent(&morph(&m, bbox, -1)).unwrap(), ([6, 6, 14, 14], 64));
+        assert_eq!(morph(&m, bbox, 2).extent().unwrap(), ([3, 3, 17, 17], 196));
+        assert_eq!(morph(&m, bbox, -1).extent().unwrap(), ([6, 6, 14, 14], 64));
         let (a, b) = split(&m, 0.3, 10).unwrap();
-        assert_eq!(mask_extent(&a).unwrap().1 + mask_extent(&b).unwrap().1, 100);
+        assert_eq!(a.extent().unwrap().1 + b.extent().unwrap().1, 100);
     }
 }

@@ -2,6 +2,8 @@
 //! open_clip's own tokenizer.py gives for the same strings (scripts/clip_reference_tokens.py, run with
 //! DGSG_PYTHON). Without those two the comparison says so and passes; the synthetic-vocabulary tests always run.
 
+mod common;
+
 use std::io::Write;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -99,13 +101,7 @@ fn reference_ids(python: &std::ffi::OsStr, texts: &[&str]) -> (Vec<Vec<u32>>, Ve
         .expect("run DGSG_PYTHON");
     child.stdin.take().unwrap().write_all(serde_json::to_string(texts).unwrap().as_bytes()).unwrap();
     let run = child.wait_with_output().unwrap();
-    assert!(
-        run.status.success(),
-        "{} {} failed: {}",
-        python.to_string_lossy(),
-        script.display(),
-        String::from_utf8_lossy(&run.stderr)
-    );
+    common::assert_script_ran(python, &script, &run);
     let reply: serde_json::Value = serde_json::from_slice(&run.stdout).unwrap();
     let lists = |key: &str| -> Vec<Vec<u32>> {
         reply[key]
@@ -120,11 +116,9 @@ fn reference_ids(python: &std::ffi::OsStr, texts: &[&str]) -> (Vec<Vec<u32>>, Ve
 
 #[test]
 fn matches_upstream_open_clip_tokenizer() {
-    let (Some(python), Some(vocab)) = (std::env::var_os("DGSG_PYTHON"), std::env::var_os("DGSG_CLIP_VOCAB")) else {
-        eprintln!(
-            "skipping: DGSG_PYTHON and DGSG_CLIP_VOCAB must be set to compare with open_clip's tokenizer \
-             (scripts/setup.sh provides them in ~/.cache/dgsg/tools/env.sh; scripts/test.sh sources it)"
-        );
+    let Some([python, vocab]) =
+        common::tools(["DGSG_PYTHON", "DGSG_CLIP_VOCAB"], "to compare with open_clip's tokenizer")
+    else {
         return;
     };
     let started = std::time::Instant::now();

@@ -30,21 +30,9 @@ fn models() -> Option<&'static Models> {
     static MODELS: OnceLock<Option<Models>> = OnceLock::new();
     MODELS
         .get_or_init(|| {
-            let (Some(python), Some(_), Some(vocab)) = (
-                std::env::var_os("DGSG_PYTHON"),
-                std::env::var_os("ORT_DYLIB_PATH"),
-                std::env::var_os("DGSG_CLIP_VOCAB"),
-            ) else {
-                eprintln!(
-                    "skipping: DGSG_PYTHON, ORT_DYLIB_PATH and DGSG_CLIP_VOCAB must be set to run the ONNX models \
-                     (scripts/setup.sh writes them to ~/.cache/dgsg/tools/env.sh; scripts/test.sh sources it)"
-                );
-                return None;
-            };
-            let dir = tempfile::tempdir().unwrap();
-            let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/make_test_models.py");
-            let run = Command::new(&python).arg(&script).arg(dir.path()).output().expect("run DGSG_PYTHON");
-            assert!(run.status.success(), "make_test_models.py failed: {}", String::from_utf8_lossy(&run.stderr));
+            let [python, _, vocab] =
+                common::tools(["DGSG_PYTHON", "ORT_DYLIB_PATH", "DGSG_CLIP_VOCAB"], "to run the ONNX models")?;
+            let dir = common::make_test_models(&python);
             let perception = dir.path().join("perception");
             let spec = serde_json::from_slice(&std::fs::read(perception.join("perception.json")).unwrap()).unwrap();
             Some(Models { perception, vocab: PathBuf::from(vocab), spec, _dir: dir })
@@ -320,18 +308,9 @@ fn tiny_as_scannet(root: &Path) -> PathBuf {
             frame.depth.height,
             1000.0,
         );
-        let m = glam::Mat4::from(frame.world_from_camera.unwrap()).transpose().to_cols_array();
-        let rows: Vec<String> =
-            m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
-        std::fs::create_dir_all(scannet.join("pose")).unwrap();
-        std::fs::write(scannet.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
+        common::write_scannet_pose(&scannet, i, &frame.world_from_camera.unwrap());
     }
-    std::fs::create_dir_all(scannet.join("intrinsic")).unwrap();
-    std::fs::write(
-        scannet.join("intrinsic/intrinsic_depth.txt"),
-        format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy),
-    )
-    .unwrap();
+    common::write_scannet_intrinsics(&scannet, &k);
     scannet
 }
 

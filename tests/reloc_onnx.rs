@@ -4,8 +4,9 @@
 //! the truth. Needs DGSG_PYTHON (with the onnx package) and ORT_DYLIB_PATH, which scripts/setup.sh provides and
 //! scripts/test.sh sets; without them the tests that need a model say so and pass.
 
+mod common;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use dgsg::components::config::OnnxLocalizerConfig;
 use dgsg::components::frame::{Frame, Intrinsics};
@@ -26,23 +27,8 @@ struct Models {
 }
 
 fn models() -> Option<Models> {
-    let (Some(python), Some(_)) = (std::env::var_os("DGSG_PYTHON"), std::env::var_os("ORT_DYLIB_PATH")) else {
-        eprintln!(
-            "skipping: DGSG_PYTHON and ORT_DYLIB_PATH must be set to run the ONNX models (scripts/setup.sh writes \
-             them to ~/.cache/dgsg/tools/env.sh; scripts/test.sh sources it)"
-        );
-        return None;
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/make_test_models.py");
-    let run = Command::new(&python).arg(&script).arg(dir.path()).output().expect("run DGSG_PYTHON");
-    assert!(
-        run.status.success(),
-        "{} {} failed: {}",
-        python.to_string_lossy(),
-        script.display(),
-        String::from_utf8_lossy(&run.stderr)
-    );
+    let [python, _] = common::tools(["DGSG_PYTHON", "ORT_DYLIB_PATH"], "to run the ONNX models")?;
+    let dir = common::make_test_models(&python);
     let spec: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.path().join("scene.json")).unwrap()).unwrap();
     let number = |v: &serde_json::Value| v.as_f64().unwrap() as f32;

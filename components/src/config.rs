@@ -576,6 +576,19 @@ pub struct PerceptionConfig {
     pub onnx: OnnxPerceptionConfig,
 }
 
+impl OnnxPerceptionConfig {
+    /// The model files of the set, by config key (the vocabulary is not a model).
+    pub fn model_files(&self) -> [(&'static str, Option<&std::path::Path>); 5] {
+        [
+            ("perception.onnx.detector.model", self.detector.model.as_deref()),
+            ("perception.onnx.segmenter.encoder", self.segmenter.encoder.as_deref()),
+            ("perception.onnx.segmenter.decoder", self.segmenter.decoder.as_deref()),
+            ("perception.onnx.clip.image", self.clip.image.as_deref()),
+            ("perception.onnx.clip.text", self.clip.text.as_deref()),
+        ]
+    }
+}
+
 impl PerceptionConfig {
     fn validate_onnx(&self, err: &dyn Fn(&str, String, &str) -> ConfigError) -> Result<(), ConfigError> {
         let onnx = &self.onnx;
@@ -615,14 +628,8 @@ impl PerceptionConfig {
             return Err(err(&format!("perception.onnx.detector.classes[{i}]"), "\"\"".into(), "a class name"));
         }
         if self.backend == PerceptionKind::Onnx {
-            for (field, value) in [
-                ("perception.onnx.detector.model", &onnx.detector.model),
-                ("perception.onnx.segmenter.encoder", &onnx.segmenter.encoder),
-                ("perception.onnx.segmenter.decoder", &onnx.segmenter.decoder),
-                ("perception.onnx.clip.image", &onnx.clip.image),
-                ("perception.onnx.clip.text", &onnx.clip.text),
-                ("perception.onnx.clip.vocab", &onnx.clip.vocab),
-            ] {
+            let vocab = ("perception.onnx.clip.vocab", onnx.clip.vocab.as_deref());
+            for (field, value) in onnx.model_files().into_iter().chain([vocab]) {
                 if value.is_none() {
                     return Err(err(field, "unset".into(), "a model file when perception.backend = \"onnx\""));
                 }

@@ -45,6 +45,20 @@ impl<T> Image<T> {
     }
 }
 
+impl Image<bool> {
+    /// The box [x0, y0, x1, y1) of the set pixels and their count, or `None` when none is set.
+    pub fn extent(&self) -> Option<([u32; 4], u32)> {
+        let mut b = [u32::MAX, u32::MAX, 0, 0];
+        let mut area = 0;
+        for (i, _) in self.pixels.iter().enumerate().filter(|(_, m)| **m) {
+            let (x, y) = ((i % self.width as usize) as u32, (i / self.width as usize) as u32);
+            b = [b[0].min(x), b[1].min(y), b[2].max(x + 1), b[3].max(y + 1)];
+            area += 1;
+        }
+        (area > 0).then_some((b, area))
+    }
+}
+
 /// 8-bit sRGB colour as stored.
 pub type ColorImage = Image<[u8; 3]>;
 /// Depth in metres; 0 means invalid.

@@ -51,18 +51,11 @@ pub struct CheckReport {
 /// The configured model files, by config key.
 fn configured(config: &Config) -> Vec<(String, PathBuf)> {
     let onnx = &config.perception.onnx;
-    let mut out = Vec::new();
-    for (key, value) in [
-        ("perception.onnx.detector.model", &onnx.detector.model),
-        ("perception.onnx.segmenter.encoder", &onnx.segmenter.encoder),
-        ("perception.onnx.segmenter.decoder", &onnx.segmenter.decoder),
-        ("perception.onnx.clip.image", &onnx.clip.image),
-        ("perception.onnx.clip.text", &onnx.clip.text),
-    ] {
-        if let Some(path) = value {
-            out.push((key.to_string(), resolve(onnx, path)));
-        }
-    }
+    let mut out: Vec<(String, PathBuf)> = onnx
+        .model_files()
+        .into_iter()
+        .filter_map(|(key, path)| Some((key.to_string(), resolve(onnx, path?))))
+        .collect();
     if let Some(model) = &config.reloc.onnx.model {
         out.push(("reloc.onnx.model".to_string(), model.clone()));
     }
@@ -80,6 +73,8 @@ pub fn check_models(config: &Config, frame: Option<&ColorImage>, repeat: usize) 
     }
     let onnx = &config.perception.onnx;
     let runtime = onnx.runtime.as_deref().or(config.reloc.onnx.runtime.as_deref());
+    // Each file is opened on its own first, so that its tensors are listed even when a contract check of
+    // the full load below fails on it (the diagnosis a user needs); the engine's load then opens it again.
     let mut models = Vec::new();
     for (key, path) in &files {
         let session = super::runtime::session_with_threads(path, runtime, onnx.threads)
@@ -110,7 +105,7 @@ pub fn check_models(config: &Config, frame: Option<&ColorImage>, repeat: usize) 
     if perception_keys == 0 {
         return Ok(report);
     }
-    if onnx.clip.vocab.is_none() || perception_keys < 5 {
+    if onnx.clip.vocab.is_none() || perception_keys < onnx.model_files().len() {
         anyhow::bail!(
             "the perception model set is incomplete: perception.onnx needs detector.model, segmenter.encoder, segmenter.decoder, \
              clip.image, clip.text and clip.vocab (docs/MODELS.md)"

@@ -18,6 +18,7 @@ use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, TensorElementType};
 
 use super::image_ops::{RgbView, fit_square};
+use super::runtime::open_model;
 use super::tensors::{describe, dims_of, element_type, fixed, input_named, names};
 use super::tokenizer::ClipTokenizer;
 
@@ -42,6 +43,23 @@ fn first_embedding_output(session: &Session) -> Option<(usize, String)> {
         .enumerate()
         .find(|(_, o)| dims_of(o, TensorElementType::Float32, 2).is_some())
         .map(|(i, o)| (i, o.name().to_string()))
+}
+
+/// Runs either tower: its `[B, D]` output `output` as B rows, checked against the `batch` fed.
+fn run_embeddings(
+    session: &Mutex<Session>,
+    feed: Vec<(String, SessionInputValue)>,
+    output: usize,
+    batch: usize,
+) -> anyhow::Result<Vec<Vec<f32>>> {
+    let mut session = session.lock().unwrap_or_else(|p| p.into_inner());
+    let outputs = session.run(feed).map_err(|e| anyhow::anyhow!("run: {e}"))?;
+    let (shape, values) = outputs[output].try_extract_tensor::<f32>()?;
+    let &[b, d] = &shape[..] else { bail!("output is {:?}, expected [B, D]", &shape[..]) };
+    if b as usize != batch || d < 1 || values.len() != batch * d as usize {
+        bail!("output is {:?} for a batch of {batch}", &shape[..]);
+    }
+    Ok(values.chunks(d as usize).map(<[f32]>::to_vec).collect())
 }
 
 fn unit(mut v: Vec<f32>) -> Option<Vec<f32>> {
@@ -74,11 +92,10 @@ impl ClipText {
         runtime: Option<&Path>,
         threads: usize,
     ) -> anyhow::Result<Self> {
-        super::runtime::verify_checksum(model, config.text_sha256.as_deref(), "perception.onnx.clip.text_sha256")?;
         let tokenizer = ClipTokenizer::from_file(vocab)
             .with_context(|| format!("perception.onnx.clip.vocab = {}", vocab.display()))?;
-        let session = super::runtime::session_with_threads(model, runtime, threads)
-            .with_context(|| format!("perception.onnx.clip.text = {}", model.display()))?;
+        let checksum = (config.text_sha256.as_deref(), "perception.onnx.clip.text_sha256");
+        let session = open_model(model, "perception.onnx.clip.text", checksum, runtime, threads)?;
         let shown = model.display();
         let ids = input_named(&session, "input_ids")
             .or_else(|| session.inputs().first())
@@ -156,16 +173,16 @@ impl ClipText {
         Ok(text)
     }
 
+    /// The text tower and vocabulary that `[perception.onnx.clip]` names (relative paths under
+    /// `perception.onnx.dir`).
+    pub fn configured(onnx: &dgsg_components::config::OnnxPerceptionConfig) -> anyhow::Result<Self> {
+        let model = super::perception::model_path(onnx, onnx.clip.text.as_deref(), "perception.onnx.clip.text")?;
+        let vocab = super::perception::model_path(onnx, onnx.clip.vocab.as_deref(), "perception.onnx.clip.vocab")?;
+        Self::load(&model, &vocab, &onnx.clip, onnx.runtime.as_deref(), onnx.threads)
+    }
+
     pub fn dim(&self) -> usize {
         self.dim
-    }
-
-    pub fn context_length(&self) -> usize {
-        self.context
-    }
-
-    pub fn tokenizer(&self) -> &ClipTokenizer {
-        &self.tokenizer
     }
 
     /// The embedding of each row of token ids (not normalized).
@@ -175,13 +192,6 @@ impl ClipText {
         let shape = vec![batch as i64, context as i64];
         // Up to and with the end-of-text token (the first occurrence: the prompt's own).
         let eot = self.tokenizer.end_of_text();
-        let mask: Vec<u32> = rows
-            .iter()
-            .flat_map(|r| {
-                let end = r.iter().position(|&t| t == eot).map_or(r.len(), |p| p + 1);
-                (0..r.len()).map(move |i| u32::from(i < end))
-            })
-            .collect();
         let tensor = |values: &[u32]| -> anyhow::Result<SessionInputValue<'static>> {
             Ok(if self.ids_int32 {
                 Tensor::from_array((shape.clone(), values.iter().map(|&v| v as i32).collect::<Vec<_>>()))?.into()
@@ -191,16 +201,16 @@ impl ClipText {
         };
         let mut feed: Vec<(String, SessionInputValue)> = vec![(self.ids_name.clone(), tensor(&flat)?)];
         if let Some(name) = &self.mask_name {
+            let mask: Vec<u32> = rows
+                .iter()
+                .flat_map(|r| {
+                    let end = r.iter().position(|&t| t == eot).map_or(r.len(), |p| p + 1);
+                    (0..r.len()).map(move |i| u32::from(i < end))
+                })
+                .collect();
             feed.push((name.clone(), tensor(&mask)?));
         }
-        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
-        let outputs = session.run(feed).map_err(|e| anyhow::anyhow!("run: {e}"))?;
-        let (out_shape, values) = outputs[self.output].try_extract_tensor::<f32>()?;
-        let &[b, d] = &out_shape[..] else { bail!("output is {:?}, expected [B, D]", &out_shape[..]) };
-        if b as usize != batch || d < 1 || values.len() != batch * d as usize {
-            bail!("output is {:?} for a batch of {batch}", &out_shape[..]);
-        }
-        Ok(values.chunks(d as usize).map(<[f32]>::to_vec).collect())
+        run_embeddings(&self.session, feed, self.output, batch)
     }
 
     /// The unit embedding of `text`.
@@ -249,9 +259,8 @@ impl ClipImage {
         runtime: Option<&Path>,
         threads: usize,
     ) -> anyhow::Result<Self> {
-        super::runtime::verify_checksum(model, config.image_sha256.as_deref(), "perception.onnx.clip.image_sha256")?;
-        let session = super::runtime::session_with_threads(model, runtime, threads)
-            .with_context(|| format!("perception.onnx.clip.image = {}", model.display()))?;
+        let checksum = (config.image_sha256.as_deref(), "perception.onnx.clip.image_sha256");
+        let session = open_model(model, "perception.onnx.clip.image", checksum, runtime, threads)?;
         let shown = model.display();
         let [input] = session.inputs() else {
             bail!(
@@ -305,10 +314,6 @@ impl ClipImage {
         self.dim
     }
 
-    pub fn side(&self) -> usize {
-        self.side
-    }
-
     /// The crop as the model's input: fitted into the square, centred, the rest (and, when configured, what
     /// the mask leaves out) the mean colour.
     pub fn planes(&self, view: &RgbView) -> Vec<f32> {
@@ -321,14 +326,7 @@ impl ClipImage {
         let flat: Vec<f32> = crops.iter().flatten().copied().collect();
         let tensor = Tensor::from_array((vec![crops.len() as i64, 3, side, side], flat))?;
         let feed: Vec<(String, SessionInputValue)> = vec![(self.input_name.clone(), tensor.into())];
-        let mut session = self.session.lock().unwrap_or_else(|p| p.into_inner());
-        let outputs = session.run(feed).map_err(|e| anyhow::anyhow!("run: {e}"))?;
-        let (shape, values) = outputs[self.output].try_extract_tensor::<f32>()?;
-        let &[b, d] = &shape[..] else { bail!("output is {:?}, expected [B, D]", &shape[..]) };
-        if b as usize != crops.len() || d < 1 || values.len() != crops.len() * d as usize {
-            bail!("output is {:?} for a batch of {}", &shape[..], crops.len());
-        }
-        Ok(values.chunks(d as usize).map(<[f32]>::to_vec).collect())
+        run_embeddings(&self.session, feed, self.output, crops.len())
     }
 
     /// The unit embeddings of prepared crops ([`planes`](Self::planes)), batched as the model allows; `None`

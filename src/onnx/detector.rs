@@ -55,8 +55,9 @@ pub struct Detector {
     width: usize,
     height: usize,
     classes: Vec<String>,
-    /// The `[C, D]` unit text embeddings, row-major, for a model that takes them.
-    text_input: Option<(String, Vec<i64>, Vec<f32>)>,
+    /// The input name and the classes' unit text embeddings, for a model that takes them: made once, fed by
+    /// reference to every frame's run.
+    text_input: Option<(String, Tensor<f32>)>,
     config: DetectorConfig,
 }
 
@@ -69,10 +70,8 @@ impl Detector {
         threads: usize,
         text: Option<&ClipText>,
     ) -> anyhow::Result<Self> {
-        let field = "perception.onnx.detector.model";
-        super::runtime::verify_checksum(model, config.sha256.as_deref(), "perception.onnx.detector.sha256")?;
-        let session = super::runtime::session_with_threads(model, runtime, threads)
-            .with_context(|| format!("{field} = {}", model.display()))?;
+        let checksum = (config.sha256.as_deref(), "perception.onnx.detector.sha256");
+        let session = super::runtime::open_model(model, "perception.onnx.detector.model", checksum, runtime, threads)?;
         let shown = model.display();
         let inputs = session.inputs();
         if inputs.is_empty() || inputs.len() > 2 {
@@ -179,7 +178,9 @@ impl Detector {
                 } else {
                     vec![classes.len() as i64, text.dim() as i64]
                 };
-                Some((outlet.name().to_string(), shape, embeddings))
+                let tensor = Tensor::from_array((shape, embeddings))
+                    .map_err(|e| anyhow::anyhow!("detector {shown}: input `{}`: {e}", outlet.name()))?;
+                Some((outlet.name().to_string(), tensor))
             }
         };
 
@@ -199,11 +200,6 @@ impl Detector {
         &self.classes
     }
 
-    /// The model's input size, width × height.
-    pub fn input_size(&self) -> (usize, usize) {
-        (self.width, self.height)
-    }
-
     /// The frame's boxes, best first, after the threshold and suppression.
     pub fn detect(&mut self, color: &ColorImage) -> anyhow::Result<Vec<Detection>> {
         let (input, letterbox) = letterboxed(color, self.width, self.height);
@@ -211,10 +207,8 @@ impl Detector {
         let image = Tensor::from_array((vec![1i64, 3, self.height as i64, self.width as i64], input))
             .map_err(|e| anyhow::anyhow!("detector {shown}: input tensor: {e}"))?;
         let mut feed: Vec<(String, ort::session::SessionInputValue)> = vec![(self.input_name.clone(), image.into())];
-        if let Some((name, shape, embeddings)) = &self.text_input {
-            let tensor = Tensor::from_array((shape.clone(), embeddings.clone()))
-                .map_err(|e| anyhow::anyhow!("detector {shown}: input `{name}`: {e}"))?;
-            feed.push((name.clone(), tensor.into()));
+        if let Some((name, embeddings)) = &self.text_input {
+            feed.push((name.clone(), embeddings.into()));
         }
         let outputs = self.session.run(feed).map_err(|e| anyhow::anyhow!("detector {shown}: run: {e}"))?;
         let (shape, values) = outputs[0].try_extract_tensor::<f32>().map_err(|e| {

@@ -334,22 +334,13 @@ fn model_input(color: &ColorImage, width: u32, height: u32) -> Array4<f32> {
         }
         return input;
     }
-    let (sw, sh) = (color.width as usize, color.height as usize);
-    let source = |axis_pos: usize, ratio: f32, size: usize| -> (usize, usize, f32) {
-        let s = ((axis_pos as f32 + 0.5) * ratio - 0.5).clamp(0.0, (size - 1) as f32);
-        let i0 = s.floor() as usize;
-        (i0, (i0 + 1).min(size - 1), s - i0 as f32)
-    };
-    let (rx, ry) = (sw as f32 / w as f32, sh as f32 / h as f32);
+    let (rx, ry) = (color.width as f32 / w as f32, color.height as f32 / h as f32);
     for y in 0..h {
-        let (y0, y1, fy) = source(y, ry, sh);
         for x in 0..w {
-            let (x0, x1, fx) = source(x, rx, sw);
-            let at = |xx: usize, yy: usize, c: usize| color.pixels[yy * sw + xx][c] as f32;
+            let rgb =
+                super::image_ops::sample_bilinear(color, (x as f32 + 0.5) * rx - 0.5, (y as f32 + 0.5) * ry - 0.5);
             for c in 0..3 {
-                let top = at(x0, y0, c) * (1.0 - fx) + at(x1, y0, c) * fx;
-                let bottom = at(x0, y1, c) * (1.0 - fx) + at(x1, y1, c) * fx;
-                input[[0, c, y, x]] = (top * (1.0 - fy) + bottom * fy) * scale;
+                input[[0, c, y, x]] = rgb[c] * scale;
             }
         }
     }

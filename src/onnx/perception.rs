@@ -14,6 +14,7 @@ use dgsg_components::backend::{
 use dgsg_components::config::{OnnxPerceptionConfig, PerceptionKind};
 use dgsg_components::frame::{Frame, Observation};
 use dgsg_components::image::{ColorImage, MaskImage};
+use dgsg_systems::change::consistency::crop;
 
 use super::clip::{ClipImage, ClipText};
 use super::detector::{Detection, Detector};
@@ -36,10 +37,16 @@ pub fn resolve(config: &OnnxPerceptionConfig, path: &Path) -> PathBuf {
     }
 }
 
-fn required<'a>(value: &'a Option<PathBuf>, field: &str) -> anyhow::Result<&'a Path> {
-    value
-        .as_deref()
-        .with_context(|| format!("{field} is unset: perception.backend = \"onnx\" needs it (docs/MODELS.md)"))
+/// The file a `[perception.onnx]` key names, resolved (see [`resolve`]); an error naming `field` when it is
+/// unset or not a file.
+pub fn model_path(config: &OnnxPerceptionConfig, value: Option<&Path>, field: &str) -> anyhow::Result<PathBuf> {
+    let value =
+        value.with_context(|| format!("{field} is unset: perception.backend = \"onnx\" needs it (docs/MODELS.md)"))?;
+    let path = resolve(config, value);
+    if !path.is_file() {
+        anyhow::bail!("{field}: the model file {} does not exist (or is not a file)", path.display());
+    }
+    Ok(path)
 }
 
 impl OnnxModels {
@@ -47,16 +54,9 @@ impl OnnxModels {
     pub fn load(config: &OnnxPerceptionConfig) -> anyhow::Result<Self> {
         let runtime = config.runtime.as_deref();
         let threads = config.threads;
-        let path = |value: &Option<PathBuf>, field: &str| -> anyhow::Result<PathBuf> {
-            let p = resolve(config, required(value, field)?);
-            if !p.is_file() {
-                anyhow::bail!("{field}: the model file {} does not exist (or is not a file)", p.display());
-            }
-            Ok(p)
-        };
-        let text_model = path(&config.clip.text, "perception.onnx.clip.text")?;
-        let vocab = path(&config.clip.vocab, "perception.onnx.clip.vocab")?;
-        let text = ClipText::load(&text_model, &vocab, &config.clip, runtime, threads)?;
+        let path = |value: &Option<PathBuf>, field: &str| model_path(config, value.as_deref(), field);
+        let text = ClipText::configured(config)?;
+        let text_model = text.model.clone();
         let image_model = path(&config.clip.image, "perception.onnx.clip.image")?;
         let image = ClipImage::load(&image_model, &config.clip, runtime, threads)?;
         if image.dim() != text.dim() {
@@ -139,13 +139,16 @@ impl OnnxPerception {
         if detections.is_empty() {
             return Ok(Vec::new());
         }
-        let embedding = self.segmenter.embed(color)?;
+        // The frame in float once: SAM's input and the CLIP crops are both made from it.
+        let rgb: Vec<[f32; 3]> = color.pixels.iter().map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]).collect();
+        let frame = RgbView { width: color.width as usize, height: color.height as usize, rgb: &rgb, mask: None };
+        let embedding = self.segmenter.embed(&frame)?;
         let embedded = Instant::now();
         self.times.encoder += embedded - detected;
         let mut masked: Vec<(Detection, MaskImage, [u32; 4], u32)> = Vec::new();
         for detection in detections {
             let mask = self.segmenter.segment(&embedding, detection.bbox)?;
-            if let Some((bbox, area)) = extent(&mask)
+            if let Some((bbox, area)) = mask.extent()
                 && area >= self.min_mask_px
             {
                 masked.push((detection, mask, bbox, area));
@@ -153,13 +156,14 @@ impl OnnxPerception {
         }
         let segmented = Instant::now();
         self.times.decoder += segmented - embedded;
-        let rgb: Vec<[f32; 3]> = color.pixels.iter().map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]).collect();
         let crops: Vec<Vec<f32>> = masked
             .iter()
             .map(|(_, mask, bbox, _)| {
-                let (crop_rgb, crop_mask, w, h) =
-                    crop(&rgb, &mask.pixels, color.width, color.height, *bbox, self.crop_margin);
-                self.image.planes(&RgbView { width: w, height: h, rgb: &crop_rgb, mask: Some(&crop_mask) })
+                let [x0, y0, x1, y1] = grown(*bbox, self.crop_margin, color.width, color.height);
+                let crop_rgb = crop(&rgb, color.width, [x0, y0, x1, y1]);
+                let crop_mask = crop(&mask.pixels, color.width, [x0, y0, x1, y1]);
+                let (width, height) = ((x1 - x0) as usize, (y1 - y0) as usize);
+                self.image.planes(&RgbView { width, height, rgb: &crop_rgb, mask: Some(&crop_mask) })
             })
             .collect();
         let features = self.image.embed_planes(&crops)?;
@@ -219,45 +223,15 @@ impl ImageEncoder for SharedClipImage {
     }
 }
 
-/// A mask's box [x0, y0, x1, y1) and area.
-fn extent(mask: &MaskImage) -> Option<([u32; 4], u32)> {
-    let w = mask.width as usize;
-    let (mut x0, mut y0, mut x1, mut y1, mut area) = (u32::MAX, u32::MAX, 0, 0, 0);
-    for (i, _) in mask.pixels.iter().enumerate().filter(|(_, m)| **m) {
-        let (x, y) = ((i % w) as u32, (i / w) as u32);
-        x0 = x0.min(x);
-        y0 = y0.min(y);
-        x1 = x1.max(x + 1);
-        y1 = y1.max(y + 1);
-        area += 1;
-    }
-    (area > 0).then_some(([x0, y0, x1, y1], area))
-}
-
-/// The box grown by `margin` of its size on each side, clipped: its pixels, mask, width and height.
-fn crop(
-    rgb: &[[f32; 3]],
-    mask: &[bool],
-    width: u32,
-    height: u32,
-    bbox: [u32; 4],
-    margin: f32,
-) -> (Vec<[f32; 3]>, Vec<bool>, usize, usize) {
+/// The box grown by `margin` of its size on each side, clipped to the frame.
+fn grown(bbox: [u32; 4], margin: f32, width: u32, height: u32) -> [u32; 4] {
     let grow = |lo: u32, hi: u32, limit: u32| {
         let pad = ((hi - lo) as f32 * margin).round() as u32;
         (lo.saturating_sub(pad), (hi + pad).min(limit))
     };
     let (x0, x1) = grow(bbox[0], bbox[2], width);
     let (y0, y1) = grow(bbox[1], bbox[3], height);
-    let (w, h) = ((x1 - x0) as usize, (y1 - y0) as usize);
-    let mut out_rgb = Vec::with_capacity(w * h);
-    let mut out_mask = Vec::with_capacity(w * h);
-    for y in y0..y1 {
-        let row = y as usize * width as usize;
-        out_rgb.extend_from_slice(&rgb[row + x0 as usize..row + x1 as usize]);
-        out_mask.extend_from_slice(&mask[row + x0 as usize..row + x1 as usize]);
-    }
-    (out_rgb, out_mask, w, h)
+    [x0, y0, x1, y1]
 }
 
 /// Installs the ONNX perception, its CLIP text encoder and image-crop encoder when the configuration asks

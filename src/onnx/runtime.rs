@@ -135,6 +135,19 @@ pub fn session_with_threads(model: &Path, runtime: Option<&Path>, threads: usize
         .with_context(|| format!("ONNX Runtime cannot load the model {}", model.display()))
 }
 
+/// The session of a configured model file: the file checked against its configured SHA-256 (`sha256`, the
+/// key `sha256_key`), then loaded; errors name the config key `key` and the file.
+pub fn open_model(
+    path: &Path,
+    key: &str,
+    (sha256, sha256_key): (Option<&str>, &str),
+    runtime: Option<&Path>,
+    threads: usize,
+) -> anyhow::Result<Session> {
+    verify_checksum(path, sha256, sha256_key)?;
+    session_with_threads(path, runtime, threads).with_context(|| format!("{key} = {}", path.display()))
+}
+
 /// The hex SHA-256 of a file, streamed.
 pub fn sha256_of(path: &Path) -> anyhow::Result<String> {
     use sha2::Digest;

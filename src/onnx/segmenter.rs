@@ -13,8 +13,8 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{Context, bail};
-use dgsg_components::image::{ColorImage, MaskImage};
+use anyhow::bail;
+use dgsg_components::image::MaskImage;
 use ort::session::{Session, SessionInputValue};
 use ort::value::{Tensor, TensorElementType};
 
@@ -39,8 +39,8 @@ const DECODER_INPUTS: [&str; 6] =
 
 /// The frame's embedding and how it was fitted into the encoder's square.
 pub struct Embedding {
-    shape: Vec<i64>,
-    values: Vec<f32>,
+    /// Made once per frame and fed, by reference, to every box's decoder run.
+    tensor: Tensor<f32>,
     /// Frame pixels to encoder-input pixels.
     scale: f32,
     frame: (u32, u32),
@@ -69,20 +69,13 @@ impl Segmenter {
         runtime: Option<&Path>,
         threads: usize,
     ) -> anyhow::Result<Self> {
-        super::runtime::verify_checksum(
-            encoder_model,
-            config.encoder_sha256.as_deref(),
-            "perception.onnx.segmenter.encoder_sha256",
-        )?;
-        super::runtime::verify_checksum(
-            decoder_model,
-            config.decoder_sha256.as_deref(),
-            "perception.onnx.segmenter.decoder_sha256",
-        )?;
-        let encoder = super::runtime::session_with_threads(encoder_model, runtime, threads)
-            .with_context(|| format!("perception.onnx.segmenter.encoder = {}", encoder_model.display()))?;
-        let decoder = super::runtime::session_with_threads(decoder_model, runtime, threads)
-            .with_context(|| format!("perception.onnx.segmenter.decoder = {}", decoder_model.display()))?;
+        let open = |path: &Path, key: &str, checksum: (Option<&str>, &str)| {
+            super::runtime::open_model(path, key, checksum, runtime, threads)
+        };
+        let encoder_checksum = (config.encoder_sha256.as_deref(), "perception.onnx.segmenter.encoder_sha256");
+        let encoder = open(encoder_model, "perception.onnx.segmenter.encoder", encoder_checksum)?;
+        let decoder_checksum = (config.decoder_sha256.as_deref(), "perception.onnx.segmenter.decoder_sha256");
+        let decoder = open(decoder_model, "perception.onnx.segmenter.decoder", decoder_checksum)?;
         let (enc, dec) = (encoder_model.display(), decoder_model.display());
 
         let Some(input) = encoder.inputs().first() else {
@@ -192,16 +185,9 @@ impl Segmenter {
         })
     }
 
-    /// The encoder's input side S.
-    pub fn side(&self) -> usize {
-        self.side
-    }
-
-    /// Runs the encoder on the frame.
-    pub fn embed(&mut self, color: &ColorImage) -> anyhow::Result<Embedding> {
-        let rgb: Vec<[f32; 3]> = color.pixels.iter().map(|p| [p[0] as f32, p[1] as f32, p[2] as f32]).collect();
-        let view = RgbView { width: color.width as usize, height: color.height as usize, rgb: &rgb, mask: None };
-        let (planes, scale, _) = fit_square(&view, self.side, false, SAM_MEAN, SAM_STD, SAM_FILL);
+    /// Runs the encoder on the frame (its pixels in 0–255).
+    pub fn embed(&mut self, frame: &RgbView) -> anyhow::Result<Embedding> {
+        let (planes, scale, _) = fit_square(frame, self.side, false, SAM_MEAN, SAM_STD, SAM_FILL);
         let enc = self.encoder_model.display();
         let side = self.side as i64;
         let tensor = Tensor::from_array((vec![1i64, 3, side, side], planes))
@@ -211,7 +197,9 @@ impl Segmenter {
         let (shape, values) = outputs[0]
             .try_extract_tensor::<f32>()
             .map_err(|e| anyhow::anyhow!("segmenter encoder {enc}: output is not float32: {e}"))?;
-        Ok(Embedding { shape: shape.to_vec(), values: values.to_vec(), scale, frame: (color.width, color.height) })
+        let tensor = Tensor::from_array((shape.to_vec(), values.to_vec()))
+            .map_err(|e| anyhow::anyhow!("segmenter encoder {enc}: the image embedding: {e}"))?;
+        Ok(Embedding { tensor, scale, frame: (frame.width as u32, frame.height as u32) })
     }
 
     /// The mask of the box [x0, y0, x1, y1] (frame pixels), at the frame's size.
@@ -222,12 +210,7 @@ impl Segmenter {
         let corners = vec![bbox[0] * s, bbox[1] * s, bbox[2] * s, bbox[3] * s];
         let (fw, fh) = embedding.frame;
         let mut feed: Vec<(String, SessionInputValue)> = vec![
-            (
-                "image_embeddings".into(),
-                Tensor::from_array((embedding.shape.clone(), embedding.values.clone()))
-                    .map_err(|e| fault("image_embeddings", e))?
-                    .into(),
-            ),
+            ("image_embeddings".into(), (&embedding.tensor).into()),
             (
                 "point_coords".into(),
                 Tensor::from_array((vec![1i64, 2, 2], corners)).map_err(|e| fault("point_coords", e))?.into(),

@@ -64,9 +64,17 @@ pub fn read_color(path: &Path, expected: (u32, u32), resize_to: bool) -> Result<
         rgb = image::imageops::resize(&rgb, expected.0, expected.1, image::imageops::FilterType::Triangle);
     }
     check_size(path, "colour image", rgb.dimensions(), expected)?;
+    Ok(color_of(rgb))
+}
+
+/// An 8-bit colour image at the size it has (a frame given on the command line).
+pub fn read_color_as_is(path: &Path) -> Result<ColorImage, SourceError> {
+    Ok(color_of(open_image(path)?.to_rgb8()))
+}
+
+fn color_of(rgb: image::RgbImage) -> ColorImage {
     let (width, height) = rgb.dimensions();
-    let pixels = rgb.pixels().map(|p| p.0).collect();
-    Ok(ColorImage { width, height, pixels })
+    ColorImage { width, height, pixels: rgb.pixels().map(|p| p.0).collect() }
 }
 
 /// A 16-bit depth image in stored units, divided by `scale` to metres. 8-bit or colour depth is refused:

@@ -88,19 +88,63 @@ pub fn write_scannet(dir: &Path, n: usize) {
     for i in 0..n {
         write_color_jpg(&dir.join("color").join(format!("{i}.jpg")), &color(i, W * 2, H * 2));
         write_depth_png(&dir.join("depth").join(format!("{i}.png")), &depth(i, W, H), W, H, 1000.0);
-        let m = glam::Mat4::from(pose(i)).transpose().to_cols_array();
-        let rows: Vec<String> =
-            m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
-        std::fs::create_dir_all(dir.join("pose")).unwrap();
-        std::fs::write(dir.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
+        write_scannet_pose(dir, i, &pose(i));
     }
-    let k = intrinsics();
+    write_scannet_intrinsics(dir, &intrinsics());
+}
+
+/// A ScanNet export's `pose/{i}.txt`: the camera-to-world pose as four rows.
+pub fn write_scannet_pose(dir: &Path, i: usize, pose: &Affine3A) {
+    let m = glam::Mat4::from(*pose).transpose().to_cols_array();
+    let rows: Vec<String> =
+        m.chunks(4).map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ")).collect();
+    std::fs::create_dir_all(dir.join("pose")).unwrap();
+    std::fs::write(dir.join("pose").join(format!("{i}.txt")), rows.join("\n") + "\n").unwrap();
+}
+
+/// A ScanNet export's depth camera, `intrinsic/intrinsic_depth.txt`.
+pub fn write_scannet_intrinsics(dir: &Path, k: &Intrinsics) {
     std::fs::create_dir_all(dir.join("intrinsic")).unwrap();
     std::fs::write(
         dir.join("intrinsic/intrinsic_depth.txt"),
         format!("{} 0 {} 0\n0 {} {} 0\n0 0 1 0\n0 0 0 1\n", k.fx, k.cx, k.fy, k.cy),
     )
     .unwrap();
+}
+
+/// The tools scripts/setup.sh installs, from the environment variables `vars`; `None`, after saying so, when
+/// any is unset (scripts/test.sh sources them all), so that the test needing them passes as skipped.
+pub fn tools<const N: usize>(vars: [&str; N], purpose: &str) -> Option<[std::ffi::OsString; N]> {
+    let values = vars.map(std::env::var_os);
+    if values.iter().any(Option::is_none) {
+        eprintln!(
+            "skipping: {} must be set {purpose} (scripts/setup.sh writes them to ~/.cache/dgsg/tools/env.sh; \
+             scripts/test.sh sources it)",
+            vars.join(", ")
+        );
+        return None;
+    }
+    Some(values.map(Option::unwrap))
+}
+
+/// scripts/make_test_models.py run by `python` into a new temporary folder.
+pub fn make_test_models(python: &std::ffi::OsStr) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/make_test_models.py");
+    let run = std::process::Command::new(python).arg(&script).arg(dir.path()).output().expect("run DGSG_PYTHON");
+    assert_script_ran(python, &script, &run);
+    dir
+}
+
+/// Fails the test with the script's stderr when `python script` did not succeed.
+pub fn assert_script_ran(python: &std::ffi::OsStr, script: &Path, run: &std::process::Output) {
+    assert!(
+        run.status.success(),
+        "{} {} failed: {}",
+        python.to_string_lossy(),
+        script.display(),
+        String::from_utf8_lossy(&run.stderr)
+    );
 }
 
 /// TUM RGB-D with `n` frames at 30 Hz, depth 5 ms after colour, ground truth at 100 Hz.
