@@ -18,6 +18,7 @@ pub mod metrics;
 pub mod onnx;
 pub mod oracle;
 pub mod outputs;
+pub mod render;
 pub mod run;
 pub mod scenario;
 pub mod semseg;

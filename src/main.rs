@@ -168,9 +168,20 @@ struct ReplayArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// The rasterizer every stage renders with: cpu, gpu (any Vulkan adapter, lavapipe included) or auto (a
+    /// hardware GPU when there is one, else the CPU); overrides `[render] backend`.
+    #[arg(long, value_name = "cpu|gpu|auto")]
+    backend: Option<dgsg::components::config::RenderBackendKind>,
 }
 
 impl ReplayArgs {
+    /// The flags that override the configuration.
+    fn apply(&self, config: &mut Config) {
+        if let Some(backend) = self.backend {
+            config.render.backend = backend;
+        }
+    }
+
     /// The replay of `source` these arguments ask for, stopped cleanly by Ctrl-C.
     fn options(&self, source: PathBuf) -> RunOptions {
         RunOptions {
@@ -246,6 +257,17 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<Config> {
 const EXIT_INTERRUPTED: u8 = 130;
 
 fn main() -> std::process::ExitCode {
+    // Vulkan drivers probe the Wayland display while wgpu lists adapters, and without XDG_RUNTIME_DIR
+    // libwayland prints "error: XDG_RUNTIME_DIR is invalid or not set" on every run of a headless machine,
+    // for a display dgsg never uses. A private empty folder makes the probe fail quietly.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+        // SAFETY: getuid has no preconditions.
+        let quiet = std::env::temp_dir().join(format!("dgsg-runtime-{}", unsafe { libc::getuid() }));
+        if std::fs::create_dir_all(&quiet).is_ok() {
+            // SAFETY: the first statement of main, before any thread is started.
+            unsafe { std::env::set_var("XDG_RUNTIME_DIR", &quiet) };
+        }
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -301,6 +323,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             let mut map_engine = match dgsg::map::is_map(&run) {
                 true => {
                     let mut engine = Engine::new(dgsg::map::map_config(&run)?);
+                    dgsg::render::install_renderer(&mut engine)?;
                     dgsg::map::load(&mut engine.world, &run)?;
                     Some(engine)
                 }
@@ -432,6 +455,7 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 anyhow::bail!("--renders writes into the output folder: give --out DIR too");
             }
             let mut config = load_config(replay.config.as_ref())?;
+            replay.apply(&mut config);
             if ablate_mask_iou {
                 config.association.lambda_iou = 0.0;
             }
@@ -455,11 +479,12 @@ fn replay_into_map(
     sessions: Vec<String>,
 ) -> anyhow::Result<()> {
     let continued = dgsg::map::is_map(map);
-    let config = match (&replay.config, continued) {
+    let mut config = match (&replay.config, continued) {
         (Some(path), _) => load_config(Some(path))?,
         (None, true) => dgsg::map::map_config(map)?,
         (None, false) => Config::default(),
     };
+    replay.apply(&mut config);
     let source = resolve_recording(recording)?;
     let mut engine = engine_for(&config, &source)?;
     if continued {
@@ -504,6 +529,7 @@ fn resolve_recording(source: PathBuf) -> anyhow::Result<PathBuf> {
 /// and coarse localizer.
 fn engine_for(config: &Config, source: &std::path::Path) -> anyhow::Result<Engine> {
     let mut engine = Engine::new(config.clone());
+    dgsg::render::install_renderer(&mut engine)?;
     let backend = config.perception.backend;
     let oracle = matches!(backend, PerceptionKind::Auto | PerceptionKind::Oracle)
         && dgsg::oracle::install_oracle(&mut engine, source)?;

@@ -110,6 +110,8 @@ pub struct RunReport {
     /// the Perceive stage's time; absent for a backend without models.
     #[serde(skip_serializing_if = "std::collections::BTreeMap::is_empty")]
     pub perception_ms: std::collections::BTreeMap<String, f64>,
+    /// The rasterizer backend every stage rendered with ("cpu", or "gpu (ADAPTER)").
+    pub renderer: String,
     /// Written to `metrics.json`, not to `run.json`.
     #[serde(skip)]
     pub metrics: crate::metrics::Metrics,
@@ -364,6 +366,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             .map(|f| f.by_stage.clone())
             .unwrap_or_default(),
         perception_ms: perception_ms(engine),
+        renderer: crate::render::renderer_name(engine),
         metrics: Default::default(),
     };
     let mut metrics = session_metrics.unwrap_or_default();

@@ -160,3 +160,90 @@ fn os_errors_are_reported_once() {
     assert!(stderr.contains("room.toml"), "{stderr}");
     assert_eq!(stderr.matches("is a directory").count(), 1, "{stderr}");
 }
+
+/// The replica fixture replayed with `--backend BACKEND`; the run's output folder and its run.json.
+fn run_with_backend(
+    dir: &std::path::Path,
+    backend: &str,
+    envs: &[(&str, &str)],
+) -> (std::process::Output, std::path::PathBuf) {
+    let replica = dir.join("replica");
+    if !replica.exists() {
+        common::write_replica(&replica, 5);
+    }
+    let config = dir.join("small.toml");
+    std::fs::write(&config, common::fixture_config().to_toml()).unwrap();
+    let out = dir.join(format!("out-{backend}"));
+    let mut command = dgsg();
+    command.args([
+        "run",
+        replica.to_str().unwrap(),
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+        "--backend",
+        backend,
+    ]);
+    for (k, v) in envs {
+        command.env(k, v);
+    }
+    (command.output().unwrap(), out)
+}
+
+fn read_json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn the_gpu_backend_maps_like_the_cpu_backend() {
+    let dir = tempfile::tempdir().unwrap();
+    let (cpu, cpu_out) = run_with_backend(dir.path(), "cpu", &[]);
+    assert!(cpu.status.success(), "{}", String::from_utf8_lossy(&cpu.stderr));
+    assert_eq!(read_json(&cpu_out.join("run.json"))["renderer"], "cpu");
+    if dgsg_wgpu::GpuSplat::new(dgsg_wgpu::AdapterChoice::Any).is_err() {
+        eprintln!("SKIPPED the GPU half: no Vulkan adapter on this machine");
+        return;
+    }
+    let (gpu, gpu_out) = run_with_backend(dir.path(), "gpu", &[]);
+    assert!(gpu.status.success(), "{}", String::from_utf8_lossy(&gpu.stderr));
+    let run = read_json(&gpu_out.join("run.json"));
+    assert!(run["renderer"].as_str().unwrap().starts_with("gpu ("), "{}", run["renderer"]);
+    assert_eq!(run["render_failures"], serde_json::json!({}), "no render may fail on the GPU");
+    // The same map to rounding: the Gaussians' count, and each shared metric within 1 %.
+    let (c, g) = (read_json(&cpu_out.join("metrics.json")), read_json(&gpu_out.join("metrics.json")));
+    let (c, g) = (c.as_object().unwrap(), g.as_object().unwrap());
+    let mut compared = 0;
+    for (key, cv) in c {
+        if key.starts_with("runtime.") || key.contains("_ms") || key.contains("_s") {
+            continue;
+        }
+        if let (Some(cv), Some(gv)) = (cv.as_f64(), g.get(key).and_then(|v| v.as_f64())) {
+            assert!((cv - gv).abs() <= 0.01 * cv.abs().max(1.0), "{key}: cpu {cv}, gpu {gv}");
+            compared += 1;
+        }
+    }
+    assert!(compared > 0, "no metric to compare in {c:?}");
+}
+
+#[test]
+fn a_gpu_backend_without_an_adapter_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    // An ICD list that names no driver: the Vulkan loader finds no adapter.
+    let empty = dir.path().join("none.json");
+    std::fs::write(&empty, "{}").unwrap();
+    let env = [("VK_ICD_FILENAMES", empty.to_str().unwrap()), ("VK_DRIVER_FILES", empty.to_str().unwrap())];
+    let (output, _) = run_with_backend(dir.path(), "gpu", &env);
+    assert!(!output.status.success());
+    let err = String::from_utf8_lossy(&output.stderr);
+    assert!(err.contains("--backend gpu") && err.contains("no GPU adapter"), "{err}");
+    // auto falls back to the CPU.
+    let (output, out) = run_with_backend(dir.path(), "auto", &env);
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert_eq!(read_json(&out.join("run.json"))["renderer"], "cpu");
+    // A backend that does not exist is refused by name.
+    let (output, _) = run_with_backend(dir.path(), "warp", &[]);
+    assert!(!output.status.success());
+    assert!(String::from_utf8_lossy(&output.stderr).contains("cpu, gpu or auto"));
+}

@@ -32,6 +32,8 @@ pub struct Config {
     pub optim: OptimConfig,
     /// The rasterizer's numerical constants, for every stage that renders (the reference 3DGS values).
     pub raster: crate::splat::RasterSettings,
+    /// Which rasterizer backend every stage renders with (`dgsg run --backend`).
+    pub render: RenderConfig,
     pub graph: GraphConfig,
     /// Relocalization of revisit frames against the map (Sec. III-E).
     pub reloc: RelocConfig,
@@ -551,6 +553,39 @@ impl Default for SourceConfig {
             sessions: Vec::new(),
         }
     }
+}
+
+/// Which rasterizer backend renders: the CPU reference or the wgpu backend.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum RenderBackendKind {
+    /// The wgpu backend on a hardware GPU when the machine has one, else the CPU.
+    #[default]
+    Auto,
+    /// The CPU reference (rayon, SIMD).
+    Cpu,
+    /// The wgpu backend on any Vulkan adapter, a CPU one such as Mesa's lavapipe included; an error when
+    /// there is none.
+    Gpu,
+}
+
+impl std::str::FromStr for RenderBackendKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "cpu" => Ok(Self::Cpu),
+            "gpu" => Ok(Self::Gpu),
+            other => Err(format!("unknown render backend {other:?}: expected cpu, gpu or auto")),
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct RenderConfig {
+    pub backend: RenderBackendKind,
 }
 
 /// Which perception backend runs in the Perceive stage.

@@ -395,6 +395,13 @@ pub enum SplatError {
     Settings(String),
     #[error("splat: the saved forward pass was made by another backend than {0}")]
     ForeignSavedState(String),
+    /// A GPU backend's device failed (validation, out of memory, device lost) or its results could not be read.
+    #[error("splat: GPU device: {0}")]
+    Device(String),
+    /// The backward pass was given a forward pass of a scene other than the one it was called with, or of the
+    /// same scene changed since.
+    #[error("splat: the saved forward pass is of another scene, or of this scene before it changed")]
+    StaleSavedState,
 }
 
 /// Which Gaussians of a scene a render draws.

@@ -121,7 +121,8 @@ impl Drop for CpuForward {
     }
 }
 
-fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
+/// Raster settings every backend refuses the same way.
+pub fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
     let ok = s.near > 0.0
         && s.blur >= 0.0
         && s.alpha_min > 0.0
@@ -142,7 +143,8 @@ fn check_settings(s: &RasterSettings) -> Result<(), SplatError> {
     }
 }
 
-fn check_params(params: &GaussianParams) -> Result<(), SplatError> {
+/// Parameter arrays of equal length, as every backend requires.
+pub fn check_params(params: &GaussianParams) -> Result<(), SplatError> {
     let n = params.len();
     let lengths = [
         ("log_scales", params.log_scales.len()),

@@ -1,0 +1,61 @@
+//! The wgpu backend's throughput on the CPU bench's scenes (`systems/benches/splat.rs`, the same seeded
+//! Gaussians, cameras and gradient images): forward, and forward + backward, at 320×240 and 640×480 with
+//! 10⁴, 10⁵ and 10⁶ Gaussians, on the best adapter the machine has (a hardware GPU before lavapipe).
+//! Each figure includes the upload of the gradient images and the read-back of the images and gradients,
+//! as the engine's stages pay them. The scene is uploaded once (`prepare`), as the engine does between
+//! optimizer steps that change few rows.
+//!
+//! Run with `cargo bench -p dgsg-wgpu --bench splat_gpu`; `DGSG_BENCH_MAX_GAUSSIANS=100000` leaves out the
+//! larger scenes (lavapipe, a CPU driver, takes seconds per 10⁶-Gaussian render).
+
+#[path = "../../systems/benches/common/mod.rs"]
+mod common;
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use common::{camera, gradient_images, scene};
+use criterion::{BenchmarkId, Criterion, SamplingMode, criterion_group, criterion_main};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{RenderOptions, SplatBackend, Subset};
+use dgsg_wgpu::{AdapterChoice, GpuSplat};
+
+fn rasterizer(c: &mut Criterion) {
+    let gpu = match GpuSplat::new(AdapterChoice::Any) {
+        Ok(gpu) => gpu,
+        Err(e) => {
+            eprintln!("splat_gpu: no GPU adapter, nothing to measure ({e})");
+            return;
+        }
+    };
+    eprintln!("adapter: {}", dgsg_wgpu::context::describe(&gpu.context().info));
+    let max: usize = std::env::var("DGSG_BENCH_MAX_GAUSSIANS").ok().and_then(|v| v.parse().ok()).unwrap_or(usize::MAX);
+    let options = RenderOptions::default();
+    let mut group = c.benchmark_group("splat_gpu");
+    group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_millis(500));
+    for n in [10_000usize, 100_000, 1_000_000].into_iter().filter(|&n| n <= max) {
+        let scene = SplatScene::from_params(scene(n));
+        gpu.prepare(&scene).unwrap();
+        group.measurement_time(Duration::from_secs(if n >= 1_000_000 { 8 } else { 3 }));
+        for (width, height) in [(320u32, 240u32), (640, 480), (1200, 680)] {
+            let cam = camera(width, height);
+            let v = gradient_images(width, height);
+            let (_, saved) = gpu.forward(&scene, Subset::All, &cam, &options).unwrap();
+            eprintln!("{width}x{height} n={n}: visible {} intersections {}", saved.visible, saved.intersections);
+            let id = format!("{width}x{height}/{n}");
+            group.bench_function(BenchmarkId::new("forward", &id), |b| {
+                b.iter(|| black_box(gpu.render(&scene, Subset::All, &cam, &options).unwrap()))
+            });
+            group.bench_function(BenchmarkId::new("forward_backward", &id), |b| {
+                b.iter(|| {
+                    let rendered = gpu.render(&scene, Subset::All, &cam, &options).unwrap();
+                    black_box(gpu.backward(&scene, &rendered, &v).unwrap())
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, rasterizer);
+criterion_main!(benches);

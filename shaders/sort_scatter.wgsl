@@ -1,0 +1,45 @@
+// Radix sort, pass 2 of 2 per digit: each key goes to its (digit, block) pair's first position plus the
+// number of keys of the same digit before it in its block, so equal digits keep their order (stable).
+
+struct SortPass {
+    n: u32,
+    shift: u32,
+    blocks: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> pass_: SortPass;
+@group(0) @binding(1) var<storage, read> keys: array<u32>;
+@group(0) @binding(2) var<storage, read> values: array<u32>;
+@group(0) @binding(3) var<storage, read> offsets: array<u32>;
+@group(0) @binding(4) var<storage, read_write> keys_out: array<u32>;
+@group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
+
+var<workgroup> digits: array<u32, BLOCK>;
+
+@compute @workgroup_size(256)
+fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
+        @builtin(num_workgroups) groups: vec3<u32>) {
+    let block = wid.x + wid.y * groups.x;
+    let i = block * BLOCK + lid;
+    let live = i < pass_.n;
+    var key = 0u;
+    // RADIX is no digit: past the end, a slot that matches no key.
+    var digit = RADIX;
+    if (live) {
+        key = keys[i];
+        digit = (key >> pass_.shift) & (RADIX - 1u);
+    }
+    digits[lid] = digit;
+    workgroupBarrier();
+    if (!live) {
+        return;
+    }
+    var before = 0u;
+    for (var j = 0u; j < lid; j++) {
+        before += select(0u, 1u, digits[j] == digit);
+    }
+    let at = offsets[digit * pass_.blocks + block] + before;
+    keys_out[at] = key;
+    values_out[at] = values[i];
+}

@@ -1,0 +1,574 @@
+//! [`GpuSplat`], the wgpu implementation of [`SplatBackend`]: the scene's rows in a device buffer brought up
+//! to date by [`SplatBackend::prepare`], and the CPU reference's stages as kernels.
+//!
+//! Forward: project → radix sort by depth → tile counts → scan → tile keys → stable radix sort by tile →
+//! tile ranges → rasterize, with one read-back in the middle (the number of intersections sizes the
+//! intersection buffers) and one at the end (the images). Backward: rasterize_backward (per-intersection 2D
+//! gradients) → project_backward (per-Gaussian sums, chain rule, camera partials) → pose_reduce, then the
+//! pose gradient on the host in f64, as on the CPU.
+
+use std::sync::{Arc, Mutex};
+
+use dgsg_components::frame::Intrinsics;
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{
+    GaussianGrads, ImageGrads, NO_GAUSSIAN, RenderOptions, RenderOutput, Rendered, SavedForward, SplatBackend,
+    SplatCamera, SplatError, SplatGrads, Subset, TILE_SIZE,
+};
+use dgsg_systems::splat::camera::{CameraFromWorldGrad, CameraModel, pose_gradient};
+use dgsg_systems::splat::{check_params, check_settings};
+use glam::{DMat3, DVec3};
+
+use crate::context::{AdapterChoice, ContextError, GpuContext};
+use crate::gpu::{Commands, f32s, groups_for, scoped, storage, storage_with, u32s, uniform_with};
+use crate::kernels::{FLAG_ALPHA_TERMS, FLAG_PARAM_GRADS, ISECT_GRAD_WIDTH, Kernels};
+use crate::sort::{bits_for, exclusive_scan, radix_sort};
+
+/// Floats per scene row in the device buffer (the kernels' `GaussianRow`: four vec4).
+const ROW_FLOATS: usize = 16;
+/// Bytes per projected splat (the kernels' `Splat`).
+const SPLAT_BYTES: u64 = 64;
+/// Row capacity is grown by this factor, so a map that grows a little each frame reallocates rarely.
+const GROWTH: f64 = 1.5;
+
+/// The per-render uniforms (the kernels' `Uniforms`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct Uniforms {
+    w0: [f32; 4],
+    w1: [f32; 4],
+    w2: [f32; 4],
+    t: [f32; 4],
+    intrinsics: [f32; 4],
+    tan_clamp: [f32; 4],
+    settings: [f32; 4],
+    settings2: [f32; 4],
+    dims: [u32; 4],
+    counts: [u32; 4],
+}
+
+/// The device copy of a scene.
+struct SceneCopy {
+    uid: u64,
+    generation: u64,
+    rows: usize,
+    capacity: usize,
+    buffer: wgpu::Buffer,
+}
+
+/// The wgpu backend. Renders are serialized (one device queue); the CPU backend stays the reference.
+pub struct GpuSplat {
+    ctx: Arc<GpuContext>,
+    kernels: Kernels,
+    scene: Mutex<Option<SceneCopy>>,
+    /// Held for the whole of each forward and backward pass: the engine's stages run on several threads, and
+    /// a pass's submit-then-read must not interleave with another's (one thread's device poll would run the
+    /// other's read-back callbacks).
+    gate: Mutex<()>,
+    name: String,
+}
+
+impl GpuSplat {
+    /// Opens a device of the kind `choice` allows and builds every kernel.
+    pub fn new(choice: AdapterChoice) -> Result<Self, ContextError> {
+        let ctx = crate::context::open(choice)?;
+        let adapter = crate::context::describe(&ctx.info);
+        Self::with_context(ctx).map_err(|e| ContextError::Kernels { adapter, message: e.to_string() })
+    }
+
+    pub fn with_context(ctx: Arc<GpuContext>) -> Result<Self, SplatError> {
+        let kernels = scoped(&ctx, || Kernels::new(&ctx.device))?;
+        let name = format!("gpu ({})", ctx.info.name);
+        Ok(Self { ctx, kernels, scene: Mutex::new(None), gate: Mutex::new(()), name })
+    }
+
+    pub fn context(&self) -> &GpuContext {
+        &self.ctx
+    }
+
+    /// The scene's device buffer, uploaded or brought up to date.
+    fn scene_buffer(&self, scene: &SplatScene) -> Result<wgpu::Buffer, SplatError> {
+        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        let rows = scene.len();
+        let reusable = held.as_ref().is_some_and(|h| h.uid == scene.uid() && h.capacity >= rows);
+        if !reusable {
+            let capacity = ((rows as f64 * GROWTH) as usize).max(1024);
+            let buffer = storage(&self.ctx, "scene rows", (capacity * ROW_FLOATS * 4) as u64);
+            upload_rows(&self.ctx, &buffer, scene, 0..rows);
+            *held = Some(SceneCopy { uid: scene.uid(), generation: scene.generation(), rows, capacity, buffer });
+        } else if let Some(h) = held.as_mut()
+            && (h.generation != scene.generation() || h.rows != rows)
+        {
+            // Contiguous runs of changed rows, one write each.
+            let mut run: Option<std::ops::Range<usize>> = None;
+            for row in scene.rows_changed_since(h.generation) {
+                let row = row as usize;
+                match &mut run {
+                    Some(r) if r.end == row => r.end += 1,
+                    _ => {
+                        if let Some(r) = run.take() {
+                            upload_rows(&self.ctx, &h.buffer, scene, r);
+                        }
+                        run = Some(row..row + 1);
+                    }
+                }
+            }
+            if let Some(r) = run {
+                upload_rows(&self.ctx, &h.buffer, scene, r);
+            }
+            h.generation = scene.generation();
+            h.rows = rows;
+        }
+        Ok(held.as_ref().map(|h| h.buffer.clone()).expect("set above"))
+    }
+
+    fn uniforms(
+        &self,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+        candidates: u32,
+        listed: bool,
+        rows: usize,
+    ) -> Uniforms {
+        let model = CameraModel::new(camera, &options.settings);
+        let Intrinsics { width, height, fx, fy, cx, cy } = camera.intrinsics;
+        let w = model.rotation;
+        let s = &options.settings;
+        let bg = options.background;
+        Uniforms {
+            w0: [w.x_axis.x, w.x_axis.y, w.x_axis.z, 0.0],
+            w1: [w.y_axis.x, w.y_axis.y, w.y_axis.z, 0.0],
+            w2: [w.z_axis.x, w.z_axis.y, w.z_axis.z, 0.0],
+            t: [model.translation.x, model.translation.y, model.translation.z, 0.0],
+            intrinsics: [fx, fy, cx, cy],
+            tan_clamp: [model.tan_x[0], model.tan_x[1], model.tan_y[0], model.tan_y[1]],
+            settings: [s.near, s.blur, s.alpha_min, s.alpha_max],
+            settings2: [s.transmittance_min, bg[0], bg[1], bg[2]],
+            dims: [width, height, width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE)],
+            counts: [candidates, listed as u32, rows as u32, 0],
+        }
+    }
+
+    /// The forward pass.
+    pub fn forward(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<(RenderOutput, GpuForward), SplatError> {
+        let params = scene.params();
+        check_params(params)?;
+        check_settings(&options.settings)?;
+        if !camera.intrinsics.is_valid() {
+            return Err(SplatError::Intrinsics(camera.intrinsics));
+        }
+        if scene.len() > u32::MAX as usize / 2 {
+            return Err(SplatError::Device(format!("{} Gaussians: the GPU backend indexes at most 2³¹", scene.len())));
+        }
+        // Sorted and unique, as on the CPU: a Gaussian listed twice renders once, and candidate order is
+        // ascending row order (depth ties break by it).
+        let listed: Option<Vec<u32>> = subset.rows(scene).map(|rows| {
+            let mut rows = rows.to_vec();
+            rows.sort_unstable();
+            rows.dedup();
+            rows
+        });
+        if let Some(&last) = listed.as_ref().and_then(|l| l.last())
+            && last as usize >= scene.len()
+        {
+            return Err(SplatError::SubsetIndex { index: last, len: scene.len() });
+        }
+        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let ctx = &*self.ctx;
+        let k = &self.kernels;
+        let rows_buffer = self.scene_buffer(scene)?;
+        let n = listed.as_ref().map_or(scene.len(), Vec::len) as u32;
+        let candidates = match &listed {
+            Some(rows) => storage_with(ctx, "candidates", bytemuck::cast_slice(rows)),
+            None => storage(ctx, "candidates (all rows)", 16),
+        };
+        let Intrinsics { width, height, .. } = camera.intrinsics;
+        let uniforms = self.uniforms(camera, options, n, listed.is_some(), scene.len());
+        let tiles = uniforms.dims[2] * uniforms.dims[3];
+        let uniform = uniform_with(ctx, "uniforms", bytemuck::bytes_of(&uniforms));
+        let pixels = width as u64 * height as u64;
+
+        // Part 1: project, depth sort, per-rank tile counts and their offsets.
+        let splats = storage(ctx, "splats", n as u64 * SPLAT_BYTES);
+        let depth_keys = storage(ctx, "depth keys", n as u64 * 4);
+        let depth_values = storage(ctx, "depth values", n as u64 * 4);
+        let visible = storage(ctx, "visible count", 4);
+        let offsets = storage(ctx, "tile offsets", (n as u64 + 1) * 4);
+        let rank_of_candidate = storage(ctx, "rank of candidate", n as u64 * 4);
+        let total = storage(ctx, "intersections", 4);
+        let mut commands = Commands::new(ctx);
+        let candidate_of_rank = if n > 0 {
+            commands.dispatch(
+                &k.project,
+                &[&uniform, &rows_buffer, &candidates, &splats, &depth_keys, &depth_values, &visible],
+                groups_for(n),
+            );
+            let (_, by_depth) = radix_sort(&mut commands, k, depth_keys, depth_values, n, 32);
+            commands.dispatch(
+                &k.tile_counts,
+                &[&uniform, &splats, &by_depth, &offsets, &rank_of_candidate],
+                groups_for(n + 1),
+            );
+            exclusive_scan(&mut commands, k, &offsets, n + 1);
+            commands.copy(&offsets, n as u64 * 4, &total, 0, 4);
+            by_depth
+        } else {
+            depth_values
+        };
+        commands.read(&total, 0, 4);
+        commands.read(&visible, 0, 4);
+        let read = commands.submit()?;
+        let intersections = u32s(&read[0])[0];
+        let visible_count = u32s(&read[1])[0];
+
+        // Part 2: intersections, their sort by tile, ranges, and the blend.
+        let ranges = storage(ctx, "tile ranges", tiles as u64 * 8);
+        let out_pixels = storage(ctx, "pixels", pixels * 16);
+        let out_state = storage(ctx, "pixel state", pixels * 16);
+        let candidate_of_sorted = storage(ctx, "candidate of sorted", intersections as u64 * 4);
+        let sorted_of_index = storage(ctx, "sorted of intersection", intersections as u64 * 4);
+        let mut commands = Commands::new(ctx);
+        if intersections > 0 {
+            let isect_tiles = storage(ctx, "intersection tiles", intersections as u64 * 4);
+            let isect_index = storage(ctx, "intersection index", intersections as u64 * 4);
+            let isect_candidate = storage(ctx, "intersection candidate", intersections as u64 * 4);
+            commands.dispatch(
+                &k.tile_keys,
+                &[&uniform, &splats, &candidate_of_rank, &offsets, &isect_tiles, &isect_index, &isect_candidate],
+                groups_for(n),
+            );
+            let (sorted_tiles, sorted_index) =
+                radix_sort(&mut commands, k, isect_tiles, isect_index, intersections, bits_for(tiles));
+            commands.dispatch(
+                &k.tile_ranges,
+                &[
+                    &sorted_tiles,
+                    &sorted_index,
+                    &isect_candidate,
+                    &total,
+                    &ranges,
+                    &candidate_of_sorted,
+                    &sorted_of_index,
+                ],
+                groups_for(intersections),
+            );
+        }
+        commands.dispatch(
+            &k.rasterize,
+            &[&uniform, &splats, &candidate_of_sorted, &ranges, &candidates, &out_pixels, &out_state],
+            [uniforms.dims[2], uniforms.dims[3], 1],
+        );
+        commands.read(&out_pixels, 0, pixels * 16);
+        commands.read(&out_state, 0, pixels * 16);
+        let read = commands.submit()?;
+        let color_depth = f32s(&read[0]);
+        let state = u32s(&read[1]);
+        let images = RenderOutput {
+            width,
+            height,
+            color: color_depth.chunks_exact(4).map(|p| [p[0], p[1], p[2]]).collect(),
+            depth: color_depth.chunks_exact(4).map(|p| p[3]).collect(),
+            alpha: state.chunks_exact(4).map(|s| 1.0 - f32::from_bits(s[0])).collect(),
+            dominant: state.chunks_exact(4).map(|s| s[2]).collect(),
+        };
+        let saved = GpuForward {
+            camera: *camera,
+            options: *options,
+            scene_uid: scene.uid(),
+            scene_generation: scene.generation(),
+            rows: scene.len(),
+            candidates_count: n,
+            visible: visible_count,
+            intersections,
+            uniforms,
+            candidates,
+            splats,
+            rank_of_candidate,
+            offsets,
+            sorted_of_index,
+            candidate_of_sorted,
+            ranges,
+            pixel_state: out_state,
+        };
+        Ok((images, saved))
+    }
+
+    /// The backward pass of [`Self::forward`]; `with_params: false` computes the pose gradient alone.
+    pub fn backward_with(
+        &self,
+        scene: &SplatScene,
+        saved: &GpuForward,
+        v_images: &ImageGrads,
+        with_params: bool,
+    ) -> Result<SplatGrads, SplatError> {
+        check_params(scene.params())?;
+        if scene.len() != saved.rows {
+            return Err(SplatError::Length {
+                what: "Gaussians (vs the forward pass)",
+                got: scene.len(),
+                expected: saved.rows,
+            });
+        }
+        if scene.uid() != saved.scene_uid || scene.generation() != saved.scene_generation {
+            return Err(SplatError::StaleSavedState);
+        }
+        let pixels = saved.camera.intrinsics.width as usize * saved.camera.intrinsics.height as usize;
+        for (what, got) in [
+            ("v_color", v_images.v_color.len()),
+            ("v_depth", v_images.v_depth.len()),
+            ("v_alpha", v_images.v_alpha.len()),
+        ] {
+            if got != pixels {
+                return Err(SplatError::Length { what, got, expected: pixels });
+            }
+        }
+        let n = saved.candidates_count;
+        let rows = scene.len();
+        let mut grads = SplatGrads {
+            gaussians: if with_params { GaussianGrads::zeros(rows) } else { GaussianGrads::default() },
+            v_pose: [0.0; 6],
+        };
+        if n == 0 || saved.intersections == 0 {
+            return Ok(grads);
+        }
+        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let ctx = &*self.ctx;
+        let k = &self.kernels;
+        let rows_buffer = self.scene_buffer(scene)?;
+        let alpha_terms = saved.options.background != [0.0; 3] || v_images.v_alpha.iter().any(|&v| v != 0.0);
+        let mut uniforms = saved.uniforms;
+        uniforms.counts[3] =
+            if with_params { FLAG_PARAM_GRADS } else { 0 } | if alpha_terms { FLAG_ALPHA_TERMS } else { 0 };
+        let uniform = uniform_with(ctx, "uniforms (backward)", bytemuck::bytes_of(&uniforms));
+        let v_pixels: Vec<[f32; 4]> =
+            v_images.v_color.iter().zip(&v_images.v_depth).map(|(c, d)| [c[0], c[1], c[2], *d]).collect();
+        let v_pixels = storage_with(ctx, "v_pixels", bytemuck::cast_slice(&v_pixels));
+        let v_alpha = storage_with(ctx, "v_alpha", bytemuck::cast_slice(&v_images.v_alpha));
+        let isect_grads =
+            storage(ctx, "intersection gradients", saved.intersections as u64 * ISECT_GRAD_WIDTH as u64 * 4);
+        let v_rows = storage(ctx, "row gradients", if with_params { (rows * ROW_FLOATS * 4) as u64 } else { 16 });
+        let camera_partials = storage(ctx, "camera partials", n as u64 * 64);
+        let blocks = n.div_ceil(crate::kernels::BLOCK);
+        let sums = storage(ctx, "camera sums", blocks as u64 * 64);
+        let reduce_pass = uniform_with(ctx, "reduce pass", bytemuck::cast_slice(&[n, 0, 0, 0]));
+        let mut commands = Commands::new(ctx);
+        commands.dispatch(
+            &k.rasterize_backward,
+            &[
+                &uniform,
+                &saved.splats,
+                &saved.candidate_of_sorted,
+                &saved.ranges,
+                &saved.pixel_state,
+                &v_pixels,
+                &v_alpha,
+                &isect_grads,
+            ],
+            [uniforms.dims[2], uniforms.dims[3], 1],
+        );
+        commands.dispatch(
+            &k.project_backward,
+            &[
+                &uniform,
+                &rows_buffer,
+                &saved.candidates,
+                &saved.rank_of_candidate,
+                &saved.offsets,
+                &saved.sorted_of_index,
+                &isect_grads,
+                &v_rows,
+                &camera_partials,
+            ],
+            groups_for(n),
+        );
+        commands.dispatch(&k.pose_reduce, &[&reduce_pass, &camera_partials, &sums], groups_for(n));
+        commands.read(&sums, 0, blocks as u64 * 64);
+        if with_params {
+            commands.read(&v_rows, 0, (rows * ROW_FLOATS * 4) as u64);
+        }
+        let read = commands.submit()?;
+        let sums = f32s(&read[0]);
+        let mut camera_grad = CameraFromWorldGrad { v_rotation: DMat3::ZERO, v_translation: DVec3::ZERO };
+        for block in sums.chunks_exact(16) {
+            let col = |c: usize| DVec3::new(block[4 * c] as f64, block[4 * c + 1] as f64, block[4 * c + 2] as f64);
+            camera_grad.v_rotation += DMat3::from_cols(col(0), col(1), col(2));
+            camera_grad.v_translation += col(3);
+        }
+        let model = CameraModel::new(&saved.camera, &saved.options.settings);
+        grads.v_pose = pose_gradient(&camera_grad, &model);
+        if with_params {
+            let v = f32s(&read[1]);
+            let g = &mut grads.gaussians;
+            for (i, r) in v.chunks_exact(ROW_FLOATS).enumerate() {
+                g.v_means[i] = [r[0], r[1], r[2]];
+                g.v_opacity_logits[i] = r[3];
+                g.v_log_scales[i] = [r[4], r[5], r[6]];
+                g.v_rotations[i] = [r[8], r[9], r[10], r[11]];
+                g.v_sh0[i] = [r[12], r[13], r[14]];
+            }
+        }
+        Ok(grads)
+    }
+}
+
+/// Writes rows `range` of the scene into the device buffer.
+fn upload_rows(ctx: &GpuContext, buffer: &wgpu::Buffer, scene: &SplatScene, range: std::ops::Range<usize>) {
+    if range.is_empty() {
+        return;
+    }
+    let p = scene.params();
+    let mut packed = Vec::with_capacity(range.len() * ROW_FLOATS);
+    for r in range.clone() {
+        let [mx, my, mz] = p.means[r];
+        let [sx, sy, sz] = p.log_scales[r];
+        let [c0, c1, c2] = p.sh0[r];
+        packed.extend_from_slice(&[mx, my, mz, p.opacity_logits[r], sx, sy, sz, 0.0]);
+        packed.extend_from_slice(&p.rotations[r]);
+        packed.extend_from_slice(&[c0, c1, c2, 0.0]);
+    }
+    ctx.queue.write_buffer(buffer, (range.start * ROW_FLOATS * 4) as u64, bytemuck::cast_slice(&packed));
+}
+
+/// What the GPU forward pass keeps for its backward pass: device buffers, and what they were made from.
+pub struct GpuForward {
+    pub camera: SplatCamera,
+    pub options: RenderOptions,
+    scene_uid: u64,
+    scene_generation: u64,
+    rows: usize,
+    pub candidates_count: u32,
+    pub visible: u32,
+    pub intersections: u32,
+    uniforms: Uniforms,
+    candidates: wgpu::Buffer,
+    splats: wgpu::Buffer,
+    rank_of_candidate: wgpu::Buffer,
+    offsets: wgpu::Buffer,
+    sorted_of_index: wgpu::Buffer,
+    candidate_of_sorted: wgpu::Buffer,
+    ranges: wgpu::Buffer,
+    pixel_state: wgpu::Buffer,
+}
+
+impl GpuForward {
+    /// Reads back the stage outputs, for the stage-by-stage parity tests.
+    pub fn read_stages(&self, gpu: &GpuSplat) -> Result<StageOutputs, SplatError> {
+        let n = self.candidates_count as u64;
+        let m = self.intersections as u64;
+        let _gate = gpu.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let mut commands = Commands::new(&gpu.ctx);
+        commands.read(&self.splats, 0, n * SPLAT_BYTES);
+        commands.read(&self.rank_of_candidate, 0, n * 4);
+        commands.read(&self.offsets, 0, (n + 1) * 4);
+        commands.read(&self.candidate_of_sorted, 0, m * 4);
+        commands.read(
+            &self.ranges,
+            0,
+            self.ranges.size().min(self.uniforms.dims[2] as u64 * self.uniforms.dims[3] as u64 * 8),
+        );
+        commands.read(&self.pixel_state, 0, self.pixel_state.size());
+        let read = commands.submit()?;
+        let splats = f32s(&read[0]);
+        let raw = u32s(&read[0]);
+        let ranges = u32s(&read[4]);
+        let state = u32s(&read[5]);
+        Ok(StageOutputs {
+            splats: (0..n as usize)
+                .map(|i| {
+                    let f = &splats[16 * i..16 * i + 16];
+                    let r = &raw[16 * i + 12..16 * i + 16];
+                    StageSplat {
+                        xy: [f[0], f[1]],
+                        depth: f[2],
+                        opacity: f[3],
+                        conic: [f[4], f[5], f[6]],
+                        color: [f[8], f[9], f[10]],
+                        rect: [r[0], r[1], r[2], r[3]],
+                    }
+                })
+                .collect(),
+            rank_of_candidate: u32s(&read[1]),
+            offsets: u32s(&read[2]),
+            candidate_of_sorted: u32s(&read[3]),
+            ranges: ranges.chunks_exact(2).map(|r| [r[0], r[1]]).collect(),
+            contrib_end: state.chunks_exact(4).map(|s| s[1]).collect(),
+        })
+    }
+}
+
+/// One projected candidate as the GPU wrote it (an empty `rect` for a culled one).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageSplat {
+    pub xy: [f32; 2],
+    pub depth: f32,
+    pub opacity: f32,
+    pub conic: [f32; 3],
+    pub color: [f32; 3],
+    pub rect: [u32; 4],
+}
+
+/// The GPU forward pass's stage outputs, by candidate (the sorted, unique subset rows, or every row).
+#[derive(Clone, Debug)]
+pub struct StageOutputs {
+    pub splats: Vec<StageSplat>,
+    pub rank_of_candidate: Vec<u32>,
+    /// The intersections of depth rank r are `offsets[r]..offsets[r + 1]`.
+    pub offsets: Vec<u32>,
+    /// Per tile-sorted intersection, its candidate.
+    pub candidate_of_sorted: Vec<u32>,
+    pub ranges: Vec<[u32; 2]>,
+    pub contrib_end: Vec<u32>,
+}
+
+fn downcast<'a>(rendered: &'a Rendered, name: &str) -> Result<&'a GpuForward, SplatError> {
+    rendered.saved.0.downcast_ref::<GpuForward>().ok_or_else(|| SplatError::ForeignSavedState(name.to_string()))
+}
+
+impl SplatBackend for GpuSplat {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn prepare(&self, scene: &SplatScene) -> Result<(), SplatError> {
+        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        self.scene_buffer(scene).map(|_| ())
+    }
+
+    fn render(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Rendered, SplatError> {
+        let (images, saved) = self.forward(scene, subset, camera, options)?;
+        Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+    }
+
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
+        self.backward_with(scene, downcast(rendered, self.name())?, v_images, true)
+    }
+
+    fn backward_pose(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<[f32; 6], SplatError> {
+        Ok(self.backward_with(scene, downcast(rendered, self.name())?, v_images, false)?.v_pose)
+    }
+}
+
+/// `NO_GAUSSIAN` is what the rasterize kernel writes where no Gaussian contributed.
+const _: () = assert!(NO_GAUSSIAN == u32::MAX);
