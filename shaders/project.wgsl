@@ -11,7 +11,7 @@
 @group(0) @binding(5) var<storage, read_write> depth_values: array<u32>;
 @group(0) @binding(6) var<storage, read_write> visible_count: atomic<u32>;
 
-fn row_of_candidate(i: u32) -> u32 {
+fn row_from_candidate(i: u32) -> u32 {
     if (u.counts.y != 0u) {
         return candidates[i];
     }
@@ -75,7 +75,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (i >= u.counts.x) {
         return;
     }
-    let s = project_row(gaussians[row_of_candidate(i)]);
+    let s = project_row(gaussians[row_from_candidate(i)]);
     splats[i] = s;
     depth_values[i] = i;
     if (s.rect.x < s.rect.z) {

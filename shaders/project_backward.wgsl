@@ -7,9 +7,9 @@
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> gaussians: array<GaussianRow>;
 @group(0) @binding(2) var<storage, read> candidates: array<u32>;
-@group(0) @binding(3) var<storage, read> rank_of_candidate: array<u32>;
+@group(0) @binding(3) var<storage, read> rank_from_candidate: array<u32>;
 @group(0) @binding(4) var<storage, read> offsets: array<u32>;
-@group(0) @binding(5) var<storage, read> sorted_of_index: array<u32>;
+@group(0) @binding(5) var<storage, read> sorted_from_index: array<u32>;
 @group(0) @binding(6) var<storage, read> isect_grads: array<f32>;
 // Per scene row, laid out like GaussianRow: ∂L/∂(mean, opacity logit), ∂L/∂log-scale, ∂L/∂rotation, ∂L/∂sh0.
 @group(0) @binding(7) var<storage, read_write> v_rows: array<GaussianRow>;
@@ -64,11 +64,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     write_camera(i, mat3x3<f32>(), vec3<f32>(0.0f));
-    let rank = rank_of_candidate[i];
+    let rank = rank_from_candidate[i];
     var v2d = array<f32, ISECT_GRAD_WIDTH>();
     var any_gradient = false;
     for (var at = offsets[rank]; at < offsets[rank + 1u]; at++) {
-        let base = sorted_of_index[at] * ISECT_GRAD_WIDTH;
+        let base = sorted_from_index[at] * ISECT_GRAD_WIDTH;
         for (var q = 0u; q < ISECT_GRAD_WIDTH; q++) {
             v2d[q] += isect_grads[base + q];
         }

@@ -11,7 +11,7 @@
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> splats: array<Splat>;
-@group(0) @binding(2) var<storage, read> candidate_of_sorted: array<u32>;
+@group(0) @binding(2) var<storage, read> candidate_from_sorted: array<u32>;
 @group(0) @binding(3) var<storage, read> ranges: array<u32>;
 @group(0) @binding(4) var<storage, read> candidates: array<u32>;
 // Per pixel: colour (background composited) and depth.
@@ -75,7 +75,7 @@ fn main(@builtin(local_invocation_index) lindex: u32, @builtin(workgroup_id) wid
         }
         let at = batch_start + lindex;
         if (lindex < RASTER_BATCH && at < end) {
-            let c = candidate_of_sorted[at];
+            let c = candidate_from_sorted[at];
             batch[lindex] = splats[c];
             batch_candidate[lindex] = c;
         }

@@ -13,7 +13,7 @@
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> splats: array<Splat>;
-@group(0) @binding(2) var<storage, read> candidate_of_sorted: array<u32>;
+@group(0) @binding(2) var<storage, read> candidate_from_sorted: array<u32>;
 @group(0) @binding(3) var<storage, read> ranges: array<u32>;
 @group(0) @binding(4) var<storage, read> pixel_state: array<vec4<u32>>;
 // Per pixel: ∂L/∂(colour r, g, b, depth).
@@ -84,7 +84,7 @@ fn main(@builtin(local_invocation_index) row: u32, @builtin(workgroup_id) wid: v
         let chunk_start = select(0u, chunk_end - BACKWARD_CHUNK, chunk_end > BACKWARD_CHUNK);
         let count = chunk_end - chunk_start;
         if (row < count) {
-            chunk[row] = splats[candidate_of_sorted[start + chunk_start + row]];
+            chunk[row] = splats[candidate_from_sorted[start + chunk_start + row]];
         }
         workgroupBarrier();
         for (var j = count; j > 0u; j--) {

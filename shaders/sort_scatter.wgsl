@@ -1,5 +1,7 @@
 // Radix sort, pass 2 of 2 per digit: each key goes to its (digit, block) pair's first position plus the
-// number of keys of the same digit before it in its block, so equal digits keep their order (stable).
+// number of keys of the same digit before it in its block, so equal digits keep their order (stable). The
+// ranks within the block come from RADIX invocations, one per digit, each walking the block's digits in
+// order: BLOCK steps each, where every invocation counting its own predecessors would take BLOCK²/2 in all.
 
 struct SortPass {
     n: u32,
@@ -16,6 +18,7 @@ struct SortPass {
 @group(0) @binding(5) var<storage, read_write> values_out: array<u32>;
 
 var<workgroup> digits: array<u32, BLOCK>;
+var<workgroup> ranks: array<u32, BLOCK>;
 
 @compute @workgroup_size(256)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
@@ -32,14 +35,20 @@ fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: v
     }
     digits[lid] = digit;
     workgroupBarrier();
+    if (lid < RADIX) {
+        var seen = 0u;
+        for (var j = 0u; j < BLOCK; j++) {
+            if (digits[j] == lid) {
+                ranks[j] = seen;
+                seen++;
+            }
+        }
+    }
+    workgroupBarrier();
     if (!live) {
         return;
     }
-    var before = 0u;
-    for (var j = 0u; j < lid; j++) {
-        before += select(0u, 1u, digits[j] == digit);
-    }
-    let at = offsets[digit * pass_.blocks + block] + before;
+    let at = offsets[digit * pass_.blocks + block] + ranks[lid];
     keys_out[at] = key;
     values_out[at] = values[i];
 }

@@ -3,9 +3,9 @@
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> splats: array<Splat>;
-@group(0) @binding(2) var<storage, read> candidate_of_rank: array<u32>;
+@group(0) @binding(2) var<storage, read> candidate_from_rank: array<u32>;
 @group(0) @binding(3) var<storage, read_write> tile_counts: array<u32>;
-@group(0) @binding(4) var<storage, read_write> rank_of_candidate: array<u32>;
+@group(0) @binding(4) var<storage, read_write> rank_from_candidate: array<u32>;
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -19,8 +19,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         tile_counts[r] = 0u;
         return;
     }
-    let c = candidate_of_rank[r];
-    rank_of_candidate[c] = r;
+    let c = candidate_from_rank[r];
+    rank_from_candidate[c] = r;
     let t = tiles_of_rect(splats[c].rect);
     tile_counts[r] = (t.z - t.x) * (t.w - t.y);
 }

@@ -4,7 +4,7 @@
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
 @group(0) @binding(1) var<storage, read> splats: array<Splat>;
-@group(0) @binding(2) var<storage, read> candidate_of_rank: array<u32>;
+@group(0) @binding(2) var<storage, read> candidate_from_rank: array<u32>;
 @group(0) @binding(3) var<storage, read> offsets: array<u32>;
 @group(0) @binding(4) var<storage, read_write> isect_tiles: array<u32>;
 @group(0) @binding(5) var<storage, read_write> isect_index: array<u32>;
@@ -16,7 +16,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (r >= u.counts.x) {
         return;
     }
-    let c = candidate_of_rank[r];
+    let c = candidate_from_rank[r];
     let t = tiles_of_rect(splats[c].rect);
     var at = offsets[r];
     for (var ty = t.y; ty < t.w; ty++) {

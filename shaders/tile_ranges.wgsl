@@ -7,8 +7,8 @@
 @group(0) @binding(2) var<storage, read> isect_candidate: array<u32>;
 @group(0) @binding(3) var<storage, read> total: array<u32>;
 @group(0) @binding(4) var<storage, read_write> ranges: array<u32>;
-@group(0) @binding(5) var<storage, read_write> candidate_of_sorted: array<u32>;
-@group(0) @binding(6) var<storage, read_write> sorted_of_index: array<u32>;
+@group(0) @binding(5) var<storage, read_write> candidate_from_sorted: array<u32>;
+@group(0) @binding(6) var<storage, read_write> sorted_from_index: array<u32>;
 
 @compute @workgroup_size(256)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -18,8 +18,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     let index = sorted_index[s];
-    candidate_of_sorted[s] = isect_candidate[index];
-    sorted_of_index[index] = s;
+    candidate_from_sorted[s] = isect_candidate[index];
+    sorted_from_index[index] = s;
     let tile = sorted_tiles[s];
     if (s == 0u || sorted_tiles[s - 1u] != tile) {
         ranges[2u * tile] = s;

@@ -200,10 +200,10 @@ impl GpuSplat {
         let depth_values = storage(ctx, "depth values", n as u64 * 4);
         let visible = storage(ctx, "visible count", 4);
         let offsets = storage(ctx, "tile offsets", (n as u64 + 1) * 4);
-        let rank_of_candidate = storage(ctx, "rank of candidate", n as u64 * 4);
+        let rank_from_candidate = storage(ctx, "rank of candidate", n as u64 * 4);
         let total = storage(ctx, "intersections", 4);
         let mut commands = Commands::new(ctx);
-        let candidate_of_rank = if n > 0 {
+        let candidate_from_rank = if n > 0 {
             commands.dispatch(
                 &k.project,
                 &[&uniform, &rows_buffer, &candidates, &splats, &depth_keys, &depth_values, &visible],
@@ -212,7 +212,7 @@ impl GpuSplat {
             let (_, by_depth) = radix_sort(&mut commands, k, depth_keys, depth_values, n, 32);
             commands.dispatch(
                 &k.tile_counts,
-                &[&uniform, &splats, &by_depth, &offsets, &rank_of_candidate],
+                &[&uniform, &splats, &by_depth, &offsets, &rank_from_candidate],
                 groups_for(n + 1),
             );
             exclusive_scan(&mut commands, k, &offsets, n + 1);
@@ -231,8 +231,8 @@ impl GpuSplat {
         let ranges = storage(ctx, "tile ranges", tiles as u64 * 8);
         let out_pixels = storage(ctx, "pixels", pixels * 16);
         let out_state = storage(ctx, "pixel state", pixels * 16);
-        let candidate_of_sorted = storage(ctx, "candidate of sorted", intersections as u64 * 4);
-        let sorted_of_index = storage(ctx, "sorted of intersection", intersections as u64 * 4);
+        let candidate_from_sorted = storage(ctx, "candidate of sorted", intersections as u64 * 4);
+        let sorted_from_index = storage(ctx, "sorted of intersection", intersections as u64 * 4);
         let mut commands = Commands::new(ctx);
         if intersections > 0 {
             let isect_tiles = storage(ctx, "intersection tiles", intersections as u64 * 4);
@@ -240,7 +240,7 @@ impl GpuSplat {
             let isect_candidate = storage(ctx, "intersection candidate", intersections as u64 * 4);
             commands.dispatch(
                 &k.tile_keys,
-                &[&uniform, &splats, &candidate_of_rank, &offsets, &isect_tiles, &isect_index, &isect_candidate],
+                &[&uniform, &splats, &candidate_from_rank, &offsets, &isect_tiles, &isect_index, &isect_candidate],
                 groups_for(n),
             );
             let (sorted_tiles, sorted_index) =
@@ -253,15 +253,15 @@ impl GpuSplat {
                     &isect_candidate,
                     &total,
                     &ranges,
-                    &candidate_of_sorted,
-                    &sorted_of_index,
+                    &candidate_from_sorted,
+                    &sorted_from_index,
                 ],
                 groups_for(intersections),
             );
         }
         commands.dispatch(
             &k.rasterize,
-            &[&uniform, &splats, &candidate_of_sorted, &ranges, &candidates, &out_pixels, &out_state],
+            &[&uniform, &splats, &candidate_from_sorted, &ranges, &candidates, &out_pixels, &out_state],
             [uniforms.dims[2], uniforms.dims[3], 1],
         );
         commands.read(&out_pixels, 0, pixels * 16);
@@ -289,10 +289,10 @@ impl GpuSplat {
             uniforms,
             candidates,
             splats,
-            rank_of_candidate,
+            rank_from_candidate,
             offsets,
-            sorted_of_index,
-            candidate_of_sorted,
+            sorted_from_index,
+            candidate_from_sorted,
             ranges,
             pixel_state: out_state,
         };
@@ -363,7 +363,7 @@ impl GpuSplat {
             &[
                 &uniform,
                 &saved.splats,
-                &saved.candidate_of_sorted,
+                &saved.candidate_from_sorted,
                 &saved.ranges,
                 &saved.pixel_state,
                 &v_pixels,
@@ -378,9 +378,9 @@ impl GpuSplat {
                 &uniform,
                 &rows_buffer,
                 &saved.candidates,
-                &saved.rank_of_candidate,
+                &saved.rank_from_candidate,
                 &saved.offsets,
-                &saved.sorted_of_index,
+                &saved.sorted_from_index,
                 &isect_grads,
                 &v_rows,
                 &camera_partials,
@@ -448,10 +448,10 @@ pub struct GpuForward {
     uniforms: Uniforms,
     candidates: wgpu::Buffer,
     splats: wgpu::Buffer,
-    rank_of_candidate: wgpu::Buffer,
+    rank_from_candidate: wgpu::Buffer,
     offsets: wgpu::Buffer,
-    sorted_of_index: wgpu::Buffer,
-    candidate_of_sorted: wgpu::Buffer,
+    sorted_from_index: wgpu::Buffer,
+    candidate_from_sorted: wgpu::Buffer,
     ranges: wgpu::Buffer,
     pixel_state: wgpu::Buffer,
 }
@@ -464,9 +464,9 @@ impl GpuForward {
         let _gate = gpu.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
         let mut commands = Commands::new(&gpu.ctx);
         commands.read(&self.splats, 0, n * SPLAT_BYTES);
-        commands.read(&self.rank_of_candidate, 0, n * 4);
+        commands.read(&self.rank_from_candidate, 0, n * 4);
         commands.read(&self.offsets, 0, (n + 1) * 4);
-        commands.read(&self.candidate_of_sorted, 0, m * 4);
+        commands.read(&self.candidate_from_sorted, 0, m * 4);
         commands.read(
             &self.ranges,
             0,
@@ -493,9 +493,9 @@ impl GpuForward {
                     }
                 })
                 .collect(),
-            rank_of_candidate: u32s(&read[1]),
+            rank_from_candidate: u32s(&read[1]),
             offsets: u32s(&read[2]),
-            candidate_of_sorted: u32s(&read[3]),
+            candidate_from_sorted: u32s(&read[3]),
             ranges: ranges.chunks_exact(2).map(|r| [r[0], r[1]]).collect(),
             contrib_end: state.chunks_exact(4).map(|s| s[1]).collect(),
         })
@@ -517,11 +517,11 @@ pub struct StageSplat {
 #[derive(Clone, Debug)]
 pub struct StageOutputs {
     pub splats: Vec<StageSplat>,
-    pub rank_of_candidate: Vec<u32>,
+    pub rank_from_candidate: Vec<u32>,
     /// The intersections of depth rank r are `offsets[r]..offsets[r + 1]`.
     pub offsets: Vec<u32>,
     /// Per tile-sorted intersection, its candidate.
-    pub candidate_of_sorted: Vec<u32>,
+    pub candidate_from_sorted: Vec<u32>,
     pub ranges: Vec<[u32; 2]>,
     pub contrib_end: Vec<u32>,
 }

@@ -173,7 +173,7 @@ fn each_forward_stage_matches_the_cpu_stage() {
     let reference = cpu_stages(&cpu);
     let mut row_of_rank = vec![u32::MAX; visible.len()];
     for &row in &visible {
-        row_of_rank[stages.rank_of_candidate[row as usize] as usize] = row;
+        row_of_rank[stages.rank_from_candidate[row as usize] as usize] = row;
     }
     assert_eq!(row_of_rank, reference.row_of_rank, "depth order");
     // Tile lists and ranges: each tile's list, in depth order.
@@ -181,7 +181,7 @@ fn each_forward_stage_matches_the_cpu_stage() {
     for (tile, list) in reference.tile_lists.iter().enumerate() {
         let [start, end] = stages.ranges[tile];
         let got: Vec<u32> =
-            if end > start { stages.candidate_of_sorted[start as usize..end as usize].to_vec() } else { vec![] };
+            if end > start { stages.candidate_from_sorted[start as usize..end as usize].to_vec() } else { vec![] };
         assert_eq!(&got, list, "tile {tile}'s list");
     }
     assert_eq!(*stages.offsets.last().unwrap() as usize, cpu.sorted.compact_of_isect.len(), "intersections");
