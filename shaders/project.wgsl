@@ -69,7 +69,7 @@ fn project_row(g: GaussianRow) -> Splat {
     return s;
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = flat_index(gid, groups);
     if (i >= u.counts.x) {

@@ -57,7 +57,7 @@ fn write_camera(i: u32, v_w: mat3x3<f32>, v_t: vec3<f32>) {
     camera_partials[4u * i + 3u] = vec4<f32>(v_t, 0.0f);
 }
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = flat_index(gid, groups);
     if (i >= u.counts.x) {

@@ -27,7 +27,7 @@ var<workgroup> batch_candidate: array<u32, RASTER_BATCH>;
 var<workgroup> done_count: atomic<u32>;
 var<workgroup> done_seen: u32;
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(TILE_SIZE * STRIPS_PER_ROW)
 fn main(@builtin(local_invocation_index) lindex: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let tile = wid.y * u.dims.z + wid.x;
     let py = wid.y * TILE_SIZE + lindex / STRIPS_PER_ROW;

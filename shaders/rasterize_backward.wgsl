@@ -28,7 +28,7 @@ var<workgroup> chunk: array<Splat, BACKWARD_CHUNK>;
 var<workgroup> row_sums: array<array<array<f32, ISECT_GRAD_WIDTH>, TILE_SIZE>, BACKWARD_CHUNK>;
 var<workgroup> tile_end: atomic<u32>;
 
-@compute @workgroup_size(16)
+@compute @workgroup_size(TILE_SIZE)
 fn main(@builtin(local_invocation_index) row: u32, @builtin(workgroup_id) wid: vec3<u32>) {
     let tile = wid.y * u.dims.z + wid.x;
     let ox = wid.x * TILE_SIZE;

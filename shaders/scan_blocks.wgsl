@@ -2,20 +2,13 @@
 // (Hillis–Steele), and the block's total goes to `block_sums`, which the host scans the same way (recursively)
 // before scan_add adds each block's offset. Integer sums, so the result does not depend on the order.
 
-struct ScanPass {
-    n: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
-}
-
-@group(0) @binding(0) var<uniform> pass_: ScanPass;
+@group(0) @binding(0) var<uniform> pass_: Pass;
 @group(0) @binding(1) var<storage, read_write> values: array<u32>;
 @group(0) @binding(2) var<storage, read_write> block_sums: array<u32>;
 
 var<workgroup> partial: array<u32, BLOCK>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
         @builtin(num_workgroups) groups: vec3<u32>) {
     let block = wid.x + wid.y * groups.x;

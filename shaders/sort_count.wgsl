@@ -2,21 +2,13 @@
 // counts are laid out digit-major (count[digit · blocks + block]), so one exclusive scan over them gives every
 // (digit, block) pair the first output position of its keys: a stable least-significant-digit sort.
 
-struct SortPass {
-    // Keys, the digit's shift, blocks.
-    n: u32,
-    shift: u32,
-    blocks: u32,
-    pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> pass_: SortPass;
+@group(0) @binding(0) var<uniform> pass_: Pass;
 @group(0) @binding(1) var<storage, read> keys: array<u32>;
 @group(0) @binding(2) var<storage, read_write> counts: array<u32>;
 
 var<workgroup> histogram: array<atomic<u32>, RADIX>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
         @builtin(num_workgroups) groups: vec3<u32>) {
     let block = wid.x + wid.y * groups.x;

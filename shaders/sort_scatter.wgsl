@@ -3,14 +3,7 @@
 // ranks within the block come from RADIX invocations, one per digit, each walking the block's digits in
 // order: BLOCK steps each, where every invocation counting its own predecessors would take BLOCK²/2 in all.
 
-struct SortPass {
-    n: u32,
-    shift: u32,
-    blocks: u32,
-    pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> pass_: SortPass;
+@group(0) @binding(0) var<uniform> pass_: Pass;
 @group(0) @binding(1) var<storage, read> keys: array<u32>;
 @group(0) @binding(2) var<storage, read> values: array<u32>;
 @group(0) @binding(3) var<storage, read> offsets: array<u32>;
@@ -20,7 +13,7 @@ struct SortPass {
 var<workgroup> digits: array<u32, BLOCK>;
 var<workgroup> ranks: array<u32, BLOCK>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(local_invocation_index) lid: u32, @builtin(workgroup_id) wid: vec3<u32>,
         @builtin(num_workgroups) groups: vec3<u32>) {
     let block = wid.x + wid.y * groups.x;

@@ -7,7 +7,7 @@
 @group(0) @binding(3) var<storage, read_write> tile_counts: array<u32>;
 @group(0) @binding(4) var<storage, read_write> rank_from_candidate: array<u32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let r = flat_index(gid, groups);
     let n = u.counts.x;

@@ -10,7 +10,7 @@
 @group(0) @binding(5) var<storage, read_write> candidate_from_sorted: array<u32>;
 @group(0) @binding(6) var<storage, read_write> sorted_from_index: array<u32>;
 
-@compute @workgroup_size(256)
+@compute @workgroup_size(BLOCK)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let s = flat_index(gid, groups);
     let n = total[0];

@@ -7,31 +7,29 @@ use dgsg_wgpu::{AdapterChoice, ContextError, GpuSplat};
 
 use crate::engine::Engine;
 
-/// Installs the configured backend in `engine` (the CPU reference is already there) and returns its name.
-/// `gpu` without an adapter is an error; `auto` falls back to the CPU, saying why.
-pub fn install_renderer(engine: &mut Engine) -> anyhow::Result<String> {
-    let kind = engine.world.resource::<Config>().render.backend;
-    match kind {
-        RenderBackendKind::Cpu => {}
-        RenderBackendKind::Gpu => {
-            let gpu = GpuSplat::new(AdapterChoice::Any).map_err(|e| {
-                anyhow::anyhow!("render.backend = \"gpu\" (or --backend gpu): {e}; use --backend cpu or auto")
-            })?;
-            tracing::info!("rendering on {}", dgsg_wgpu::context::describe(&gpu.context().info));
-            engine.set_renderer(gpu);
-        }
+/// Installs the configured backend in `engine` (the CPU reference is already there). `gpu` without an
+/// adapter is an error; `auto` falls back to the CPU, saying why.
+pub fn install_renderer(engine: &mut Engine) -> anyhow::Result<()> {
+    let gpu = match engine.world.resource::<Config>().render.backend {
+        RenderBackendKind::Cpu => return Ok(()),
+        RenderBackendKind::Gpu => GpuSplat::new(AdapterChoice::Any).map_err(|e| {
+            anyhow::anyhow!("render.backend = \"gpu\" (or --backend gpu): {e}; use --backend cpu or auto")
+        })?,
         RenderBackendKind::Auto => match GpuSplat::new(AdapterChoice::Hardware) {
-            Ok(gpu) => {
-                tracing::info!("rendering on {}", dgsg_wgpu::context::describe(&gpu.context().info));
-                engine.set_renderer(gpu);
-            }
+            Ok(gpu) => gpu,
             Err(ContextError::NoAdapter { .. }) => {
                 tracing::debug!("render.backend = \"auto\": no hardware GPU, rendering on the CPU");
+                return Ok(());
             }
-            Err(e) => tracing::warn!("render.backend = \"auto\": {e}; rendering on the CPU"),
+            Err(e) => {
+                tracing::warn!("render.backend = \"auto\": {e}; rendering on the CPU");
+                return Ok(());
+            }
         },
-    }
-    Ok(renderer_name(engine))
+    };
+    tracing::info!("rendering on {}", dgsg_wgpu::context::describe(&gpu.context().info));
+    engine.set_renderer(gpu);
+    Ok(())
 }
 
 /// The name of the backend `engine` renders with (for run.json).

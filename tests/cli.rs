@@ -13,23 +13,7 @@ fn dgsg() -> Command {
 #[test]
 fn run_prints_stage_timings_and_writes_run_json() {
     let dir = tempfile::tempdir().unwrap();
-    let replica = dir.path().join("replica");
-    common::write_replica(&replica, 5);
-    let config = dir.path().join("small.toml");
-    std::fs::write(&config, common::fixture_config().to_toml()).unwrap();
-    let out = dir.path().join("out");
-    let output = dgsg()
-        .args([
-            "run",
-            replica.to_str().unwrap(),
-            "--config",
-            config.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ])
-        .output()
-        .unwrap();
+    let (output, out) = run_fixture(dir.path(), "out", &[], &[]);
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(output.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&output.stderr));
     for stage in ["ingest", "perceive", "integrate", "optimize", "log", "frames/s"] {
@@ -161,10 +145,12 @@ fn os_errors_are_reported_once() {
     assert_eq!(stderr.matches("is a directory").count(), 1, "{stderr}");
 }
 
-/// The replica fixture replayed with `--backend BACKEND`; the run's output folder and its run.json.
-fn run_with_backend(
+/// The replica fixture (written into `dir` once) replayed with the fixture config and `args`, into
+/// `dir/out_name`; the output and that folder.
+fn run_fixture(
     dir: &std::path::Path,
-    backend: &str,
+    out_name: &str,
+    args: &[&str],
     envs: &[(&str, &str)],
 ) -> (std::process::Output, std::path::PathBuf) {
     let replica = dir.join("replica");
@@ -173,7 +159,7 @@ fn run_with_backend(
     }
     let config = dir.join("small.toml");
     std::fs::write(&config, common::fixture_config().to_toml()).unwrap();
-    let out = dir.join(format!("out-{backend}"));
+    let out = dir.join(out_name);
     let mut command = dgsg();
     command.args([
         "run",
@@ -183,13 +169,18 @@ fn run_with_backend(
         "--out",
         out.to_str().unwrap(),
         "--quiet",
-        "--backend",
-        backend,
     ]);
-    for (k, v) in envs {
-        command.env(k, v);
-    }
+    command.args(args).envs(envs.iter().copied());
     (command.output().unwrap(), out)
+}
+
+/// [`run_fixture`] with `--backend BACKEND`, into `dir/out-BACKEND`.
+fn run_with_backend(
+    dir: &std::path::Path,
+    backend: &str,
+    envs: &[(&str, &str)],
+) -> (std::process::Output, std::path::PathBuf) {
+    run_fixture(dir, &format!("out-{backend}"), &["--backend", backend], envs)
 }
 
 fn read_json(path: &std::path::Path) -> serde_json::Value {

@@ -31,12 +31,22 @@ pub struct GaussianRow {
     pub opacity_logit: f32,
 }
 
+/// A number unique to each scene object in the process, so a backend holding a copy can tell two scenes apart
+/// even when they have the same generation (two scenes made [`SplatScene::from_params`], say).
+#[derive(Debug)]
+struct SceneUid(u64);
+
+impl Default for SceneUid {
+    fn default() -> Self {
+        static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
+        Self(NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed))
+    }
+}
+
 /// The mirror; see the module documentation.
-#[derive(Resource, Debug)]
+#[derive(Resource, Debug, Default)]
 pub struct SplatScene {
-    /// Unique to this scene object in the process, so a backend holding a copy can tell two scenes apart
-    /// even when they have the same generation (two scenes made [`Self::from_params`], say).
-    uid: u64,
+    uid: SceneUid,
     params: GaussianParams,
     moments: GaussianMoments,
     entity_of_row: Vec<Entity>,
@@ -52,29 +62,10 @@ pub struct SplatScene {
     emptied: Vec<Entity>,
 }
 
-impl Default for SplatScene {
-    fn default() -> Self {
-        static NEXT_UID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(1);
-        Self {
-            uid: NEXT_UID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
-            params: GaussianParams::default(),
-            moments: GaussianMoments::default(),
-            entity_of_row: Vec::new(),
-            row_of_entity: EntityHashMap::default(),
-            instance_of_row: Vec::new(),
-            slot_in_instance: Vec::new(),
-            rows_of_instance: EntityHashMap::default(),
-            changed_at: Vec::new(),
-            generation: 0,
-            emptied: Vec::new(),
-        }
-    }
-}
-
 impl SplatScene {
-    /// Unique to this scene object within the process (see the field).
+    /// Unique to this scene object within the process (see `SceneUid`).
     pub fn uid(&self) -> u64 {
-        self.uid
+        self.uid.0
     }
 
     /// A scene of bare parameters, with no entities behind its rows (for kernels, tests and benchmarks).

@@ -368,6 +368,13 @@ pub struct SplatGrads {
 /// transmittance...). Opaque to callers; each backend downcasts its own type.
 pub struct SavedForward(pub Box<dyn Any + Send + Sync>);
 
+impl SavedForward {
+    /// The saved state as the type `backend` made it, or `ForeignSavedState` when another backend made it.
+    pub fn downcast<T: Any>(&self, backend: &str) -> Result<&T, SplatError> {
+        self.0.downcast_ref::<T>().ok_or_else(|| SplatError::ForeignSavedState(backend.to_string()))
+    }
+}
+
 impl std::fmt::Debug for SavedForward {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str("SavedForward(..)")

@@ -9,18 +9,19 @@
 
 use std::sync::{Arc, Mutex};
 
-use dgsg_components::frame::Intrinsics;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
-    GaussianGrads, ImageGrads, NO_GAUSSIAN, RenderOptions, RenderOutput, Rendered, SavedForward, SplatBackend,
-    SplatCamera, SplatError, SplatGrads, Subset, TILE_SIZE,
+    GaussianGrads, ImageGrads, RenderOptions, RenderOutput, Rendered, SavedForward, SplatBackend, SplatCamera,
+    SplatError, SplatGrads, Subset,
 };
 use dgsg_systems::splat::camera::{CameraFromWorldGrad, CameraModel, pose_gradient};
-use dgsg_systems::splat::{check_params, check_settings};
+use dgsg_systems::splat::rasterize_backward::needs_alpha_terms;
+use dgsg_systems::splat::sort::tiles::TileGrid;
+use dgsg_systems::splat::{check_forward_inputs, check_image_grads, subset_candidates_into};
 use glam::{DMat3, DVec3};
 
 use crate::context::{AdapterChoice, ContextError, GpuContext};
-use crate::gpu::{Commands, f32s, groups_for, scoped, storage, storage_with, u32s, uniform_with};
+use crate::gpu::{Commands, f32s, groups_for, pass_uniform, scoped, storage, storage_with, u32s, uniform_with};
 use crate::kernels::{FLAG_ALPHA_TERMS, FLAG_PARAM_GRADS, ISECT_GRAD_WIDTH, Kernels};
 use crate::sort::{bits_for, exclusive_scan, radix_sort};
 
@@ -28,6 +29,9 @@ use crate::sort::{bits_for, exclusive_scan, radix_sort};
 const ROW_FLOATS: usize = 16;
 /// Bytes per projected splat (the kernels' `Splat`).
 const SPLAT_BYTES: u64 = 64;
+/// Bytes of one camera partial (∂L/∂W as three vec4 columns, ∂L/∂t as a vec4), per candidate and per
+/// workgroup sum.
+const CAMERA_PARTIAL_BYTES: u64 = 64;
 /// Row capacity is grown by this factor, so a map that grows a little each frame reallocates rarely.
 const GROWTH: f64 = 1.5;
 
@@ -45,6 +49,36 @@ struct Uniforms {
     settings2: [f32; 4],
     dims: [u32; 4],
     counts: [u32; 4],
+}
+
+impl Uniforms {
+    /// The uniforms of a render of `candidates` Gaussians (`listed`: rows named in the candidates buffer).
+    fn new(model: &CameraModel, options: &RenderOptions, candidates: u32, listed: bool) -> Self {
+        let grid = TileGrid::new(model.width, model.height);
+        let w = model.rotation;
+        let s = &options.settings;
+        let bg = options.background;
+        Self {
+            w0: [w.x_axis.x, w.x_axis.y, w.x_axis.z, 0.0],
+            w1: [w.y_axis.x, w.y_axis.y, w.y_axis.z, 0.0],
+            w2: [w.z_axis.x, w.z_axis.y, w.z_axis.z, 0.0],
+            t: [model.translation.x, model.translation.y, model.translation.z, 0.0],
+            intrinsics: [model.fx, model.fy, model.cx, model.cy],
+            tan_clamp: [model.tan_x[0], model.tan_x[1], model.tan_y[0], model.tan_y[1]],
+            settings: [s.near, s.blur, s.alpha_min, s.alpha_max],
+            settings2: [s.transmittance_min, bg[0], bg[1], bg[2]],
+            dims: [grid.width, grid.height, grid.tiles_x, grid.tiles_y],
+            counts: [candidates, listed as u32, 0, 0],
+        }
+    }
+
+    fn pixels(&self) -> u64 {
+        self.dims[0] as u64 * self.dims[1] as u64
+    }
+
+    fn tiles(&self) -> u32 {
+        self.dims[2] * self.dims[3]
+    }
 }
 
 /// The device copy of a scene.
@@ -122,33 +156,6 @@ impl GpuSplat {
         Ok(held.as_ref().map(|h| h.buffer.clone()).expect("set above"))
     }
 
-    fn uniforms(
-        &self,
-        camera: &SplatCamera,
-        options: &RenderOptions,
-        candidates: u32,
-        listed: bool,
-        rows: usize,
-    ) -> Uniforms {
-        let model = CameraModel::new(camera, &options.settings);
-        let Intrinsics { width, height, fx, fy, cx, cy } = camera.intrinsics;
-        let w = model.rotation;
-        let s = &options.settings;
-        let bg = options.background;
-        Uniforms {
-            w0: [w.x_axis.x, w.x_axis.y, w.x_axis.z, 0.0],
-            w1: [w.y_axis.x, w.y_axis.y, w.y_axis.z, 0.0],
-            w2: [w.z_axis.x, w.z_axis.y, w.z_axis.z, 0.0],
-            t: [model.translation.x, model.translation.y, model.translation.z, 0.0],
-            intrinsics: [fx, fy, cx, cy],
-            tan_clamp: [model.tan_x[0], model.tan_x[1], model.tan_y[0], model.tan_y[1]],
-            settings: [s.near, s.blur, s.alpha_min, s.alpha_max],
-            settings2: [s.transmittance_min, bg[0], bg[1], bg[2]],
-            dims: [width, height, width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE)],
-            counts: [candidates, listed as u32, rows as u32, 0],
-        }
-    }
-
     /// The forward pass.
     pub fn forward(
         &self,
@@ -157,28 +164,18 @@ impl GpuSplat {
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<(RenderOutput, GpuForward), SplatError> {
-        let params = scene.params();
-        check_params(params)?;
-        check_settings(&options.settings)?;
-        if !camera.intrinsics.is_valid() {
-            return Err(SplatError::Intrinsics(camera.intrinsics));
-        }
+        check_forward_inputs(scene.params(), camera, options)?;
         if scene.len() > u32::MAX as usize / 2 {
             return Err(SplatError::Device(format!("{} Gaussians: the GPU backend indexes at most 2³¹", scene.len())));
         }
-        // Sorted and unique, as on the CPU: a Gaussian listed twice renders once, and candidate order is
-        // ascending row order (depth ties break by it).
-        let listed: Option<Vec<u32>> = subset.rows(scene).map(|rows| {
-            let mut rows = rows.to_vec();
-            rows.sort_unstable();
-            rows.dedup();
-            rows
-        });
-        if let Some(&last) = listed.as_ref().and_then(|l| l.last())
-            && last as usize >= scene.len()
-        {
-            return Err(SplatError::SubsetIndex { index: last, len: scene.len() });
-        }
+        let listed = match subset.rows(scene) {
+            Some(rows) => {
+                let mut candidates = Vec::new();
+                subset_candidates_into(rows, scene.len(), &mut candidates)?;
+                Some(candidates)
+            }
+            None => None,
+        };
         let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
         let ctx = &*self.ctx;
         let k = &self.kernels;
@@ -188,11 +185,10 @@ impl GpuSplat {
             Some(rows) => storage_with(ctx, "candidates", bytemuck::cast_slice(rows)),
             None => storage(ctx, "candidates (all rows)", 16),
         };
-        let Intrinsics { width, height, .. } = camera.intrinsics;
-        let uniforms = self.uniforms(camera, options, n, listed.is_some(), scene.len());
-        let tiles = uniforms.dims[2] * uniforms.dims[3];
+        let model = CameraModel::new(camera, &options.settings);
+        let uniforms = Uniforms::new(&model, options, n, listed.is_some());
+        let (tiles, pixels) = (uniforms.tiles(), uniforms.pixels());
         let uniform = uniform_with(ctx, "uniforms", bytemuck::bytes_of(&uniforms));
-        let pixels = width as u64 * height as u64;
 
         // Part 1: project, depth sort, per-rank tile counts and their offsets.
         let splats = storage(ctx, "splats", n as u64 * SPLAT_BYTES);
@@ -270,15 +266,15 @@ impl GpuSplat {
         let color_depth = f32s(&read[0]);
         let state = u32s(&read[1]);
         let images = RenderOutput {
-            width,
-            height,
+            width: model.width,
+            height: model.height,
             color: color_depth.chunks_exact(4).map(|p| [p[0], p[1], p[2]]).collect(),
             depth: color_depth.chunks_exact(4).map(|p| p[3]).collect(),
             alpha: state.chunks_exact(4).map(|s| 1.0 - f32::from_bits(s[0])).collect(),
             dominant: state.chunks_exact(4).map(|s| s[2]).collect(),
         };
         let saved = GpuForward {
-            camera: *camera,
+            model,
             options: *options,
             scene_uid: scene.uid(),
             scene_generation: scene.generation(),
@@ -307,7 +303,7 @@ impl GpuSplat {
         v_images: &ImageGrads,
         with_params: bool,
     ) -> Result<SplatGrads, SplatError> {
-        check_params(scene.params())?;
+        // The forward pass checked the parameters; the same scene at the same generation has the same ones.
         if scene.len() != saved.rows {
             return Err(SplatError::Length {
                 what: "Gaussians (vs the forward pass)",
@@ -318,16 +314,7 @@ impl GpuSplat {
         if scene.uid() != saved.scene_uid || scene.generation() != saved.scene_generation {
             return Err(SplatError::StaleSavedState);
         }
-        let pixels = saved.camera.intrinsics.width as usize * saved.camera.intrinsics.height as usize;
-        for (what, got) in [
-            ("v_color", v_images.v_color.len()),
-            ("v_depth", v_images.v_depth.len()),
-            ("v_alpha", v_images.v_alpha.len()),
-        ] {
-            if got != pixels {
-                return Err(SplatError::Length { what, got, expected: pixels });
-            }
-        }
+        check_image_grads(v_images, saved.uniforms.pixels() as usize)?;
         let n = saved.candidates_count;
         let rows = scene.len();
         let mut grads = SplatGrads {
@@ -341,7 +328,7 @@ impl GpuSplat {
         let ctx = &*self.ctx;
         let k = &self.kernels;
         let rows_buffer = self.scene_buffer(scene)?;
-        let alpha_terms = saved.options.background != [0.0; 3] || v_images.v_alpha.iter().any(|&v| v != 0.0);
+        let alpha_terms = needs_alpha_terms(saved.options.background, v_images);
         let mut uniforms = saved.uniforms;
         uniforms.counts[3] =
             if with_params { FLAG_PARAM_GRADS } else { 0 } | if alpha_terms { FLAG_ALPHA_TERMS } else { 0 };
@@ -353,10 +340,10 @@ impl GpuSplat {
         let isect_grads =
             storage(ctx, "intersection gradients", saved.intersections as u64 * ISECT_GRAD_WIDTH as u64 * 4);
         let v_rows = storage(ctx, "row gradients", if with_params { (rows * ROW_FLOATS * 4) as u64 } else { 16 });
-        let camera_partials = storage(ctx, "camera partials", n as u64 * 64);
+        let camera_partials = storage(ctx, "camera partials", n as u64 * CAMERA_PARTIAL_BYTES);
         let blocks = n.div_ceil(crate::kernels::BLOCK);
-        let sums = storage(ctx, "camera sums", blocks as u64 * 64);
-        let reduce_pass = uniform_with(ctx, "reduce pass", bytemuck::cast_slice(&[n, 0, 0, 0]));
+        let sums = storage(ctx, "camera sums", blocks as u64 * CAMERA_PARTIAL_BYTES);
+        let reduce_pass = pass_uniform(ctx, "reduce pass", n, 0, 0);
         let mut commands = Commands::new(ctx);
         commands.dispatch(
             &k.rasterize_backward,
@@ -388,20 +375,19 @@ impl GpuSplat {
             groups_for(n),
         );
         commands.dispatch(&k.pose_reduce, &[&reduce_pass, &camera_partials, &sums], groups_for(n));
-        commands.read(&sums, 0, blocks as u64 * 64);
+        commands.read(&sums, 0, blocks as u64 * CAMERA_PARTIAL_BYTES);
         if with_params {
             commands.read(&v_rows, 0, (rows * ROW_FLOATS * 4) as u64);
         }
         let read = commands.submit()?;
         let sums = f32s(&read[0]);
-        let mut camera_grad = CameraFromWorldGrad { v_rotation: DMat3::ZERO, v_translation: DVec3::ZERO };
-        for block in sums.chunks_exact(16) {
+        let mut camera_grad = CameraFromWorldGrad::default();
+        for block in sums.chunks_exact(CAMERA_PARTIAL_BYTES as usize / 4) {
             let col = |c: usize| DVec3::new(block[4 * c] as f64, block[4 * c + 1] as f64, block[4 * c + 2] as f64);
             camera_grad.v_rotation += DMat3::from_cols(col(0), col(1), col(2));
             camera_grad.v_translation += col(3);
         }
-        let model = CameraModel::new(&saved.camera, &saved.options.settings);
-        grads.v_pose = pose_gradient(&camera_grad, &model);
+        grads.v_pose = pose_gradient(&camera_grad, &saved.model);
         if with_params {
             let v = f32s(&read[1]);
             let g = &mut grads.gaussians;
@@ -437,7 +423,8 @@ fn upload_rows(ctx: &GpuContext, buffer: &wgpu::Buffer, scene: &SplatScene, rang
 
 /// What the GPU forward pass keeps for its backward pass: device buffers, and what they were made from.
 pub struct GpuForward {
-    pub camera: SplatCamera,
+    /// The camera as the kernels saw it (the pose gradient's last step needs it).
+    pub model: CameraModel,
     pub options: RenderOptions,
     scene_uid: u64,
     scene_generation: u64,
@@ -467,12 +454,8 @@ impl GpuForward {
         commands.read(&self.rank_from_candidate, 0, n * 4);
         commands.read(&self.offsets, 0, (n + 1) * 4);
         commands.read(&self.candidate_from_sorted, 0, m * 4);
-        commands.read(
-            &self.ranges,
-            0,
-            self.ranges.size().min(self.uniforms.dims[2] as u64 * self.uniforms.dims[3] as u64 * 8),
-        );
-        commands.read(&self.pixel_state, 0, self.pixel_state.size());
+        commands.read(&self.ranges, 0, self.uniforms.tiles() as u64 * 8);
+        commands.read(&self.pixel_state, 0, self.uniforms.pixels() * 16);
         let read = commands.submit()?;
         let splats = f32s(&read[0]);
         let raw = u32s(&read[0]);
@@ -526,10 +509,6 @@ pub struct StageOutputs {
     pub contrib_end: Vec<u32>,
 }
 
-fn downcast<'a>(rendered: &'a Rendered, name: &str) -> Result<&'a GpuForward, SplatError> {
-    rendered.saved.0.downcast_ref::<GpuForward>().ok_or_else(|| SplatError::ForeignSavedState(name.to_string()))
-}
-
 impl SplatBackend for GpuSplat {
     fn name(&self) -> &str {
         &self.name
@@ -557,7 +536,7 @@ impl SplatBackend for GpuSplat {
         rendered: &Rendered,
         v_images: &ImageGrads,
     ) -> Result<SplatGrads, SplatError> {
-        self.backward_with(scene, downcast(rendered, self.name())?, v_images, true)
+        self.backward_with(scene, rendered.saved.downcast(self.name())?, v_images, true)
     }
 
     fn backward_pose(
@@ -566,9 +545,6 @@ impl SplatBackend for GpuSplat {
         rendered: &Rendered,
         v_images: &ImageGrads,
     ) -> Result<[f32; 6], SplatError> {
-        Ok(self.backward_with(scene, downcast(rendered, self.name())?, v_images, false)?.v_pose)
+        Ok(self.backward_with(scene, rendered.saved.downcast(self.name())?, v_images, false)?.v_pose)
     }
 }
-
-/// `NO_GAUSSIAN` is what the rasterize kernel writes where no Gaussian contributed.
-const _: () = assert!(NO_GAUSSIAN == u32::MAX);

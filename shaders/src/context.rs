@@ -40,11 +40,6 @@ fn is_hardware(info: &wgpu::AdapterInfo) -> bool {
     )
 }
 
-/// The adapters wgpu sees, described in one line each (for `dgsg run`'s log and error messages).
-pub fn describe_adapters() -> Vec<String> {
-    adapters().iter().map(|a| describe(&a.get_info())).collect()
-}
-
 pub fn describe(info: &wgpu::AdapterInfo) -> String {
     format!("{} ({:?}, {:?}, driver {} {})", info.name, info.device_type, info.backend, info.driver, info.driver_info)
 }

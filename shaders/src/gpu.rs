@@ -45,6 +45,11 @@ pub fn uniform_with(ctx: &GpuContext, label: &str, data: &[u8]) -> wgpu::Buffer 
     })
 }
 
+/// The multi-pass kernels' uniform (prelude.wgsl's `Pass`): element count, digit shift, block count.
+pub fn pass_uniform(ctx: &GpuContext, label: &str, n: u32, shift: u32, blocks: u32) -> wgpu::Buffer {
+    uniform_with(ctx, label, bytemuck::cast_slice(&[n, shift, blocks, 0]))
+}
+
 /// Workgroups for `n` invocations of a 256-wide 1D kernel, folded into a 2D grid past 65 535 (the kernels'
 /// `flat_index` unfolds it).
 pub fn groups_for(n: u32) -> [u32; 3] {
@@ -80,13 +85,13 @@ fn pop_scopes(validation: wgpu::ErrorScopeGuard, memory: wgpu::ErrorScopeGuard) 
     let validation = pollster::block_on(validation.pop());
     let memory = pollster::block_on(memory.pop());
     match validation.or(memory) {
-        Some(error) => Err(SplatError::Device(error_chain(&error))),
+        Some(error) => Err(SplatError::Device(one_line(&error))),
         None => Ok(()),
     }
 }
 
 /// wgpu's multi-line error report (the error and its causes, a shader's source excerpt) on one line.
-pub fn error_chain(error: &wgpu::Error) -> String {
+pub fn one_line(error: &wgpu::Error) -> String {
     error.to_string().split_whitespace().collect::<Vec<_>>().join(" ")
 }
 

@@ -23,7 +23,8 @@ pub const ISECT_GRAD_WIDTH: u32 = (size_of::<IsectGrad>() / size_of::<f32>()) as
 pub const FLAG_PARAM_GRADS: u32 = 1;
 pub const FLAG_ALPHA_TERMS: u32 = 2;
 
-/// The constants every kernel sees, generated from the Rust values so that each is stated once.
+/// What every kernel starts with: the constants, generated from the Rust values so that each is stated once,
+/// then prelude.wgsl.
 fn header() -> String {
     format!(
         "const TILE_SIZE: u32 = {TILE_SIZE}u;\n\
@@ -37,16 +38,12 @@ fn header() -> String {
          const MIN_QUAT_NORM: f32 = {MIN_QUAT_NORM:e}f;\n\
          const SH_C0: f32 = {SH_C0:?}f;\n\
          const FLAG_PARAM_GRADS: u32 = {FLAG_PARAM_GRADS}u;\n\
-         const FLAG_ALPHA_TERMS: u32 = {FLAG_ALPHA_TERMS}u;\n\
-         // The global invocation index of a 1D kernel dispatched as a 2D grid of BLOCK-wide workgroups (one\n\
-         // dimension holds at most 65 535 workgroups, fewer than a scene of millions needs).\n\
-         fn flat_index(gid: vec3<u32>, groups: vec3<u32>) -> u32 {{\n\
-         \x20   return gid.x + gid.y * groups.x * BLOCK;\n\
-         }}\n",
+         const FLAG_ALPHA_TERMS: u32 = {FLAG_ALPHA_TERMS}u;\n{PRELUDE}",
         1u32 << RADIX_BITS
     )
 }
 
+const PRELUDE: &str = include_str!("../prelude.wgsl");
 const COMMON: &str = include_str!("../common.wgsl");
 
 /// Every kernel, by file.

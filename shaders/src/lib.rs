@@ -22,4 +22,4 @@ pub mod kernels;
 pub mod sort;
 
 pub use backend::{GpuForward, GpuSplat, StageOutputs, StageSplat};
-pub use context::{AdapterChoice, ContextError, GpuContext, describe_adapters};
+pub use context::{AdapterChoice, ContextError, GpuContext};

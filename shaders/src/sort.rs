@@ -2,7 +2,7 @@
 //! and the stable least-significant-digit radix sort (sort_count → scan → sort_scatter per digit).
 
 use crate::context::GpuContext;
-use crate::gpu::{Commands, groups_for, storage, uniform_with};
+use crate::gpu::{Commands, groups_for, pass_uniform, storage};
 use crate::kernels::{BLOCK, Kernels, RADIX_BITS};
 
 /// Exclusive prefix sum of the first `n` u32 of `values`, in place.
@@ -12,7 +12,7 @@ pub fn exclusive_scan(commands: &mut Commands, kernels: &Kernels, values: &wgpu:
     }
     let ctx: &GpuContext = commands.ctx;
     let blocks = n.div_ceil(BLOCK);
-    let pass = uniform_with(ctx, "scan pass", bytemuck::cast_slice(&[n, 0, 0, 0]));
+    let pass = pass_uniform(ctx, "scan pass", n, 0, 0);
     let block_sums = storage(ctx, "scan block sums", blocks as u64 * 4);
     commands.dispatch(&kernels.scan_blocks, &[&pass, values, &block_sums], groups_for(n));
     if blocks > 1 {
@@ -42,7 +42,7 @@ pub fn radix_sort(
     let mut dst_keys = storage(ctx, "sort keys", n as u64 * 4);
     let mut dst_values = storage(ctx, "sort values", n as u64 * 4);
     for shift in (0..bits).step_by(RADIX_BITS as usize) {
-        let pass = uniform_with(ctx, "sort pass", bytemuck::cast_slice(&[n, shift, blocks, 0]));
+        let pass = pass_uniform(ctx, "sort pass", n, shift, blocks);
         commands.dispatch(&kernels.sort_count, &[&pass, &src_keys, &counts], groups_for(n));
         exclusive_scan(commands, kernels, &counts, blocks * digits);
         commands.dispatch(

@@ -6,10 +6,10 @@
 #[path = "../../systems/tests/common/mod.rs"]
 mod common;
 
-use common::{Rng, camera, random_scene, smooth_options, world_point};
-use dgsg_components::scene::{GaussianRow, SplatScene};
+use common::{Rng, camera, culled_gaussians, random_scene, smooth_options, world_point};
+use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
-    GaussianParams, ImageGrads, NO_GAUSSIAN, RenderOptions, SplatBackend, SplatCamera, SplatError, Subset,
+    GaussianParams, ImageGrads, RenderOptions, SplatBackend, SplatCamera, SplatError, Subset,
 };
 use dgsg_systems::splat::{CpuForward, CpuSplat, backward, forward};
 use dgsg_wgpu::{AdapterChoice, ContextError, GpuSplat};
@@ -251,31 +251,6 @@ fn subset_gradients_land_on_the_subset_rows() {
     assert!(got.gaussians.v_means.iter().enumerate().all(|(i, g)| i % 4 == 1 || *g == [0.0; 3]));
 }
 
-/// Gaussians every backend must cull, with what makes each so.
-fn broken_gaussians(cam: &SplatCamera) -> Vec<(&'static str, GaussianRow)> {
-    let unit = [1.0, 0.0, 0.0, 0.0];
-    let ok_scale = [0.05f32.ln(); 3];
-    let centre = world_point(cam, 24.0, 20.0, 2.0).to_array();
-    let row = |mean: [f32; 3], log_scale: [f32; 3], rotation: [f32; 4], sh0: [f32; 3], opacity_logit: f32| {
-        GaussianRow { mean, log_scale, rotation, sh0, opacity_logit }
-    };
-    vec![
-        ("NaN mean", row([f32::NAN, 0.0, 0.0], ok_scale, unit, [1.0; 3], 2.0)),
-        ("infinite mean", row([0.0, f32::INFINITY, 0.0], ok_scale, unit, [1.0; 3], 2.0)),
-        ("infinite log-scale", row(centre, [f32::INFINITY, 0.0, 0.0], unit, [1.0; 3], 2.0)),
-        ("NaN log-scale", row(centre, [0.0, f32::NAN, 0.0], unit, [1.0; 3], 2.0)),
-        ("overflowing scale", row(centre, [60.0; 3], unit, [1.0; 3], 2.0)),
-        ("zero quaternion", row(centre, ok_scale, [0.0; 4], [1.0; 3], 2.0)),
-        ("NaN quaternion", row(centre, ok_scale, [f32::NAN, 0.0, 0.0, 1.0], [1.0; 3], 2.0)),
-        ("infinite quaternion", row(centre, ok_scale, [f32::INFINITY, 0.0, 0.0, 1.0], [1.0; 3], 2.0)),
-        ("NaN colour", row(centre, ok_scale, unit, [f32::NAN, 0.0, 0.0], 2.0)),
-        ("infinite colour", row(centre, ok_scale, unit, [0.0, f32::NEG_INFINITY, 0.0], 2.0)),
-        ("NaN opacity", row(centre, ok_scale, unit, [1.0; 3], f32::NAN)),
-        ("infinite opacity", row(centre, ok_scale, unit, [1.0; 3], f32::INFINITY)),
-        ("transparent", row(centre, ok_scale, unit, [1.0; 3], -20.0)),
-    ]
-}
-
 #[test]
 fn broken_gaussians_are_ignored_as_on_the_cpu() {
     let Some(gpu) = gpu() else { return };
@@ -283,12 +258,9 @@ fn broken_gaussians_are_ignored_as_on_the_cpu() {
     let mut rng = Rng::new(70);
     let mut params = random_scene(&mut rng, &cam, 40, [1.5, 3.0], [0.03, 0.2]);
     let good = params.len();
-    for (_, g) in broken_gaussians(&cam) {
-        params.means.push(g.mean);
-        params.log_scales.push(g.log_scale);
-        params.rotations.push(g.rotation);
-        params.sh0.push(g.sh0);
-        params.opacity_logits.push(g.opacity_logit);
+    let broken = culled_gaussians(&cam);
+    for (_, g) in &broken {
+        params.extend_from(g);
     }
     let opts = options();
     let clean = SplatScene::from_params(params.gather(&(0..good as u32).collect::<Vec<_>>()));
@@ -301,7 +273,7 @@ fn broken_gaussians_are_ignored_as_on_the_cpu() {
     let mixed_grads = gpu.backward(&mixed, &mixed_render, &v).unwrap();
     assert_eq!(clean_grads.v_pose, mixed_grads.v_pose);
     assert_eq!(&mixed_grads.gaussians.v_means[..good], &clean_grads.gaussians.v_means[..]);
-    for (i, (what, _)) in broken_gaussians(&cam).iter().enumerate() {
+    for (i, (what, _)) in broken.iter().enumerate() {
         let g = good + i;
         let all = [
             &mixed_grads.gaussians.v_means[g][..],
@@ -379,5 +351,4 @@ fn bad_input_is_refused_as_on_the_cpu() {
         gpu.backward(&scene, &cpu_rendered, &ImageGrads::zeros(32, 24)),
         Err(SplatError::ForeignSavedState(_))
     ));
-    let _ = NO_GAUSSIAN;
 }

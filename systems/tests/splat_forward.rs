@@ -3,7 +3,7 @@
 
 mod common;
 
-use common::{Rng, camera, random_scene, world_point};
+use common::{Rng, camera, culled_gaussians, random_scene, world_point};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
     GaussianParams, ImageGrads, NO_GAUSSIAN, RenderOptions, Rendered, SavedForward, SplatBackend, SplatError, Subset,
@@ -54,41 +54,6 @@ fn empty_scene_renders_the_background() {
     assert!(out.color.iter().all(|c| *c == [0.1, 0.2, 0.3]));
     assert!(out.alpha.iter().all(|&a| a == 0.0) && out.depth.iter().all(|&d| d == 0.0));
     assert!(out.dominant.iter().all(|&d| d == NO_GAUSSIAN));
-}
-
-/// Gaussians that must all be culled, with what makes each one so.
-fn culled_gaussians(cam: &dgsg_components::splat::SplatCamera) -> Vec<(&'static str, GaussianParams)> {
-    let unit = [1.0, 0.0, 0.0, 0.0];
-    let ok_scale = Vec3::splat(0.05f32.ln());
-    let centre = world_point(cam, 24.0, 20.0, 2.0);
-    let one = |mean: Vec3, log_scale: Vec3, rot: [f32; 4], sh0: [f32; 3], logit: f32| GaussianParams {
-        means: vec![mean.to_array()],
-        log_scales: vec![log_scale.to_array()],
-        rotations: vec![rot],
-        sh0: vec![sh0],
-        opacity_logits: vec![logit],
-    };
-    let behind = cam.world_from_camera.transform_point3(Vec3::new(0.0, 0.0, -2.0));
-    let before_near = world_point(cam, 24.0, 20.0, 0.005);
-    let outside = world_point(cam, -300.0, 20.0, 2.0);
-    vec![
-        ("behind the camera", one(behind, Vec3::splat(0.5f32.ln()), unit, [1.0; 3], 2.0)),
-        ("before the near plane", one(before_near, ok_scale, unit, [1.0; 3], 2.0)),
-        ("outside the image", one(outside, ok_scale, unit, [1.0; 3], 2.0)),
-        ("NaN mean", one(Vec3::new(f32::NAN, 0.0, 0.0), ok_scale, unit, [1.0; 3], 2.0)),
-        ("infinite mean", one(Vec3::new(0.0, f32::INFINITY, 0.0), ok_scale, unit, [1.0; 3], 2.0)),
-        ("infinite log-scale", one(centre, Vec3::new(f32::INFINITY, 0.0, 0.0), unit, [1.0; 3], 2.0)),
-        ("NaN log-scale", one(centre, Vec3::new(0.0, f32::NAN, 0.0), unit, [1.0; 3], 2.0)),
-        ("overflowing scale", one(centre, Vec3::splat(60.0), unit, [1.0; 3], 2.0)),
-        ("zero quaternion", one(centre, ok_scale, [0.0; 4], [1.0; 3], 2.0)),
-        ("NaN quaternion", one(centre, ok_scale, [f32::NAN, 0.0, 0.0, 1.0], [1.0; 3], 2.0)),
-        ("infinite quaternion", one(centre, ok_scale, [f32::INFINITY, 0.0, 0.0, 1.0], [1.0; 3], 2.0)),
-        ("NaN colour", one(centre, ok_scale, unit, [f32::NAN, 0.0, 0.0], 2.0)),
-        ("infinite colour", one(centre, ok_scale, unit, [0.0, f32::NEG_INFINITY, 0.0], 2.0)),
-        ("NaN opacity", one(centre, ok_scale, unit, [1.0; 3], f32::NAN)),
-        ("infinite opacity", one(centre, ok_scale, unit, [1.0; 3], f32::INFINITY)),
-        ("transparent", one(centre, ok_scale, unit, [1.0; 3], -20.0)),
-    ]
 }
 
 fn random_weights(n: usize, rng: &mut Rng) -> ImageGrads {

@@ -160,6 +160,34 @@ pub fn check_params(params: &GaussianParams) -> Result<(), SplatError> {
     Ok(())
 }
 
+/// What every backend checks before a forward pass: equal parameter arrays, valid settings and intrinsics.
+pub fn check_forward_inputs(
+    params: &GaussianParams,
+    camera: &SplatCamera,
+    options: &RenderOptions,
+) -> Result<(), SplatError> {
+    check_params(params)?;
+    check_settings(&options.settings)?;
+    if !camera.intrinsics.is_valid() {
+        return Err(SplatError::Intrinsics(camera.intrinsics));
+    }
+    Ok(())
+}
+
+/// A subset's rows as every backend draws them: sorted and unique, so the candidate order is ascending row
+/// order (depth ties break by it, and the CPU's backward pass relies on it) and a row listed twice renders
+/// once; a row past the `len` rows of the scene is an error.
+pub fn subset_candidates_into(list: &[u32], len: usize, out: &mut Vec<u32>) -> Result<(), SplatError> {
+    out.clear();
+    out.extend_from_slice(list);
+    out.sort_unstable();
+    out.dedup();
+    match out.last() {
+        Some(&last) if last as usize >= len => Err(SplatError::SubsetIndex { index: last, len }),
+        _ => Ok(()),
+    }
+}
+
 /// The forward pass: images, and the state its backward pass needs. Uses the widest SIMD this machine has.
 pub fn forward(
     params: &GaussianParams,
@@ -179,11 +207,7 @@ pub fn forward_with(
     options: &RenderOptions,
     simd: SimdLevel,
 ) -> Result<(RenderOutput, CpuForward), SplatError> {
-    check_params(params)?;
-    check_settings(&options.settings)?;
-    if !camera.intrinsics.is_valid() {
-        return Err(SplatError::Intrinsics(camera.intrinsics));
-    }
+    check_forward_inputs(params, camera, options)?;
     let workspace::Workspace {
         mut chunks,
         mut projected,
@@ -197,18 +221,8 @@ pub fn forward_with(
         mut sorted,
         mut ranges,
     } = workspace::take();
-    // Sorted and unique, so the compact order is ascending global order (the backward pass relies on it) and a
-    // Gaussian listed twice renders once.
     if let Some(list) = subset {
-        candidates.clear();
-        candidates.extend_from_slice(list);
-        candidates.sort_unstable();
-        candidates.dedup();
-        if let Some(&last) = candidates.last()
-            && last as usize >= params.len()
-        {
-            return Err(SplatError::SubsetIndex { index: last, len: params.len() });
-        }
+        subset_candidates_into(list, params.len(), &mut candidates)?;
     }
     let settings = &options.settings;
     let model = CameraModel::new(camera, settings);
@@ -280,6 +294,18 @@ pub fn forward_with(
     Ok((output, saved))
 }
 
+/// Image gradients with one entry per pixel of the forward pass's `pixels`, as every backend requires.
+pub fn check_image_grads(v_images: &ImageGrads, pixels: usize) -> Result<(), SplatError> {
+    for (what, got) in
+        [("v_color", v_images.v_color.len()), ("v_depth", v_images.v_depth.len()), ("v_alpha", v_images.v_alpha.len())]
+    {
+        if got != pixels {
+            return Err(SplatError::Length { what, got, expected: pixels });
+        }
+    }
+    Ok(())
+}
+
 /// What both backward passes check and compute first: the per-intersection 2D gradients.
 fn isect_backward(
     params: &GaussianParams,
@@ -294,14 +320,7 @@ fn isect_backward(
             expected: saved.gaussian_count,
         });
     }
-    let pixels = saved.grid.width as usize * saved.grid.height as usize;
-    for (what, got) in
-        [("v_color", v_images.v_color.len()), ("v_depth", v_images.v_depth.len()), ("v_alpha", v_images.v_alpha.len())]
-    {
-        if got != pixels {
-            return Err(SplatError::Length { what, got, expected: pixels });
-        }
-    }
+    check_image_grads(v_images, saved.grid.width as usize * saved.grid.height as usize)?;
     Ok(rasterize_backward::rasterize_backward(
         &saved.projected,
         &saved.sorted,
@@ -380,12 +399,7 @@ impl SplatBackend for CpuSplat {
         rendered: &Rendered,
         v_images: &ImageGrads,
     ) -> Result<SplatGrads, SplatError> {
-        let saved = rendered
-            .saved
-            .0
-            .downcast_ref::<CpuForward>()
-            .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
-        backward(scene.params(), saved, v_images)
+        backward(scene.params(), rendered.saved.downcast::<CpuForward>(self.name())?, v_images)
     }
 
     fn backward_pose(
@@ -394,11 +408,6 @@ impl SplatBackend for CpuSplat {
         rendered: &Rendered,
         v_images: &ImageGrads,
     ) -> Result<[f32; 6], SplatError> {
-        let saved = rendered
-            .saved
-            .0
-            .downcast_ref::<CpuForward>()
-            .ok_or_else(|| SplatError::ForeignSavedState(self.name().to_string()))?;
-        backward_pose(scene.params(), saved, v_images)
+        backward_pose(scene.params(), rendered.saved.downcast::<CpuForward>(self.name())?, v_images)
     }
 }

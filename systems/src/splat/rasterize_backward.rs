@@ -33,6 +33,13 @@ pub const V_COLOR: usize = 5;
 pub const V_OPACITY: usize = 8;
 pub const V_DEPTH: usize = 9;
 
+/// Whether the backward pass needs the transmittance-share terms: a background colour or an alpha-image
+/// gradient is present. Without either (the usual case: black background, no alpha loss) the kernels skip
+/// that bookkeeping.
+pub fn needs_alpha_terms(background: [f32; 3], v_images: &ImageGrads) -> bool {
+    background != [0.0; 3] || v_images.v_alpha.iter().any(|&v| v != 0.0)
+}
+
 /// Gradients for every intersection, in the tile-sorted order of `sorted`, given the forward pass's final
 /// transmittance and contributor ends per pixel.
 #[allow(clippy::too_many_arguments)]
@@ -50,7 +57,7 @@ pub fn rasterize_backward(
 ) -> Vec<IsectGrad> {
     // Zeroed, from the backend's pool (see `workspace`); the caller gives it back after the reduction.
     let mut grads = super::workspace::take_isect_grads(sorted.compact_of_isect.len());
-    let alpha_terms = background != [0.0; 3] || v_images.v_alpha.iter().any(|&v| v != 0.0);
+    let alpha_terms = needs_alpha_terms(background, v_images);
     // Split the buffer into the tiles' own slices (tiles are contiguous and in order in the sorted list).
     let mut jobs = Vec::with_capacity(grid.count());
     let mut rest = &mut grads[..];
