@@ -39,28 +39,6 @@ struct Splat {
     rect: vec4<u32>,
 }
 
-// A row of the scene: mean and opacity logit, log-scales, rotation [w, x, y, z], sh0.
-struct GaussianRow {
-    mean_logit: vec4<f32>,
-    log_scale: vec4<f32>,
-    rotation: vec4<f32>,
-    sh0: vec4<f32>,
-}
-
-// Exact finiteness tests on the bits: WGSL lets an implementation assume that no NaN or infinity occurs in
-// float arithmetic and comparisons, so `x == x` and `abs(x) < inf` may be folded away; the bits may not.
-fn finite1(x: f32) -> bool {
-    return (bitcast<u32>(x) & 0x7f800000u) != 0x7f800000u;
-}
-
-fn finite3(v: vec3<f32>) -> bool {
-    return finite1(v.x) && finite1(v.y) && finite1(v.z);
-}
-
-fn finite4(v: vec4<f32>) -> bool {
-    return finite3(v.xyz) && finite1(v.w);
-}
-
 // The CPU's exp (dgsg_systems::splat::fast_exp): e^r·2^k, k = round(x/ln2), |r| ≤ ln2/2, Cody–Waite split of
 // ln2 and the Cephes degree-5 polynomial, for x in [−87, 88].
 fn exp_in_range(x: f32) -> f32 {

@@ -17,6 +17,7 @@ use std::any::Any;
 use bevy_ecs::entity::Entity;
 use glam::{Affine3A, Vec3};
 
+use crate::config::OptimConfig;
 use crate::frame::Intrinsics;
 use crate::gaussian::{logit, sh0_from_rgb};
 use crate::scene::SplatScene;
@@ -112,6 +113,17 @@ pub const GROUP_WIDTHS: [usize; 5] = [3, 3, 4, 3, 1];
 
 impl GaussianParams {
     /// The five parameter groups as flat slices, in the order of [`GROUP_WIDTHS`].
+    pub fn groups(&self) -> [&[f32]; 5] {
+        [
+            self.means.as_flattened(),
+            self.log_scales.as_flattened(),
+            self.rotations.as_flattened(),
+            self.sh0.as_flattened(),
+            &self.opacity_logits,
+        ]
+    }
+
+    /// The groups of [`Self::groups`], to change in place.
     pub fn groups_mut(&mut self) -> [&mut [f32]; 5] {
         [
             self.means.as_flattened_mut(),
@@ -505,4 +517,31 @@ pub trait SplatBackend: Send + Sync {
         }
         Ok(self.render(scene, Subset::All, camera, options)?.images.label_image(label_of_row, no_label))
     }
+
+    /// The backend's own backward-and-Adam step, when it has one; `None` (the default) has the caller read
+    /// the gradients back and run Adam on the host.
+    fn device_adam(&self) -> Option<&dyn DeviceAdam> {
+        None
+    }
+}
+
+/// Backward and one Adam step where the backend keeps its copy of the scene: the per-Gaussian gradients never
+/// leave the device and the optimizer's moments stay resident beside the parameters (uploaded, like the
+/// parameters, only for the rows changed since the generation the backend holds).
+///
+/// The contract is the host path's, to rounding: the gradients of `rendered` plus `v_log_scales` (the loss's
+/// own gradient of the log-scales, one entry per row, or empty for none), then
+/// `dgsg_systems::optim::adam::step` with `optim` and `frozen` on the scene's parameters and moments, written
+/// back into `scene`, and the rows that moved stamped with [`SplatScene::mark_changed`] in ascending order.
+/// Returns those rows. On an error the scene is unchanged.
+pub trait DeviceAdam: Send + Sync {
+    fn backward_adam(
+        &self,
+        scene: &mut SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+        v_log_scales: &[[f32; 3]],
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError>;
 }

@@ -2,7 +2,8 @@
 //! Gaussians, cameras and gradient images): forward, and forward + backward, at 320×240 and 640×480 with
 //! 10⁴, 10⁵ and 10⁶ Gaussians, on the best adapter the machine has (a hardware GPU before lavapipe).
 //! Each figure includes the upload of the gradient images and the read-back of the images and gradients,
-//! as the engine's stages pay them. The scene is uploaded once (`prepare`), as the engine does between
+//! as the engine's stages pay them; one optimizer iteration is measured with Adam on the host and on the
+//! device. The scene is uploaded once (`prepare`), as the engine does between
 //! optimizer steps that change few rows.
 //!
 //! Run with `cargo bench -p dgsg-wgpu --bench splat_gpu`; `DGSG_BENCH_MAX_GAUSSIANS=100000` leaves out the
@@ -16,8 +17,10 @@ use std::time::Duration;
 
 use common::{camera, gradient_images, scene};
 use criterion::{BenchmarkId, Criterion, SamplingMode, criterion_group, criterion_main};
+use dgsg_components::config::OptimConfig;
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{RenderOptions, SplatBackend, Subset};
+use dgsg_components::splat::{DeviceAdam, RenderOptions, SplatBackend, Subset};
+use dgsg_systems::optim::adam;
 use dgsg_wgpu::{AdapterChoice, GpuSplat};
 
 fn rasterizer(c: &mut Criterion) {
@@ -34,7 +37,8 @@ fn rasterizer(c: &mut Criterion) {
     let mut group = c.benchmark_group("splat_gpu");
     group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_millis(500));
     for n in [10_000usize, 100_000, 1_000_000].into_iter().filter(|&n| n <= max) {
-        let scene = SplatScene::from_params(scene(n));
+        let scene_params = scene(n);
+        let scene = SplatScene::from_params(scene_params.clone());
         gpu.prepare(&scene).unwrap();
         group.measurement_time(Duration::from_secs(if n >= 1_000_000 { 8 } else { 3 }));
         for (width, height) in [(320u32, 240u32), (640, 480), (1200, 680)] {
@@ -53,6 +57,31 @@ fn rasterizer(c: &mut Criterion) {
                 })
             });
         }
+        // One optimizer iteration as `optimize_views` runs it, without the loss: at the mapping resolution,
+        // Adam on the host (gradients read back, the rows that moved uploaded by `prepare`) against Adam on the
+        // device (only the rows that moved read back).
+        let (cam, v) = (camera(320, 240), gradient_images(320, 240));
+        let config = OptimConfig::default();
+        let id = format!("320x240/{n}");
+        let mut on_host = SplatScene::from_params(scene_params.clone());
+        group.bench_function(BenchmarkId::new("step_host_adam", &id), |b| {
+            b.iter(|| {
+                let rendered = gpu.render(&on_host, Subset::All, &cam, &options).unwrap();
+                let grads = gpu.backward(&on_host, &rendered, &v).unwrap();
+                let (params, moments) = on_host.params_and_moments_mut();
+                let moved = adam::step(moments, params, &grads.gaussians, &config, None);
+                on_host.mark_changed((0..moved.len() as u32).filter(|&r| moved[r as usize]));
+                gpu.prepare(&on_host).unwrap();
+            })
+        });
+        let mut on_device = SplatScene::from_params(scene_params);
+        group.bench_function(BenchmarkId::new("step_device_adam", &id), |b| {
+            b.iter(|| {
+                let rendered = gpu.render(&on_device, Subset::All, &cam, &options).unwrap();
+                black_box(gpu.backward_adam(&mut on_device, &rendered, &v, &[], &config, None).unwrap());
+                gpu.prepare(&on_device).unwrap();
+            })
+        });
     }
     group.finish();
 }

@@ -9,10 +9,11 @@
 
 use std::sync::{Arc, Mutex};
 
+use dgsg_components::config::OptimConfig;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
-    GaussianGrads, ImageGrads, RenderOptions, RenderOutput, Rendered, SavedForward, SplatBackend, SplatCamera,
-    SplatError, SplatGrads, Subset,
+    DeviceAdam, GaussianGrads, ImageGrads, RenderOptions, RenderOutput, Rendered, SavedForward, SplatBackend,
+    SplatCamera, SplatError, SplatGrads, Subset,
 };
 use dgsg_systems::splat::camera::{CameraFromWorldGrad, CameraModel, pose_gradient};
 use dgsg_systems::splat::rasterize_backward::needs_alpha_terms;
@@ -22,7 +23,9 @@ use glam::{DMat3, DVec3};
 
 use crate::context::{AdapterChoice, ContextError, GpuContext};
 use crate::gpu::{Commands, f32s, groups_for, pass_uniform, scoped, storage, storage_with, u32s, uniform_with};
-use crate::kernels::{FLAG_ALPHA_TERMS, FLAG_PARAM_GRADS, ISECT_GRAD_WIDTH, Kernels};
+use crate::kernels::{
+    ADAM_ENTRY_WORDS, ADAM_FROZEN, ADAM_SCALE_GRADS, FLAG_ALPHA_TERMS, FLAG_PARAM_GRADS, ISECT_GRAD_WIDTH, Kernels,
+};
 use crate::sort::{bits_for, exclusive_scan, radix_sort};
 
 /// Floats per scene row in the device buffer (the kernels' `GaussianRow`: four vec4).
@@ -88,6 +91,17 @@ struct SceneCopy {
     rows: usize,
     capacity: usize,
     buffer: wgpu::Buffer,
+    /// The optimizer's state, made by the first Adam step on this copy.
+    moments: Option<MomentsCopy>,
+}
+
+/// The device copy of the scene's Adam moments and step counts, sized to the scene copy's capacity, and the
+/// buffer the Adam kernel writes the rows that stepped into.
+struct MomentsCopy {
+    generation: u64,
+    moments: wgpu::Buffer,
+    steps: wgpu::Buffer,
+    entries: wgpu::Buffer,
 }
 
 /// The wgpu backend. Renders are serialized (one device queue); the CPU backend stays the reference.
@@ -129,26 +143,19 @@ impl GpuSplat {
             let capacity = ((rows as f64 * GROWTH) as usize).max(1024);
             let buffer = storage(&self.ctx, "scene rows", (capacity * ROW_FLOATS * 4) as u64);
             upload_rows(&self.ctx, &buffer, scene, 0..rows);
-            *held = Some(SceneCopy { uid: scene.uid(), generation: scene.generation(), rows, capacity, buffer });
+            *held = Some(SceneCopy {
+                uid: scene.uid(),
+                generation: scene.generation(),
+                rows,
+                capacity,
+                buffer,
+                moments: None,
+            });
         } else if let Some(h) = held.as_mut()
             && (h.generation != scene.generation() || h.rows != rows)
         {
-            // Contiguous runs of changed rows, one write each.
-            let mut run: Option<std::ops::Range<usize>> = None;
-            for row in scene.rows_changed_since(h.generation) {
-                let row = row as usize;
-                match &mut run {
-                    Some(r) if r.end == row => r.end += 1,
-                    _ => {
-                        if let Some(r) = run.take() {
-                            upload_rows(&self.ctx, &h.buffer, scene, r);
-                        }
-                        run = Some(row..row + 1);
-                    }
-                }
-            }
-            if let Some(r) = run {
-                upload_rows(&self.ctx, &h.buffer, scene, r);
+            for run in changed_runs(scene, h.generation) {
+                upload_rows(&self.ctx, &h.buffer, scene, run);
             }
             h.generation = scene.generation();
             h.rows = rows;
@@ -303,18 +310,7 @@ impl GpuSplat {
         v_images: &ImageGrads,
         with_params: bool,
     ) -> Result<SplatGrads, SplatError> {
-        // The forward pass checked the parameters; the same scene at the same generation has the same ones.
-        if scene.len() != saved.rows {
-            return Err(SplatError::Length {
-                what: "Gaussians (vs the forward pass)",
-                got: scene.len(),
-                expected: saved.rows,
-            });
-        }
-        if scene.uid() != saved.scene_uid || scene.generation() != saved.scene_generation {
-            return Err(SplatError::StaleSavedState);
-        }
-        check_image_grads(v_images, saved.uniforms.pixels() as usize)?;
+        check_saved(scene, saved, v_images)?;
         let n = saved.candidates_count;
         let rows = scene.len();
         let mut grads = SplatGrads {
@@ -326,55 +322,15 @@ impl GpuSplat {
         }
         let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
         let ctx = &*self.ctx;
-        let k = &self.kernels;
         let rows_buffer = self.scene_buffer(scene)?;
-        let alpha_terms = needs_alpha_terms(saved.options.background, v_images);
-        let mut uniforms = saved.uniforms;
-        uniforms.counts[3] =
-            if with_params { FLAG_PARAM_GRADS } else { 0 } | if alpha_terms { FLAG_ALPHA_TERMS } else { 0 };
-        let uniform = uniform_with(ctx, "uniforms (backward)", bytemuck::bytes_of(&uniforms));
-        let v_pixels: Vec<[f32; 4]> =
-            v_images.v_color.iter().zip(&v_images.v_depth).map(|(c, d)| [c[0], c[1], c[2], *d]).collect();
-        let v_pixels = storage_with(ctx, "v_pixels", bytemuck::cast_slice(&v_pixels));
-        let v_alpha = storage_with(ctx, "v_alpha", bytemuck::cast_slice(&v_images.v_alpha));
-        let isect_grads =
-            storage(ctx, "intersection gradients", saved.intersections as u64 * ISECT_GRAD_WIDTH as u64 * 4);
         let v_rows = storage(ctx, "row gradients", if with_params { (rows * ROW_FLOATS * 4) as u64 } else { 16 });
-        let camera_partials = storage(ctx, "camera partials", n as u64 * CAMERA_PARTIAL_BYTES);
         let blocks = n.div_ceil(crate::kernels::BLOCK);
         let sums = storage(ctx, "camera sums", blocks as u64 * CAMERA_PARTIAL_BYTES);
         let reduce_pass = pass_uniform(ctx, "reduce pass", n, 0, 0);
         let mut commands = Commands::new(ctx);
-        commands.dispatch(
-            &k.rasterize_backward,
-            &[
-                &uniform,
-                &saved.splats,
-                &saved.candidate_from_sorted,
-                &saved.ranges,
-                &saved.pixel_state,
-                &v_pixels,
-                &v_alpha,
-                &isect_grads,
-            ],
-            [uniforms.dims[2], uniforms.dims[3], 1],
-        );
-        commands.dispatch(
-            &k.project_backward,
-            &[
-                &uniform,
-                &rows_buffer,
-                &saved.candidates,
-                &saved.rank_from_candidate,
-                &saved.offsets,
-                &saved.sorted_from_index,
-                &isect_grads,
-                &v_rows,
-                &camera_partials,
-            ],
-            groups_for(n),
-        );
-        commands.dispatch(&k.pose_reduce, &[&reduce_pass, &camera_partials, &sums], groups_for(n));
+        let flags = if with_params { FLAG_PARAM_GRADS } else { 0 };
+        let camera_partials = self.encode_backward(&mut commands, saved, &rows_buffer, v_images, flags, &v_rows);
+        commands.dispatch(&self.kernels.pose_reduce, &[&reduce_pass, &camera_partials, &sums], groups_for(n));
         commands.read(&sums, 0, blocks as u64 * CAMERA_PARTIAL_BYTES);
         if with_params {
             commands.read(&v_rows, 0, (rows * ROW_FLOATS * 4) as u64);
@@ -401,6 +357,317 @@ impl GpuSplat {
         }
         Ok(grads)
     }
+
+    /// Encodes rasterize_backward and project_backward of `saved` (per-Gaussian gradients into `v_rows` when
+    /// `flags` has FLAG_PARAM_GRADS); returns the per-candidate camera partials.
+    fn encode_backward(
+        &self,
+        commands: &mut Commands,
+        saved: &GpuForward,
+        rows_buffer: &wgpu::Buffer,
+        v_images: &ImageGrads,
+        flags: u32,
+        v_rows: &wgpu::Buffer,
+    ) -> wgpu::Buffer {
+        let ctx = &*self.ctx;
+        let k = &self.kernels;
+        let n = saved.candidates_count;
+        let alpha_terms = needs_alpha_terms(saved.options.background, v_images);
+        let mut uniforms = saved.uniforms;
+        uniforms.counts[3] = flags | if alpha_terms { FLAG_ALPHA_TERMS } else { 0 };
+        let uniform = uniform_with(ctx, "uniforms (backward)", bytemuck::bytes_of(&uniforms));
+        let v_pixels: Vec<[f32; 4]> =
+            v_images.v_color.iter().zip(&v_images.v_depth).map(|(c, d)| [c[0], c[1], c[2], *d]).collect();
+        let v_pixels = storage_with(ctx, "v_pixels", bytemuck::cast_slice(&v_pixels));
+        let v_alpha = storage_with(ctx, "v_alpha", bytemuck::cast_slice(&v_images.v_alpha));
+        let isect_grads =
+            storage(ctx, "intersection gradients", saved.intersections as u64 * ISECT_GRAD_WIDTH as u64 * 4);
+        let camera_partials = storage(ctx, "camera partials", n as u64 * CAMERA_PARTIAL_BYTES);
+        commands.dispatch(
+            &k.rasterize_backward,
+            &[
+                &uniform,
+                &saved.splats,
+                &saved.candidate_from_sorted,
+                &saved.ranges,
+                &saved.pixel_state,
+                &v_pixels,
+                &v_alpha,
+                &isect_grads,
+            ],
+            [uniforms.dims[2], uniforms.dims[3], 1],
+        );
+        commands.dispatch(
+            &k.project_backward,
+            &[
+                &uniform,
+                rows_buffer,
+                &saved.candidates,
+                &saved.rank_from_candidate,
+                &saved.offsets,
+                &saved.sorted_from_index,
+                &isect_grads,
+                v_rows,
+                &camera_partials,
+            ],
+            groups_for(n),
+        );
+        camera_partials
+    }
+
+    /// One Adam step with gradients from the host (`grads`, one entry per row) instead of a backward pass:
+    /// the Adam kernel alone, for its parity test. Otherwise as [`DeviceAdam::backward_adam`].
+    pub fn adam_step(
+        &self,
+        scene: &mut SplatScene,
+        grads: &GaussianGrads,
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError> {
+        if grads.len() != scene.len() {
+            return Err(SplatError::Length { what: "gradients", got: grads.len(), expected: scene.len() });
+        }
+        self.adam_with(scene, RowGradients::Host(grads), &[], optim, frozen)
+    }
+
+    fn adam_with(
+        &self,
+        scene: &mut SplatScene,
+        gradients: RowGradients,
+        v_log_scales: &[[f32; 3]],
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError> {
+        let rows = scene.len();
+        if !v_log_scales.is_empty() && v_log_scales.len() != rows {
+            return Err(SplatError::Length { what: "v_log_scales", got: v_log_scales.len(), expected: rows });
+        }
+        if let Some(f) = frozen
+            && f.len() != rows
+        {
+            return Err(SplatError::Length { what: "frozen", got: f.len(), expected: rows });
+        }
+        if let RowGradients::Backward(saved, v_images) = gradients {
+            check_saved(scene, saved, v_images)?;
+        }
+        if rows == 0 {
+            return Ok(Vec::new());
+        }
+        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let result = self.encode_adam(scene, gradients, v_log_scales, optim, frozen);
+        let entries = match result {
+            Ok(entries) => entries,
+            Err(e) => {
+                // The device copy may have stepped while the host's did not: start over from the host's.
+                if let Ok(mut held) = self.scene.lock() {
+                    *held = None;
+                }
+                return Err(e);
+            }
+        };
+        let moved = apply_entries(scene, &entries);
+        // The device's rows and moments are the host's again, at the generation the stamps reached.
+        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        if let Some(h) = held.as_mut() {
+            h.generation = scene.generation();
+            if let Some(m) = h.moments.as_mut() {
+                m.generation = scene.generation();
+            }
+        }
+        Ok(moved)
+    }
+
+    /// Runs the step on the device and reads back the entries of the rows that stepped.
+    fn encode_adam(
+        &self,
+        scene: &SplatScene,
+        gradients: RowGradients,
+        v_log_scales: &[[f32; 3]],
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError> {
+        let ctx = &*self.ctx;
+        let rows = scene.len();
+        let rows_buffer = self.scene_buffer(scene)?;
+        let (moments, steps, entries) = self.moments_buffers(scene)?;
+        let mut commands = Commands::new(ctx);
+        let v_rows = match gradients {
+            RowGradients::Host(grads) => {
+                let packed: Vec<f32> = (0..rows).flat_map(|r| grads_row(grads, r)).collect();
+                storage_with(ctx, "row gradients (host)", bytemuck::cast_slice(&packed))
+            }
+            RowGradients::Backward(saved, v_images) => {
+                let v_rows = storage(ctx, "row gradients", (rows * ROW_FLOATS * 4) as u64);
+                if saved.candidates_count > 0 && saved.intersections > 0 {
+                    self.encode_backward(&mut commands, saved, &rows_buffer, v_images, FLAG_PARAM_GRADS, &v_rows);
+                }
+                v_rows
+            }
+        };
+        let mut flags = 0;
+        let mut extras: Vec<u32> = Vec::new();
+        if v_log_scales.iter().any(|s| s.iter().any(|v| *v != 0.0)) {
+            flags |= ADAM_SCALE_GRADS;
+            extras.extend(v_log_scales.iter().flatten().map(|v| v.to_bits()));
+        }
+        let frozen_at = extras.len() as u32;
+        if let Some(f) = frozen {
+            flags |= ADAM_FROZEN;
+            extras.extend(
+                f.chunks(32).map(|bits| bits.iter().enumerate().fold(0u32, |word, (i, &b)| word | (b as u32) << i)),
+            );
+        }
+        let extras = storage_with(ctx, "adam extras", bytemuck::cast_slice(&extras));
+        let uniforms = AdamUniforms {
+            lr: [optim.lr_mean, optim.lr_log_scale, optim.lr_rotation, optim.lr_sh0],
+            lr_opacity_betas: [optim.lr_opacity, optim.beta1, optim.beta2, optim.epsilon],
+            counts: [rows as u32, flags, frozen_at, 0],
+        };
+        let uniform = uniform_with(ctx, "adam uniforms", bytemuck::bytes_of(&uniforms));
+        let count = storage(ctx, "adam entry count", 4);
+        commands.dispatch(
+            &self.kernels.adam,
+            &[&uniform, &rows_buffer, &v_rows, &extras, &moments, &steps, &count, &entries],
+            groups_for(rows as u32),
+        );
+        commands.read(&count, 0, 4);
+        let stepped = u32s(&commands.submit()?[0])[0] as u64;
+        if stepped == 0 {
+            return Ok(Vec::new());
+        }
+        let mut commands = Commands::new(ctx);
+        commands.read(&entries, 0, stepped * ADAM_ENTRY_WORDS as u64 * 4);
+        Ok(u32s(&commands.submit()?[0]))
+    }
+
+    /// The device's moments, step counts and Adam entry buffer for the scene held, uploaded or brought up to
+    /// date (the rows changed since the generation they were last in step with the host).
+    fn moments_buffers(&self, scene: &SplatScene) -> Result<(wgpu::Buffer, wgpu::Buffer, wgpu::Buffer), SplatError> {
+        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        let h = held.as_mut().ok_or_else(|| SplatError::Device("no scene on the device".into()))?;
+        let rows = scene.len();
+        match &mut h.moments {
+            Some(m) => {
+                for run in changed_runs(scene, m.generation) {
+                    upload_moments(&self.ctx, &m.moments, &m.steps, scene, run);
+                }
+                m.generation = scene.generation();
+            }
+            None => {
+                let moments = storage(&self.ctx, "adam moments", (h.capacity * 2 * ROW_FLOATS * 4) as u64);
+                let steps = storage(&self.ctx, "adam steps", (h.capacity * 4) as u64);
+                let entries = storage(&self.ctx, "adam entries", h.capacity as u64 * ADAM_ENTRY_WORDS as u64 * 4);
+                upload_moments(&self.ctx, &moments, &steps, scene, 0..rows);
+                h.moments = Some(MomentsCopy { generation: scene.generation(), moments, steps, entries });
+            }
+        }
+        let m = h.moments.as_ref().expect("set above");
+        Ok((m.moments.clone(), m.steps.clone(), m.entries.clone()))
+    }
+}
+
+/// Where the Adam kernel's gradients come from.
+#[derive(Clone, Copy)]
+enum RowGradients<'a> {
+    /// The backward pass of a forward pass, computed on the device.
+    Backward(&'a GpuForward, &'a ImageGrads),
+    /// Given by the host.
+    Host(&'a GaussianGrads),
+}
+
+/// The Adam kernel's uniforms (adam.wgsl's `AdamUniforms`).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, bytemuck::Pod, bytemuck::Zeroable)]
+struct AdamUniforms {
+    lr: [f32; 4],
+    lr_opacity_betas: [f32; 4],
+    counts: [u32; 4],
+}
+
+/// The backward pass's checks: the scene and generation the forward pass rendered, image gradients of its size.
+fn check_saved(scene: &SplatScene, saved: &GpuForward, v_images: &ImageGrads) -> Result<(), SplatError> {
+    // The forward pass checked the parameters; the same scene at the same generation has the same ones.
+    if scene.len() != saved.rows {
+        return Err(SplatError::Length {
+            what: "Gaussians (vs the forward pass)",
+            got: scene.len(),
+            expected: saved.rows,
+        });
+    }
+    if scene.uid() != saved.scene_uid || scene.generation() != saved.scene_generation {
+        return Err(SplatError::StaleSavedState);
+    }
+    check_image_grads(v_images, saved.uniforms.pixels() as usize)
+}
+
+/// Writes the Adam kernel's entries into the host's rows and moments and stamps those rows in ascending order;
+/// returns them.
+fn apply_entries(scene: &mut SplatScene, entries: &[u32]) -> Vec<u32> {
+    let mut by_row: Vec<&[u32]> = entries.chunks_exact(ADAM_ENTRY_WORDS as usize).collect();
+    by_row.sort_unstable_by_key(|e| e[0]);
+    let (params, moments) = scene.params_and_moments_mut();
+    let floats = |words: &[u32]| -> [f32; ROW_FLOATS] { std::array::from_fn(|i| f32::from_bits(words[i])) };
+    for e in &by_row {
+        let r = e[0] as usize;
+        moments.steps[r] = e[1];
+        let p = floats(&e[2..18]);
+        params.means[r] = [p[0], p[1], p[2]];
+        params.opacity_logits[r] = p[3];
+        params.log_scales[r] = [p[4], p[5], p[6]];
+        params.rotations[r] = [p[8], p[9], p[10], p[11]];
+        params.sh0[r] = [p[12], p[13], p[14]];
+        for (moment, words) in [(&mut moments.first, &e[18..34]), (&mut moments.second, &e[34..50])] {
+            let m = floats(words);
+            moment.v_means[r] = [m[0], m[1], m[2]];
+            moment.v_opacity_logits[r] = m[3];
+            moment.v_log_scales[r] = [m[4], m[5], m[6]];
+            moment.v_rotations[r] = [m[8], m[9], m[10], m[11]];
+            moment.v_sh0[r] = [m[12], m[13], m[14]];
+        }
+    }
+    let rows: Vec<u32> = by_row.iter().map(|e| e[0]).collect();
+    scene.mark_changed(rows.iter().copied());
+    rows
+}
+
+/// Contiguous runs of the rows changed since `generation`, one write each.
+fn changed_runs(scene: &SplatScene, generation: u64) -> Vec<std::ops::Range<usize>> {
+    let mut runs: Vec<std::ops::Range<usize>> = Vec::new();
+    for row in scene.rows_changed_since(generation) {
+        let row = row as usize;
+        match runs.last_mut() {
+            Some(r) if r.end == row => r.end += 1,
+            _ => runs.push(row..row + 1),
+        }
+    }
+    runs
+}
+
+/// A row of gradients (or moments) in the device rows' layout.
+fn grads_row(g: &GaussianGrads, r: usize) -> [f32; ROW_FLOATS] {
+    let [mx, my, mz] = g.v_means[r];
+    let [sx, sy, sz] = g.v_log_scales[r];
+    let [q0, q1, q2, q3] = g.v_rotations[r];
+    let [c0, c1, c2] = g.v_sh0[r];
+    [mx, my, mz, g.v_opacity_logits[r], sx, sy, sz, 0.0, q0, q1, q2, q3, c0, c1, c2, 0.0]
+}
+
+/// Writes the moments and step counts of rows `range` into the device buffers.
+fn upload_moments(
+    ctx: &GpuContext,
+    moments: &wgpu::Buffer,
+    steps: &wgpu::Buffer,
+    scene: &SplatScene,
+    range: std::ops::Range<usize>,
+) {
+    if range.is_empty() {
+        return;
+    }
+    let m = scene.moments();
+    let packed: Vec<f32> =
+        range.clone().flat_map(|r| grads_row(&m.first, r).into_iter().chain(grads_row(&m.second, r))).collect();
+    ctx.queue.write_buffer(moments, (range.start * 2 * ROW_FLOATS * 4) as u64, bytemuck::cast_slice(&packed));
+    ctx.queue.write_buffer(steps, (range.start * 4) as u64, bytemuck::cast_slice(&m.steps[range]));
 }
 
 /// Writes rows `range` of the scene into the device buffer.
@@ -546,5 +813,24 @@ impl SplatBackend for GpuSplat {
         v_images: &ImageGrads,
     ) -> Result<[f32; 6], SplatError> {
         Ok(self.backward_with(scene, rendered.saved.downcast(self.name())?, v_images, false)?.v_pose)
+    }
+
+    fn device_adam(&self) -> Option<&dyn DeviceAdam> {
+        Some(self)
+    }
+}
+
+impl DeviceAdam for GpuSplat {
+    fn backward_adam(
+        &self,
+        scene: &mut SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+        v_log_scales: &[[f32; 3]],
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError> {
+        let saved = rendered.saved.downcast(self.name())?;
+        self.adam_with(scene, RowGradients::Backward(saved, v_images), v_log_scales, optim, frozen)
     }
 }

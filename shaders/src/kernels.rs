@@ -22,6 +22,12 @@ pub const BACKWARD_CHUNK: u32 = TILE_SIZE;
 pub const ISECT_GRAD_WIDTH: u32 = (size_of::<IsectGrad>() / size_of::<f32>()) as u32;
 pub const FLAG_PARAM_GRADS: u32 = 1;
 pub const FLAG_ALPHA_TERMS: u32 = 2;
+/// The Adam kernel's flags: the loss's own log-scale gradients are given; some rows are frozen.
+pub const ADAM_SCALE_GRADS: u32 = 1;
+pub const ADAM_FROZEN: u32 = 2;
+/// Words per entry the Adam kernel writes for a row that stepped: the row, its step count, then its
+/// parameters, first and second moments as three 16-float rows.
+pub const ADAM_ENTRY_WORDS: u32 = 2 + 3 * 16;
 
 /// What every kernel starts with: the constants, generated from the Rust values so that each is stated once,
 /// then prelude.wgsl.
@@ -38,7 +44,10 @@ fn header() -> String {
          const MIN_QUAT_NORM: f32 = {MIN_QUAT_NORM:e}f;\n\
          const SH_C0: f32 = {SH_C0:?}f;\n\
          const FLAG_PARAM_GRADS: u32 = {FLAG_PARAM_GRADS}u;\n\
-         const FLAG_ALPHA_TERMS: u32 = {FLAG_ALPHA_TERMS}u;\n{PRELUDE}",
+         const FLAG_ALPHA_TERMS: u32 = {FLAG_ALPHA_TERMS}u;\n\
+         const ADAM_SCALE_GRADS: u32 = {ADAM_SCALE_GRADS}u;\n\
+         const ADAM_FROZEN: u32 = {ADAM_FROZEN}u;\n\
+         const ADAM_ENTRY_WORDS: u32 = {ADAM_ENTRY_WORDS}u;\n{PRELUDE}",
         1u32 << RADIX_BITS
     )
 }
@@ -60,6 +69,7 @@ pub struct Kernels {
     pub rasterize_backward: wgpu::ComputePipeline,
     pub project_backward: wgpu::ComputePipeline,
     pub pose_reduce: wgpu::ComputePipeline,
+    pub adam: wgpu::ComputePipeline,
 }
 
 impl Kernels {
@@ -79,6 +89,7 @@ impl Kernels {
             rasterize_backward: raster("rasterize_backward", include_str!("../rasterize_backward.wgsl")),
             project_backward: raster("project_backward", include_str!("../project_backward.wgsl")),
             pose_reduce: plain("pose_reduce", include_str!("../pose_reduce.wgsl")),
+            adam: plain("adam", include_str!("../adam.wgsl")),
         }
     }
 }

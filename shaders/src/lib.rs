@@ -3,9 +3,11 @@
 //! One WGSL kernel per stage in this crate's folder (`shaders/`), named after the stage, with the CPU
 //! reference's boundaries and formulas (`dgsg_systems::splat`): `project`, the radix sort (`sort_count`,
 //! `sort_scatter`) over the prefix sum (`scan_blocks`, `scan_add`), `tile_counts`, `tile_keys`,
-//! `tile_ranges`, `rasterize`; backward `rasterize_backward`, `project_backward`, `pose_reduce`.
-//! `common.wgsl` holds what several kernels share (the uniforms, the splat record, the exponential, the EWA
-//! terms), and a header generated from the Rust constants is prepended to every kernel.
+//! `tile_ranges`, `rasterize`; backward `rasterize_backward`, `project_backward`, `pose_reduce`; the optimizer
+//! `adam`, on moments kept on the device ([`dgsg_components::splat::DeviceAdam`]). `prelude.wgsl` holds what
+//! every kernel shares (the scene row, the finiteness tests, the multi-pass uniform), `common.wgsl` what the
+//! rasterizer's kernels share (the uniforms, the splat record, the exponential, the EWA terms), and a header
+//! generated from the Rust constants is prepended to every kernel.
 //!
 //! Decisions that hold throughout:
 //! - no float atomics (WGSL has none, and they would make results depend on scheduling): each tile writes

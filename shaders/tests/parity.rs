@@ -7,10 +7,12 @@
 mod common;
 
 use common::{Rng, camera, culled_gaussians, random_scene, smooth_options, world_point};
+use dgsg_components::config::OptimConfig;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
-    GaussianParams, ImageGrads, RenderOptions, SplatBackend, SplatCamera, SplatError, Subset,
+    DeviceAdam, GaussianGrads, GaussianParams, ImageGrads, RenderOptions, SplatBackend, SplatCamera, SplatError, Subset,
 };
+use dgsg_systems::optim::adam;
 use dgsg_systems::splat::{CpuForward, CpuSplat, backward, forward};
 use dgsg_wgpu::{AdapterChoice, ContextError, GpuSplat};
 use glam::Vec3;
@@ -351,4 +353,142 @@ fn bad_input_is_refused_as_on_the_cpu() {
         gpu.backward(&scene, &cpu_rendered, &ImageGrads::zeros(32, 24)),
         Err(SplatError::ForeignSavedState(_))
     ));
+}
+
+/// Gradients of every scale, with rows that must not step: all zero (every 7th), one NaN (every 11th), one
+/// infinity (every 13th).
+fn random_row_grads(n: usize, rng: &mut Rng) -> GaussianGrads {
+    let mut g = GaussianGrads::zeros(n);
+    for i in 0..n {
+        if i % 7 == 0 {
+            continue;
+        }
+        // Magnitudes from 1e-6 to 1, so that ε and the bias correction both matter somewhere.
+        let scale = 10f32.powf(rng.uniform(-6.0, 0.0));
+        let mut draw = || scale * rng.uniform(-1.0, 1.0);
+        g.v_means[i] = [draw(), draw(), draw()];
+        g.v_log_scales[i] = [draw(), draw(), draw()];
+        g.v_rotations[i] = [draw(), draw(), draw(), draw()];
+        g.v_sh0[i] = [draw(), draw(), draw()];
+        g.v_opacity_logits[i] = draw();
+        if i % 11 == 3 {
+            g.v_sh0[i][1] = f32::NAN;
+        }
+        if i % 13 == 5 {
+            g.v_rotations[i][2] = f32::INFINITY;
+        }
+    }
+    g
+}
+
+/// Parameters and moments of two scenes within rounding of each other (`exact`: bit for bit), step counts equal.
+fn assert_same_state(gpu: &SplatScene, cpu: &SplatScene, exact: bool, what: &str) {
+    let close = |a: f32, b: f32, tol: f32| if exact { a.to_bits() == b.to_bits() } else { (a - b).abs() <= tol };
+    for (group, (g, c)) in gpu.params().groups().into_iter().zip(cpu.params().groups()).enumerate() {
+        for (i, (&a, &b)) in g.iter().zip(c).enumerate() {
+            // A step moves a parameter by about its learning rate; a few ulps of it and of the value itself.
+            assert!(close(a, b, 1e-6 * b.abs().max(1.0)), "{what}: parameter group {group}, value {i}: {a} vs {b}");
+        }
+    }
+    let (gm, cm) = (gpu.moments(), cpu.moments());
+    assert_eq!(gm.steps, cm.steps, "{what}: step counts");
+    for (moment, (g, c)) in [(&gm.first, &cm.first), (&gm.second, &cm.second)].into_iter().enumerate() {
+        for (group, (g, c)) in g.groups().into_iter().zip(c.groups()).enumerate() {
+            for (i, (&a, &b)) in g.iter().zip(c).enumerate() {
+                assert!(close(a, b, 1e-5 * b.abs()), "{what}: moment {moment}, group {group}, value {i}: {a} vs {b}");
+            }
+        }
+    }
+}
+
+#[test]
+fn the_adam_kernel_matches_the_host_adam() {
+    let Some(gpu) = gpu() else { return };
+    let cam = camera(64, 48);
+    let mut rng = Rng::new(110);
+    let n = 2500;
+    let params = random_scene(&mut rng, &cam, n, [1.0, 4.0], [0.02, 0.2]);
+    let (mut on_gpu, mut on_cpu) = (SplatScene::from_params(params.clone()), SplatScene::from_params(params));
+    let config = OptimConfig::default();
+    for it in 0..5 {
+        let grads = random_row_grads(n, &mut rng);
+        // Later steps freeze every 5th row, so rows come to differ in step count.
+        let frozen: Option<Vec<bool>> = (it >= 2).then(|| (0..n).map(|i| i % 5 == 1).collect());
+        if it == 3 {
+            // A host-side change of a few rows' moments between steps (what a densify or a load does) must
+            // reach the device's copy.
+            for scene in [&mut on_gpu, &mut on_cpu] {
+                let (_, moments) = scene.params_and_moments_mut();
+                for r in [8usize, 9, 400] {
+                    moments.first.v_means[r] = [0.5, -0.5, 0.25];
+                    moments.steps[r] = 100;
+                }
+                scene.mark_changed([8, 9, 400]);
+            }
+        }
+        let moved_gpu = gpu.adam_step(&mut on_gpu, &grads, &config, frozen.as_deref()).unwrap();
+        let moved_cpu = {
+            let (params, moments) = on_cpu.params_and_moments_mut();
+            adam::step(moments, params, &grads, &config, frozen.as_deref())
+        };
+        let moved_cpu: Vec<u32> = (0..n as u32).filter(|&r| moved_cpu[r as usize]).collect();
+        assert_eq!(moved_gpu, moved_cpu, "step {it}: the rows that stepped");
+        assert!(moved_gpu.len() > n / 2 && moved_gpu.len() < n, "step {it}: {} rows stepped", moved_gpu.len());
+        assert_same_state(&on_gpu, &on_cpu, false, &format!("step {it}"));
+        // The device's rows are the host's: a render of the stepped scene is the CPU's of the host's rows.
+        let got = gpu.render(&on_gpu, Subset::All, &cam, &options()).unwrap().images;
+        let (cpu, _) = forward(on_gpu.params(), None, &cam, &options()).unwrap();
+        assert!(max_abs_diff(got.color.iter().flatten().copied(), cpu.color.iter().flatten().copied()) <= 1e-4);
+    }
+}
+
+#[test]
+fn backward_and_adam_on_the_device_equal_backward_then_adam() {
+    let Some(gpu) = gpu() else { return };
+    let cam = camera(80, 60);
+    let mut rng = Rng::new(120);
+    let n = 900;
+    let params = random_scene(&mut rng, &cam, n, [1.0, 4.0], [0.02, 0.2]);
+    let (mut fused, mut split) = (SplatScene::from_params(params.clone()), SplatScene::from_params(params));
+    let config = OptimConfig::default();
+    for it in 0..3 {
+        let v = random_weights(80 * 60, &mut rng, it == 1);
+        // The loss's own log-scale gradient on a few rows, some of them out of view.
+        let v_log_scales: Vec<[f32; 3]> =
+            (0..n).map(|i| if i % 9 == 0 { [0.01, -0.01, 0.0] } else { [0.0; 3] }).collect();
+        let frozen: Vec<bool> = (0..n).map(|i| i % 4 == 2).collect();
+        let before = fused.params().clone();
+
+        let rendered = gpu.render(&fused, Subset::All, &cam, &options()).unwrap();
+        let moved_fused = gpu.backward_adam(&mut fused, &rendered, &v, &v_log_scales, &config, Some(&frozen)).unwrap();
+
+        let rendered = gpu.render(&split, Subset::All, &cam, &options()).unwrap();
+        let mut grads = gpu.backward(&split, &rendered, &v).unwrap().gaussians;
+        for (g, s) in grads.v_log_scales.iter_mut().zip(&v_log_scales) {
+            for c in 0..3 {
+                g[c] += s[c];
+            }
+        }
+        let moved_split = gpu.adam_step(&mut split, &grads, &config, Some(&frozen)).unwrap();
+        assert_eq!(moved_fused, moved_split, "step {it}");
+        assert!(!moved_fused.is_empty());
+        assert_same_state(&fused, &split, true, &format!("step {it}"));
+        for (group, (a, b)) in fused.params().groups().into_iter().zip(before.groups()).enumerate() {
+            let width = a.len() / n;
+            for r in (0..n).filter(|&r| frozen[r]) {
+                assert_eq!(
+                    a[r * width..(r + 1) * width],
+                    b[r * width..(r + 1) * width],
+                    "frozen row {r}, group {group}"
+                );
+            }
+        }
+    }
+    // A forward pass of another generation is refused, and the scene is left as it was.
+    let rendered = gpu.render(&fused, Subset::All, &cam, &options()).unwrap();
+    fused.mark_changed([0]);
+    let state = fused.params().clone();
+    let v = random_weights(80 * 60, &mut rng, false);
+    assert_eq!(gpu.backward_adam(&mut fused, &rendered, &v, &[], &config, None), Err(SplatError::StaleSavedState));
+    assert_eq!(*fused.params(), state);
 }

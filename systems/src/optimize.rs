@@ -14,11 +14,11 @@ use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages, KeyframeState};
 use dgsg_components::rng::SplitMix64;
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{SplatBackend, SplatCamera, SplatError, Subset};
+use dgsg_components::splat::{Rendered, SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::{Config, CurrentFrame, Intrinsics};
 use glam::{Affine3A, Quat};
 
-use crate::loss::total::{TargetView, total_loss};
+use crate::loss::total::{TargetView, TotalLoss, total_loss};
 use crate::optim::adam;
 use crate::optim::prune::keeps;
 
@@ -109,31 +109,51 @@ pub fn optimize_views(
             intrinsics: view.camera.intrinsics,
         };
         let loss = total_loss(&rendered.images, &target, &scene.params().log_scales, &config.loss);
-        let mut grads = match renderer.backward(scene, &rendered, &loss.v_images) {
-            Ok(g) => g,
+        let moved = match renderer.device_adam() {
+            Some(device) => {
+                device.backward_adam(scene, &rendered, &loss.v_images, &loss.v_log_scales, &config.optim, frozen)
+            }
+            None => host_adam_step(scene, &rendered, &loss, renderer, config, frozen),
+        };
+        let rows = match moved {
+            Ok(rows) => rows,
             Err(e) => {
                 out.failures.push(e);
                 continue;
             }
         };
-        for (g, s) in grads.gaussians.v_log_scales.iter_mut().zip(&loss.v_log_scales) {
-            for c in 0..3 {
-                g[c] += s[c];
-            }
-        }
-        let (params, moments) = scene.params_and_moments_mut();
-        let moved = adam::step(moments, params, &grads.gaussians, &config.optim, frozen);
-        let rows: Vec<u32> = moved.iter().enumerate().filter(|(_, m)| **m).map(|(r, _)| r as u32).collect();
         for &r in &rows {
             out.changed[r as usize] = true;
         }
-        scene.mark_changed(rows);
         if let Err(e) = renderer.prepare(scene) {
             out.failures.push(e);
         }
         out.last_loss = loss.terms.total;
     }
     out
+}
+
+/// Backward with the gradients read back, then Adam on the host; stamps and returns the rows that moved (the
+/// contract of [`dgsg_components::splat::DeviceAdam`], which a backend may run instead).
+fn host_adam_step(
+    scene: &mut SplatScene,
+    rendered: &Rendered,
+    loss: &TotalLoss,
+    renderer: &dyn SplatBackend,
+    config: &Config,
+    frozen: Option<&[bool]>,
+) -> Result<Vec<u32>, SplatError> {
+    let mut grads = renderer.backward(scene, rendered, &loss.v_images)?;
+    for (g, s) in grads.gaussians.v_log_scales.iter_mut().zip(&loss.v_log_scales) {
+        for c in 0..3 {
+            g[c] += s[c];
+        }
+    }
+    let (params, moments) = scene.params_and_moments_mut();
+    let moved = adam::step(moments, params, &grads.gaussians, &config.optim, frozen);
+    let rows: Vec<u32> = moved.iter().enumerate().filter(|(_, m)| **m).map(|(r, _)| r as u32).collect();
+    scene.mark_changed(rows.iter().copied());
+    Ok(rows)
 }
 
 /// The Optimize stage's system: on a keyframe, multi-view Adam on the scene, then pruning (despawns, which
