@@ -4,14 +4,20 @@
 mod common;
 
 use common::{Rng, camera, psnr, random_scene, textured_wall};
+use dgsg_components::Config;
 use dgsg_components::config::{LossConfig, OptimConfig};
-use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
+use dgsg_components::scene::SplatScene;
+use dgsg_components::splat::{
+    DeviceAdam, GaussianParams, ImageGrads, RenderOptions, Rendered, SplatBackend, SplatCamera, SplatError, SplatGrads,
+    Subset,
+};
 use dgsg_systems::loss::depth::l1_depth;
 use dgsg_systems::loss::l1::l1_color;
 use dgsg_systems::loss::total::{TargetView, total_loss};
 use dgsg_systems::optim::adam::{GaussianMoments, PoseAdam};
+use dgsg_systems::optimize::{View, optimize_views};
 use dgsg_systems::splat::camera::se3_exp;
-use dgsg_systems::splat::{backward, forward};
+use dgsg_systems::splat::{CpuSplat, backward, forward};
 use glam::{Affine3A, Vec3};
 
 #[test]
@@ -123,4 +129,97 @@ fn pose_refinement_against_a_frozen_map_converges_from_5_cm_and_3_degrees() {
     let (t, r) = pose_error(&true_camera.world_from_camera, &pose);
     eprintln!("pose error {:.2} mm {:.3}° (from {:.0} mm {:.1}°)", t * 1e3, r, t0 * 1e3, r0);
     assert!(t < 0.005 && r < 0.2, "pose error {:.2} mm {:.3}°", t * 1e3, r);
+}
+
+/// The CPU backend offering its own Adam step through `DeviceAdam`, computed as the host path does, counting
+/// the calls: what `optimize_views` must hand each iteration to when a backend offers one.
+struct CountingDeviceAdam {
+    steps: std::sync::atomic::AtomicUsize,
+}
+
+impl SplatBackend for CountingDeviceAdam {
+    fn name(&self) -> &str {
+        CpuSplat.name()
+    }
+
+    fn render(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+    ) -> Result<Rendered, SplatError> {
+        CpuSplat.render(scene, subset, camera, options)
+    }
+
+    fn backward(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+    ) -> Result<SplatGrads, SplatError> {
+        CpuSplat.backward(scene, rendered, v_images)
+    }
+
+    fn device_adam(&self) -> Option<&dyn DeviceAdam> {
+        Some(self)
+    }
+}
+
+impl DeviceAdam for CountingDeviceAdam {
+    fn backward_adam(
+        &self,
+        scene: &mut SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+        v_log_scales: &[[f32; 3]],
+        optim: &OptimConfig,
+        frozen: Option<&[bool]>,
+    ) -> Result<Vec<u32>, SplatError> {
+        self.steps.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let mut grads = CpuSplat.backward(scene, rendered, v_images)?.gaussians;
+        for (g, s) in grads.v_log_scales.iter_mut().zip(v_log_scales) {
+            for k in 0..3 {
+                g[k] += s[k];
+            }
+        }
+        let (params, moments) = scene.params_and_moments_mut();
+        let moved = dgsg_systems::optim::adam::step(moments, params, &grads, optim, frozen);
+        let rows: Vec<u32> = (0..moved.len() as u32).filter(|&r| moved[r as usize]).collect();
+        scene.mark_changed(rows.iter().copied());
+        Ok(rows)
+    }
+}
+
+#[test]
+fn optimize_views_hands_each_step_to_a_backend_that_runs_adam_itself() {
+    let mut rng = Rng::new(130);
+    let cam = camera(48, 36);
+    let target = random_scene(&mut rng, &cam, 120, [1.5, 3.0], [0.03, 0.12]);
+    let (observed, _) = forward(&target, None, &cam, &RenderOptions::default()).unwrap();
+    let mut start = target.clone();
+    for m in &mut start.means {
+        m[0] += 0.02 * rng.normal();
+    }
+    let view = View {
+        camera: cam,
+        color: observed.color.clone(),
+        depth: &observed.depth,
+        mask: None,
+        rows: Some((0..120).filter(|r| r % 3 != 0).collect()),
+    };
+    let config = Config::default();
+    let frozen: Vec<bool> = (0..120).map(|r| r % 5 == 0).collect();
+    let device = CountingDeviceAdam { steps: Default::default() };
+    let mut on_device = SplatScene::from_params(start.clone());
+    let mut on_host = SplatScene::from_params(start);
+    let a = optimize_views(&mut on_device, std::slice::from_ref(&view), 6, Some(&frozen), &device, &config);
+    let b = optimize_views(&mut on_host, std::slice::from_ref(&view), 6, Some(&frozen), &CpuSplat, &config);
+    assert_eq!(device.steps.load(std::sync::atomic::Ordering::Relaxed), 6);
+    assert!(a.failures.is_empty() && b.failures.is_empty());
+    assert_eq!(a.changed, b.changed);
+    assert!(a.changed.iter().any(|c| *c) && !a.changed.iter().enumerate().any(|(r, c)| *c && frozen[r]));
+    assert_eq!(a.last_loss.to_bits(), b.last_loss.to_bits());
+    assert_eq!(on_device.params(), on_host.params());
+    assert_eq!(on_device.generation(), on_host.generation());
 }
