@@ -192,6 +192,15 @@ pub struct GaussianGrads {
 }
 
 impl GaussianGrads {
+    /// Adds a loss's own gradients of the log-scales (one entry per Gaussian, or none) to the rasterizer's.
+    pub fn add_log_scales(&mut self, v_log_scales: &[[f32; 3]]) {
+        for (g, s) in self.v_log_scales.iter_mut().zip(v_log_scales) {
+            for c in 0..3 {
+                g[c] += s[c];
+            }
+        }
+    }
+
     fn extend_zeroed(&mut self, count: usize) {
         self.v_means.extend(std::iter::repeat_n([0.0; 3], count));
         self.v_log_scales.extend(std::iter::repeat_n([0.0; 3], count));

@@ -20,7 +20,7 @@ use criterion::{BenchmarkId, Criterion, SamplingMode, criterion_group, criterion
 use dgsg_components::config::OptimConfig;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{DeviceAdam, RenderOptions, SplatBackend, Subset};
-use dgsg_systems::optim::adam;
+use dgsg_systems::optimize::backward_then_adam;
 use dgsg_wgpu::{AdapterChoice, GpuSplat};
 
 fn rasterizer(c: &mut Criterion) {
@@ -67,10 +67,7 @@ fn rasterizer(c: &mut Criterion) {
         group.bench_function(BenchmarkId::new("step_host_adam", &id), |b| {
             b.iter(|| {
                 let rendered = gpu.render(&on_host, Subset::All, &cam, &options).unwrap();
-                let grads = gpu.backward(&on_host, &rendered, &v).unwrap();
-                let (params, moments) = on_host.params_and_moments_mut();
-                let moved = adam::step(moments, params, &grads.gaussians, &config, None);
-                on_host.mark_changed((0..moved.len() as u32).filter(|&r| moved[r as usize]));
+                black_box(backward_then_adam(&mut on_host, &rendered, &v, &[], &gpu, &config, None).unwrap());
                 gpu.prepare(&on_host).unwrap();
             })
         });

@@ -134,9 +134,18 @@ impl GpuSplat {
         &self.ctx
     }
 
+    /// Held for the whole of a pass (see `gate`).
+    fn pass_gate(&self) -> Result<std::sync::MutexGuard<'_, ()>, SplatError> {
+        self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))
+    }
+
+    fn held_scene(&self) -> Result<std::sync::MutexGuard<'_, Option<SceneCopy>>, SplatError> {
+        self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))
+    }
+
     /// The scene's device buffer, uploaded or brought up to date.
     fn scene_buffer(&self, scene: &SplatScene) -> Result<wgpu::Buffer, SplatError> {
-        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        let mut held = self.held_scene()?;
         let rows = scene.len();
         let reusable = held.as_ref().is_some_and(|h| h.uid == scene.uid() && h.capacity >= rows);
         if !reusable {
@@ -183,7 +192,7 @@ impl GpuSplat {
             }
             None => None,
         };
-        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let _gate = self.pass_gate()?;
         let ctx = &*self.ctx;
         let k = &self.kernels;
         let rows_buffer = self.scene_buffer(scene)?;
@@ -320,7 +329,7 @@ impl GpuSplat {
         if n == 0 || saved.intersections == 0 {
             return Ok(grads);
         }
-        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let _gate = self.pass_gate()?;
         let ctx = &*self.ctx;
         let rows_buffer = self.scene_buffer(scene)?;
         let v_rows = storage(ctx, "row gradients", if with_params { (rows * ROW_FLOATS * 4) as u64 } else { 16 });
@@ -345,14 +354,8 @@ impl GpuSplat {
         }
         grads.v_pose = pose_gradient(&camera_grad, &saved.model);
         if with_params {
-            let v = f32s(&read[1]);
-            let g = &mut grads.gaussians;
-            for (i, r) in v.chunks_exact(ROW_FLOATS).enumerate() {
-                g.v_means[i] = [r[0], r[1], r[2]];
-                g.v_opacity_logits[i] = r[3];
-                g.v_log_scales[i] = [r[4], r[5], r[6]];
-                g.v_rotations[i] = [r[8], r[9], r[10], r[11]];
-                g.v_sh0[i] = [r[12], r[13], r[14]];
+            for (i, r) in f32s(&read[1]).chunks_exact(ROW_FLOATS).enumerate() {
+                set_grads_row(&mut grads.gaussians, i, r);
             }
         }
         Ok(grads)
@@ -453,13 +456,13 @@ impl GpuSplat {
         if rows == 0 {
             return Ok(Vec::new());
         }
-        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
-        let result = self.encode_adam(scene, gradients, v_log_scales, optim, frozen);
+        let _gate = self.pass_gate()?;
+        let result = self.run_adam(scene, gradients, v_log_scales, optim, frozen);
         let entries = match result {
             Ok(entries) => entries,
             Err(e) => {
                 // The device copy may have stepped while the host's did not: start over from the host's.
-                if let Ok(mut held) = self.scene.lock() {
+                if let Ok(mut held) = self.held_scene() {
                     *held = None;
                 }
                 return Err(e);
@@ -467,7 +470,7 @@ impl GpuSplat {
         };
         let moved = apply_entries(scene, &entries);
         // The device's rows and moments are the host's again, at the generation the stamps reached.
-        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        let mut held = self.held_scene()?;
         if let Some(h) = held.as_mut() {
             h.generation = scene.generation();
             if let Some(m) = h.moments.as_mut() {
@@ -478,7 +481,7 @@ impl GpuSplat {
     }
 
     /// Runs the step on the device and reads back the entries of the rows that stepped.
-    fn encode_adam(
+    fn run_adam(
         &self,
         scene: &SplatScene,
         gradients: RowGradients,
@@ -543,7 +546,7 @@ impl GpuSplat {
     /// The device's moments, step counts and Adam entry buffer for the scene held, uploaded or brought up to
     /// date (the rows changed since the generation they were last in step with the host).
     fn moments_buffers(&self, scene: &SplatScene) -> Result<(wgpu::Buffer, wgpu::Buffer, wgpu::Buffer), SplatError> {
-        let mut held = self.scene.lock().map_err(|_| SplatError::Device("scene lock poisoned".into()))?;
+        let mut held = self.held_scene()?;
         let h = held.as_mut().ok_or_else(|| SplatError::Device("no scene on the device".into()))?;
         let rows = scene.len();
         match &mut h.moments {
@@ -616,14 +619,8 @@ fn apply_entries(scene: &mut SplatScene, entries: &[u32]) -> Vec<u32> {
         params.log_scales[r] = [p[4], p[5], p[6]];
         params.rotations[r] = [p[8], p[9], p[10], p[11]];
         params.sh0[r] = [p[12], p[13], p[14]];
-        for (moment, words) in [(&mut moments.first, &e[18..34]), (&mut moments.second, &e[34..50])] {
-            let m = floats(words);
-            moment.v_means[r] = [m[0], m[1], m[2]];
-            moment.v_opacity_logits[r] = m[3];
-            moment.v_log_scales[r] = [m[4], m[5], m[6]];
-            moment.v_rotations[r] = [m[8], m[9], m[10], m[11]];
-            moment.v_sh0[r] = [m[12], m[13], m[14]];
-        }
+        set_grads_row(&mut moments.first, r, &floats(&e[18..34]));
+        set_grads_row(&mut moments.second, r, &floats(&e[34..50]));
     }
     let rows: Vec<u32> = by_row.iter().map(|e| e[0]).collect();
     scene.mark_changed(rows.iter().copied());
@@ -641,6 +638,15 @@ fn changed_runs(scene: &SplatScene, generation: u64) -> Vec<std::ops::Range<usiz
         }
     }
     runs
+}
+
+/// Sets entry `r` of gradients (or moments) from a row in the device rows' layout ([`grads_row`]'s inverse).
+fn set_grads_row(g: &mut GaussianGrads, r: usize, row: &[f32]) {
+    g.v_means[r] = [row[0], row[1], row[2]];
+    g.v_opacity_logits[r] = row[3];
+    g.v_log_scales[r] = [row[4], row[5], row[6]];
+    g.v_rotations[r] = [row[8], row[9], row[10], row[11]];
+    g.v_sh0[r] = [row[12], row[13], row[14]];
 }
 
 /// A row of gradients (or moments) in the device rows' layout.
@@ -715,7 +721,7 @@ impl GpuForward {
     pub fn read_stages(&self, gpu: &GpuSplat) -> Result<StageOutputs, SplatError> {
         let n = self.candidates_count as u64;
         let m = self.intersections as u64;
-        let _gate = gpu.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let _gate = gpu.pass_gate()?;
         let mut commands = Commands::new(&gpu.ctx);
         commands.read(&self.splats, 0, n * SPLAT_BYTES);
         commands.read(&self.rank_from_candidate, 0, n * 4);
@@ -782,7 +788,7 @@ impl SplatBackend for GpuSplat {
     }
 
     fn prepare(&self, scene: &SplatScene) -> Result<(), SplatError> {
-        let _gate = self.gate.lock().map_err(|_| SplatError::Device("backend lock poisoned".into()))?;
+        let _gate = self.pass_gate()?;
         self.scene_buffer(scene).map(|_| ())
     }
 

@@ -464,11 +464,7 @@ fn backward_and_adam_on_the_device_equal_backward_then_adam() {
 
         let rendered = gpu.render(&split, Subset::All, &cam, &options()).unwrap();
         let mut grads = gpu.backward(&split, &rendered, &v).unwrap().gaussians;
-        for (g, s) in grads.v_log_scales.iter_mut().zip(&v_log_scales) {
-            for c in 0..3 {
-                g[c] += s[c];
-            }
-        }
+        grads.add_log_scales(&v_log_scales);
         let moved_split = gpu.adam_step(&mut split, &grads, &config, Some(&frozen)).unwrap();
         assert_eq!(moved_fused, moved_split, "step {it}");
         assert!(!moved_fused.is_empty());

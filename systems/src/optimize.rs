@@ -8,17 +8,17 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{RenderFailures, SplatRenderer};
-use dgsg_components::config::KeyframeConfig;
+use dgsg_components::config::{KeyframeConfig, OptimConfig};
 use dgsg_components::gaussian::Gaussian;
 use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages, KeyframeState};
 use dgsg_components::rng::SplitMix64;
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{Rendered, SplatBackend, SplatCamera, SplatError, Subset};
+use dgsg_components::splat::{ImageGrads, Rendered, SplatBackend, SplatCamera, SplatError, Subset};
 use dgsg_components::{Config, CurrentFrame, Intrinsics};
 use glam::{Affine3A, Quat};
 
-use crate::loss::total::{TargetView, TotalLoss, total_loss};
+use crate::loss::total::{TargetView, total_loss};
 use crate::optim::adam;
 use crate::optim::prune::keeps;
 
@@ -109,11 +109,10 @@ pub fn optimize_views(
             intrinsics: view.camera.intrinsics,
         };
         let loss = total_loss(&rendered.images, &target, &scene.params().log_scales, &config.loss);
+        let (v_images, v_log_scales) = (&loss.v_images, &loss.v_log_scales);
         let moved = match renderer.device_adam() {
-            Some(device) => {
-                device.backward_adam(scene, &rendered, &loss.v_images, &loss.v_log_scales, &config.optim, frozen)
-            }
-            None => host_adam_step(scene, &rendered, &loss, renderer, config, frozen),
+            Some(device) => device.backward_adam(scene, &rendered, v_images, v_log_scales, &config.optim, frozen),
+            None => backward_then_adam(scene, &rendered, v_images, v_log_scales, renderer, &config.optim, frozen),
         };
         let rows = match moved {
             Ok(rows) => rows,
@@ -133,25 +132,23 @@ pub fn optimize_views(
     out
 }
 
-/// Backward with the gradients read back, then Adam on the host; stamps and returns the rows that moved (the
-/// contract of [`dgsg_components::splat::DeviceAdam`], which a backend may run instead).
-fn host_adam_step(
+/// The host's side of [`dgsg_components::splat::DeviceAdam`]'s contract, which a backend may run instead:
+/// `renderer`'s backward with the gradients read back, `v_log_scales` added, then Adam on the scene's
+/// parameters and moments; stamps and returns the rows that moved, in ascending order.
+pub fn backward_then_adam(
     scene: &mut SplatScene,
     rendered: &Rendered,
-    loss: &TotalLoss,
+    v_images: &ImageGrads,
+    v_log_scales: &[[f32; 3]],
     renderer: &dyn SplatBackend,
-    config: &Config,
+    optim: &OptimConfig,
     frozen: Option<&[bool]>,
 ) -> Result<Vec<u32>, SplatError> {
-    let mut grads = renderer.backward(scene, rendered, &loss.v_images)?;
-    for (g, s) in grads.gaussians.v_log_scales.iter_mut().zip(&loss.v_log_scales) {
-        for c in 0..3 {
-            g[c] += s[c];
-        }
-    }
+    let mut grads = renderer.backward(scene, rendered, v_images)?.gaussians;
+    grads.add_log_scales(v_log_scales);
     let (params, moments) = scene.params_and_moments_mut();
-    let moved = adam::step(moments, params, &grads.gaussians, &config.optim, frozen);
-    let rows: Vec<u32> = moved.iter().enumerate().filter(|(_, m)| **m).map(|(r, _)| r as u32).collect();
+    let moved = adam::step(moments, params, &grads, optim, frozen);
+    let rows: Vec<u32> = (0..moved.len() as u32).filter(|&r| moved[r as usize]).collect();
     scene.mark_changed(rows.iter().copied());
     Ok(rows)
 }

@@ -15,7 +15,7 @@ use dgsg_systems::loss::depth::l1_depth;
 use dgsg_systems::loss::l1::l1_color;
 use dgsg_systems::loss::total::{TargetView, total_loss};
 use dgsg_systems::optim::adam::{GaussianMoments, PoseAdam};
-use dgsg_systems::optimize::{View, optimize_views};
+use dgsg_systems::optimize::{View, backward_then_adam, optimize_views};
 use dgsg_systems::splat::camera::se3_exp;
 use dgsg_systems::splat::{CpuSplat, backward, forward};
 use glam::{Affine3A, Vec3};
@@ -64,11 +64,7 @@ fn adam_on_the_total_loss_recovers_a_perturbed_scene() {
     for _ in 0..400 {
         let (_, saved, loss) = evaluate(&params);
         let mut grads = backward(&params, &saved, &loss.v_images).unwrap().gaussians;
-        for (g, s) in grads.v_log_scales.iter_mut().zip(&loss.v_log_scales) {
-            for k in 0..3 {
-                g[k] += s[k];
-            }
-        }
+        grads.add_log_scales(&loss.v_log_scales);
         dgsg_systems::optim::adam::step(&mut adam, &mut params, &grads, &optim, None);
     }
     let (end_image, _, end_loss) = evaluate(&params);
@@ -177,17 +173,7 @@ impl DeviceAdam for CountingDeviceAdam {
         frozen: Option<&[bool]>,
     ) -> Result<Vec<u32>, SplatError> {
         self.steps.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let mut grads = CpuSplat.backward(scene, rendered, v_images)?.gaussians;
-        for (g, s) in grads.v_log_scales.iter_mut().zip(v_log_scales) {
-            for k in 0..3 {
-                g[k] += s[k];
-            }
-        }
-        let (params, moments) = scene.params_and_moments_mut();
-        let moved = dgsg_systems::optim::adam::step(moments, params, &grads, optim, frozen);
-        let rows: Vec<u32> = (0..moved.len() as u32).filter(|&r| moved[r as usize]).collect();
-        scene.mark_changed(rows.iter().copied());
-        Ok(rows)
+        backward_then_adam(scene, rendered, v_images, v_log_scales, &CpuSplat, optim, frozen)
     }
 }
 
