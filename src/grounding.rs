@@ -172,6 +172,17 @@ pub fn text_encoder_named(
     }
 }
 
+/// The camera the map was made with: the first archived view's (the mapping session's first observed
+/// frame), else a keyframe's. Keyframes last only through their session and a saved map keeps them only on
+/// request, while the archive is always saved.
+fn mapping_intrinsics(world: &mut World) -> Option<dgsg_components::frame::Intrinsics> {
+    let archived = world.get_resource::<dgsg_components::keyframe::ViewArchive>();
+    if let Some((_, view)) = archived.and_then(|a| a.0.iter().next()) {
+        return Some(view.intrinsics);
+    }
+    world.query::<&dgsg_components::keyframe::Keyframe>().iter(world).next().map(|k| k.intrinsics)
+}
+
 /// Algorithm S1's annotated views of an answer's Target candidates, rendered from the world's map at the
 /// mapping keyframes' intrinsics, the eye kept inside the map's XY extent.
 pub fn roi_images(
@@ -179,10 +190,8 @@ pub fn roi_images(
     nodes: &[MindNode],
     answer: &mind::Answer,
 ) -> anyhow::Result<Vec<(mind::lookatfit::RoiView, mind::roi::RoiImage)>> {
-    let Some(intrinsics) =
-        world.query::<&dgsg_components::keyframe::Keyframe>().iter(world).next().map(|k| k.intrinsics)
-    else {
-        bail!("the map has no keyframe, so no camera to render its views with");
+    let Some(intrinsics) = mapping_intrinsics(world) else {
+        bail!("the map has no archived view or keyframe, so no camera to render its views with");
     };
     let scene = world.resource::<dgsg_components::scene::SplatScene>();
     let means = &scene.params().means;
@@ -229,10 +238,8 @@ pub fn vlm_images(
             Ok(roi_images(world, nodes, answer)?.into_iter().map(|(v, i)| (v.target, to_color(i))).collect())
         }
         VlmInputs::BestView => {
-            let Some(intrinsics) =
-                world.query::<&dgsg_components::keyframe::Keyframe>().iter(world).next().map(|k| k.intrinsics)
-            else {
-                bail!("the map has no keyframe, so no camera to render its views with");
+            let Some(intrinsics) = mapping_intrinsics(world) else {
+                bail!("the map has no archived view or keyframe, so no camera to render its views with");
             };
             let scene = world.resource::<dgsg_components::scene::SplatScene>();
             let renderer = world.resource::<dgsg_components::backend::SplatRenderer>();

@@ -203,10 +203,6 @@ enum BenchCommand {
         map: PathBuf,
         #[arg(long, default_value_t = 5)]
         repeat: u32,
-        /// Save without the optimizer state and the keyframes (`[map] optimizer_state = false`,
-        /// `keyframes = false`).
-        #[arg(long)]
-        compact: bool,
     },
 }
 
@@ -383,8 +379,8 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
                 QueryRequest { query, file: queries.as_deref(), json, encoder_config: encoder_config.as_ref() };
             query_command(&run, request, vlm_parser.as_ref(), reasoner.as_ref(), shown)
         }
-        Command::Bench { command: BenchCommand::Map { map, repeat, compact } } => {
-            let bench = dgsg::map::commands::bench(&map, repeat.max(1), compact)?;
+        Command::Bench { command: BenchCommand::Map { map, repeat } } => {
+            let bench = dgsg::map::commands::bench(&map, repeat.max(1))?;
             println!("{bench}");
             Ok(())
         }

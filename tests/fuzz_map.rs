@@ -15,6 +15,8 @@ fn small_map(dir: &Path) -> PathBuf {
     let mut config = Config::default();
     config.source.max_frames = 2;
     config.voxel.size = 0.1;
+    // The keyframes' files too, so that their readers are fuzzed.
+    config.map.keyframes = true;
     let map = dir.join("map");
     let mut engine = common::engine_with_oracle(config, &seq);
     let options = dgsg::run::RunOptions {

@@ -29,10 +29,13 @@ fn save_load_save_is_byte_identical() {
     let first = dir.path().join("first");
     let options =
         RunOptions { map: Some(first.clone()), only_mode: Some(SessionMode::Mapping), ..RunOptions::new(&seq) };
-    let mut engine = engine_with_oracle(Config::default(), &seq);
+    // With the keyframes, which a default save leaves out, so that their files round trip too.
+    let mut config = Config::default();
+    config.map.keyframes = true;
+    let mut engine = engine_with_oracle(config.clone(), &seq);
     replay(&mut engine, &options).unwrap();
 
-    let mut loaded = engine_with_oracle(Config::default(), &seq);
+    let mut loaded = engine_with_oracle(config, &seq);
     let info = dgsg::map::load(&mut loaded.world, &first).unwrap();
     assert!(
         info.counts.gaussians > 1000 && info.counts.instances > 3 && info.counts.keyframes > 0,
@@ -241,15 +244,14 @@ fn update_on_a_saved_map_scores_the_revisit_as_run_does() {
 }
 
 #[test]
-fn a_compact_map_is_smaller_and_takes_the_same_revisit_decisions() {
+fn keyframes_kept_for_other_tools_change_nothing_a_revisit_does() {
     let dir = tempfile::tempdir().unwrap();
     let seq = common::generate_tiny(dir.path());
-    let mut compact = Config::default();
-    compact.map.optimizer_state = false;
-    compact.map.keyframes = false;
+    let mut with_keyframes = Config::default();
+    with_keyframes.map.keyframes = true;
     let mut revisits = Vec::new();
     let mut sizes = Vec::new();
-    for (name, config) in [("full", Config::default()), ("compact", compact)] {
+    for (name, config) in [("default", Config::default()), ("keyframes", with_keyframes)] {
         let map = dir.path().join(name);
         let mut engine = engine_with_oracle(config.clone(), &seq);
         let mapped = replay(
@@ -261,31 +263,25 @@ fn a_compact_map_is_smaller_and_takes_the_same_revisit_decisions() {
         drop(engine);
         let mut engine = engine_with_oracle(dgsg::map::map_config(&map).unwrap(), &seq);
         let loaded = dgsg::map::load(&mut engine.world, &map).unwrap();
+        // No map keeps the optimizer's moments: the next session starts them afresh.
         let moments = engine.world.resource::<dgsg_components::scene::SplatScene>().moments().steps.clone();
-        if name == "compact" {
-            assert_eq!(loaded.counts.keyframes, 0);
-            assert!(moments.iter().all(|&s| s == 0));
-        } else {
-            assert!(loaded.counts.keyframes > 0 && moments.iter().any(|&s| s > 0));
-        }
+        assert!(moments.iter().all(|&s| s == 0));
+        assert_eq!(loaded.counts.keyframes == 0, name == "default", "{name}: {} keyframes", loaded.counts.keyframes);
         let updated =
             replay(&mut engine, &RunOptions { only_mode: Some(SessionMode::Revisit), ..RunOptions::new(&seq) })
                 .unwrap();
         revisits.push(updated.metrics);
     }
-    assert!(sizes[1] < 0.6 * sizes[0], "compact {} B, full {} B", sizes[1], sizes[0]);
-    // Relocalization and the change decisions (made frame by frame, before the session's refinement) are
-    // the same; the refinement then starts the older Gaussians it moves from zero moments.
+    assert!(sizes[0] < sizes[1], "without keyframes {} B, with {} B", sizes[0], sizes[1]);
+    // The revisit drops the loaded keyframes when it starts: every figure it scores is the same.
     let timed = |k: &str| k.contains("_ms") || k.ends_with("_s") || k.contains("_s_") || k.contains("latency");
     let mut compared = 0;
     for (key, value) in &revisits[0].0 {
-        if (key.starts_with("reloc.") || key.contains(".dynamic.") || key.starts_with("dynamic.")) && !timed(key) {
+        // `map.*` sizes what each save keeps (the keyframes, and `keyframes = true` in its config.toml).
+        if !timed(key) && !key.starts_with("runtime.") && !key.starts_with("map.") {
             assert_eq!(revisits[1].0.get(key), Some(value), "{key}");
             compared += 1;
         }
     }
-    assert!(compared > 20, "{compared} metrics compared");
-    let fmiou = |m: &dgsg::metrics::Metrics| m.0["revisit.revisit.semseg.fmiou"].as_f64().unwrap();
-    let (full, small) = (fmiou(&revisits[0]), fmiou(&revisits[1]));
-    assert!((full - small).abs() < 0.01, "segmentation after the revisit: {full} (full) against {small} (compact)");
+    assert!(compared > 40, "{compared} metrics compared");
 }

@@ -150,8 +150,8 @@ fn an_instance_whose_gaussians_are_all_pruned_is_removed_with_its_votes() {
         victim
     };
     let victim_id = engine.world.get::<InstanceId>(victim).unwrap().0;
-    // Frame 5 is a keyframe (δn = 5 after frame 0); its observations of the victim's plane then start a new
-    // instance, because the victim's votes are gone.
+    // Frame 3, the new session's first, is a keyframe; its update prunes the victim, and the next frames'
+    // observations of the victim's plane then start a new instance, because the victim's votes are gone.
     engine.attach_frames((3..6).map(|i| frame(i, -0.1 + 0.05 * i as f32)));
     engine.run_feed(|_| {}).unwrap();
     let world = &mut engine.world;

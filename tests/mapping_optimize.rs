@@ -4,6 +4,7 @@ mod common;
 
 use dgsg::engine::Engine;
 use dgsg_components::keyframe::{Keyframe, KeyframeState};
+use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{RenderOptions, SplatCamera, Subset};
 use dgsg_components::{Config, Frame, Intrinsics};
 use dgsg_systems::optimize::{is_keyframe, sample_indices};
@@ -108,4 +109,34 @@ fn keyframe_sampling_is_a_seeded_subset() {
     assert_eq!(sorted.len(), 10);
     assert!(sorted.iter().all(|&i| i < 20));
     assert_eq!(sample_indices(3, 10, 1).len(), 3);
+}
+
+#[test]
+fn each_session_starts_its_optimizer_afresh() {
+    let mut engine = run(Config::default(), 12);
+    let steps = |engine: &Engine| engine.world.resource::<SplatScene>().moments().steps.clone();
+    let keyframes = |engine: &mut Engine| {
+        let mut indices: Vec<usize> =
+            engine.world.query::<&Keyframe>().iter(&engine.world).map(|k| k.frame_index).collect();
+        indices.sort();
+        indices
+    };
+    assert!(steps(&engine).iter().any(|&s| s > 0), "the first session optimized");
+    let generation = engine.world.resource::<SplatScene>().generation();
+
+    // A second session of the same wall, further along: its first keyframe update starts every moment from
+    // zero and samples no keyframe of the first session.
+    engine.attach_frames((12..14).map(|i| frame(i, x_of(i))));
+    assert!(steps(&engine).iter().all(|&s| s == 0), "moments reset when the session starts");
+    assert!(keyframes(&mut engine).is_empty(), "the first session's keyframes are gone");
+    let scene = engine.world.resource::<SplatScene>();
+    assert_eq!(scene.rows_changed_since(generation).count(), scene.len(), "every row stamped for a device copy");
+    let moments = scene.moments();
+    assert!(moments.first.v_means.iter().chain(&moments.second.v_means).all(|m| *m == [0.0; 3]));
+
+    engine.run_feed(|_| {}).unwrap();
+    assert_eq!(keyframes(&mut engine), [12]);
+    let iterations = Config::default().keyframe.iterations;
+    let steps = steps(&engine);
+    assert!(steps.iter().any(|&s| s > 0) && steps.iter().all(|&s| s <= iterations), "one update of {iterations}");
 }

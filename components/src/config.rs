@@ -803,23 +803,17 @@ pub enum ColorBy {
 }
 
 /// What a saved map keeps besides the map itself (docs/FORMATS.md, "The map folder").
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MapConfig {
-    /// The optimizer's state (each Gaussian's Adam moments): with it, mapping and a revisit's refinement
-    /// continued on a loaded map optimize exactly as they would have in memory; without it the moments
-    /// restart from zero after a load (relocalization and the change decisions are unaffected). About 40 %
-    /// of a folder.
-    pub optimizer_state: bool,
-    /// The keyframes with their lossless images: with them, mapping continued on a loaded map samples its
-    /// optimization window among the earlier sessions' keyframes too; without them only among its own.
-    /// Revisits refine against their own keyframes.
+    /// The session's keyframes with their lossless images, for tools outside dgsg (an offline 3DGS trainer,
+    /// an inspection). dgsg itself never reads them back: each session optimizes over its own keyframes
+    /// (`optimize::start_session_optimization`). Off by default: they are a quarter of a folder.
     pub keyframes: bool,
-}
-impl Default for MapConfig {
-    fn default() -> Self {
-        Self { optimizer_state: true, keyframes: true }
-    }
+    /// `optimizer_state`, which maps saved before 2026-12-20 carry in their config.toml: read so that they
+    /// load, never written, and without effect (a session starts its optimizer afresh).
+    #[serde(rename = "optimizer_state", skip_serializing)]
+    pub legacy_optimizer_state: Option<bool>,
 }
 
 /// What the Log stage sends to Rerun besides the frame.
@@ -844,9 +838,11 @@ impl Default for LogConfig {
 impl Config {
     /// Parses TOML text; `origin` names the file in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let config: Config = toml::from_str(text)
+        let mut config: Config = toml::from_str(text)
             .map_err(|e| ConfigError::Parse { path: origin.to_string(), message: e.to_string() })?;
         config.validate(origin)?;
+        // Read and dropped: an older map's key, with no effect now (`MapConfig::legacy_optimizer_state`).
+        config.map.legacy_optimizer_state = None;
         Ok(config)
     }
 
@@ -1128,6 +1124,13 @@ mod tests {
         assert_eq!(c.association.tau, 0.3);
         assert_eq!(c.association.lambda_geo, 0.4);
         assert_eq!(c.voxel.size, 0.03);
+    }
+
+    #[test]
+    fn older_maps_configurations_still_load() {
+        let c = Config::from_toml_str("[map]\noptimizer_state = true\nkeyframes = false\n", "config.toml").unwrap();
+        assert_eq!(c, Config::default());
+        assert!(!c.to_toml().contains("optimizer_state"));
     }
 
     #[test]

@@ -9,7 +9,8 @@
 //!
 //! One thing is kept here and not on the entities: the Adam moments, which are the optimizer's state rather
 //! than the scene's. They follow their row through swap-removes; a Gaussian new to the mirror starts with
-//! zero moments and a zero step count, as a densified one does.
+//! zero moments and a zero step count, as a densified one does; and every session starts them afresh
+//! ([`SplatScene::reset_optimizer`]), so they never outlive the session whose gradients they average.
 //!
 //! Every change (a row added, changed, moved or re-labelled) advances [`SplatScene::generation`] and stamps
 //! the row, so a GPU backend uploads only the rows stamped after the generation it holds
@@ -162,6 +163,13 @@ impl SplatScene {
     fn stamp(&mut self, row: usize) {
         self.generation += 1;
         self.changed_at[row] = self.generation;
+    }
+
+    /// Starts the optimizer afresh: every row's Adam moments and step count back to zero, as at a new
+    /// optimizer's first step. Every row is stamped, so a backend that holds a copy of the moments replaces it.
+    pub fn reset_optimizer(&mut self) {
+        self.moments = GaussianMoments::new(self.len());
+        self.mark_changed(0..self.len() as u32);
     }
 
     /// Stamps rows an optimizer changed in place.

@@ -12,6 +12,15 @@
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
+/// Signed values near zero as small unsigned ones: 0, -1, 1, -2, … → 0, 1, 2, 3, ….
+pub fn zigzag(v: i64) -> u64 {
+    ((v << 1) ^ (v >> 63)) as u64
+}
+
+pub fn unzigzag(v: u64) -> i64 {
+    ((v >> 1) as i64) ^ -((v & 1) as i64)
+}
+
 /// Upper bound on any element count read from a file: a count larger than the bytes left cannot be real
 /// (every element takes at least one byte), so allocations never exceed the file's size.
 fn plausible(count: u64, left: usize) -> bool {
@@ -65,7 +74,7 @@ impl ByteWriter {
     }
     /// Zig-zag then LEB128, for signed values near zero.
     pub fn var_i(&mut self, v: i64) {
-        self.var(((v << 1) ^ (v >> 63)) as u64);
+        self.var(zigzag(v));
     }
     pub fn str(&mut self, s: &str) {
         self.var(s.len() as u64);
@@ -158,8 +167,7 @@ impl<'a> ByteReader<'a> {
         u32::try_from(v).map_err(|_| self.error(what, format!("{v} does not fit 32 bits")))
     }
     pub fn var_i(&mut self, what: &str) -> Result<i64, BinError> {
-        let v = self.var(what)?;
-        Ok(((v >> 1) as i64) ^ -((v & 1) as i64))
+        Ok(unzigzag(self.var(what)?))
     }
     pub fn var_i32(&mut self, what: &str) -> Result<i32, BinError> {
         let v = self.var_i(what)?;
@@ -216,6 +224,16 @@ const MAX_BODY_BYTES: u64 = 8 << 30;
 
 /// The body of a part, checked against its magic and version.
 pub fn decode_part(path: &Path, bytes: &[u8], magic: &[u8; 8], max_version: u32) -> Result<Vec<u8>, BinError> {
+    Ok(decode_versioned_part(path, bytes, magic, max_version)?.1)
+}
+
+/// The version (1 to `max_version`) and body of a part, for a part whose layout changed between versions.
+pub fn decode_versioned_part(
+    path: &Path,
+    bytes: &[u8],
+    magic: &[u8; 8],
+    max_version: u32,
+) -> Result<(u32, Vec<u8>), BinError> {
     let mut r = ByteReader::new(path, bytes);
     let found = r.take(8, "magic")?;
     if found != magic {
@@ -248,7 +266,7 @@ pub fn decode_part(path: &Path, bytes: &[u8], magic: &[u8; 8], max_version: u32)
             why: format!("inflates to {} bytes, the header says {length}", body.len()),
         });
     }
-    Ok(body)
+    Ok((version, body))
 }
 
 #[cfg(test)]

@@ -173,12 +173,8 @@ pub fn import(ply: &Path, dir: &Path) -> anyhow::Result<SaveReport> {
 
 /// `dgsg bench map`: load and save times of a map folder (the save goes to a scratch folder beside the
 /// map's parent, removed afterwards), with the size of each part.
-pub fn bench(dir: &Path, repeat: u32, compact: bool) -> anyhow::Result<String> {
-    let mut config = super::map_config(dir)?;
-    if compact {
-        config.map.optimizer_state = false;
-        config.map.keyframes = false;
-    }
+pub fn bench(dir: &Path, repeat: u32) -> anyhow::Result<String> {
+    let config = super::map_config(dir)?;
     let mut loads = Vec::new();
     let mut saves = Vec::new();
     let mut last = None;

@@ -346,7 +346,8 @@ pub fn save(world: &mut World, dir: &Path) -> anyhow::Result<SaveReport> {
             }
         }
         let contents = Contents { format: "dgsg-map-contents".into(), files: entries };
-        let mut text = serde_json::to_string_pretty(&contents)?;
+        // One line, as the other map documents (state.rs); only the manifest stays indented for people.
+        let mut text = serde_json::to_string(&contents)?;
         text.push('\n');
         write_synced(&staging.join(CONTENTS_FILE), text.as_bytes())?;
         for d in &dirs {

@@ -2,15 +2,16 @@
 //! later session depends on into named file contents; [`restore`] spawns them into a fresh engine's world.
 //!
 //! What is kept is what makes a loaded map continue exactly as the map in memory would: the Gaussians in
-//! the scene's row order with their instance, the session that spawned them, the voxel that seeded them and
-//! their Adam moments; every instance with its fused feature, votes, detections, observations (masks
-//! included) and change evidence; the voxel grid with its voxel→Gaussian table and each instance's blocks;
-//! the keyframes with their images (lossless) and the keyframe policy's memory; the view archive; the
-//! graph's nodes and cached descriptions; the change log and what removals remember; the feed's counters.
-//! What a frame or a session makes and drops (the current frame, per-frame voxels, a revisit's held-out
-//! views) is not kept. Blocks, instances and keyframes are saved in their query order and spawned back in
-//! it, the Gaussians in the scene's row order with each instance's row list, so that the loaded world walks
-//! them in the same order.
+//! the scene's row order with their instance, the session that spawned them and the voxel that seeded them;
+//! every instance with its fused feature, votes, detections, observations (masks included) and change
+//! evidence; the voxel grid with its voxel→Gaussian table and each instance's blocks; the keyframe policy's
+//! memory; the view archive; the graph's nodes and cached descriptions; the change log and what removals
+//! remember; the feed's counters. What a frame or a session makes and drops (the current frame, per-frame
+//! voxels, a revisit's held-out views, the optimizer's moments and the keyframes, which the next session
+//! starts afresh: `optimize::start_session_optimization`) is not kept; the keyframes only when `[map]
+//! keyframes` asks for them, for other tools. Blocks, instances and keyframes are saved in their query order
+//! and spawned back in it, the Gaussians in the scene's row order with each instance's row list, so that the
+//! loaded world walks them in the same order.
 
 use anyhow::{Context, bail};
 use bevy_ecs::entity::Entity;
@@ -35,7 +36,7 @@ use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 
-use super::bin::{ByteReader, ByteWriter, decode_part, encode_part};
+use super::bin::{ByteReader, ByteWriter, decode_part, decode_versioned_part, encode_part, unzigzag, zigzag};
 use super::images::{self, DepthEncoding};
 use super::{MapHistory, ply};
 use crate::graph::GraphDocument;
@@ -58,8 +59,9 @@ const GAUSSIAN_STATE_MAGIC: &[u8; 8] = b"DGSGGSTA";
 const VOXELS_MAGIC: &[u8; 8] = b"DGSGVOXL";
 const OBSERVATIONS_MAGIC: &[u8; 8] = b"DGSGOBSV";
 const REMOVED_MAGIC: &[u8; 8] = b"DGSGRMVD";
-/// Version of every binary part; each reads versions up to its own.
-pub const PART_VERSION: u32 = 1;
+/// Version of every binary part; each reads versions up to its own. Version 2 changed gaussian_state.bin
+/// (columns, steps) and voxels.bin (a seeding voxel's link by reference); the other parts are the same.
+pub const PART_VERSION: u32 = 2;
 
 /// A generation's files: relative path → bytes, in a fixed order.
 pub type Files = BTreeMap<String, Vec<u8>>;
@@ -72,10 +74,12 @@ fn pose_from(a: [f32; 12]) -> Affine3A {
     Affine3A::from_cols_array(&a)
 }
 
+/// A map document as one line of JSON: machines read these, `jq .` shows them to a person, and the
+/// indentation of pretty JSON was a sixth of their bytes (0.28 MB of a living room's map).
 fn json<T: Serialize>(value: &T) -> Vec<u8> {
-    let mut text = serde_json::to_string_pretty(value).expect("serializing map state");
-    text.push('\n');
-    text.into_bytes()
+    let mut bytes = serde_json::to_vec(value).expect("serializing map state");
+    bytes.push(b'\n');
+    bytes
 }
 
 // ---------------------------------------------------------------------------------------------------------
@@ -226,26 +230,47 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             links[row as usize] = (spawned.map_or(0, |s| s.0), seed);
         }
     }
+    // How many rows each voxel seeded: a voxel whose link is the one row it seeded needs no row of its own
+    // in voxels.bin (the link is the seed link read backwards).
+    let mut seeded_rows: HashMap<(usize, u16), (u32, u32)> = HashMap::new();
+    for (row, (_, seed)) in links.iter().enumerate() {
+        if let Some(seed) = seed {
+            let entry = seeded_rows.entry(*seed).or_insert((row as u32, 0));
+            entry.1 += 1;
+        }
+    }
+    // Columns, so that deflate sees like next to like: every row's session, then every row's seed block
+    // as the step from the previous seeded row's (rows spawn in batches from neighbouring blocks), then the
+    // seeded rows' voxels. Part version 2; version 1 interleaved them per row with absolute ordinals.
     let mut w = ByteWriter::default();
     w.var(n as u64);
-    for (spawned, seed) in links {
-        w.var(u64::from(spawned));
+    for (spawned, _) in &links {
+        w.var(u64::from(*spawned));
+    }
+    let mut previous_block = 0i64;
+    for (_, seed) in &links {
         match seed {
-            Some((block, voxel)) => {
-                w.var(block as u64 + 1);
-                w.u16(voxel);
+            // 0: no seed; else the zig-zag step plus one.
+            Some((block, _)) => {
+                let step = *block as i64 - previous_block;
+                w.var(zigzag(step) + 1);
+                previous_block = *block as i64;
             }
             None => w.var(0),
         }
     }
-    let keep = world.resource::<Config>().map.clone();
-    // A flag, then the moments when the configuration keeps them.
-    w.u8(u8::from(keep.optimizer_state));
-    if keep.optimizer_state {
-        write_moments(&mut w, scene.moments());
+    for (_, seed) in &links {
+        if let Some((_, voxel)) = seed {
+            w.u16(*voxel);
+        }
     }
+    // The optimizer-state flag: 0, no moments. A session starts its optimizer afresh
+    // (`optimize::start_session_optimization`), so moments saved at a session's end would never be used;
+    // maps written before that (flag 1) are still read.
+    w.u8(0);
     // Each instance's rows in the order the scene lists them (its history of joins and swap-removes):
-    // walks over an instance's Gaussians (its mean colour, its extent) then sum in the same order.
+    // walks over an instance's Gaussians (its mean colour, its extent) then sum in the same order. Rows as
+    // zig-zag steps from the previous one: an instance's rows mostly come in runs.
     let mut listed: Vec<(u32, Vec<u32>)> =
         scene.instances().filter_map(|(e, rows)| Some((*id_of_instance.get(&e)?, rows.to_vec()))).collect();
     listed.sort_by_key(|(id, _)| *id);
@@ -253,8 +278,10 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     for (id, rows) in listed {
         w.var(u64::from(id));
         w.var(rows.len() as u64);
+        let mut previous = 0i64;
         for r in rows {
-            w.var(u64::from(r));
+            w.var_i(i64::from(r) - previous);
+            previous = i64::from(r);
         }
     }
     files.insert(GAUSSIAN_STATE_FILE.into(), encode_part(GAUSSIAN_STATE_MAGIC, PART_VERSION, &w.bytes));
@@ -264,7 +291,7 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     let mut w = ByteWriter::default();
     w.f32(voxel_size);
     w.var(block_ordinal.len() as u64);
-    for (_, coord, block) in block_query.iter(world) {
+    for (ordinal, (_, coord, block)) in block_query.iter(world).enumerate() {
         for c in coord.0.to_array() {
             w.var_i(i64::from(c));
         }
@@ -277,7 +304,7 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
         for word in occupied {
             w.u64(word);
         }
-        for v in block.voxels.iter().filter(|v| **v != Voxel::default()) {
+        for (i, v) in block.voxels.iter().enumerate().filter(|(_, v)| **v != Voxel::default()) {
             for slot in 0..CANDIDATE_SLOTS {
                 w.var(u64::from(v.candidate_ids[slot]));
                 w.var(u64::from(v.candidate_hits[slot]));
@@ -285,10 +312,13 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             w.var(u64::from(v.total_hits));
             w.var(u64::from(v.seen));
             // 0: never seeded; 1: seeded a Gaussian the optimizer pruned (the voxel keeps the dead link so
-            // that it is not seeded again); r + 2: row r.
-            w.var(match v.gaussian {
+            // that it is not seeded again); 2: the one row this voxel seeded (gaussian_state.bin names it);
+            // r + 3: row r otherwise. Part version 1 wrote r + 2 for every live link.
+            w.var(match v.gaussian.map(|g| scene.row(g)) {
                 None => 0,
-                Some(g) => scene.row(g).map_or(1, |r| u64::from(r) + 2),
+                Some(None) => 1,
+                Some(Some(r)) if seeded_rows.get(&(ordinal, i as u16)) == Some(&(r, 1)) => 2,
+                Some(Some(r)) => u64::from(r) + 3,
             });
         }
     }
@@ -374,10 +404,11 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     files.insert(INSTANCES_FILE.into(), json(&MapInstancesDocument::new(world, instance_records)));
     files.insert(GRAPH_FILE.into(), json(&graph));
 
-    // Keyframes, in query order (the order the optimizer samples earlier keyframes from).
+    // Keyframes (only on request, for other tools), in query order.
+    let keep_keyframes = world.resource::<Config>().map.keyframes;
     let mut keyframes = world.query::<(&Keyframe, &KeyframeImages)>();
     let mut records = Vec::new();
-    for (i, (kf, images)) in keyframes.iter(world).enumerate().filter(|_| keep.keyframes) {
+    for (i, (kf, images)) in keyframes.iter(world).enumerate().filter(|_| keep_keyframes) {
         let color = format!("{KEYFRAMES_DIR}/kf-{i:05}.png");
         let (depth_bytes, depth_encoding) = images::encode_depth(&images.depth);
         let depth = format!("{KEYFRAMES_DIR}/kf-{i:05}.{}", depth_encoding.extension());
@@ -464,20 +495,6 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     files.insert(CONFIG_FILE.into(), world.resource::<Config>().to_toml().into_bytes());
     files.insert(super::HISTORY_FILE.into(), json(history));
     Ok(files)
-}
-
-fn write_moments(w: &mut ByteWriter, m: &GaussianMoments) {
-    for grads in [&m.first, &m.second] {
-        w.shuffled_f32s(&grads.v_means.concat());
-        w.shuffled_f32s(&grads.v_log_scales.concat());
-        w.shuffled_f32s(&grads.v_rotations.concat());
-        w.shuffled_f32s(&grads.v_sh0.concat());
-        w.shuffled_f32s(&grads.v_opacity_logits);
-    }
-    w.var(m.steps.len() as u64);
-    for s in &m.steps {
-        w.var(u64::from(*s));
-    }
 }
 
 fn write_observations(w: &mut ByteWriter, observations: &[ViewObservation]) {
@@ -585,6 +602,10 @@ impl GenerationReader<'_> {
 
     fn part(&self, name: &str, magic: &[u8; 8]) -> anyhow::Result<Vec<u8>> {
         Ok(decode_part(&self.path(name), self.bytes(name)?, magic, PART_VERSION)?)
+    }
+
+    fn versioned_part(&self, name: &str, magic: &[u8; 8]) -> anyhow::Result<(u32, Vec<u8>)> {
+        Ok(decode_versioned_part(&self.path(name), self.bytes(name)?, magic, PART_VERSION)?)
     }
 }
 
@@ -801,7 +822,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
 
     // Voxel blocks (their Gaussian links after the Gaussians exist).
     let vox_path = g.path(VOXELS_FILE);
-    let vox_body = g.part(VOXELS_FILE, VOXELS_MAGIC)?;
+    let (vox_version, vox_body) = g.versioned_part(VOXELS_FILE, VOXELS_MAGIC)?;
     let mut r = ByteReader::new(&vox_path, &vox_body);
     let size = r.f32("voxel size")?;
     if size != state.voxel_size {
@@ -811,8 +832,10 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let mut voxel_index = VoxelIndex::default();
     let mut block_entities = Vec::with_capacity(n_blocks);
     let mut block_coords: Vec<(Entity, IVec3)> = Vec::with_capacity(n_blocks);
-    // Per block, its voxels' links to Gaussian rows (set once the Gaussians exist).
+    // Per block, its voxels' links to Gaussian rows (set once the Gaussians exist), and the voxels linked to
+    // the one Gaussian they seeded (by block ordinal and voxel, claimed as the seeds are read).
     let mut gaussian_links: Vec<(Entity, Vec<(usize, u32)>)> = Vec::new();
+    let mut seed_linked: HashMap<(usize, u16), Option<u32>> = HashMap::new();
     for _ in 0..n_blocks {
         let coord = IVec3::new(r.var_i32("block x")?, r.var_i32("block y")?, r.var_i32("block z")?);
         let mut occupied = [0u64; BLOCK_VOXELS / 64];
@@ -831,10 +854,14 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
             }
             voxel.total_hits = r.var_u32("total hits")?;
             voxel.seen = r.var_u32("seen")?;
-            match r.var_u32("gaussian row")? {
-                0 => {}
-                1 => voxel.gaussian = Some(Entity::PLACEHOLDER),
-                link => links.push((i, link - 2)),
+            match (r.var_u32("gaussian row")?, vox_version) {
+                (0, _) => {}
+                (1, _) => voxel.gaussian = Some(Entity::PLACEHOLDER),
+                (2, 2..) => {
+                    seed_linked.insert((block_entities.len(), i as u16), None);
+                }
+                (link, 1) => links.push((i, link - 2)),
+                (link, _) => links.push((i, link - 3)),
             }
         }
         if voxel_index.blocks.contains_key(&coord) {
@@ -867,30 +894,73 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let n = gaussians.rows.len();
     let ids = gaussians.instance_ids.unwrap_or_else(|| vec![0; n]);
     let state_path = g.path(GAUSSIAN_STATE_FILE);
-    let state_body = g.part(GAUSSIAN_STATE_FILE, GAUSSIAN_STATE_MAGIC)?;
+    let (state_version, state_body) = g.versioned_part(GAUSSIAN_STATE_FILE, GAUSSIAN_STATE_MAGIC)?;
     let mut r = ByteReader::new(&state_path, &state_body);
     let count = r.count("Gaussians", 1)?;
     if count != n {
         bail!("{}: {count} Gaussians, {} has {n}", state_path.display(), ply::PLY_NAME);
     }
-    let mut links = Vec::with_capacity(n);
-    for _ in 0..n {
-        let spawned = r.var_u32("spawned in")?;
-        let seed = match r.var("seed block")? {
-            0 => None,
-            b => {
-                let voxel = r.u16("seed voxel")?;
-                let block = *block_entities
-                    .get(b as usize - 1)
-                    .ok_or_else(|| r.error("seed block", format!("block {} of {n_blocks}", b - 1)))?;
-                if usize::from(voxel) >= BLOCK_VOXELS {
-                    return Err(r.error("seed voxel", format!("{voxel}, a block has {BLOCK_VOXELS}")).into());
+    let seed_voxel = |r: &mut ByteReader, b: u64| -> anyhow::Result<(usize, u16)> {
+        let voxel = r.u16("seed voxel")?;
+        if b as usize > n_blocks {
+            return Err(r.error("seed block", format!("block {} of {n_blocks}", b - 1)).into());
+        }
+        if usize::from(voxel) >= BLOCK_VOXELS {
+            return Err(r.error("seed voxel", format!("{voxel}, a block has {BLOCK_VOXELS}")).into());
+        }
+        Ok((b as usize - 1, voxel))
+    };
+    // Per row: its session and (block ordinal, voxel) seed.
+    let mut links: Vec<(u32, Option<(usize, u16)>)> = Vec::with_capacity(n);
+    if state_version == 1 {
+        for _ in 0..n {
+            let spawned = r.var_u32("spawned in")?;
+            let seed = match r.var("seed block")? {
+                0 => None,
+                b => Some(seed_voxel(&mut r, b)?),
+            };
+            links.push((spawned, seed));
+        }
+    } else {
+        for _ in 0..n {
+            links.push((r.var_u32("spawned in")?, None));
+        }
+        let mut blocks: Vec<Option<u64>> = Vec::with_capacity(n);
+        let mut previous = 0i64;
+        for _ in 0..n {
+            blocks.push(match r.var("seed block step")? {
+                0 => None,
+                code => {
+                    let step = unzigzag(code - 1);
+                    let Some(block) = previous.checked_add(step).filter(|b| (0..n_blocks as i64).contains(b)) else {
+                        let why = format!("a step of {step} from block {previous}, of {n_blocks}");
+                        return Err(r.error("seed block step", why).into());
+                    };
+                    previous = block;
+                    Some(block as u64 + 1)
                 }
-                Some(SeededBy { block, voxel })
+            });
+        }
+        for (link, block) in links.iter_mut().zip(blocks) {
+            if let Some(b) = block {
+                link.1 = Some(seed_voxel(&mut r, b)?);
             }
-        };
-        links.push((spawned, seed));
+        }
     }
+    // Voxels linked by reference get the one row they seeded.
+    for (row, (_, seed)) in links.iter().enumerate() {
+        if let Some(claim) = seed.and_then(|s| seed_linked.get_mut(&s)) {
+            if let Some(first) = *claim {
+                let why = format!("rows {first} and {row} both seeded by a voxel that links its one seed");
+                return Err(r.error("seed voxel", why).into());
+            }
+            *claim = Some(row as u32);
+        }
+    }
+    let links: Vec<(u32, Option<SeededBy>)> = links
+        .into_iter()
+        .map(|(spawned, seed)| (spawned, seed.map(|(b, voxel)| SeededBy { block: block_entities[b], voxel })))
+        .collect();
     let moments = match r.u8("optimizer state flag")? {
         0 => GaussianMoments::new(n),
         1 => read_moments(&mut r, &state_path, n)?,
@@ -904,8 +974,20 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
             entity_of_id.get(&id).ok_or_else(|| r.error("instance id", format!("{id} is not an instance")))?;
         let count = r.count("instance rows", 1)?;
         let mut rows = Vec::with_capacity(count);
+        let mut previous = 0i64;
         for _ in 0..count {
-            let row = r.var_u32("instance row")?;
+            let row = match state_version {
+                1 => r.var_u32("instance row")?,
+                _ => {
+                    let step = r.var_i("instance row step")?;
+                    let row = previous
+                        .checked_add(step)
+                        .and_then(|row| u32::try_from(row).ok())
+                        .ok_or_else(|| r.error("instance row step", format!("a step of {step} from row {previous}")))?;
+                    previous = i64::from(row);
+                    row
+                }
+            };
             if row as usize >= n || ids[row as usize] != id {
                 return Err(r.error("instance row", format!("row {row} is not a Gaussian of instance {id}")).into());
             }
@@ -943,6 +1025,17 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
             ply::PLY_NAME,
             ids.iter().filter(|&&id| id != 0).count()
         );
+    }
+    for ((ordinal, voxel), claim) in seed_linked {
+        let row = claim.ok_or_else(|| {
+            anyhow::anyhow!(
+                "{}: voxel {voxel} of block {ordinal} links the Gaussian it seeded, and no row of {} names it",
+                vox_path.display(),
+                GAUSSIAN_STATE_FILE
+            )
+        })?;
+        world.get_mut::<VoxelBlock>(block_entities[ordinal]).expect("spawned above").voxels[usize::from(voxel)]
+            .gaussian = Some(row_entities[row as usize]);
     }
     for (block, links) in gaussian_links {
         let mut block = world.get_mut::<VoxelBlock>(block).expect("spawned above");

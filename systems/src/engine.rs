@@ -354,12 +354,14 @@ impl Engine {
         self.mode = mode;
     }
 
-    /// Connects a frame feed for the following frames.
+    /// Connects a frame feed for the following frames: a new session, whose optimization starts afresh
+    /// (`optimize::start_session_optimization`).
     pub fn attach_feed(&mut self, feed: FrameFeed) {
         self.world.insert_resource(feed);
         let mut status = self.world.resource_mut::<FeedStatus>();
         status.ended = false;
         status.feeds += 1;
+        crate::optimize::start_session_optimization(&mut self.world);
     }
 
     /// Feeds frames held in memory (frames made by an experiment, or by a test), then ends the feed.

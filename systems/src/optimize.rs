@@ -22,6 +22,31 @@ use crate::loss::total::{TargetView, total_loss};
 use crate::optim::adam;
 use crate::optim::prune::keeps;
 
+/// A session's optimization starts afresh: every Gaussian's Adam moments back to zero, the keyframes of
+/// earlier sessions despawned, so the window samples only this session's, and the session's first frame a
+/// keyframe (frame indices restart with each recording, so the last one of another session says nothing).
+/// Run when a feed is attached (`Engine::attach_feed`). A revisit's refinement keeps its own keyframes
+/// already (`change::local_refine`).
+///
+/// Why not carry them over: a session is another day in a changing room. Moments average the gradients of
+/// the previous session's images, and its keyframes show the room as it was: a removed mug, a chair where it
+/// no longer stands, other light. Optimizing Thursday's map against Monday's images would paint back what
+/// the revisit removed; Python SLAM systems build a new optimizer far more often (SplaTAM, every frame). It
+/// also makes a saved map the whole state a later session needs (no moments, no images: docs/FORMATS.md),
+/// and keeps memory bounded over many sessions.
+pub fn start_session_optimization(world: &mut World) {
+    if let Some(mut scene) = world.get_resource_mut::<SplatScene>() {
+        scene.reset_optimizer();
+    }
+    let earlier: Vec<Entity> = world.query_filtered::<Entity, With<Keyframe>>().iter(world).collect();
+    for entity in earlier {
+        world.despawn(entity);
+    }
+    if let Some(mut state) = world.get_resource_mut::<KeyframeState>() {
+        state.last = None;
+    }
+}
+
 /// Whether a frame is a keyframe given the last one (`None`: the first frame always is).
 pub fn is_keyframe(policy: &KeyframeConfig, index: usize, pose: &Affine3A, last: Option<&(usize, Affine3A)>) -> bool {
     let Some((last_index, last_pose)) = last else { return true };

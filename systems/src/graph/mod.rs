@@ -35,6 +35,26 @@ const FRAGMENT_COVERAGE: f32 = 0.25;
 /// JPEG quality of archived colour images: high enough that a captioner sees what the camera saw.
 const ARCHIVE_JPEG_QUALITY: u8 = 90;
 
+/// An archived view's colour as baseline JPEG: quality [`ARCHIVE_JPEG_QUALITY`], chroma at half resolution
+/// in x and y (4:2:0, averaged: colour names, masks' mean colours and grey-level descriptors barely see it,
+/// and it halves the chroma's bytes) and the standard Huffman tables. Tables fitted to the image would save
+/// another 5 %, but the `image` crate's decoder (zune-jpeg 0.5) misreads this encoder's optimized tables
+/// with 4:2:0 (PSNR 7 dB where libjpeg reads 36 dB), and every reader of a saved map decodes through it.
+/// The archive is most of a saved map after the Gaussians (docs/BENCHMARKS.md, "Saved maps").
+pub fn archive_jpeg(color: &dgsg_components::image::ColorImage) -> Result<Vec<u8>, String> {
+    let (Ok(width), Ok(height)) = (u16::try_from(color.width), u16::try_from(color.height)) else {
+        return Err(format!("{}×{} is beyond JPEG's 65535 pixels a side", color.width, color.height));
+    };
+    let bytes: Vec<u8> = color.pixels.iter().flatten().copied().collect();
+    let mut jpeg = Vec::new();
+    let mut encoder = jpeg_encoder::Encoder::new(&mut jpeg, ARCHIVE_JPEG_QUALITY);
+    encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_2_0);
+    encoder.set_chroma_subsampling_method(jpeg_encoder::ChromaSubsamplingMethod::Average);
+    encoder.set_optimized_huffman_tables(false);
+    encoder.encode(&bytes, width, height, jpeg_encoder::ColorType::Rgb).map_err(|e| e.to_string())?;
+    Ok(jpeg)
+}
+
 /// A description and what it was made from, so a node is described again only when that changes.
 #[derive(Clone, Debug)]
 struct CachedDescription {
@@ -137,19 +157,10 @@ pub fn archive_view(current: Res<CurrentFrame>, status: Res<FeedStatus>, mut arc
             depth.pixels[i] = *frame.depth.get(sx, sy);
         }
     }
-    let mut color_jpeg = Vec::new();
-    let bytes: Vec<u8> = frame.color.pixels.iter().flatten().copied().collect();
-    let encoder = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut color_jpeg, ARCHIVE_JPEG_QUALITY);
-    if let Err(e) = image::ImageEncoder::write_image(
-        encoder,
-        &bytes,
-        frame.color.width,
-        frame.color.height,
-        image::ExtendedColorType::Rgb8,
-    ) {
+    let color_jpeg = archive_jpeg(&frame.color).unwrap_or_else(|e| {
         tracing::warn!("frame {}: colour image not archived: {e}", frame.index);
-        color_jpeg.clear();
-    }
+        Vec::new()
+    });
     archive.0.insert(
         status.view_key(frame.index),
         ArchivedView { world_from_camera, intrinsics: frame.intrinsics, depth, depth_stride: stride, color_jpeg },
@@ -580,6 +591,45 @@ mod tests {
     use dgsg_components::backend::BackendError;
     use dgsg_components::config::GraphConfig;
     use dgsg_components::graph::Role;
+
+    /// The archive's JPEG goes back through the decoder every reader uses (`image`) close to what was
+    /// encoded: a room-like frame (smooth shading, coloured boxes with hard edges, sensor noise) at 640×480,
+    /// whose chroma is subsampled. 30 dB is well under what quality 90 gives (about 36 dB on rendered rooms)
+    /// and far above a misdecoded file (7 dB with this encoder's optimized tables).
+    #[test]
+    fn archived_jpeg_decodes_through_image_close_to_the_frame() {
+        let (width, height) = (640u32, 480u32);
+        let mut noise = 0x9e37_79b9_u32;
+        let mut pixels = Vec::with_capacity((width * height) as usize);
+        for y in 0..height {
+            for x in 0..width {
+                noise ^= noise << 13;
+                noise ^= noise >> 17;
+                noise ^= noise << 5;
+                let shade = 90.0 + 80.0 * (x as f32 / width as f32) + 40.0 * (y as f32 / height as f32);
+                let mut rgb = [shade, shade * 0.9, shade * 0.8];
+                if (200..360).contains(&x) && (150..300).contains(&y) {
+                    rgb = [200.0, 40.0, 30.0];
+                } else if (420..560).contains(&x) && (260..420).contains(&y) {
+                    rgb = [30.0, 60.0, 190.0];
+                }
+                let jitter = (noise % 7) as f32 - 3.0;
+                pixels.push(rgb.map(|c| (c + jitter).clamp(0.0, 255.0) as u8));
+            }
+        }
+        let color = dgsg_components::image::ColorImage::from_pixels(width, height, pixels).unwrap();
+        let jpeg = archive_jpeg(&color).unwrap();
+        let decoded = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap().to_rgb8();
+        assert_eq!((decoded.width(), decoded.height()), (width, height));
+        let squared: f64 = decoded
+            .pixels()
+            .zip(&color.pixels)
+            .flat_map(|(got, want)| (0..3).map(move |c| (got[c] as f64 - want[c] as f64).powi(2)))
+            .sum();
+        let mse = squared / (width * height * 3) as f64;
+        let psnr = 10.0 * (255.0f64 * 255.0 / mse).log10();
+        assert!(psnr > 30.0, "archived JPEG decodes at {psnr:.1} dB");
+    }
 
     /// Answers instance 2 with an error and panics on instance 3; sleeps a little so that requests overlap.
     struct Flaky {
