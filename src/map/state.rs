@@ -232,12 +232,9 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
     }
     // How many rows each voxel seeded: a voxel whose link is the one row it seeded needs no row of its own
     // in voxels.bin (the link is the seed link read backwards).
-    let mut seeded_rows: HashMap<(usize, u16), (u32, u32)> = HashMap::new();
-    for (row, (_, seed)) in links.iter().enumerate() {
-        if let Some(seed) = seed {
-            let entry = seeded_rows.entry(*seed).or_insert((row as u32, 0));
-            entry.1 += 1;
-        }
+    let mut rows_seeded: HashMap<(usize, u16), u32> = HashMap::new();
+    for seed in links.iter().filter_map(|(_, seed)| *seed) {
+        *rows_seeded.entry(seed).or_default() += 1;
     }
     // Columns, so that deflate sees like next to like: every row's session, then every row's seed block
     // as the step from the previous seeded row's (rows spawn in batches from neighbouring blocks), then the
@@ -317,7 +314,12 @@ pub fn snapshot(world: &mut World, history: &MapHistory) -> anyhow::Result<Files
             w.var(match v.gaussian.map(|g| scene.row(g)) {
                 None => 0,
                 Some(None) => 1,
-                Some(Some(r)) if seeded_rows.get(&(ordinal, i as u16)) == Some(&(r, 1)) => 2,
+                Some(Some(r))
+                    if links[r as usize].1 == Some((ordinal, i as u16))
+                        && rows_seeded.get(&(ordinal, i as u16)) == Some(&1) =>
+                {
+                    2
+                }
                 Some(Some(r)) => u64::from(r) + 3,
             });
         }
@@ -834,7 +836,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     let mut block_coords: Vec<(Entity, IVec3)> = Vec::with_capacity(n_blocks);
     // Per block, its voxels' links to Gaussian rows (set once the Gaussians exist), and the voxels linked to
     // the one Gaussian they seeded (by block ordinal and voxel, claimed as the seeds are read).
-    let mut gaussian_links: Vec<(Entity, Vec<(usize, u32)>)> = Vec::new();
+    let mut gaussian_links: Vec<Vec<(usize, u32)>> = Vec::with_capacity(n_blocks);
     let mut seed_linked: HashMap<(usize, u16), Option<u32>> = HashMap::new();
     for _ in 0..n_blocks {
         let coord = IVec3::new(r.var_i32("block x")?, r.var_i32("block y")?, r.var_i32("block z")?);
@@ -871,9 +873,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         voxel_index.blocks.insert(coord, entity);
         block_entities.push(entity);
         block_coords.push((entity, coord));
-        if !links.is_empty() {
-            gaussian_links.push((entity, links));
-        }
+        gaussian_links.push(links);
     }
     let n_lists = r.count("instance block lists", 2)?;
     for _ in 0..n_lists {
@@ -900,15 +900,12 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
     if count != n {
         bail!("{}: {count} Gaussians, {} has {n}", state_path.display(), ply::PLY_NAME);
     }
-    let seed_voxel = |r: &mut ByteReader, b: u64| -> anyhow::Result<(usize, u16)> {
+    let seed_voxel = |r: &mut ByteReader| -> anyhow::Result<u16> {
         let voxel = r.u16("seed voxel")?;
-        if b as usize > n_blocks {
-            return Err(r.error("seed block", format!("block {} of {n_blocks}", b - 1)).into());
-        }
         if usize::from(voxel) >= BLOCK_VOXELS {
             return Err(r.error("seed voxel", format!("{voxel}, a block has {BLOCK_VOXELS}")).into());
         }
-        Ok((b as usize - 1, voxel))
+        Ok(voxel)
     };
     // Per row: its session and (block ordinal, voxel) seed.
     let mut links: Vec<(u32, Option<(usize, u16)>)> = Vec::with_capacity(n);
@@ -917,7 +914,13 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
             let spawned = r.var_u32("spawned in")?;
             let seed = match r.var("seed block")? {
                 0 => None,
-                b => Some(seed_voxel(&mut r, b)?),
+                b => {
+                    let voxel = seed_voxel(&mut r)?;
+                    if b as usize > n_blocks {
+                        return Err(r.error("seed block", format!("block {} of {n_blocks}", b - 1)).into());
+                    }
+                    Some((b as usize - 1, voxel))
+                }
             };
             links.push((spawned, seed));
         }
@@ -925,7 +928,7 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
         for _ in 0..n {
             links.push((r.var_u32("spawned in")?, None));
         }
-        let mut blocks: Vec<Option<u64>> = Vec::with_capacity(n);
+        let mut blocks: Vec<Option<usize>> = Vec::with_capacity(n);
         let mut previous = 0i64;
         for _ in 0..n {
             blocks.push(match r.var("seed block step")? {
@@ -937,13 +940,13 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
                         return Err(r.error("seed block step", why).into());
                     };
                     previous = block;
-                    Some(block as u64 + 1)
+                    Some(block as usize)
                 }
             });
         }
         for (link, block) in links.iter_mut().zip(blocks) {
             if let Some(b) = block {
-                link.1 = Some(seed_voxel(&mut r, b)?);
+                link.1 = Some((b, seed_voxel(&mut r)?));
             }
         }
     }
@@ -1034,10 +1037,9 @@ pub fn restore(world: &mut World, g: &GenerationReader) -> anyhow::Result<(Count
                 GAUSSIAN_STATE_FILE
             )
         })?;
-        world.get_mut::<VoxelBlock>(block_entities[ordinal]).expect("spawned above").voxels[usize::from(voxel)]
-            .gaussian = Some(row_entities[row as usize]);
+        gaussian_links[ordinal].push((usize::from(voxel), row));
     }
-    for (block, links) in gaussian_links {
+    for (&block, links) in block_entities.iter().zip(gaussian_links).filter(|(_, links)| !links.is_empty()) {
         let mut block = world.get_mut::<VoxelBlock>(block).expect("spawned above");
         for (voxel, row) in links {
             let &gaussian = row_entities

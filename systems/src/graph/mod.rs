@@ -45,13 +45,14 @@ pub fn archive_jpeg(color: &dgsg_components::image::ColorImage) -> Result<Vec<u8
     let (Ok(width), Ok(height)) = (u16::try_from(color.width), u16::try_from(color.height)) else {
         return Err(format!("{}×{} is beyond JPEG's 65535 pixels a side", color.width, color.height));
     };
-    let bytes: Vec<u8> = color.pixels.iter().flatten().copied().collect();
     let mut jpeg = Vec::new();
     let mut encoder = jpeg_encoder::Encoder::new(&mut jpeg, ARCHIVE_JPEG_QUALITY);
     encoder.set_sampling_factor(jpeg_encoder::SamplingFactor::R_4_2_0);
     encoder.set_chroma_subsampling_method(jpeg_encoder::ChromaSubsamplingMethod::Average);
     encoder.set_optimized_huffman_tables(false);
-    encoder.encode(&bytes, width, height, jpeg_encoder::ColorType::Rgb).map_err(|e| e.to_string())?;
+    encoder
+        .encode(color.pixels.as_flattened(), width, height, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| e.to_string())?;
     Ok(jpeg)
 }
 
