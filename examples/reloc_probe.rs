@@ -9,7 +9,9 @@
 //! ```
 //! Variant keys: lr (both rates), lrt, lrr, it (iterations), lv (pyramid levels), pat (early-stop patience,
 //! 0 off), tol, out (outlier factor), ld (λ9), geo (dense-alignment rounds, 0 = the paper's refinement alone).
-//! NEAR=1 starts as tracking does (no wide ICP).
+//! NEAR=1 starts as tracking does (no wide ICP). MAP=DIR loads a saved map of the mapping session (`dgsg map`)
+//! instead of mapping it; SESSION=N takes the frames of session N (default 1, the first revisit; 0 the mapping
+//! session). DIAG=1 prints, instead, how the map rendered at each frame's recorded pose agrees with it.
 use dgsg::engine::Engine;
 use dgsg::metrics::pose_error;
 use dgsg::sources::SourceItem;
@@ -38,10 +40,20 @@ fn main() {
     let mut engine = Engine::new(config.clone());
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     let t = std::time::Instant::now();
-    dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
-    eprintln!("mapped in {:.1}s", t.elapsed().as_secs_f64());
+    match std::env::var_os("MAP") {
+        // A saved map of the recording's mapping session (`dgsg map`): no mapping run.
+        Some(dir) => {
+            dgsg::map::load(&mut engine.world, std::path::Path::new(&dir)).unwrap();
+            eprintln!("loaded in {:.1}s", t.elapsed().as_secs_f64());
+        }
+        None => {
+            dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
+            eprintln!("mapped in {:.1}s", t.elapsed().as_secs_f64());
+        }
+    }
     let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
-    let mut revisit = sessions.into_iter().nth(1).unwrap();
+    let session: usize = std::env::var("SESSION").map(|v| v.parse().unwrap()).unwrap_or(1);
+    let mut revisit = sessions.into_iter().nth(session).unwrap();
     let mut frames: Vec<Frame> = Vec::new();
     while let Some(item) = revisit.source.next_item() {
         if let SourceItem::Frame(f) = item.unwrap() {
@@ -84,6 +96,12 @@ fn main() {
     let deg: f32 = std::env::var("DEG").map(|v| v.parse().unwrap()).unwrap_or(10.0);
     let which: Vec<usize> =
         std::env::var("FRAMES").unwrap_or("0,15,30,45".into()).split(',').map(|x| x.parse().unwrap()).collect();
+    if std::env::var_os("DIAG").is_some() {
+        for &i in &which {
+            print_agreement(i, &frames[i.min(frames.len() - 1)], scene, renderer, &raster);
+        }
+        return;
+    }
     for (name, s) in &variants {
         let mut errs = Vec::new();
         let t = std::time::Instant::now();
@@ -105,4 +123,72 @@ fn main() {
         let e: Vec<String> = errs.iter().map(|(t, r, q)| format!("{t:.2}cm/{r:.2}° (rel {q:.2})")).collect();
         println!("{name:40} {:.0} ms/frame {:.0} it  {}", dt * 1e3, its as f64 / which.len() as f64, e.join(" "));
     }
+}
+
+/// DIAG=1: how the map rendered at the frame's recorded pose agrees with the frame, at the medians: the
+/// share of pixels above the silhouette (alpha > 0.98), the rendered depth Σ wᵢzᵢ against the frame's there
+/// (signed and absolute), the same over alpha (alpha > 0.5), the grey level, and the world height of the
+/// rendered and the observed floor (pixels whose observed point lies within 3 cm of z = 0).
+fn print_agreement(
+    index: usize,
+    frame: &Frame,
+    scene: &SplatScene,
+    renderer: &SplatRenderer,
+    raster: &dgsg_components::splat::RasterSettings,
+) {
+    let truth = frame.world_from_camera.unwrap();
+    let k = frame.intrinsics;
+    let camera = dgsg_components::splat::SplatCamera { intrinsics: k, world_from_camera: truth };
+    let rendered = renderer.0.render(scene, dgsg_components::splat::Subset::All, &camera, &raster.options()).unwrap();
+    let images = &rendered.images;
+    let (mut raw, mut over_alpha, mut grey, mut floor_rendered, mut floor_observed) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut silhouette = 0;
+    for p in 0..images.depth.len() {
+        let d = frame.depth.pixels[p];
+        if d <= 0.0 {
+            continue;
+        }
+        let alpha = images.alpha[p];
+        if alpha > 0.98 {
+            silhouette += 1;
+            raw.push(images.depth[p] - d);
+            let observed = dgsg_systems::reloc::luma_u8(frame.color.pixels[p]);
+            grey.push(dgsg_systems::reloc::luma(images.color[p]) - observed);
+        }
+        if alpha > 0.5 {
+            over_alpha.push(images.depth[p] / alpha - d);
+            let (x, y) = ((p as u32 % k.width) as f32 + 0.5, (p as u32 / k.width) as f32 + 0.5);
+            let observed = truth.transform_point3(k.unproject(x, y, d));
+            if observed.z.abs() < 0.03 {
+                floor_rendered.push(truth.transform_point3(k.unproject(x, y, images.depth[p] / alpha)).z);
+                floor_observed.push(observed.z);
+            }
+        }
+    }
+    // (median, median of the absolute values), centimetres.
+    let medians = |mut v: Vec<f32>| {
+        if v.is_empty() {
+            return (f32::NAN, f32::NAN);
+        }
+        v.sort_by(f32::total_cmp);
+        let signed = v[v.len() / 2];
+        let mut magnitudes: Vec<f32> = v.iter().map(|x| x.abs()).collect();
+        magnitudes.sort_by(f32::total_cmp);
+        (100.0 * signed, 100.0 * magnitudes[magnitudes.len() / 2])
+    };
+    let (raw, raw_abs) = medians(raw);
+    let (norm, norm_abs) = medians(over_alpha);
+    let (grey, grey_abs) = medians(grey);
+    let pixels = floor_rendered.len();
+    let (floor, _) = medians(floor_rendered);
+    let (floor_truth, _) = medians(floor_observed);
+    println!(
+        "frame {index}: alpha > 0.98 on {:.2}; depth − frame {raw:+.2} cm (|·| {raw_abs:.2}), over alpha {norm:+.2} cm \
+         (|·| {norm_abs:.2}); grey {:+.3} (|·| {:.3}); floor ({pixels} px) rendered at {floor:+.2} cm, observed at \
+         {floor_truth:+.2} cm",
+        silhouette as f32 / images.depth.len() as f32,
+        grey / 100.0,
+        grey_abs / 100.0,
+    );
 }

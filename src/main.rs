@@ -204,6 +204,19 @@ enum BenchCommand {
         #[arg(long, default_value_t = 5)]
         repeat: u32,
     },
+    /// Relocalize a recording's revisit frames against a saved map (Ingest and Relocalize alone, the map
+    /// frozen), `--repeat` times; print the time per frame (the fastest repeat of each), split into the
+    /// coarse pose, the geometric alignment and the masked refinement, and the errors reached.
+    Reloc {
+        map: PathBuf,
+        /// A recording with revisit sessions (a dgsg sequence or scenario).
+        recording: PathBuf,
+        /// Only this revisit session (default: every revisit session of the recording).
+        #[arg(long)]
+        session: Vec<String>,
+        #[arg(long, default_value_t = 3)]
+        repeat: u32,
+    },
 }
 
 #[derive(Subcommand)]
@@ -382,6 +395,11 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
         Command::Bench { command: BenchCommand::Map { map, repeat } } => {
             let bench = dgsg::map::commands::bench(&map, repeat.max(1))?;
             println!("{bench}");
+            Ok(())
+        }
+        Command::Bench { command: BenchCommand::Reloc { map, recording, session, repeat } } => {
+            let recording = resolve_recording(recording)?;
+            println!("{}", dgsg::map::commands::bench_reloc(&map, &recording, &session, repeat.max(1))?.report);
             Ok(())
         }
         Command::Models { command: ModelsCommand::Check { config, frame, repeat, json } } => {

@@ -437,6 +437,7 @@ pub fn relocalization(records: &[dgsg_components::reloc::RelocRecord]) -> Metric
     m.set("reloc.iterations.mean", iterations / records.len() as f64);
     put(&mut m, "reloc.coarse_ms", records.iter().map(|r| r.coarse_s * 1e3).collect());
     put(&mut m, "reloc.refine_ms", records.iter().map(|r| r.refine_s * 1e3).collect());
+    put(&mut m, "reloc.align_ms", records.iter().map(|r| r.align_s * 1e3).collect());
     put(&mut m, "reloc.total_ms", records.iter().map(|r| (r.coarse_s + r.refine_s) * 1e3).collect());
     m
 }
@@ -472,6 +473,8 @@ pub struct RelocFrameEntry {
     pub iterations: u32,
     pub coarse_ms: f64,
     pub refine_ms: f64,
+    /// The part of `refine_ms` spent on the geometric alignment (wide ICP, dense alignment).
+    pub align_ms: f64,
 }
 
 fn rows_3x4(pose: &glam::Affine3A) -> [[f32; 4]; 3] {
@@ -502,6 +505,7 @@ pub fn reloc_document(records: &[dgsg_components::reloc::RelocRecord]) -> RelocD
             iterations: r.iterations,
             coarse_ms: r.coarse_s * 1e3,
             refine_ms: r.refine_s * 1e3,
+            align_ms: r.align_s * 1e3,
         })
         .collect();
     RelocDocument { format: "dgsg-reloc", frames }

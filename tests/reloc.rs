@@ -219,3 +219,69 @@ fn a_replay_reports_relocalization_against_the_recorded_poses() {
         get(key);
     }
 }
+
+#[test]
+fn a_tracked_start_renders_every_gaussian_the_true_view_sees() {
+    // The tracking margin renders fewer Gaussians than a far start's; what it leaves out must not reach the
+    // image at the true pose from a start one frame's motion away (3 cm, 1°).
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let (engine, frames) = mapped(&seq);
+    let scene = engine.world.resource::<SplatScene>();
+    let renderer = engine.world.resource::<SplatRenderer>().0.as_ref();
+    let options = engine.config().raster.options();
+    for (i, frame) in frames.iter().enumerate() {
+        let truth = frame.world_from_camera.unwrap();
+        let start = perturbed(&truth, 3.0, 1.0);
+        let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, dgsg_systems::reloc::TRACKING_VIEW_MARGIN);
+        assert!(rows.len() < scene.len(), "frame {i}: the margin culls nothing on tiny");
+        let camera = dgsg_components::splat::SplatCamera { intrinsics: frame.intrinsics, world_from_camera: truth };
+        let all = renderer.render(scene, dgsg_components::splat::Subset::All, &camera, &options).unwrap();
+        let some = renderer.render(scene, dgsg_components::splat::Subset::Rows(&rows), &camera, &options).unwrap();
+        let worst = all
+            .images
+            .color
+            .iter()
+            .zip(&some.images.color)
+            .flat_map(|(a, b)| (0..3).map(move |c| (a[c] - b[c]).abs()))
+            .fold(0.0f32, f32::max);
+        let worst_alpha =
+            all.images.alpha.iter().zip(&some.images.alpha).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        // Left-out Gaussians could only add; 1/255 is below what an 8-bit frame can show.
+        assert!(worst < 1.0 / 255.0 && worst_alpha < 1.0 / 255.0, "frame {i}: colour {worst}, alpha {worst_alpha}");
+    }
+}
+
+#[test]
+fn the_reloc_bench_relocalizes_every_revisit_frame_against_the_frozen_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let map = dir.path().join("map");
+    let mut engine = Engine::new(Config::default());
+    assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
+    let options = dgsg::run::RunOptions {
+        map: Some(map.clone()),
+        only_mode: Some(dgsg_components::SessionMode::Mapping),
+        ..dgsg::run::RunOptions::new(&seq)
+    };
+    dgsg::run::replay(&mut engine, &options).unwrap();
+    let gaussians = engine.world.resource::<SplatScene>().len();
+    let bench = dgsg::map::commands::bench_reloc(&map, &seq, &[], 2).unwrap();
+    // Tiny's revisit has 6 frames; each repeat loads the same map, so each relocalizes all of them.
+    assert_eq!(bench.fastest.len(), 6, "{}", bench.report);
+    assert_eq!(bench.first.len(), 6);
+    for (fastest, first) in bench.fastest.iter().zip(&bench.first) {
+        assert_eq!(fastest.frame, first.frame);
+        assert!(fastest.align_s <= fastest.refine_s && fastest.coarse_s + fastest.refine_s > 0.0);
+        assert!(fastest.coarse_s + fastest.refine_s <= first.coarse_s + first.refine_s);
+    }
+    // Against the mapping session's map (no revisit updates it here), every frame is localized within
+    // centimetres of its recorded pose.
+    for r in &bench.first {
+        let (t, deg) = pose_error(r.refined.as_ref().expect("not lost"), r.truth.as_ref().unwrap());
+        assert!(t < 3.0 && deg < 1.5, "frame {}: {t:.2} cm, {deg:.2}°\n{}", r.frame, bench.report);
+    }
+    assert!(bench.report.contains(&format!("{gaussians} Gaussians, 6 revisit frames")), "{}", bench.report);
+    // Naming a session the recording does not have is an error, not an empty table.
+    assert!(dgsg::map::commands::bench_reloc(&map, &seq, &["no_such_session".into()], 1).is_err());
+}

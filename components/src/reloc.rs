@@ -96,6 +96,9 @@ pub struct RelocRecord {
     /// Seconds spent on the coarse pose(s) and on the refinement(s).
     pub coarse_s: f64,
     pub refine_s: f64,
+    /// The share of `refine_s` spent on the geometric alignment before the masked iterations (the wide ICP
+    /// of a far start and the dense alignment); the rest is the paper's masked refinement.
+    pub align_s: f64,
 }
 
 impl RelocRecord {

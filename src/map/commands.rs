@@ -12,6 +12,7 @@ use glam::Affine3A;
 use std::path::Path;
 
 use super::{MapHistory, SaveReport, SessionRecord};
+use dgsg_components::reloc::RelocRecord;
 
 /// A camera pose file: 16 numbers (a row-major 4×4 camera-to-world) or 7 (`tx ty tz qx qy qz qw`, TUM's
 /// order), whitespace- or comma-separated; `#` starts a comment.
@@ -212,4 +213,112 @@ pub fn bench(dir: &Path, repeat: u32) -> anyhow::Result<String> {
         out.push_str(&format!("  {part:<16} {:>9.3} MB\n", *bytes as f64 / 1e6));
     }
     Ok(out)
+}
+
+/// `dgsg bench reloc`: the Relocalize stage alone on a saved map. Each repeat loads the map afresh and
+/// replays the recording's revisit sessions (`sessions`, default all) through Ingest and Relocalize only,
+/// so that every repeat localizes against the same frozen map (a full `dgsg update` would change it
+/// between frames). A frame's time is its fastest repeat: the figure least disturbed by the other load of a
+/// shared machine. Prints the time per frame split into the coarse pose, the geometric alignment and the
+/// masked iterations, and the errors the run reached.
+pub fn bench_reloc(dir: &Path, recording: &Path, sessions: &[String], repeat: u32) -> anyhow::Result<RelocBench> {
+    use dgsg_components::reloc::Relocalization;
+    let config = super::map_config(dir)?;
+    let mut source_config = config.source.clone();
+    if !sessions.is_empty() {
+        source_config.sessions = sessions.to_vec();
+    }
+    let mut runs: Vec<Vec<RelocRecord>> = Vec::new();
+    let mut gaussians = 0;
+    for _ in 0..repeat.max(1) {
+        let mut engine = crate::engine::Engine::new(config.clone());
+        crate::render::install_renderer(&mut engine)?;
+        crate::onnx::install_localizer(&mut engine)?;
+        for name in engine.default_system_names() {
+            if name != "ingest" && name != "relocalize" {
+                engine.remove_default_system(&name)?;
+            }
+        }
+        let loaded = super::load(&mut engine.world, dir)?;
+        gaussians = loaded.counts.gaussians;
+        let mut opened = crate::sources::open(recording, &source_config)?;
+        opened.retain(|s| s.mode == dgsg_components::SessionMode::Revisit);
+        if opened.is_empty() {
+            bail!("{}: no revisit session to relocalize", recording.display());
+        }
+        for session in opened {
+            let reader = crate::sources::spawn_reader(session.source, &source_config);
+            engine.set_mode(dgsg_components::SessionMode::Revisit);
+            engine.attach_feed(reader.feed);
+            let result = engine.run_feed(|_| {});
+            engine.world.remove_resource::<dgsg_components::FrameFeed>();
+            let _ = reader.handle.join();
+            result.with_context(|| format!("session {} of {}", session.name, recording.display()))?;
+        }
+        runs.push(engine.world.resource::<Relocalization>().records.clone());
+    }
+    let first = &runs[0];
+    if first.is_empty() {
+        bail!("{}: its revisit sessions have no frame", recording.display());
+    }
+    // Per frame, the fastest repeat's record.
+    let fastest: Vec<RelocRecord> = (0..first.len())
+        .map(|i| {
+            runs.iter()
+                .filter_map(|run| run.get(i))
+                .min_by(|a, b| (a.coarse_s + a.refine_s).total_cmp(&(b.coarse_s + b.refine_s)))
+                .expect("one repeat at least")
+                .clone()
+        })
+        .collect();
+    let stats = |values: Vec<f64>| {
+        let mut v = values;
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+        format!("mean {:>6.0}  median {:>6.0}  p95 {:>6.0}", v.iter().sum::<f64>() / v.len() as f64, at(0.5), at(0.95))
+    };
+    let ms = |f: &dyn Fn(&RelocRecord) -> f64| stats(fastest.iter().map(|r| f(r) * 1e3).collect());
+    let errors: Vec<(f64, f64)> = first
+        .iter()
+        .filter_map(|r| r.refined.as_ref().zip(r.truth.as_ref()))
+        .map(|(e, t)| crate::metrics::pose_error(e, t))
+        .collect();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+    };
+    let success = errors.iter().filter(|(t, r)| *t < 5.0 && *r < 5.0).count();
+    let lost = first.iter().filter(|r| r.lost()).count();
+    let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let mut out = format!(
+        "{} on {}: {} Gaussians, {} revisit frames, fastest of {} repeats, {threads} threads, ms per frame:\n",
+        recording.display(),
+        dir.display(),
+        gaussians,
+        first.len(),
+        runs.len()
+    );
+    out.push_str(&format!("  total        {}\n", ms(&|r| r.coarse_s + r.refine_s)));
+    out.push_str(&format!("  coarse pose  {}\n", ms(&|r| r.coarse_s)));
+    out.push_str(&format!("  alignment    {}\n", ms(&|r| r.align_s)));
+    out.push_str(&format!("  masked       {}\n", ms(&|r| r.refine_s - r.align_s)));
+    let iterations = fastest.iter().map(|r| r.iterations as f64).sum::<f64>() / fastest.len() as f64;
+    out.push_str(&format!(
+        "  iterations {iterations:.1} per frame; refined median {:.2} cm / {:.2}°, success {:.0} %, lost {lost}\n",
+        median(errors.iter().map(|e| e.0).collect()),
+        median(errors.iter().map(|e| e.1).collect()),
+        100.0 * success as f64 / first.len() as f64
+    ));
+    let first = runs.swap_remove(0);
+    Ok(RelocBench { report: out, fastest, first })
+}
+
+/// What `dgsg bench reloc` measured.
+pub struct RelocBench {
+    /// The printed table.
+    pub report: String,
+    /// Per revisit frame, in replay order: the record of its fastest repeat.
+    pub fastest: Vec<dgsg_components::reloc::RelocRecord>,
+    /// The first repeat's records (the poses the table's errors describe).
+    pub first: Vec<dgsg_components::reloc::RelocRecord>,
 }

@@ -78,6 +78,11 @@ pub struct RetrievalFallback(pub RetrievalLocalizer);
 /// The field of view is widened by this share of its half-tangent when choosing the Gaussians to render:
 /// 10° of rotation is a sixth of a 60° field, and a pose refined from a coarse start moves that much at most.
 const VIEW_MARGIN: f32 = 0.35;
+/// The same for a tracked start, which is one frame's motion from the truth: at 30 Hz a handheld camera turns
+/// about a degree and moves a few centimetres between frames, and a tenth of the half-tangent (3° at the
+/// edge of a 60° field) covers that with room to spare. The refinement's cost follows the Gaussians
+/// rendered, and the wider margin rendered 1.5 times as many.
+pub const TRACKING_VIEW_MARGIN: f32 = 0.1;
 
 /// The pyramid level (1/4 resolution) at which a localizer's alternatives are compared: one cheap render each.
 const CHOICE_LEVEL: u32 = 2;
@@ -132,6 +137,7 @@ pub fn relocalize_frame(
         iterations: 0,
         coarse_s: 0.0,
         refine_s: 0.0,
+        align_s: 0.0,
     };
     let observable = pose_observable(frame);
     let mut attempts: Vec<PoseOrigin> = Vec::new();
@@ -182,6 +188,7 @@ pub fn relocalize_frame(
         match refined {
             Ok(refined) => {
                 record.iterations += refined.iterations;
+                record.align_s += refined.align_s;
                 record.loss = refined.loss;
                 record.mask_share = refined.mask_share;
                 record.contrast = refined.contrast;
@@ -259,7 +266,7 @@ fn tracked_start(previous: Affine3A, previous_odometry: Option<Affine3A>, frame:
 }
 
 /// Refines `start` against the map over the frame's pyramid `levels` (finest first), rendering only the rows
-/// in view of `start` (widened by [`VIEW_MARGIN`]); `far` for a start from a localizer (see
+/// in view of `start` (widened by [`VIEW_MARGIN`], or [`TRACKING_VIEW_MARGIN`] when not `far`); `far` for a start from a localizer (see
 /// `refine::refine_pose`).
 pub fn refine_from(
     renderer: &dyn SplatBackend,
@@ -270,7 +277,8 @@ pub fn refine_from(
     settings: &RefineSettings,
     raster: &dgsg_components::splat::RasterSettings,
 ) -> Result<Refined, dgsg_components::splat::SplatError> {
-    let rows = refine::rows_in_view(scene, &levels[0].intrinsics, &start, VIEW_MARGIN);
+    let margin = if far { VIEW_MARGIN } else { TRACKING_VIEW_MARGIN };
+    let rows = refine::rows_in_view(scene, &levels[0].intrinsics, &start, margin);
     refine::refine_pose(renderer, scene, Some(&rows), levels, start, far, settings, raster)
 }
 

@@ -292,6 +292,8 @@ pub struct Refined {
     pub mask_share: f32,
     /// Iterations run over all levels (each a render and a pose-only backward pass).
     pub iterations: u32,
+    /// Seconds of the geometric alignment that preceded the masked iterations (0 without one).
+    pub align_s: f64,
 }
 
 /// Refines `start` against the frozen map. `rows` limits the render to those Gaussians (see
@@ -316,6 +318,7 @@ pub fn refine_pose(
     let mut iterations = 0;
     let mut levels = levels;
     let mut lr_start = 1.0;
+    let aligning = std::time::Instant::now();
     if settings.geometric_rounds > 0 && !levels.is_empty() {
         if far {
             // ICP's wide basin at half resolution, where the render is cheap and a pose 20 cm off still pairs.
@@ -341,6 +344,7 @@ pub fn refine_pose(
             lr_start = 0.1;
         }
     }
+    let align_s = aligning.elapsed().as_secs_f64();
     let budgets = level_budgets(settings.iterations, levels.len());
     let mut result = None;
     for (step, level) in levels.iter().rev().enumerate() {
@@ -384,6 +388,7 @@ pub fn refine_pose(
                 contrast: best.3,
                 mask_share: best.2 as f32 / pixels as f32,
                 iterations,
+                align_s,
             });
         }
     }
@@ -393,6 +398,7 @@ pub fn refine_pose(
         contrast: 0.0,
         mask_share: 0.0,
         iterations,
+        align_s,
     }))
 }
 
