@@ -81,7 +81,7 @@ const VIEW_MARGIN: f32 = 0.35;
 /// The same for a tracked start, which is one frame's motion from the truth: at 30 Hz a handheld camera turns
 /// about a degree and moves a few centimetres between frames, and a tenth of the half-tangent (3° at the
 /// edge of a 60° field) covers that with room to spare. The refinement's cost follows the Gaussians
-/// rendered, and the wider margin rendered 1.5 times as many.
+/// rendered, and the wider margin's culled view is (1.35 / 1.1)² ≈ 1.5 times the area.
 pub const TRACKING_VIEW_MARGIN: f32 = 0.1;
 
 /// The pyramid level (1/4 resolution) at which a localizer's alternatives are compared: one cheap render each.
@@ -266,8 +266,8 @@ fn tracked_start(previous: Affine3A, previous_odometry: Option<Affine3A>, frame:
 }
 
 /// Refines `start` against the map over the frame's pyramid `levels` (finest first), rendering only the rows
-/// in view of `start` (widened by [`VIEW_MARGIN`], or [`TRACKING_VIEW_MARGIN`] when not `far`); `far` for a start from a localizer (see
-/// `refine::refine_pose`).
+/// in view of `start` (widened by [`VIEW_MARGIN`], or [`TRACKING_VIEW_MARGIN`] when not `far`); `far` for a
+/// start from a localizer (see `refine::refine_pose`).
 pub fn refine_from(
     renderer: &dyn SplatBackend,
     scene: &SplatScene,
