@@ -165,6 +165,26 @@ impl Stop {
 /// Bad input is refused before the replay (the source, the output folder, the recording path). A source
 /// error or a stop request mid-run ends the replay; what was computed up to there is still written, marked
 /// incomplete in run.json, and the call returns an [`IncompleteRun`] error.
+/// Feeds one session's frames to `engine` in `mode` until they end or `stop` is set, reading them on a
+/// worker thread (see `sources::spawn_reader`).
+pub fn replay_session(
+    engine: &mut Engine,
+    source: Box<dyn sources::FrameSource>,
+    mode: SessionMode,
+    config: &dgsg_components::config::SourceConfig,
+    stop: &AtomicBool,
+    on_frame: impl FnMut(&Engine),
+) -> Result<FeedEnd, crate::engine::EngineError> {
+    let reader = spawn_reader(source, config);
+    engine.set_mode(mode);
+    engine.attach_feed(reader.feed);
+    let result = engine.run_feed_until(stop, on_frame);
+    // Dropping the feed first lets a reader blocked on a full channel see the hang-up and exit.
+    engine.world.remove_resource::<dgsg_components::FrameFeed>();
+    let _ = reader.handle.join();
+    result
+}
+
 pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunReport> {
     let config = engine.config().clone();
     // `only_sessions` stands for `source.sessions` in this replay alone: a saved map's configuration must
@@ -252,13 +272,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         tracing::info!("session {} ({}): {describe}", session.name, session.mode.name());
         bar.set_message(session.name.clone());
         let before = engine.world.resource::<FeedStatus>().clone();
-        let reader = spawn_reader(session.source, &config.source);
-        engine.set_mode(session.mode);
-        engine.attach_feed(reader.feed);
-        let result = engine.run_feed_until(stop_flag, |_| bar.inc(1));
-        // Dropping the feed first lets a reader blocked on a full channel see the hang-up and exit.
-        engine.world.remove_resource::<dgsg_components::FrameFeed>();
-        let _ = reader.handle.join();
+        let result = replay_session(engine, session.source, session.mode, &config.source, stop_flag, |_| bar.inc(1));
         let after = engine.world.resource::<FeedStatus>().clone();
         let ended = matches!(result, Ok(FeedEnd::Ended));
         engine.world.resource_mut::<crate::map::MapHistory>().sessions.push(crate::map::SessionRecord {

@@ -246,14 +246,10 @@ pub fn bench_reloc(dir: &Path, recording: &Path, sessions: &[String], repeat: u3
         if opened.is_empty() {
             bail!("{}: no revisit session to relocalize", recording.display());
         }
+        let never = std::sync::atomic::AtomicBool::new(false);
         for session in opened {
-            let reader = crate::sources::spawn_reader(session.source, &source_config);
-            engine.set_mode(dgsg_components::SessionMode::Revisit);
-            engine.attach_feed(reader.feed);
-            let result = engine.run_feed(|_| {});
-            engine.world.remove_resource::<dgsg_components::FrameFeed>();
-            let _ = reader.handle.join();
-            result.with_context(|| format!("session {} of {}", session.name, recording.display()))?;
+            crate::run::replay_session(&mut engine, session.source, session.mode, &source_config, &never, |_| {})
+                .with_context(|| format!("session {} of {}", session.name, recording.display()))?;
         }
         runs.push(engine.world.resource::<Relocalization>().records.clone());
     }
@@ -271,24 +267,18 @@ pub fn bench_reloc(dir: &Path, recording: &Path, sessions: &[String], repeat: u3
                 .clone()
         })
         .collect();
-    let stats = |values: Vec<f64>| {
-        let mut v = values;
-        v.sort_by(f64::total_cmp);
-        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
-        format!("mean {:>6.0}  median {:>6.0}  p95 {:>6.0}", v.iter().sum::<f64>() / v.len() as f64, at(0.5), at(0.95))
+    // The figures of metrics.json's `reloc.*`: times of the fastest repeats, poses of the first.
+    let times = crate::metrics::relocalization(&fastest);
+    let poses = crate::metrics::relocalization(first);
+    let get = |m: &crate::metrics::Metrics, key: &str| m.get_f64(key).unwrap_or(f64::NAN);
+    let row = |key: &str| {
+        let [mean, median, p95] = ["mean", "median", "p95"].map(|s| get(&times, &format!("reloc.{key}.{s}")));
+        format!("mean {mean:>6.0}  median {median:>6.0}  p95 {p95:>6.0}")
     };
-    let ms = |f: &dyn Fn(&RelocRecord) -> f64| stats(fastest.iter().map(|r| f(r) * 1e3).collect());
-    let errors: Vec<(f64, f64)> = first
-        .iter()
-        .filter_map(|r| r.refined.as_ref().zip(r.truth.as_ref()))
-        .map(|(e, t)| crate::metrics::pose_error(e, t))
-        .collect();
-    let median = |mut v: Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
-    };
-    let success = errors.iter().filter(|(t, r)| *t < 5.0 && *r < 5.0).count();
-    let lost = first.iter().filter(|r| r.lost()).count();
+    // The masked iterations are the refinement less its alignment, a figure metrics.json leaves derived.
+    let mut masked: Vec<f64> = fastest.iter().map(|r| (r.refine_s - r.align_s) * 1e3).collect();
+    masked.sort_by(f64::total_cmp);
+    let percentile = |q: f64| dgsg_components::timing::percentile(&masked, q);
     let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
     let mut out = format!(
         "{} on {}: {} Gaussians, {} revisit frames, fastest of {} repeats, {threads} threads, ms per frame:\n",
@@ -298,16 +288,22 @@ pub fn bench_reloc(dir: &Path, recording: &Path, sessions: &[String], repeat: u3
         first.len(),
         runs.len()
     );
-    out.push_str(&format!("  total        {}\n", ms(&|r| r.coarse_s + r.refine_s)));
-    out.push_str(&format!("  coarse pose  {}\n", ms(&|r| r.coarse_s)));
-    out.push_str(&format!("  alignment    {}\n", ms(&|r| r.align_s)));
-    out.push_str(&format!("  masked       {}\n", ms(&|r| r.refine_s - r.align_s)));
-    let iterations = fastest.iter().map(|r| r.iterations as f64).sum::<f64>() / fastest.len() as f64;
+    out.push_str(&format!("  total        {}\n", row("total_ms")));
+    out.push_str(&format!("  coarse pose  {}\n", row("coarse_ms")));
+    out.push_str(&format!("  alignment    {}\n", row("align_ms")));
     out.push_str(&format!(
-        "  iterations {iterations:.1} per frame; refined median {:.2} cm / {:.2}°, success {:.0} %, lost {lost}\n",
-        median(errors.iter().map(|e| e.0).collect()),
-        median(errors.iter().map(|e| e.1).collect()),
-        100.0 * success as f64 / first.len() as f64
+        "  masked       mean {:>6.0}  median {:>6.0}  p95 {:>6.0}\n",
+        masked.iter().sum::<f64>() / masked.len() as f64,
+        percentile(0.5),
+        percentile(0.95)
+    ));
+    out.push_str(&format!(
+        "  iterations {:.1} per frame; refined median {:.2} cm / {:.2}°, success {:.0} %, lost {}\n",
+        get(&times, "reloc.iterations.mean"),
+        get(&poses, "reloc.t_err_cm.median"),
+        get(&poses, "reloc.r_err_deg.median"),
+        100.0 * get(&poses, "reloc.success"),
+        get(&poses, "reloc.lost")
     ));
     let first = runs.swap_remove(0);
     Ok(RelocBench { report: out, fastest, first })
@@ -318,7 +314,7 @@ pub struct RelocBench {
     /// The printed table.
     pub report: String,
     /// Per revisit frame, in replay order: the record of its fastest repeat.
-    pub fastest: Vec<dgsg_components::reloc::RelocRecord>,
+    pub fastest: Vec<RelocRecord>,
     /// The first repeat's records (the poses the table's errors describe).
-    pub first: Vec<dgsg_components::reloc::RelocRecord>,
+    pub first: Vec<RelocRecord>,
 }
