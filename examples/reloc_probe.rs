@@ -8,7 +8,7 @@
 //!     target/release/examples/reloc_probe ~/.cache/dgsg/scenarios/living_room-<hash>
 //! ```
 //! Variant keys: lr (both rates), lrt, lrr, it (iterations), lv (pyramid levels), pat (early-stop patience,
-//! 0 off), tol, out (outlier factor), ld (λ9), geo (dense-alignment rounds, 0 = the paper's refinement alone).
+//! 0 off), tol, out (outlier factor), ld (λ9), da (depth over alpha, 0 the sum Σ wᵢzᵢ), geo (dense-alignment rounds, 0 = the paper's refinement alone).
 //! NEAR=1 starts as tracking does (no wide ICP). MAP=DIR loads a saved map of the mapping session (`dgsg map`)
 //! instead of mapping it; SESSION=N takes the frames of session N (default 1, the first revisit; 0 the mapping
 //! session). DIAG=1 prints, instead, how the map rendered at each frame's recorded pose agrees with it.
@@ -85,6 +85,7 @@ fn main() {
                     "tol" => s.early_stop_tolerance = f,
                     "out" => s.outlier_factor = f,
                     "ld" => s.lambda_depth = f,
+                    "da" => s.depth_over_alpha = f != 0.0,
                     "geo" => s.geometric_rounds = f as u32,
                     _ => panic!("{k}"),
                 }
@@ -99,6 +100,39 @@ fn main() {
     if std::env::var_os("DIAG").is_some() {
         for &i in &which {
             print_agreement(i, &frames[i.min(frames.len() - 1)], scene, renderer, &raster);
+        }
+        return;
+    }
+    if std::env::var_os("SCAN").is_some() {
+        // The masked loss along each camera axis through the recorded pose: where its minimum lies.
+        let offsets = [-3.0f32, -2.0, -1.0, -0.5, 0.0, 0.5, 1.0, 2.0, 3.0];
+        for &i in &which {
+            let frame = &frames[i.min(frames.len() - 1)];
+            let truth = frame.world_from_camera.unwrap();
+            let level = &refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, 1)[0];
+            let rows = refine::rows_in_view(scene, &frame.intrinsics, &truth, 0.35);
+            for axis in 0..6 {
+                let cells: Vec<String> = offsets
+                    .iter()
+                    .map(|&o| {
+                        let mut delta = [0.0f32; 6];
+                        // Centimetres along a translation axis, tenths of a degree about a rotation axis.
+                        delta[axis] = if axis < 3 { o / 100.0 } else { (o * 0.1).to_radians() };
+                        let pose = dgsg_systems::splat::camera::apply_pose_delta(&truth, delta);
+                        let camera = dgsg_components::splat::SplatCamera {
+                            intrinsics: level.intrinsics,
+                            world_from_camera: pose,
+                        };
+                        let r = renderer
+                            .0
+                            .render(scene, dgsg_components::splat::Subset::Rows(&rows), &camera, &raster.options())
+                            .unwrap();
+                        let l = refine::masked_loss(&r.images.color, &r.images.depth, &r.images.alpha, level, &base);
+                        format!("{:.4}", l.loss)
+                    })
+                    .collect();
+                println!("frame {i} {} {}", ["tx", "ty", "tz", "rx", "ry", "rz"][axis], cells.join(" "));
+            }
         }
         return;
     }

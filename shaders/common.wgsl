@@ -31,9 +31,9 @@ struct Uniforms {
 struct Splat {
     // Mean in pixels (x, y), camera-space depth, opacity.
     xy_depth_opacity: vec4<f32>,
-    // Conic (a, b, c) = upper triangle of the inverse 2D covariance; w unused.
+    // Conic (a, b, c) = upper triangle of the inverse 2D covariance; w the depth plane's slope along x.
     conic: vec4<f32>,
-    // Colour (not clamped); w unused.
+    // Colour (not clamped); w the depth plane's slope along y (a pixel p sees depth z + s·(p − xy)).
     color: vec4<f32>,
     // Pixel rectangle [x0, y0, x1, y1), the Gaussian's support; empty (x0 = x1) for a culled Gaussian.
     rect: vec4<u32>,
@@ -81,6 +81,11 @@ fn camera_rotation() -> mat3x3<f32> {
     return mat3x3<f32>(u.w0.xyz, u.w1.xyz, u.w2.xyz);
 }
 
+// The third row of W: the world direction whose dot product with an offset is its camera-space depth.
+fn depth_axis() -> vec3<f32> {
+    return vec3<f32>(u.w0.z, u.w1.z, u.w2.z);
+}
+
 // Rotation matrix of a unit quaternion [w, x, y, z], columns of the usual row-major formula.
 fn rotation_from_quat(q: vec4<f32>) -> mat3x3<f32> {
     let w = q.x;
@@ -113,6 +118,9 @@ struct Ewa {
     t0: vec3<f32>,
     t1: vec3<f32>,
     cov2d: vec3<f32>,
+    // Σ₃ w_z and c = (T₀·Σ₃w_z, T₁·Σ₃w_z): the covariance of the pixel offset with the depth offset.
+    cov_depth: vec3<f32>,
+    depth_cross: vec2<f32>,
 }
 
 fn ewa_terms(g: GaussianRow) -> Ewa {
@@ -173,7 +181,19 @@ fn ewa_terms(g: GaussianRow) -> Ewa {
     e.t0 = t0;
     e.t1 = t1;
     e.cov2d = cov2d;
+    e.cov_depth = cov3d * depth_axis();
+    e.depth_cross = vec2<f32>(dot(t0, e.cov_depth), dot(t1, e.cov_depth));
     return e;
+}
+
+// The depth plane's slope s = Σ₂⁻¹ c (the CPU's project::depth_slope), from the conic (a, b, c).
+fn depth_slope(conic: vec3<f32>, cross: vec2<f32>) -> vec2<f32> {
+    return vec2<f32>(conic.x * cross.x + conic.y * cross.y, conic.y * cross.x + conic.z * cross.y);
+}
+
+// The depth plane at an offset (dx, dy) from the mean, in the CPU's order (rasterize::RowDepth).
+fn plane_depth(depth: f32, slope: vec2<f32>, dx: f32, dy: f32) -> f32 {
+    return (depth + slope.y * dy) + slope.x * dx;
 }
 
 // Inverse of the symmetric 2×2 (a, b, c); w = 0 when it is not positive definite in f32.

@@ -1,5 +1,5 @@
-// Stage 1, project: cull each candidate Gaussian and give the survivors a 2D mean, conic, depth, colour,
-// opacity and the pixel rectangle of their footprint (dgsg_systems::splat::project, formula for formula).
+// Stage 1, project: cull each candidate Gaussian and give the survivors a 2D mean, conic, depth and its
+// plane's slope, colour, opacity and the pixel rectangle of their footprint (dgsg_systems::splat::project, formula for formula).
 // Also writes the depth-sort keys: the depth's bits for a visible Gaussian (positive floats order like their
 // bits), all ones for a culled one, so the culled sort after every visible Gaussian.
 
@@ -54,7 +54,9 @@ fn project_row(g: GaussianRow) -> Splat {
     // The exact ellipse where opacity·G = alpha_min (see the CPU's project_gaussian).
     let k = 2.0f * log(opacity / alpha_min);
     let ext = vec2<f32>(sqrt(k * e.cov2d.x), sqrt(k * e.cov2d.z));
-    if (!(finite1(xy.x) && finite1(xy.y) && finite1(ext.x) && finite1(ext.y))) {
+    let slope = depth_slope(conic.xyz, e.depth_cross);
+    if (!(finite1(xy.x) && finite1(xy.y) && finite1(ext.x) && finite1(ext.y) && finite1(slope.x)
+        && finite1(slope.y))) {
         return s;
     }
     let xs = span(xy.x, ext.x, u.dims.x);
@@ -63,8 +65,8 @@ fn project_row(g: GaussianRow) -> Splat {
         return s;
     }
     s.xy_depth_opacity = vec4<f32>(xy, e.p_cam.z, opacity);
-    s.conic = vec4<f32>(conic.xyz, 0.0f);
-    s.color = vec4<f32>(0.5f + SH_C0 * sh0, 0.0f);
+    s.conic = vec4<f32>(conic.xyz, slope.x);
+    s.color = vec4<f32>(0.5f + SH_C0 * sh0, slope.y);
     s.rect = vec4<u32>(xs.x, ys.x, xs.y, ys.y);
     return s;
 }

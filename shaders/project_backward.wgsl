@@ -1,7 +1,8 @@
 // Backward of stage 1, one invocation per candidate Gaussian: its 2D gradients summed over its intersections
 // (in intersection order, through the inverse of the tile sort), then the chain rule to its parameters and
 // its share of the camera gradient (dgsg_systems::splat::project_backward, formula for formula):
-//   conic Q = Σ₂⁻¹: ∂L/∂Σ₂ = −Q (∂L/∂Q) Q;  Σ₂ = T Σ₃ Tᵀ + blur;  Σ₃ = M Mᵀ, M = R S;  T = J W;  p_c = W μ + t.
+//   conic Q = Σ₂⁻¹: ∂L/∂Σ₂ = −Q (∂L/∂Q) Q;  Σ₂ = T Σ₃ Tᵀ + blur;  Σ₃ = M Mᵀ, M = R S;  T = J W;  p_c = W μ + t;
+//   the depth plane's slope s = Q c with c = T Σ₃ w_z (w_z the third row of W), and ∂z(p)/∂xy = −s.
 // A Gaussian whose gradients overflow contributes nothing, to the optimizer or to the pose.
 
 @group(0) @binding(0) var<uniform> u: Uniforms;
@@ -92,10 +93,18 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let qa = conic.x;
     let qb = conic.y;
     let qc = conic.z;
+    // The depth plane's slope s = Q c: s₀ = a c₀ + b c₁, s₁ = b c₀ + c c₁ (b the scalar used twice).
+    let slope = depth_slope(conic.xyz, e.depth_cross);
+    let v_s = vec2<f32>(v2d[10], v2d[11]);
+    let cross = e.depth_cross;
+    let v_qa = v2d[2] + v_s.x * cross.x;
+    let v_qb = v2d[3] + v_s.x * cross.y + v_s.y * cross.x;
+    let v_qc = v2d[4] + v_s.y * cross.y;
+    let v_cross = vec2<f32>(qa * v_s.x + qb * v_s.y, qb * v_s.x + qc * v_s.y);
     // ∂L/∂Q as a symmetric matrix (b appears twice in the power), then ∂L/∂Σ₂ = −Q G Q.
-    let ga = v2d[2];
-    let gb = 0.5f * v2d[3];
-    let gc = v2d[4];
+    let ga = v_qa;
+    let gb = 0.5f * v_qb;
+    let gc = v_qc;
     let m00 = ga * qa + gb * qb;
     let m01 = ga * qb + gb * qc;
     let m10 = gb * qa + gc * qb;
@@ -106,12 +115,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
 
     let c0 = e.cov3d * e.t0;
     let c1 = e.cov3d * e.t1;
-    let v_t0 = 2.0f * (s00 * c0 + s01 * c1);
-    let v_t1 = 2.0f * (s01 * c0 + s11 * c1);
+    // cᵢ = Tᵢ·Σ₃w_z.
+    let v_t0 = 2.0f * (s00 * c0 + s01 * c1) + v_cross.x * e.cov_depth;
+    let v_t1 = 2.0f * (s01 * c0 + s11 * c1) + v_cross.y * e.cov_depth;
+    let v_cov_depth = v_cross.x * e.t0 + v_cross.y * e.t1;
+    // T rows are Wᵀ Jᵢ; w_z is W's third row.
     let w = camera_rotation();
     let v_j0 = w * v_t0;
     let v_j1 = w * v_t1;
-    let v_w_cov = outer(e.j0, v_t0) + outer(e.j1, v_t1);
+    let v_w_cov = outer(e.j0, v_t0) + outer(e.j1, v_t1) + outer(vec3<f32>(0.0f, 0.0f, 1.0f), e.cov3d * v_cov_depth);
 
     let x = e.p_cam.x;
     let y = e.p_cam.y;
@@ -134,12 +146,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         v_p.y += v_v * iz;
         v_p.z -= v_v * e.uv.y * iz;
     }
-    let v_mx = v2d[0];
-    let v_my = v2d[1];
+    // Moved by alpha and by the depth plane (∂z(p)/∂xy = −s).
+    let v_z = v2d[9];
+    let v_mx = v2d[0] - slope.x * v_z;
+    let v_my = v2d[1] - slope.y * v_z;
     v_p.x += v_mx * fx * iz;
     v_p.y += v_my * fy * iz;
     v_p.z -= (v_mx * fx * x + v_my * fy * y) * iz2;
-    v_p.z += v2d[9];
+    v_p.z += v_z;
 
     let mean = gaussian.mean_logit.xyz;
     let v_w = v_w_cov + outer(v_p, mean);
@@ -153,7 +167,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let v_mean = transpose(w) * v_p;
     let t0 = e.t0;
     let t1 = e.t1;
-    let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1);
+    let axis = depth_axis();
+    let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1)
+        + 0.5f * (outer(v_cov_depth, axis) + outer(axis, v_cov_depth));
     let v_rs = 2.0f * (v_cov3d * e.rs);
     let v_rotation_matrix = mat3x3<f32>(v_rs[0] * e.scale.x, v_rs[1] * e.scale.y, v_rs[2] * e.scale.z);
     let v_scale = vec3<f32>(dot(v_rs[0], e.rotation[0]), dot(v_rs[1], e.rotation[1]), dot(v_rs[2], e.rotation[2]));

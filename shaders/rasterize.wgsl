@@ -91,13 +91,15 @@ fn main(@builtin(local_invocation_index) lindex: u32, @builtin(workgroup_id) wid
             }
             let s = batch[j].xy_depth_opacity;
             let conic = batch[j].conic.xyz;
+            let slope = vec2<f32>(batch[j].conic.w, batch[j].color.w);
             let dy = cy - s.y;
             for (var l = 0u; l < PIXELS_PER_INVOCATION; l++) {
                 let px = px0 + l;
                 if (done[l] || px < rect.x || px >= rect.z) {
                     continue;
                 }
-                let power = gaussian_power(conic, f32(px) + 0.5f - s.x, dy);
+                let dx = f32(px) + 0.5f - s.x;
+                let power = gaussian_power(conic, dx, dy);
                 let alpha = min(s.w * exp_nonpositive(power), alpha_max);
                 if (power > 0.0f || alpha < alpha_min) {
                     continue;
@@ -111,7 +113,7 @@ fn main(@builtin(local_invocation_index) lindex: u32, @builtin(workgroup_id) wid
                 }
                 let w = alpha * t[l];
                 color[l] += w * batch[j].color.xyz;
-                depth[l] += w * s.z;
+                depth[l] += w * plane_depth(s.z, slope, dx, dy);
                 if (w > best[l]) {
                     best[l] = w;
                     dominant[l] = batch_candidate[j];

@@ -20,7 +20,8 @@
 @group(0) @binding(5) var<storage, read> v_pixels: array<vec4<f32>>;
 @group(0) @binding(6) var<storage, read> v_alpha_image: array<f32>;
 // Per tile-sorted intersection, ISECT_GRAD_WIDTH floats: ∂L/∂(mean x, y, conic a, b, c, colour r, g, b,
-// opacity, depth), the CPU's IsectGrad layout.
+// opacity, depth, depth slope x, y), the CPU's IsectGrad layout (the mean's gradient through alpha only: the
+// depth plane's −s·∂L/∂z is added per Gaussian in project_backward).
 @group(0) @binding(7) var<storage, read_write> isect_grads: array<f32>;
 
 var<workgroup> chunk: array<Splat, BACKWARD_CHUNK>;
@@ -95,6 +96,7 @@ fn main(@builtin(local_invocation_index) row: u32, @builtin(workgroup_id) wid: v
                 let s = chunk[j - 1u].xy_depth_opacity;
                 let conic = chunk[j - 1u].conic.xyz;
                 let col = chunk[j - 1u].color.xyz;
+                let slope = vec2<f32>(chunk[j - 1u].conic.w, chunk[j - 1u].color.w);
                 let dy_g = dy - s.y;
                 let x0 = max(rect.x, ox) - ox;
                 let x1 = min(rect.z, ox + TILE_SIZE) - ox;
@@ -111,7 +113,8 @@ fn main(@builtin(local_invocation_index) row: u32, @builtin(workgroup_id) wid: v
                     let one_minus = 1.0f - alpha;
                     let t_i = t[l] / one_minus;
                     let vc = v_color[l];
-                    var v_alpha_sum = dot(vc, col - behind_color[l]) + v_depth[l] * (s.z - behind_depth[l]);
+                    let z = plane_depth(s.z, slope, dx, dy_g);
+                    var v_alpha_sum = dot(vc, col - behind_color[l]) + v_depth[l] * (z - behind_depth[l]);
                     if (alpha_terms) {
                         v_alpha_sum = v_alpha_sum - share[l] * dot(vc, background) + v_alpha_px[l] * share[l];
                         share[l] = share[l] * one_minus;
@@ -134,9 +137,12 @@ fn main(@builtin(local_invocation_index) row: u32, @builtin(workgroup_id) wid: v
                     g[6] += w * vc.y;
                     g[7] += w * vc.z;
                     g[8] += v_og * gauss;
-                    g[9] += w * v_depth[l];
+                    let w_vd = w * v_depth[l];
+                    g[9] += w_vd;
+                    g[10] += w_vd * dx;
+                    g[11] += w_vd * dy_g;
                     behind_color[l] = behind_color[l] + alpha * (col - behind_color[l]);
-                    behind_depth[l] = behind_depth[l] + alpha * (s.z - behind_depth[l]);
+                    behind_depth[l] = behind_depth[l] + alpha * (z - behind_depth[l]);
                     t[l] = t_i;
                 }
             }

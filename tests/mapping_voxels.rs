@@ -9,7 +9,7 @@ use dgsg::run::{RunOptions, replay};
 use dgsg_components::gaussian::{Gaussian, SeededBy, rgb_from_sh0};
 use dgsg_components::voxel::{BlockCoord, VoxelBlock, VoxelIndex, block_and_local, voxel_of};
 use dgsg_components::{Frame, Image, Intrinsics};
-use dgsg_systems::integrate::{mask_voxels, voxel_per_pixel};
+use dgsg_systems::integrate::{mask_voxels, observed_voxels, voxel_per_pixel, voxels_of_points, world_point_per_pixel};
 use glam::{Affine3A, IVec3, Vec3};
 use std::collections::HashSet;
 
@@ -62,9 +62,11 @@ fn run(engine: &mut Engine, dir: &std::path::Path) {
 fn every_observed_voxel_seeds_exactly_one_gaussian() {
     let dir = tempfile::tempdir().unwrap();
     write_native(dir.path(), 3, 0);
-    // Without optimization Gaussians stay where they were seeded.
+    // Without optimization Gaussians stay where they were seeded; the paper's seeds, at voxel centres, make
+    // that place exact (the default centroid seeds are checked on a plane below).
     let mut config = fixture_config();
     config.keyframe.iterations = 0;
+    config.gaussian.seed = dgsg_components::config::SeedPosition::VoxelCenter;
     let mut engine = Engine::new(config);
     run(&mut engine, dir.path());
 
@@ -116,4 +118,50 @@ fn revisiting_the_same_surface_adds_no_gaussians() {
     let first = count(&mut engine);
     run(&mut engine, dir.path());
     assert_eq!(count(&mut engine), first);
+}
+
+#[test]
+fn a_voxel_seen_on_a_tilted_plane_records_its_points_centroid_and_the_plane_normal() {
+    // The plane n·X = 2 m seen from the origin, tilted 50° about the camera's x axis (a floor seen obliquely).
+    let normal = Vec3::new(0.0, -(50f32.to_radians().sin()), -(50f32.to_radians().cos()));
+    let offset = -2.0f32;
+    // 2 cm pixels at 3 m: a 5 cm voxel holds several, enough for a normal.
+    let k = Intrinsics { width: 80, height: 60, fx: 160.0, fy: 160.0, cx: 40.0, cy: 30.0 };
+    let mut frame = Frame {
+        intrinsics: k,
+        color: Image::filled(k.width, k.height, [255, 128, 0]),
+        depth: Image::filled(k.width, k.height, 0.0),
+        ..plane_frame(1.0, Affine3A::IDENTITY)
+    };
+    for (i, d) in frame.depth.pixels.iter_mut().enumerate() {
+        let (x, y) = ((i % 80) as f32 + 0.5, (i / 80) as f32 + 0.5);
+        let ray = Vec3::new((x - k.cx) / k.fx, (y - k.cy) / k.fy, 1.0);
+        // X = z·ray on the plane: z = offset / (n·ray).
+        *d = offset / normal.dot(ray);
+    }
+    let points = world_point_per_pixel(&frame, 10.0);
+    let voxels = voxels_of_points(&points, 0.05);
+    let observed = observed_voxels(&frame, &points, &voxels);
+    assert!(observed.len() > 20, "{} voxels", observed.len());
+    let (mut with_normal, mut well_seen, mut well_seen_with_normal) = (0, 0, 0);
+    for v in &observed {
+        let centroid = Vec3::from(v.centroid);
+        // On the surface (a voxel centre would be up to 4 cm off it), and inside its own voxel.
+        assert!((normal.dot(centroid) - offset).abs() < 1e-3, "{v:?}");
+        assert_eq!(voxel_of(centroid, 0.05), v.voxel);
+        let n = Vec3::from(v.normal);
+        if v.pixels >= 6 {
+            well_seen += 1;
+            well_seen_with_normal += usize::from(n != Vec3::ZERO);
+        }
+        if n != Vec3::ZERO {
+            with_normal += 1;
+            // Facing the camera: the measured normal is ±n, oriented towards the viewer.
+            assert!(n.dot(normal).abs() > 2f32.to_radians().cos(), "{v:?} vs {normal}");
+        }
+    }
+    // Voxels with fewer than three pixels (the far part of the plane) or at the image border get none; a
+    // voxel seen by six pixels or more almost always does.
+    assert!(with_normal > 100, "{with_normal} of {} voxels have a normal", observed.len());
+    assert!(well_seen > 50 && well_seen_with_normal * 10 >= well_seen * 8, "{well_seen_with_normal} of {well_seen}");
 }

@@ -141,11 +141,34 @@ pub struct GaussianInitConfig {
     pub log_scale: f32,
     /// Initial opacity, stored through the inverse sigmoid.
     pub opacity: f32,
+    /// Where a new voxel's Gaussian starts (see [`SeedPosition`]).
+    pub seed: SeedPosition,
+    /// A new Gaussian's extent along the surface normal the frame measured in its voxel, as a share of s0
+    /// (beyond the paper, whose seeds are spheres: 1). Spheres seen obliquely render a floor above itself:
+    /// front-to-back compositing weighs the blobs nearer the camera first, and the mapping loss rarely
+    /// flattens them where few views see them (on the office, floor seeds 1.6 cm across rendered the floor
+    /// 1.2 cm high, and pose refinement against it 1–3 cm off). A fifth keeps the disc within `loss.r_allow`.
+    /// Voxels whose pixels disagree on a normal (edges, corners) get spheres.
+    pub seed_thickness: f32,
 }
 impl Default for GaussianInitConfig {
     fn default() -> Self {
-        Self { log_scale: (0.015f32).ln(), opacity: 0.5 }
+        Self { log_scale: (0.015f32).ln(), opacity: 0.5, seed: SeedPosition::Centroid, seed_thickness: 0.2 }
     }
+}
+
+/// Where a newly observed voxel's Gaussian is seeded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum SeedPosition {
+    /// The mean of the frame's points that fell into the voxel (beyond the paper, the default): on the
+    /// surface the frame measured. The mapping loss weighs depth lightly (λ5 = 0.1), so a seed's offset
+    /// outlives the optimization where few views see it: on the office, centre seeds left the floor 1.6–2.3 cm
+    /// high in the parts mapped last, and pose refinement against that map 1–4 cm off.
+    #[default]
+    Centroid,
+    /// The voxel's centre (the paper, Sec. III-C): up to half a voxel off the surface.
+    VoxelCenter,
 }
 
 /// The mapping loss (Sec. III-C).
@@ -311,7 +334,8 @@ pub struct RelocConfig {
     /// Archived views, nearest by global descriptor, that the frame is aligned against.
     pub top_k: u32,
     /// Beyond the paper: retrieval also ranks views of the map rendered at poses sampled over the mapped
-    /// floor (`reloc::map_views`), `top_k` of them beside the archived ones, rendered once per revisit.
+    /// floor (`reloc::map_views`), `top_k` of them beside the archived ones, rendered once per revisit. What
+    /// places a revisit that starts where no mapping view stood (the office's first 16 frames).
     pub map_views: bool,
     /// Refinement iterations (the paper's 200), over all pyramid levels together.
     pub iterations: u32,
@@ -335,6 +359,13 @@ pub struct RelocConfig {
     /// Pixels whose depth residual exceeds this multiple of the median residual are left out of the loss
     /// (what changed since the map was made); 0 keeps every masked pixel.
     pub outlier_factor: f32,
+    /// Beyond the paper, off by default: the depth term compares the frame with the rendered depth divided by
+    /// the accumulated alpha (the weighted mean depth of the Gaussians a ray meets) instead of the sum Σ wᵢzᵢ,
+    /// which is short by the missing (1 − alpha) share: up to 2 % at the mask's alpha of 0.98. Mapping fits
+    /// the sum itself to the frames, so on maps made by this engine the sum is the better match: from the
+    /// recorded poses the refinement ended 0.55 cm (living room) and 1.16 cm (office) off with the sum, 0.72
+    /// and 1.38 cm with the division (docs/BENCHMARKS.md).
+    pub depth_over_alpha: bool,
     /// Failure test: the mask must cover at least this share of the frame's pixels...
     pub min_mask_share: f32,
     /// ...the refined loss must stay at or below this...
@@ -353,7 +384,7 @@ impl Default for RelocConfig {
         Self {
             localizer: LocalizerKind::Retrieval,
             top_k: 8,
-            map_views: false,
+            map_views: true,
             iterations: 200,
             silhouette: 0.98,
             lambda_depth: 0.5,
@@ -364,6 +395,7 @@ impl Default for RelocConfig {
             early_stop_tolerance: 1e-3,
             geometric_rounds: 2,
             outlier_factor: 10.0,
+            depth_over_alpha: false,
             min_mask_share: 0.15,
             max_loss: 0.25,
             // A third of the contrast: the render must explain two thirds of the frame's variation.
@@ -879,7 +911,7 @@ impl Config {
             expected: expected.to_string(),
         };
         // (field, value, lowest, highest, why the bounds): a value outside is refused with its field.
-        let ranges: [(&str, f32, f32, f32); 17] = [
+        let ranges: [(&str, f32, f32, f32); 18] = [
             // Finer than 5 mm is below any depth sensor's noise and multiplies the map 200×; coarser than
             // 50 cm cannot hold a chair.
             ("voxel.size", self.voxel.size, 0.005, 0.5),
@@ -887,6 +919,7 @@ impl Config {
             ("voxel.max_depth", self.voxel.max_depth, 0.1, 100.0),
             // A Gaussian between 0.1 mm and 1 m at birth.
             ("gaussian.log_scale", self.gaussian.log_scale, (1e-4f32).ln(), 0.0),
+            ("gaussian.seed_thickness", self.gaussian.seed_thickness, 0.01, 1.0),
             ("loss.r_allow", self.loss.r_allow, 1.0, 1e6),
             ("keyframe.translation", self.keyframe.translation, 1e-4, 100.0),
             ("keyframe.rotation", self.keyframe.rotation, 1e-4, std::f32::consts::PI),

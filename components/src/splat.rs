@@ -340,7 +340,8 @@ pub struct RenderOutput {
     pub height: u32,
     /// C = Σ wᵢ cᵢ + T·background with wᵢ = αᵢ Tᵢ. Not clamped (see `dgsg_systems::splat`).
     pub color: Vec<[f32; 3]>,
-    /// D = Σ wᵢ zᵢ, camera-space depth of the means; not normalized by alpha.
+    /// D = Σ wᵢ zᵢ(p), zᵢ(p) the camera-space depth of Gaussian i's plane at the pixel (see
+    /// `dgsg_systems::splat::project`); not normalized by alpha.
     pub depth: Vec<f32>,
     /// 1 − T, T the final transmittance.
     pub alpha: Vec<f32>,

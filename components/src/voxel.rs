@@ -134,6 +134,11 @@ pub struct ObservedVoxel {
     pub voxel: IVec3,
     /// Mean observed sRGB colour of the pixels that fell into it, in [0, 1].
     pub rgb: [f32; 3],
+    /// Mean of the world points of those pixels: where the frame saw the surface inside the voxel.
+    pub centroid: [f32; 3],
+    /// Unit world-frame surface normal of those pixels, from the frame's depth; zero where they give none
+    /// or disagree (an edge, a corner).
+    pub normal: [f32; 3],
     pub pixels: u32,
 }
 

@@ -745,6 +745,7 @@ impl GpuForward {
                         opacity: f[3],
                         conic: [f[4], f[5], f[6]],
                         color: [f[8], f[9], f[10]],
+                        depth_slope: [f[7], f[11]],
                         rect: [r[0], r[1], r[2], r[3]],
                     }
                 })
@@ -767,6 +768,7 @@ pub struct StageSplat {
     pub conic: [f32; 3],
     pub color: [f32; 3],
     pub rect: [u32; 4],
+    pub depth_slope: [f32; 2],
 }
 
 /// The GPU forward pass's stage outputs, by candidate (the sorted, unique subset rows, or every row).

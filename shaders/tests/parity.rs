@@ -167,6 +167,7 @@ fn each_forward_stage_matches_the_cpu_stage() {
             .into_iter()
             .chain(g.conic.iter().copied().zip(s.conic))
             .chain(g.color.iter().copied().zip(s.color))
+            .chain(g.depth_slope.iter().copied().zip(s.depth_slope))
         {
             assert!(rel(a, b) < 1e-5, "row {row}: {g:?} vs {s:?}");
         }

@@ -3,6 +3,7 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::Config;
+use dgsg_components::config::SeedPosition;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn, logit, sh0_from_rgb};
 use dgsg_components::instance::InstanceIndex;
@@ -38,6 +39,7 @@ pub fn densify_new_voxels(
     let stamp = current.frame.as_ref().map(|f| (status.session(), f.index));
     let restricted = stamp.is_some() && region.stamp == stamp;
     let log_scale = Vec3::splat(config.gaussian.log_scale);
+    let thin = config.gaussian.seed_thickness.ln();
     let opacity_logit = logit(config.gaussian.opacity);
     // Group by block so that each block is fetched once, not once per voxel.
     let mut by_block: Vec<_> = frame_voxels
@@ -65,11 +67,21 @@ pub fn densify_new_voxels(
         if voxel.gaussian.is_some() || (restricted && !region.voxels.contains(&observed.voxel)) {
             continue;
         }
+        // A disc in the plane the frame measured (local z along the normal), a sphere where it measured none.
+        let normal = Vec3::from(observed.normal);
+        let (rotation, log_scale) = if normal != Vec3::ZERO && thin < 0.0 {
+            (Quat::from_rotation_arc(Vec3::Z, normal), log_scale + Vec3::new(0.0, 0.0, thin))
+        } else {
+            (Quat::IDENTITY, log_scale)
+        };
         let mut gaussian = commands.spawn((
             Gaussian {
-                mean: voxel_center(observed.voxel, config.voxel.size),
+                mean: match config.gaussian.seed {
+                    SeedPosition::Centroid => Vec3::from(observed.centroid),
+                    SeedPosition::VoxelCenter => voxel_center(observed.voxel, config.voxel.size),
+                },
                 log_scale,
-                rotation: Quat::IDENTITY,
+                rotation,
                 sh0: sh0_from_rgb(Vec3::from(observed.rgb)),
                 opacity_logit,
             },

@@ -11,7 +11,7 @@ use dgsg_components::splat::{
 use dgsg_systems::splat::camera::CameraModel;
 use dgsg_systems::splat::reference::render_reference;
 use dgsg_systems::splat::{CpuSplat, SimdLevel, backward, forward, forward_with, project};
-use glam::Vec3;
+use glam::{Quat, Vec3};
 
 fn options() -> RenderOptions {
     RenderOptions { background: [0.1, 0.2, 0.3], ..Default::default() }
@@ -300,4 +300,56 @@ fn reused_buffers_change_nothing() {
     run(&large, Some(&(0..4000).collect::<Vec<u32>>()));
     assert_eq!(run(&small, None), first);
     assert_eq!(run(&small, Some(&[3, 1, 40])), first_subset);
+}
+
+#[test]
+fn a_flat_gaussian_renders_the_depth_of_its_plane_at_every_pixel() {
+    // A disc 30 cm across and 1 mm thick, 2 m ahead, tilted 60° away from the view like a floor seen obliquely:
+    // each pixel must see the depth where its ray meets the disc's plane, not the depth of the disc's centre.
+    let cam = camera(96, 72);
+    let k = cam.intrinsics;
+    let centre = world_point(&cam, k.cx, k.cy, 2.0);
+    let view = cam.world_from_camera.transform_vector3(Vec3::Z);
+    let right = cam.world_from_camera.transform_vector3(Vec3::X);
+    let normal = (Quat::from_axis_angle(right, 60f32.to_radians()) * -view).normalize();
+    let rotation = Quat::from_rotation_arc(Vec3::Z, normal);
+    let mut params = GaussianParams::default();
+    params.push(
+        centre,
+        Vec3::new(0.15f32.ln(), 0.15f32.ln(), 0.001f32.ln()),
+        [rotation.w, rotation.x, rotation.y, rotation.z],
+        Vec3::splat(0.5),
+        0.9,
+    );
+    let opts = RenderOptions { background: [0.0; 3], ..Default::default() };
+    let (out, _) = forward(&params, None, &cam, &opts).unwrap();
+    let origin = Vec3::from(cam.world_from_camera.translation);
+    let (mut errors, mut spread) = (Vec::new(), 0.0f32);
+    for y in 0..k.height {
+        for x in 0..k.width {
+            let p = (y * k.width + x) as usize;
+            // Where the disc is opaque enough that its weight, not rounding, sets the pixel.
+            if out.alpha[p] < 0.3 {
+                continue;
+            }
+            let ray = world_point(&cam, x as f32 + 0.5, y as f32 + 0.5, 1.0) - origin;
+            // The ray point at camera depth t is origin + t·ray; on the plane n·(X − centre) = 0.
+            let plane_depth = normal.dot(centre - origin) / normal.dot(ray);
+            let rendered = out.depth[p] / out.alpha[p];
+            // Against the depth of the mean, which the depth of every pixel would be without the plane.
+            errors.push(((rendered - plane_depth).abs(), (plane_depth - 2.0).abs()));
+            spread = spread.max((plane_depth - 2.0).abs());
+        }
+    }
+    assert!(errors.len() > 200, "the disc covers {} pixels", errors.len());
+    assert!(spread > 0.1, "the plane's depth varies by only {spread} m");
+    // What remains is second order: on a plane 1/z, not z, is linear in the pixel, and the projection is
+    // linearized at the mean (on this disc about a tenth of the offset at its edges, 17 cm away). Near the
+    // mean that is millimetres; the blur (0.3 px²) tempers the slope by a percent or so.
+    for &(error, from_mean) in &errors {
+        assert!(error <= 0.12 * from_mean + 0.001, "{error} m from the plane where the mean is {from_mean} m off");
+        if from_mean < 0.05 {
+            assert!(error < 0.002, "{error} m from the plane {from_mean} m from the mean's depth");
+        }
+    }
 }

@@ -22,8 +22,9 @@ pub fn nearest_to_centroid(views: &[ViewObservation], k: usize) -> Vec<usize> {
     order
 }
 
-/// How far behind the observed surface a Gaussian centre may lie and still count as seen. Gaussians sit at
-/// voxel centres (up to half a 3 cm voxel's diagonal off the surface) and the archived depth is sampled
+/// How far behind the observed surface a Gaussian centre may lie and still count as seen. Gaussians start at
+/// the centroid of their voxel's points (`gaussian.seed = "voxel_center"`: up to half a 3 cm voxel's diagonal
+/// off the surface), move while they are optimized, and the archived depth is sampled
 /// every few pixels, so a fixed 5 cm plus 2 % of the depth for the sensor's depth noise.
 fn visibility_tolerance(depth: f32) -> f32 {
     0.05 + 0.02 * depth

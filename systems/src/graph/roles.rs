@@ -13,7 +13,8 @@ use dgsg_components::graph::Role;
 use super::hierarchy::HierarchyNode;
 
 /// How far above the floor a node's box may start and still stand on it: the box is built from Gaussians
-/// at 3 cm voxel centres with the sensor's depth noise, so three voxels' worth.
+/// seeded in 3 cm voxels (at their centres with `gaussian.seed = "voxel_center"`) from depth with the
+/// sensor's noise, so three voxels' worth.
 const FLOOR_TOLERANCE: f32 = 0.08;
 /// How far above another node's top a node's box may start and still rest on it (one voxel and a half).
 const REST_TOLERANCE: f32 = 0.05;

@@ -12,6 +12,9 @@
 //! - an early stop per level once the loss stops improving;
 //! - pixels whose depth residual exceeds `outlier_factor` × the median residual leave the mask: what changed
 //!   since the map was made (a removed mug, a moved chair) must not pull the pose.
+//! - D̂ is the rendered depth divided by the accumulated alpha (`depth_over_alpha`): the sum Σ wᵢzᵢ is short by
+//!   the (1 − alpha) share, up to 2 % at the mask's alpha of 0.98, and that pulls the pose towards the wall.
+//!   The gradient then reaches alpha too (∂(D/A)/∂A = −D/A²), the mask itself staying constant.
 
 use dgsg_components::config::RelocConfig;
 use dgsg_components::frame::Intrinsics;
@@ -37,6 +40,7 @@ pub struct RefineSettings {
     pub early_stop_tolerance: f32,
     pub geometric_rounds: u32,
     pub outlier_factor: f32,
+    pub depth_over_alpha: bool,
 }
 
 impl From<&RelocConfig> for RefineSettings {
@@ -52,6 +56,7 @@ impl From<&RelocConfig> for RefineSettings {
             early_stop_tolerance: c.early_stop_tolerance,
             geometric_rounds: c.geometric_rounds,
             outlier_factor: c.outlier_factor,
+            depth_over_alpha: c.depth_over_alpha,
         }
     }
 }
@@ -59,7 +64,14 @@ impl From<&RelocConfig> for RefineSettings {
 impl RefineSettings {
     /// The paper's procedure alone: full resolution, every iteration, no outlier rejection.
     pub fn paper(c: &RelocConfig) -> Self {
-        Self { pyramid_levels: 1, early_stop_patience: 0, geometric_rounds: 0, outlier_factor: 0.0, ..Self::from(c) }
+        Self {
+            pyramid_levels: 1,
+            early_stop_patience: 0,
+            geometric_rounds: 0,
+            outlier_factor: 0.0,
+            depth_over_alpha: false,
+            ..Self::from(c)
+        }
     }
 }
 
@@ -162,10 +174,14 @@ pub fn masked_loss(
 ) -> MaskedLoss {
     let n = level.depth.len();
     let in_mask = |i: usize| rendered_depth[i] > 0.0 && level.depth[i] > 0.0 && rendered_alpha[i] > settings.silhouette;
+    // The depth the frame is compared with; in the mask alpha exceeds λ8 > 0, so the division is safe.
+    let depth_at = |i: usize| {
+        if settings.depth_over_alpha { rendered_depth[i] / rendered_alpha[i] } else { rendered_depth[i] }
+    };
     let mut cutoff = f32::INFINITY;
     if settings.outlier_factor > 0.0 {
         let mut residuals: Vec<f32> =
-            (0..n).filter(|&i| in_mask(i)).map(|i| (rendered_depth[i] - level.depth[i]).abs()).collect();
+            (0..n).filter(|&i| in_mask(i)).map(|i| (depth_at(i) - level.depth[i]).abs()).collect();
         if !residuals.is_empty() {
             // The lower median: of two residuals it is the smaller, so one outlier beside one inlier still goes.
             let mid = (residuals.len() - 1) / 2;
@@ -182,7 +198,7 @@ pub fn masked_loss(
         if !in_mask(i) {
             continue;
         }
-        let dd = rendered_depth[i] - level.depth[i];
+        let dd = depth_at(i) - level.depth[i];
         if dd.abs() > cutoff {
             continue;
         }
@@ -194,7 +210,15 @@ pub fn masked_loss(
             term += dc.abs();
             grads.v_color[i][ch] = sign(dc);
         }
-        grads.v_depth[i] = settings.lambda_depth * sign(dd);
+        let v_depth_at = settings.lambda_depth * sign(dd);
+        if settings.depth_over_alpha {
+            // ∂(D/A)/∂D = 1/A, ∂(D/A)/∂A = −D/A².
+            let inv_alpha = 1.0 / rendered_alpha[i];
+            grads.v_depth[i] = v_depth_at * inv_alpha;
+            grads.v_alpha[i] = -v_depth_at * rendered_depth[i] * inv_alpha * inv_alpha;
+        } else {
+            grads.v_depth[i] = v_depth_at;
+        }
         sum += term as f64;
     }
     if pixels == 0 {
@@ -203,6 +227,7 @@ pub fn masked_loss(
     let scale = 1.0 / pixels as f32;
     grads.v_color.par_iter_mut().for_each(|c| *c = c.map(|v| v * scale));
     grads.v_depth.par_iter_mut().for_each(|d| *d *= scale);
+    grads.v_alpha.par_iter_mut().for_each(|a| *a *= scale);
     let contrast = frame_contrast(level, &kept, settings.lambda_depth);
     MaskedLoss { loss: (sum / pixels as f64) as f32, pixels, contrast, grads }
 }
@@ -524,6 +549,7 @@ mod tests {
             early_stop_tolerance: 0.0,
             geometric_rounds: 0,
             outlier_factor: 10.0,
+            depth_over_alpha: false,
         };
         let loss = masked_loss(&color, &depth, &alpha, &level, &settings);
         assert_eq!(loss.pixels, 1);
@@ -534,5 +560,47 @@ mod tests {
         // Without the rejection the 1 m residual counts.
         let kept = masked_loss(&color, &depth, &alpha, &level, &RefineSettings { outlier_factor: 0.0, ..settings });
         assert_eq!(kept.pixels, 2);
+    }
+
+    #[test]
+    fn the_depth_over_alpha_term_and_its_gradients_match_finite_differences() {
+        let k = Intrinsics { width: 3, height: 1, fx: 3.0, fy: 3.0, cx: 1.5, cy: 0.5 };
+        let level = Level { intrinsics: k, color: vec![[0.5; 3]; 3], depth: vec![2.0, 1.5, 3.0] };
+        let color = vec![[0.55, 0.45, 0.5]; 3];
+        // Σ wᵢzᵢ short of the observed depth by the missing alpha, and then some: 1.97 / 0.985 = 2.0 exactly
+        // would be a kink, so each pixel sits off it.
+        let depth = vec![1.95, 1.52, 2.90];
+        let alpha = vec![0.985, 0.99, 0.995];
+        let settings = RefineSettings {
+            iterations: 1,
+            silhouette: 0.98,
+            lambda_depth: 0.5,
+            lr_translation: 0.0,
+            lr_rotation: 0.0,
+            pyramid_levels: 1,
+            early_stop_patience: 0,
+            early_stop_tolerance: 0.0,
+            geometric_rounds: 0,
+            outlier_factor: 0.0,
+            depth_over_alpha: true,
+        };
+        let loss = masked_loss(&color, &depth, &alpha, &level, &settings);
+        assert_eq!(loss.pixels, 3);
+        let want: f32 = (0..3).map(|i| 0.15 + 0.5 * (depth[i] / alpha[i] - level.depth[i]).abs()).sum::<f32>() / 3.0;
+        assert!((loss.loss - want).abs() < 1e-6, "{} vs {want}", loss.loss);
+        let h = 1e-3f32;
+        for i in 0..3 {
+            let bumped = |d: f32, a: f32| {
+                let (mut depth, mut alpha) = (depth.clone(), alpha.clone());
+                depth[i] += d;
+                alpha[i] += a;
+                masked_loss(&color, &depth, &alpha, &level, &settings).loss
+            };
+            let fd_depth = (bumped(h, 0.0) - bumped(-h, 0.0)) / (2.0 * h);
+            let fd_alpha = (bumped(0.0, h) - bumped(0.0, -h)) / (2.0 * h);
+            assert!((loss.grads.v_depth[i] - fd_depth).abs() < 2e-3, "{i}: {} vs {fd_depth}", loss.grads.v_depth[i]);
+            assert!((loss.grads.v_alpha[i] - fd_alpha).abs() < 2e-3, "{i}: {} vs {fd_alpha}", loss.grads.v_alpha[i]);
+            assert!(loss.grads.v_alpha[i] != 0.0);
+        }
     }
 }

@@ -16,6 +16,8 @@ pub struct CameraModel {
     pub rotation: Mat3A,
     /// Translation part of camera_from_world, t.
     pub translation: Vec3A,
+    /// The third row of W: the world direction whose dot product with an offset is its camera-space depth.
+    pub depth_axis: Vec3A,
     pub fx: f32,
     pub fy: f32,
     pub cx: f32,
@@ -38,6 +40,7 @@ impl CameraModel {
         Self {
             rotation: camera_from_world.matrix3,
             translation: camera_from_world.translation,
+            depth_axis: camera_from_world.matrix3.row(2),
             fx,
             fy,
             cx,

@@ -6,6 +6,14 @@
 //! EWA splatting as in the reference 3DGS: Σ₂ = J W Σ₃ Wᵀ Jᵀ + blur·I with Σ₃ = R S Sᵀ Rᵀ, W the rotation of
 //! camera_from_world and J the Jacobian of the perspective projection at the mean, whose x/z, y/z are clamped
 //! to a widened frustum.
+//!
+//! Depth is a plane per Gaussian, not the depth of its mean: under the same affine approximation, the pixel
+//! offset Δ = J W δ and the depth offset δz = w_z·δ (w_z the third row of W) of a point δ from the mean are
+//! jointly Gaussian, and the depth where the ray of pixel Δ meets the Gaussian's peak density is the
+//! conditional mean z + sᵀΔ with s = Σ₂⁻¹ c, c = J W Σ₃ w_z (the covariance of pixel and depth). For a flat
+//! Gaussian that is the depth of its plane at that pixel; the depth of the mean over the whole footprint
+//! instead makes an obliquely seen floor render centimetres nearer than it is, because the front-to-back
+//! weights favour the Gaussians nearer the camera. Σ₂ includes the blur, which only tempers s.
 
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
@@ -24,7 +32,7 @@ use super::fast_exp::exp_fast;
 pub struct Splat2d {
     /// Pixel coordinates of the mean (pixel centres at +0.5).
     pub xy: [f32; 2],
-    /// Camera-space z of the mean, metres.
+    /// Camera-space z of the mean, metres: the sort key, and the depth plane's value at the mean.
     pub depth: f32,
     /// Upper triangle (a, b, c) of Σ₂⁻¹: power = −½(a dx² + c dy²) − b dx dy.
     pub conic: [f32; 3],
@@ -36,6 +44,9 @@ pub struct Splat2d {
     /// Pixels [x0, y0, x1, y1) (max exclusive) of the ellipse where opacity·G ≥ alpha_min, clipped to the image;
     /// never empty. This is the Gaussian's support: the kernels never let it touch a pixel outside.
     pub rect: [u32; 4],
+    /// ∂depth/∂(pixel x, y) of the Gaussian's depth plane: a pixel p sees depth `depth + s·(p − xy)`
+    /// ([`super::rasterize::RowDepth`]).
+    pub depth_slope: [f32; 2],
 }
 
 /// The projected, visible Gaussians in compact order (ascending global index).
@@ -112,6 +123,9 @@ pub struct EwaTerms {
     pub t_rows: [Vec3A; 2],
     /// Σ₂ upper triangle (a, b, c), blur included.
     pub cov2d: [f32; 3],
+    /// Σ₃ w_z, and c = (T₀·Σ₃w_z, T₁·Σ₃w_z): the covariance of the pixel offset with the depth offset.
+    pub cov_depth: Vec3A,
+    pub depth_cross: [f32; 2],
 }
 
 /// Rotation matrix of a unit quaternion [w, x, y, z].
@@ -176,6 +190,8 @@ pub fn ewa_terms(
     if !cov2d.iter().all(|c| c.is_finite()) {
         return None;
     }
+    let cov_depth = cov3d * camera.depth_axis;
+    let depth_cross = [t_rows[0].dot(cov_depth), t_rows[1].dot(cov_depth)];
     Some(EwaTerms {
         quat,
         quat_norm,
@@ -191,7 +207,16 @@ pub fn ewa_terms(
         j_rows,
         t_rows,
         cov2d,
+        cov_depth,
+        depth_cross,
     })
+}
+
+/// The depth plane's slope s = Σ₂⁻¹ c (see the module comment), from the conic (a, b, c) and the cross
+/// covariance c.
+#[inline]
+pub fn depth_slope(conic: [f32; 3], cross: [f32; 2]) -> [f32; 2] {
+    [conic[0] * cross[0] + conic[1] * cross[1], conic[1] * cross[0] + conic[2] * cross[1]]
 }
 
 /// Inverse of a symmetric 2×2 given as (a, b, c), or `None` when it is not positive definite in f32.
@@ -256,7 +281,8 @@ pub fn project_gaussian(
     // lets the tile grid decide which faint tails are drawn).
     let k = 2.0 * (opacity / settings.alpha_min).ln();
     let ext = [(k * ewa.cov2d[0]).sqrt(), (k * ewa.cov2d[2]).sqrt()];
-    if !(xy.iter().chain(&ext).all(|v| v.is_finite())) {
+    let slope = depth_slope(conic, ewa.depth_cross);
+    if !(xy.iter().chain(&ext).chain(&slope).all(|v| v.is_finite())) {
         return None;
     }
     // Pixel i has its centre at i + 0.5: it is inside when |i + 0.5 − x| ≤ ext.
@@ -271,7 +297,7 @@ pub fn project_gaussian(
         return None;
     }
     let color = [0.5 + SH_C0 * sh0[0], 0.5 + SH_C0 * sh0[1], 0.5 + SH_C0 * sh0[2]];
-    Some(Splat2d { xy, depth: ewa.p_cam.z, conic, opacity, color, rect: [x0, y0, x1, y1] })
+    Some(Splat2d { xy, depth: ewa.p_cam.z, conic, opacity, color, rect: [x0, y0, x1, y1], depth_slope: slope })
 }
 
 /// Gaussians per parallel task: large enough to amortize a task, small enough to balance two to many cores.

@@ -7,6 +7,9 @@
 //!   Σ₃ = M Mᵀ, M = R S:   ∂L/∂M = 2 (∂L/∂Σ₃) M,  ∂L/∂R = (∂L/∂M) S,  ∂L/∂sₖ = ⟨(∂L/∂M)ₖ, Rₖ⟩
 //!   T = J W:              ∂L/∂J = (∂L/∂T) Wᵀ,  ∂L/∂W += Jᵀ (∂L/∂T)
 //!   J(p), xy(p), z(p):    ∂L/∂p_c;  p_c = W μ + t:  ∂L/∂μ = Wᵀ ∂L/∂p_c,  ∂L/∂W += (∂L/∂p_c) μᵀ,  ∂L/∂t = ∂L/∂p_c
+//!   depth plane s = Q c:  ∂L/∂Q += (∂L/∂s) cᵀ,  ∂L/∂c = Q ∂L/∂s,  ∂L/∂xy −= s·∂L/∂z (z(p) = z + s·(p − xy))
+//!   c = T Σ₃ w_z:         ∂L/∂T += (∂L/∂c) (Σ₃w_z)ᵀ,  ∂L/∂Σ₃ += sym(Tᵀ∂L/∂c · w_zᵀ),  ∂L/∂w_z = Σ₃ Tᵀ ∂L/∂c,
+//!                         w_z the third row of W
 //! The symmetric 2×2 conic is stored as (a, b, c) with b used twice in the power, so its matrix gradient has
 //! b's gradient split over both off-diagonal entries.
 
@@ -16,8 +19,8 @@ use glam::{Mat3A, Vec3A};
 use rayon::prelude::*;
 
 use super::camera::{CameraFromWorldGrad, CameraModel};
-use super::project::{EwaTerms, Projected, conic_from_cov2d, ewa_terms, sigmoid};
-use super::rasterize_backward::{IsectGrad, V_COLOR, V_CONIC, V_DEPTH, V_OPACITY, V_XY};
+use super::project::{EwaTerms, Projected, conic_from_cov2d, depth_slope, ewa_terms, sigmoid};
+use super::rasterize_backward::{ISECT_GRAD_LEN, IsectGrad, V_COLOR, V_CONIC, V_DEPTH, V_DEPTH_SLOPE, V_OPACITY, V_XY};
 
 /// Gradients of one Gaussian's parameters.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -62,10 +65,20 @@ fn gaussian_backward_with(
     with_params: bool,
 ) -> Option<(ParamGrad, Mat3A, Vec3A)> {
     let e: EwaTerms = ewa_terms(params, index, camera, settings)?;
-    let [qa, qb, qc] = conic_from_cov2d(e.cov2d)?;
+    let conic = conic_from_cov2d(e.cov2d)?;
+    let [qa, qb, qc] = conic;
+
+    // The depth plane's slope s = Q c: s₀ = a c₀ + b c₁, s₁ = b c₀ + c c₁ (b the scalar used twice).
+    let slope = depth_slope(conic, e.depth_cross);
+    let (v_s0, v_s1) = (v2d[V_DEPTH_SLOPE], v2d[V_DEPTH_SLOPE + 1]);
+    let [cross0, cross1] = e.depth_cross;
+    let v_qa = v2d[V_CONIC] + v_s0 * cross0;
+    let v_qb = v2d[V_CONIC + 1] + v_s0 * cross1 + v_s1 * cross0;
+    let v_qc = v2d[V_CONIC + 2] + v_s1 * cross1;
+    let v_cross = [qa * v_s0 + qb * v_s1, qb * v_s0 + qc * v_s1];
 
     // ∂L/∂Q as a symmetric matrix, then ∂L/∂Σ₂ = −Q G Q.
-    let (ga, gb, gc) = (v2d[V_CONIC], 0.5 * v2d[V_CONIC + 1], v2d[V_CONIC + 2]);
+    let (ga, gb, gc) = (v_qa, 0.5 * v_qb, v_qc);
     let m00 = ga * qa + gb * qb;
     let m01 = ga * qb + gb * qc;
     let m10 = gb * qa + gc * qb;
@@ -76,14 +89,16 @@ fn gaussian_backward_with(
 
     let [t0, t1] = e.t_rows;
     let (c0, c1) = (e.cov3d * t0, e.cov3d * t1);
-    let v_t0 = 2.0 * (s00 * c0 + s01 * c1);
-    let v_t1 = 2.0 * (s01 * c0 + s11 * c1);
+    // cᵢ = Tᵢ·Σ₃w_z.
+    let v_t0 = 2.0 * (s00 * c0 + s01 * c1) + v_cross[0] * e.cov_depth;
+    let v_t1 = 2.0 * (s01 * c0 + s11 * c1) + v_cross[1] * e.cov_depth;
+    let v_cov_depth = v_cross[0] * t0 + v_cross[1] * t1;
 
-    // T rows are Wᵀ Jᵢ.
+    // T rows are Wᵀ Jᵢ; w_z is W's third row.
     let w = camera.rotation;
     let v_j0 = w * v_t0;
     let v_j1 = w * v_t1;
-    let v_w_cov = outer(e.j_rows[0], v_t0) + outer(e.j_rows[1], v_t1);
+    let v_w_cov = outer(e.j_rows[0], v_t0) + outer(e.j_rows[1], v_t1) + outer(Vec3A::Z, e.cov3d * v_cov_depth);
 
     let (x, y, z) = (e.p_cam.x, e.p_cam.y, e.p_cam.z);
     let (fx, fy) = (camera.fx, camera.fy);
@@ -102,12 +117,13 @@ fn gaussian_backward_with(
         v_p.y += v_v * iz;
         v_p.z -= v_v * e.v * iz;
     }
-    // xy = (fx·x/z + cx, fy·y/z + cy).
-    let (v_mx, v_my) = (v2d[V_XY], v2d[V_XY + 1]);
+    // xy = (fx·x/z + cx, fy·y/z + cy), moved by alpha and by the depth plane (∂z(p)/∂xy = −s).
+    let v_z = v2d[V_DEPTH];
+    let (v_mx, v_my) = (v2d[V_XY] - slope[0] * v_z, v2d[V_XY + 1] - slope[1] * v_z);
     v_p.x += v_mx * fx * iz;
     v_p.y += v_my * fy * iz;
     v_p.z -= (v_mx * fx * x + v_my * fy * y) * iz2;
-    v_p.z += v2d[V_DEPTH];
+    v_p.z += v_z;
 
     let mean = Vec3A::from_array(params.means[index]);
     let v_w = v_w_cov + outer(v_p, mean);
@@ -115,7 +131,11 @@ fn gaussian_backward_with(
         return (v_w.is_finite() && v_p.is_finite()).then_some((ParamGrad::default(), v_w, v_p));
     }
     let v_mean = (w.transpose() * v_p).to_array();
-    let v_cov3d = s00 * outer(t0, t0) + s01 * (outer(t0, t1) + outer(t1, t0)) + s11 * outer(t1, t1);
+    let axis = camera.depth_axis;
+    let v_cov3d = s00 * outer(t0, t0)
+        + s01 * (outer(t0, t1) + outer(t1, t0))
+        + s11 * outer(t1, t1)
+        + 0.5 * (outer(v_cov_depth, axis) + outer(axis, v_cov_depth));
     let v_rs = 2.0 * (v_cov3d * e.rs);
     let v_rotation_matrix = Mat3A::from_cols(v_rs.x_axis * e.scale.x, v_rs.y_axis * e.scale.y, v_rs.z_axis * e.scale.z);
     let v_scale = Vec3A::new(
@@ -196,10 +216,10 @@ impl IsectLookup<'_> {
             .into_par_iter()
             .with_min_len(1024)
             .map(|rank| {
-                let mut sum = [0.0f32; 10];
+                let mut sum = [0.0f32; ISECT_GRAD_LEN];
                 for u in self.offsets[rank]..self.offsets[rank + 1] {
                     let g = &self.isect_grads[self.sorted_from_unsorted[u] as usize];
-                    for q in 0..10 {
+                    for q in 0..ISECT_GRAD_LEN {
                         sum[q] += g[q];
                     }
                 }

@@ -3,7 +3,8 @@
 //! For pixel p inside the pixel rectangle of Gaussian i (its support) and the Gaussians of its tile in depth
 //! order: αᵢ = min(alpha_max, oᵢ·exp(powerᵢ(p))), skipped when αᵢ < alpha_min; Tᵢ = Π_{j<i} (1 − αⱼ);
 //! blending stops before the Gaussian that would take T below transmittance_min (that Gaussian does not
-//! contribute, as in the reference). wᵢ = αᵢTᵢ; C = Σ wᵢcᵢ + T·background, D = Σ wᵢzᵢ, alpha = 1 − T.
+//! contribute, as in the reference). wᵢ = αᵢTᵢ; C = Σ wᵢcᵢ + T·background, D = Σ wᵢzᵢ(p), alpha = 1 − T, with
+//! zᵢ(p) = zᵢ + sᵢ·(p − xyᵢ) the Gaussian's depth plane at the pixel (see `project`).
 //!
 //! The kernel walks Gaussian by Gaussian over the rows of the tile its rectangle covers, with the per-pixel
 //! state in arrays and each row cut into vectors of [`Lanes`]: every pixel still sees its Gaussians in the
@@ -48,6 +49,31 @@ impl RowPower {
     #[inline(always)]
     pub(crate) fn at_lanes<L: Lanes>(&self, dx: L) -> L {
         (L::splat(self.half_neg_a) * dx - L::splat(self.b_dy)) * dx + L::splat(self.c_term)
+    }
+}
+
+/// A Gaussian's depth plane along one row, shared like [`RowPower`]: z(p) = (z + s_y·dy) + s_x·dx, in that
+/// order in every kernel.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct RowDepth {
+    at_column_of_mean: f32,
+    slope_x: f32,
+}
+
+impl RowDepth {
+    #[inline(always)]
+    pub(crate) fn new(depth: f32, slope: [f32; 2], dy: f32) -> Self {
+        Self { at_column_of_mean: depth + slope[1] * dy, slope_x: slope[0] }
+    }
+
+    #[inline(always)]
+    pub(crate) fn at(&self, dx: f32) -> f32 {
+        self.at_column_of_mean + self.slope_x * dx
+    }
+
+    #[inline(always)]
+    pub(crate) fn at_lanes<L: Lanes>(&self, dx: L) -> L {
+        L::splat(self.at_column_of_mean) + L::splat(self.slope_x) * dx
     }
 }
 
@@ -266,7 +292,6 @@ fn rasterize_tile<L: Lanes>(
         let conic = splat.conic;
         let opacity = L::splat(splat.opacity);
         let [col0, col1, col2] = splat.color.map(L::splat);
-        let depth = L::splat(splat.depth);
         let id = <L::Int as LaneInt>::splat(c);
         let end = <L::Int as LaneInt>::splat(k as u32 + 1);
         let mx = L::splat(mx);
@@ -279,12 +304,15 @@ fn rasterize_tile<L: Lanes>(
                 continue;
             }
             o.evaluations += footprint_columns;
-            let row = RowPower::new(conic, (oy + r as u32) as f32 + 0.5 - my);
+            let dy = (oy + r as u32) as f32 + 0.5 - my;
+            let row = RowPower::new(conic, dy);
+            let row_depth = RowDepth::new(splat.depth, splat.depth_slope, dy);
             let mut newly_done = 0u32;
             for j in j0..j1 {
                 let q = r * T + j * n;
                 let inside = inside_columns(L::load(&columns[j * n..]), rect);
-                let power = row.at_lanes(L::load(&centres[j * n..]) - mx);
+                let dx = L::load(&centres[j * n..]) - mx;
+                let power = row.at_lanes(dx);
                 let (_, alpha) = gaussian_alpha_lanes(power, opacity, alpha_max);
                 let was_done = <L::Int as LaneInt>::load(&done[q..]).to_mask();
                 let pass = power.le(zero).and(alpha.ge(alpha_min)).and(inside).and_not(was_done);
@@ -296,7 +324,7 @@ fn rasterize_tile<L: Lanes>(
                 (L::load(&o.color[0][q..]) + w * col0).store(&mut o.color[0][q..]);
                 (L::load(&o.color[1][q..]) + w * col1).store(&mut o.color[1][q..]);
                 (L::load(&o.color[2][q..]) + w * col2).store(&mut o.color[2][q..]);
-                (L::load(&o.depth[q..]) + w * depth).store(&mut o.depth[q..]);
+                (L::load(&o.depth[q..]) + w * row_depth.at_lanes(dx)).store(&mut o.depth[q..]);
                 let best = L::load(&best_weight[q..]);
                 let better = w.gt(best);
                 L::select(better, w, best).store(&mut best_weight[q..]);

@@ -1,8 +1,10 @@
 //! Backward of stage 6: per-intersection gradients of the 2D splat quantities, tile by tile, back to front.
 //!
 //! With Rᵢ = Σ_{j>i} cⱼαⱼTⱼ / Tᵢ₊₁ (the colour blended behind i, as seen through i) and Bᵢ = T_N / Tᵢ₊₁:
-//!   ∂C/∂cᵢ = wᵢ,  ∂D/∂zᵢ = wᵢ,
-//!   ∂C/∂αᵢ = Tᵢ (cᵢ − Rᵢ − Bᵢ·background),  ∂D/∂αᵢ = Tᵢ (zᵢ − Rᵢᶻ),  ∂alpha/∂αᵢ = Tᵢ Bᵢ.
+//!   ∂C/∂cᵢ = wᵢ,  ∂D/∂zᵢ = wᵢ,  ∂D/∂sᵢ = wᵢ·(p − xyᵢ) (the depth plane zᵢ(p) = zᵢ + sᵢ·(p − xyᵢ)),
+//!   ∂C/∂αᵢ = Tᵢ (cᵢ − Rᵢ − Bᵢ·background),  ∂D/∂αᵢ = Tᵢ (zᵢ(p) − Rᵢᶻ),  ∂alpha/∂αᵢ = Tᵢ Bᵢ.
+//! The plane's own ∂zᵢ(p)/∂xyᵢ = −sᵢ is the same at every pixel, so `project_backward` applies it to the
+//! summed ∂L/∂zᵢ instead of each intersection carrying it.
 //! Walking from the last contributor to the first, Tᵢ = Tᵢ₊₁ / (1 − αᵢ) (αᵢ ≤ alpha_max keeps this finite),
 //! Rᵢ₋₁ = αᵢcᵢ + (1 − αᵢ)Rᵢ and Bᵢ₋₁ = (1 − αᵢ)Bᵢ recover the forward state without storing it.
 //!
@@ -19,19 +21,23 @@ use rayon::prelude::*;
 use super::lanes::{LaneInt, LaneKernel, LaneMask, Lanes, SimdLevel, TILE_COLUMNS, sum_columns};
 use super::project::Projected;
 use super::rasterize::{
-    GATHER_BLOCK, RowPower, T, TILE_PIXELS, gather_splats, gaussian_alpha_lanes, inside_columns, rows_in_tile,
-    tile_columns, vectors_in_tile,
+    GATHER_BLOCK, RowDepth, RowPower, T, TILE_PIXELS, gather_splats, gaussian_alpha_lanes, inside_columns,
+    rows_in_tile, tile_columns, vectors_in_tile,
 };
 use super::sort::tiles::{TileGrid, TileSorted};
 
-/// Gradient of one intersection: ∂L/∂(mean x, mean y, conic a, b, c, colour r, g, b, opacity, depth).
-pub type IsectGrad = [f32; 10];
+/// Gradient of one intersection: ∂L/∂(mean x, mean y, conic a, b, c, colour r, g, b, opacity, depth, depth
+/// slope x, y). The mean's gradient here is through alpha only (see the module comment).
+pub type IsectGrad = [f32; 12];
 
 pub const V_XY: usize = 0;
 pub const V_CONIC: usize = 2;
 pub const V_COLOR: usize = 5;
 pub const V_OPACITY: usize = 8;
 pub const V_DEPTH: usize = 9;
+pub const V_DEPTH_SLOPE: usize = 10;
+/// Entries of an [`IsectGrad`].
+pub const ISECT_GRAD_LEN: usize = 12;
 
 /// Whether the backward pass needs the transmittance-share terms: a background colour or an alpha-image
 /// gradient is present. Without either (the usual case: black background, no alpha loss) the kernels skip
@@ -205,7 +211,6 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
         let [ca, cb, cc] = conic.map(L::splat);
         let opacity = L::splat(splat.opacity);
         let [col0, col1, col2] = splat.color.map(L::splat);
-        let z = L::splat(splat.depth);
         let mx = L::splat(mx);
         let rect = splat.rect;
         let (r0, r1) = rows_in_tile(rect, oy);
@@ -213,8 +218,8 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
         let position = <L::Int as LaneInt>::splat(k as u32);
         // Per-column partial sums for this Gaussian, reduced over the 16 columns in a fixed order at the end:
         // the same sums whatever the lane width.
-        let mut column_sums = [[0.0f32; TILE_COLUMNS]; 10];
-        // Vector by vector, rows inside: the ten accumulators of a vector then live in registers for the whole
+        let mut column_sums = [[0.0f32; TILE_COLUMNS]; ISECT_GRAD_LEN];
+        // Vector by vector, rows inside: the nine accumulators of a vector then live in registers for the whole
         // column strip. (Each pixel is visited once per Gaussian, so the order does not change any result.)
         for j in j0..j1 {
             let inside = inside_columns(L::load(&columns[j * n..]), rect);
@@ -222,8 +227,8 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
             // Per lane: colour, depth and opacity gradients, and the power gradient's moments over the rows,
             // S₀ = Σ v_power, S₁ = Σ v_power·dy, S₂ = Σ v_power·dy². dx is fixed down a column, so the conic and
             // mean gradients (polynomials in dx and dy) follow from the moments once per column instead of
-            // five products per pixel.
-            let mut acc = [zero; 8];
+            // five products per pixel; likewise the depth plane's slope from Σ w·v_depth and Σ w·v_depth·dy.
+            let mut acc = [zero; 9];
             for r in r0..r1 {
                 if k as u32 >= row_end[r] {
                     continue;
@@ -232,6 +237,7 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 let row = RowPower::new(conic, dy_scalar);
                 let q = r * T + j * n;
                 let power = row.at_lanes(dx);
+                let z = RowDepth::new(splat.depth, splat.depth_slope, dy_scalar).at_lanes(dx);
                 let (g, alpha) = gaussian_alpha_lanes(power, opacity, alpha_max);
                 // Exactly the forward's condition for this Gaussian having contributed at this pixel: before the
                 // pixel's last contributor, every Gaussian passing the alpha test did.
@@ -263,7 +269,9 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 acc[0] = acc[0] + w * vc0;
                 acc[1] = acc[1] + w * vc1;
                 acc[2] = acc[2] + w * vc2;
-                acc[3] = acc[3] + w * vd;
+                let w_vd = w * vd;
+                acc[3] = acc[3] + w_vd;
+                acc[8] = acc[8] + w_vd * L::splat(dy_scalar);
                 // Where the clamp at alpha_max is active, α does not move with opacity or position.
                 let og = opacity * g;
                 let v_og = L::select(active.and(og.lt(alpha_max)), v_alpha, zero);
@@ -282,7 +290,7 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 L::select(active, t_i, t_next).store(&mut st.transmittance[q..]);
             }
             // power = −½a·dx² − b·dx·dy − ½c·dy²;  ∂power/∂(mean x) = a·dx + b·dy, ∂power/∂(mean y) = b·dx + c·dy.
-            let [a_c0, a_c1, a_c2, a_depth, a_opacity, s0, s1, s2] = acc;
+            let [a_c0, a_c1, a_c2, a_depth, a_opacity, s0, s1, s2, a_depth_dy] = acc;
             let column = [
                 ca * dx * s0 + cb * s1,
                 cb * dx * s0 + cc * s1,
@@ -294,8 +302,10 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 a_c2,
                 a_opacity,
                 a_depth,
+                dx * a_depth,
+                a_depth_dy,
             ];
-            debug_assert_eq!((V_XY, V_CONIC, V_COLOR, V_OPACITY, V_DEPTH), (0, 2, 5, 8, 9));
+            debug_assert_eq!((V_XY, V_CONIC, V_COLOR, V_OPACITY, V_DEPTH, V_DEPTH_SLOPE), (0, 2, 5, 8, 9, 10));
             for (quantity, value) in column.iter().enumerate() {
                 value.store(&mut column_sums[quantity][j * n..]);
             }

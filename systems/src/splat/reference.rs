@@ -9,7 +9,7 @@
 use dgsg_components::splat::{NO_GAUSSIAN, RasterSettings};
 
 use super::project::Projected;
-use super::rasterize::{RowPower, gaussian_alpha};
+use super::rasterize::{RowDepth, RowPower, gaussian_alpha};
 use super::sort::depth::depth_order_reference;
 
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -50,7 +50,8 @@ pub fn render_reference(
                     continue;
                 }
                 let [mx, my] = splat.xy;
-                let power = RowPower::new(splat.conic, y as f32 + 0.5 - my).at(x as f32 + 0.5 - mx);
+                let (dx, dy) = (x as f32 + 0.5 - mx, y as f32 + 0.5 - my);
+                let power = RowPower::new(splat.conic, dy).at(dx);
                 let (_, alpha) = gaussian_alpha(power, splat.opacity, settings.alpha_max);
                 if power > 0.0 || alpha < settings.alpha_min {
                     continue;
@@ -63,7 +64,7 @@ pub fn render_reference(
                 for ch in 0..3 {
                     c[ch] += w * splat.color[ch];
                 }
-                d += w * splat.depth;
+                d += w * RowDepth::new(splat.depth, splat.depth_slope, dy).at(dx);
                 if w > best {
                     best = w;
                     out.dominant[p] = g as u32;

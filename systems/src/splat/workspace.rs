@@ -57,7 +57,7 @@ pub fn give(workspace: Workspace) {
 pub fn take_isect_grads(len: usize) -> Vec<IsectGrad> {
     let mut buffer = BACKWARD.lock().ok().and_then(|mut pool| pool.pop()).unwrap_or_default();
     buffer.clear();
-    buffer.resize(len, [0.0; 10]);
+    buffer.resize(len, [0.0; super::rasterize_backward::ISECT_GRAD_LEN]);
     buffer
 }
 
