@@ -21,7 +21,8 @@ struct Uniforms {
     settings2: vec4<f32>,
     // width, height, tiles_x, tiles_y.
     dims: vec4<u32>,
-    // candidates, whether `candidates` lists rows (else candidate i is row i), 0, flags
+    // candidates, whether `candidates` lists rows (else candidate i is row i), whether depth planes are on
+    // (RasterSettings::depth_planes), flags
     // (FLAG_PARAM_GRADS: the backward pass writes per-Gaussian gradients; FLAG_ALPHA_TERMS: background or
     // alpha-image gradient present).
     counts: vec4<u32>,

@@ -54,7 +54,11 @@ fn project_row(g: GaussianRow) -> Splat {
     // The exact ellipse where opacity·G = alpha_min (see the CPU's project_gaussian).
     let k = 2.0f * log(opacity / alpha_min);
     let ext = vec2<f32>(sqrt(k * e.cov2d.x), sqrt(k * e.cov2d.z));
-    let slope = depth_slope(conic.xyz, e.depth_cross);
+    // Without depth planes the slope is 0: every pixel gets the mean's depth.
+    var slope = vec2<f32>(0.0f);
+    if (u.counts.z != 0u) {
+        slope = depth_slope(conic.xyz, e.depth_cross);
+    }
     if (!(finite1(xy.x) && finite1(xy.y) && finite1(ext.x) && finite1(ext.y) && finite1(slope.x)
         && finite1(slope.y))) {
         return s;

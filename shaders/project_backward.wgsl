@@ -94,8 +94,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let qb = conic.y;
     let qc = conic.z;
     // The depth plane's slope s = Q c: s₀ = a c₀ + b c₁, s₁ = b c₀ + c c₁ (b the scalar used twice).
-    let slope = depth_slope(conic.xyz, e.depth_cross);
-    let v_s = vec2<f32>(v2d[10], v2d[11]);
+    // Without depth planes the slope is the constant 0, and no gradient flows through it.
+    var slope = vec2<f32>(0.0f);
+    var v_s = vec2<f32>(0.0f);
+    if (u.counts.z != 0u) {
+        slope = depth_slope(conic.xyz, e.depth_cross);
+        v_s = vec2<f32>(v2d[10], v2d[11]);
+    }
     let cross = e.depth_cross;
     let v_qa = v2d[2] + v_s.x * cross.x;
     let v_qb = v2d[3] + v_s.x * cross.y + v_s.y * cross.x;

@@ -216,6 +216,10 @@ enum BenchCommand {
         session: Vec<String>,
         #[arg(long, default_value_t = 3)]
         repeat: u32,
+        /// A TOML file whose parameters replace the map's own (as `dgsg update --config`): to time a variant
+        /// of `[reloc]` on the same frozen map.
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
 }
 
@@ -397,9 +401,12 @@ fn run_cli(cli: Cli) -> anyhow::Result<()> {
             println!("{bench}");
             Ok(())
         }
-        Command::Bench { command: BenchCommand::Reloc { map, recording, session, repeat } } => {
+        Command::Bench { command: BenchCommand::Reloc { map, recording, session, repeat, config } } => {
             let recording = resolve_recording(recording)?;
-            println!("{}", dgsg::map::commands::bench_reloc(&map, &recording, &session, repeat.max(1))?.report);
+            println!(
+                "{}",
+                dgsg::map::commands::bench_reloc(&map, &recording, &session, repeat.max(1), config.as_deref())?.report
+            );
             Ok(())
         }
         Command::Models { command: ModelsCommand::Check { config, frame, repeat, json } } => {

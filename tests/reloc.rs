@@ -143,6 +143,53 @@ fn living_room_refinement_and_retrieval() {
     }
     assert_eq!(right_part, tried, "{right_part} of {tried} frames retrieved a view from the right part of the room");
     assert!(close * 10 >= tried * 9, "only {close} of {tried} coarse poses within 10 cm");
+
+    // Frames that no archived view resembles (every view within 1 m of them left out, as where a revisit
+    // starts away from the mapping path) are placed by the map's rendered views.
+    let scene = engine.world.resource::<SplatScene>();
+    let renderer = engine.world.resource::<SplatRenderer>();
+    let tested: Vec<&Frame> = frames.iter().step_by(18).collect();
+    let mut far_views = archive.clone();
+    far_views.0.retain(|_, v| {
+        tested.iter().all(|f| {
+            Vec3::from(v.world_from_camera.translation - f.world_from_camera.unwrap().translation).length() > 1.0
+        })
+    });
+    assert!(far_views.0.len() >= 10 && far_views.0.len() < archive.0.len(), "{} views kept", far_views.0.len());
+    let map = dgsg_components::reloc::MapAccess {
+        scene,
+        renderer: renderer.0.as_ref(),
+        options: engine.config().raster.options(),
+    };
+    // One localizer each: the map's views are rendered once for the session and kept.
+    let mut with_views = RetrievalLocalizer::new(engine.config().reloc.top_k);
+    let mut without = RetrievalLocalizer::new(engine.config().reloc.top_k);
+    let (mut placed_by_views, mut placed_without) = (0, 0);
+    for frame in &tested {
+        let truth = frame.world_from_camera.unwrap();
+        let within = |localizer: &mut RetrievalLocalizer, request: &LocalizeRequest| {
+            let coarse = localizer.localize(request).unwrap();
+            coarse.is_some_and(|c| pose_error(&c.world_from_camera, &truth).0 < 20.0)
+        };
+        placed_without +=
+            within(&mut without, &LocalizeRequest { frame, archive: &far_views, session: 1, map: None }) as usize;
+        let request = LocalizeRequest { frame, archive: &far_views, session: 1, map: Some(map) };
+        placed_by_views += within(&mut with_views, &request) as usize;
+    }
+    assert!(with_views.rendered_views() > 100, "{} map views", with_views.rendered_views());
+    eprintln!(
+        "without nearby views: {placed_without} of {} placed, {placed_by_views} with the map's views",
+        tested.len()
+    );
+    assert!(
+        placed_by_views * 10 >= tested.len() * 8,
+        "{placed_by_views} of {} placed by the map's views",
+        tested.len()
+    );
+    assert!(
+        placed_by_views > placed_without,
+        "the map's views placed {placed_by_views}, the far views {placed_without}"
+    );
 }
 
 /// A frame of a uniform, flat wall fixes no pose: it is reported lost, and nothing of it reaches the map.
@@ -266,7 +313,7 @@ fn the_reloc_bench_relocalizes_every_revisit_frame_against_the_frozen_map() {
     };
     dgsg::run::replay(&mut engine, &options).unwrap();
     let gaussians = engine.world.resource::<SplatScene>().len();
-    let bench = dgsg::map::commands::bench_reloc(&map, &seq, &[], 2).unwrap();
+    let bench = dgsg::map::commands::bench_reloc(&map, &seq, &[], 2, None).unwrap();
     // Tiny's revisit has 6 frames; each repeat loads the same map, so each relocalizes all of them.
     assert_eq!(bench.fastest.len(), 6, "{}", bench.report);
     assert_eq!(bench.first.len(), 6);
@@ -283,5 +330,5 @@ fn the_reloc_bench_relocalizes_every_revisit_frame_against_the_frozen_map() {
     }
     assert!(bench.report.contains(&format!("{gaussians} Gaussians, 6 revisit frames")), "{}", bench.report);
     // Naming a session the recording does not have is an error, not an empty table.
-    assert!(dgsg::map::commands::bench_reloc(&map, &seq, &["no_such_session".into()], 1).is_err());
+    assert!(dgsg::map::commands::bench_reloc(&map, &seq, &["no_such_session".into()], 1, None).is_err());
 }

@@ -296,6 +296,9 @@ pub struct RasterSettings {
     /// Screen-space tangent clamp of the EWA Jacobian, as a multiple of the field of view's half-tangent on
     /// each side: keeps the affine approximation sane for Gaussians far outside the frustum.
     pub frustum_clamp: f32,
+    /// Beyond the reference, off by default: each Gaussian's depth at a pixel is its depth plane there
+    /// (`dgsg_systems::splat::project`) instead of the depth of its mean over the whole footprint.
+    pub depth_planes: bool,
 }
 
 impl Default for RasterSettings {
@@ -307,6 +310,7 @@ impl Default for RasterSettings {
             alpha_max: 0.99,
             transmittance_min: 1e-4,
             frustum_clamp: 1.3,
+            depth_planes: false,
         }
     }
 }
@@ -340,8 +344,8 @@ pub struct RenderOutput {
     pub height: u32,
     /// C = Σ wᵢ cᵢ + T·background with wᵢ = αᵢ Tᵢ. Not clamped (see `dgsg_systems::splat`).
     pub color: Vec<[f32; 3]>,
-    /// D = Σ wᵢ zᵢ(p), zᵢ(p) the camera-space depth of Gaussian i's plane at the pixel (see
-    /// `dgsg_systems::splat::project`); not normalized by alpha.
+    /// D = Σ wᵢ zᵢ(p): zᵢ(p) the camera-space depth of Gaussian i's mean, or with `depth_planes` of its plane
+    /// at the pixel (see `dgsg_systems::splat::project`); not normalized by alpha.
     pub depth: Vec<f32>,
     /// 1 − T, T the final transmittance.
     pub alpha: Vec<f32>,

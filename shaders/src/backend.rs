@@ -71,7 +71,7 @@ impl Uniforms {
             settings: [s.near, s.blur, s.alpha_min, s.alpha_max],
             settings2: [s.transmittance_min, bg[0], bg[1], bg[2]],
             dims: [grid.width, grid.height, grid.tiles_x, grid.tiles_y],
-            counts: [candidates, listed as u32, 0, 0],
+            counts: [candidates, listed as u32, s.depth_planes as u32, 0],
         }
     }
 

@@ -211,10 +211,14 @@ fn group_error(gpu: &[f32], cpu: &[f32]) -> f32 {
 fn gradients_match_the_cpu_backend() {
     let Some(gpu) = gpu() else { return };
     let cam = camera(96, 72);
-    for (seed, background, alpha_terms, n) in [(50u64, [0.0; 3], false, 200usize), (51, [0.2, 0.4, 0.6], true, 600)] {
+    // The second with depth planes: their slope's gradient on both backends.
+    for (seed, background, alpha_terms, n, depth_planes) in
+        [(50u64, [0.0; 3], false, 200usize, false), (51, [0.2, 0.4, 0.6], true, 600, true)]
+    {
         let mut rng = Rng::new(seed);
         let params = random_scene(&mut rng, &cam, n, [1.0, 4.0], [0.02, 0.2]);
-        let opts = RenderOptions { background, ..Default::default() };
+        let settings = dgsg_components::splat::RasterSettings { depth_planes, ..Default::default() };
+        let opts = RenderOptions { background, settings };
         let v = random_weights(96 * 72, &mut rng, alpha_terms);
         let (_, saved) = forward(&params, None, &cam, &opts).unwrap();
         let cpu = backward(&params, &saved, &v).unwrap();

@@ -221,9 +221,18 @@ pub fn bench(dir: &Path, repeat: u32) -> anyhow::Result<String> {
 /// between frames). A frame's time is its fastest repeat: the figure least disturbed by the other load of a
 /// shared machine. Prints the time per frame split into the coarse pose, the geometric alignment and the
 /// masked iterations, and the errors the run reached.
-pub fn bench_reloc(dir: &Path, recording: &Path, sessions: &[String], repeat: u32) -> anyhow::Result<RelocBench> {
+pub fn bench_reloc(
+    dir: &Path,
+    recording: &Path,
+    sessions: &[String],
+    repeat: u32,
+    config: Option<&Path>,
+) -> anyhow::Result<RelocBench> {
     use dgsg_components::reloc::Relocalization;
-    let config = super::map_config(dir)?;
+    let config = match config {
+        Some(path) => dgsg_components::Config::load(path)?,
+        None => super::map_config(dir)?,
+    };
     let mut source_config = config.source.clone();
     if !sessions.is_empty() {
         source_config.sessions = sessions.to_vec();

@@ -196,7 +196,9 @@ fn gradients_without_background_or_alpha_loss_match_finite_differences() {
     let mut rng = Rng::new(4);
     let cam = camera(48, 40);
     let params = random_scene(&mut rng, &cam, 12, [2.0, 3.5], [0.08, 0.25]);
-    let options = smooth_options([0.0; 3]);
+    // And the default depth of the means, without depth planes.
+    let mut options = smooth_options([0.0; 3]);
+    options.settings.depth_planes = false;
     let mut v = weight_images(&mut rng, 48, 40);
     v.v_alpha.iter_mut().for_each(|a| *a = 0.0);
     let (_, saved) = forward(&params, None, &cam, &options).unwrap();

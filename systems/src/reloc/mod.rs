@@ -140,27 +140,36 @@ pub fn relocalize_frame(
         align_s: 0.0,
     };
     let observable = pose_observable(frame);
-    let mut attempts: Vec<PoseOrigin> = Vec::new();
+    // Each attempt's origin, and whether retrieval also ranks rendered views of the map.
+    let mut attempts: Vec<(PoseOrigin, bool)> = Vec::new();
     if observable {
-        attempts.push(if reloc.last.is_some() { PoseOrigin::Tracking } else { PoseOrigin::Localizer });
+        let first = if reloc.last.is_some() { PoseOrigin::Tracking } else { PoseOrigin::Localizer };
+        attempts.push((first, false));
         // Retrieval is the fallback of tracking and of every other localizer; retrying retrieval itself from
         // the same frame would give the same answer.
         let configured_is_retrieval = configured.is_none();
-        if attempts[0] == PoseOrigin::Tracking || !configured_is_retrieval {
-            attempts.push(PoseOrigin::Fallback);
+        if first == PoseOrigin::Tracking || !configured_is_retrieval {
+            attempts.push((PoseOrigin::Fallback, false));
+        }
+        // The map's rendered views only when the archived views did not place the frame: rendering them
+        // takes seconds once per revisit, and a revisit that starts where the mapping camera stood never
+        // needs them.
+        if config.reloc.map_views {
+            let (last, _) = attempts[attempts.len() - 1];
+            attempts.push((last, true));
         }
         // Not the odometry as a last resort: on the office its first pose refined into a wrong minimum that
         // passed the failure test, and tracking carried 6 cm errors into 37 integrated frames; a lost frame
         // costs less than a wrong one.
     }
     let renderer = renderer.0.as_ref();
-    for origin in attempts {
+    for (origin, with_map_views) in attempts {
         let t0 = Instant::now();
         let start = match origin {
             PoseOrigin::Tracking => reloc.last.map(|(pose, odometry)| tracked_start(pose, odometry, frame)),
             PoseOrigin::Localizer | PoseOrigin::Fallback => {
                 let map = MapAccess { scene: &scene, renderer, options: config.raster.options() };
-                let map = config.reloc.map_views.then_some(map);
+                let map = with_map_views.then_some(map);
                 let request = LocalizeRequest { frame, archive: &archive, session, map };
                 let localizer: &mut dyn CoarseLocalizer = match (&mut configured, origin) {
                     (Some(backend), PoseOrigin::Localizer) => backend.0.as_mut(),

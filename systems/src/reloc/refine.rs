@@ -586,7 +586,7 @@ mod tests {
         };
         let loss = masked_loss(&color, &depth, &alpha, &level, &settings);
         assert_eq!(loss.pixels, 3);
-        let want: f32 = (0..3).map(|i| 0.15 + 0.5 * (depth[i] / alpha[i] - level.depth[i]).abs()).sum::<f32>() / 3.0;
+        let want: f32 = (0..3).map(|i| 0.1 + 0.5 * (depth[i] / alpha[i] - level.depth[i]).abs()).sum::<f32>() / 3.0;
         assert!((loss.loss - want).abs() < 1e-6, "{} vs {want}", loss.loss);
         let h = 1e-3f32;
         for i in 0..3 {

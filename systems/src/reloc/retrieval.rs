@@ -295,12 +295,14 @@ impl RetrievalLocalizer {
     }
 
     /// The top-k archived views and the top-k rendered map views, each ranked on its own: a render is
-    /// smoother than a frame, so the two kinds' similarities are not comparable.
+    /// smoother than a frame, so the two kinds' similarities are not comparable. The map views are rendered
+    /// when the request carries the map; once rendered for this session they are ranked in every later
+    /// request of it (they cost nothing more), never in another session's (its map has changed).
     fn all_candidates(&mut self, request: &LocalizeRequest) -> Vec<(ViewId, f32)> {
         let mut chosen: Vec<(ViewId, f32)> =
             self.candidates(request).into_iter().map(|(k, s)| (ViewId::Archived(k), s)).collect();
         self.refresh_rendered(request);
-        if !self.rendered.is_empty() {
+        if self.rendered_for == Some(request.session) && !self.rendered.is_empty() {
             let query = descriptor(&request.frame.color, &request.frame.depth);
             let ranked: Vec<(ViewId, f32)> = self
                 .rendered

@@ -7,13 +7,15 @@
 //! camera_from_world and J the Jacobian of the perspective projection at the mean, whose x/z, y/z are clamped
 //! to a widened frustum.
 //!
-//! Depth is a plane per Gaussian, not the depth of its mean: under the same affine approximation, the pixel
+//! With `depth_planes` (off by default: see docs/ARCHITECTURE.md), depth is a plane per Gaussian, not the
+//! depth of its mean: under the same affine approximation, the pixel
 //! offset Δ = J W δ and the depth offset δz = w_z·δ (w_z the third row of W) of a point δ from the mean are
 //! jointly Gaussian, and the depth where the ray of pixel Δ meets the Gaussian's peak density is the
 //! conditional mean z + sᵀΔ with s = Σ₂⁻¹ c, c = J W Σ₃ w_z (the covariance of pixel and depth). For a flat
 //! Gaussian that is the depth of its plane at that pixel; the depth of the mean over the whole footprint
 //! instead makes an obliquely seen floor render centimetres nearer than it is, because the front-to-back
-//! weights favour the Gaussians nearer the camera. Σ₂ includes the blur, which only tempers s.
+//! weights favour the Gaussians nearer the camera. Σ₂ includes the blur, which only tempers s. Without
+//! `depth_planes` s = 0: the plane is flat in the image, and every kernel computes the mean's depth exactly.
 
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
@@ -281,7 +283,7 @@ pub fn project_gaussian(
     // lets the tile grid decide which faint tails are drawn).
     let k = 2.0 * (opacity / settings.alpha_min).ln();
     let ext = [(k * ewa.cov2d[0]).sqrt(), (k * ewa.cov2d[2]).sqrt()];
-    let slope = depth_slope(conic, ewa.depth_cross);
+    let slope = if settings.depth_planes { depth_slope(conic, ewa.depth_cross) } else { [0.0; 2] };
     if !(xy.iter().chain(&ext).chain(&slope).all(|v| v.is_finite())) {
         return None;
     }

@@ -69,8 +69,12 @@ fn gaussian_backward_with(
     let [qa, qb, qc] = conic;
 
     // The depth plane's slope s = Q c: s₀ = a c₀ + b c₁, s₁ = b c₀ + c c₁ (b the scalar used twice).
-    let slope = depth_slope(conic, e.depth_cross);
-    let (v_s0, v_s1) = (v2d[V_DEPTH_SLOPE], v2d[V_DEPTH_SLOPE + 1]);
+    // Without depth planes s is the constant 0, and no gradient flows through it.
+    let (slope, v_s0, v_s1) = if settings.depth_planes {
+        (depth_slope(conic, e.depth_cross), v2d[V_DEPTH_SLOPE], v2d[V_DEPTH_SLOPE + 1])
+    } else {
+        ([0.0; 2], 0.0, 0.0)
+    };
     let [cross0, cross1] = e.depth_cross;
     let v_qa = v2d[V_CONIC] + v_s0 * cross0;
     let v_qb = v2d[V_CONIC + 1] + v_s0 * cross1 + v_s1 * cross0;

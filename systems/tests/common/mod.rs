@@ -61,7 +61,8 @@ pub fn world_point(camera: &SplatCamera, u: f32, v: f32, z: f32) -> Vec3 {
 pub fn smooth_options(background: [f32; 3]) -> RenderOptions {
     RenderOptions {
         background,
-        settings: RasterSettings { alpha_min: 1e-7, transmittance_min: 0.0, ..Default::default() },
+        // Depth planes on: their slope's gradient is the most intricate, and the mean's depth is their case s = 0.
+        settings: RasterSettings { alpha_min: 1e-7, transmittance_min: 0.0, depth_planes: true, ..Default::default() },
     }
 }
 
