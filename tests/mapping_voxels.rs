@@ -141,7 +141,7 @@ fn a_voxel_seen_on_a_tilted_plane_records_its_points_centroid_and_the_plane_norm
     }
     let points = world_point_per_pixel(&frame, 10.0);
     let voxels = voxels_of_points(&points, 0.05);
-    let observed = observed_voxels(&frame, &points, &voxels);
+    let observed = observed_voxels(&frame, &points, &voxels, true);
     assert!(observed.len() > 20, "{} voxels", observed.len());
     let (mut with_normal, mut well_seen, mut well_seen_with_normal) = (0, 0, 0);
     for v in &observed {

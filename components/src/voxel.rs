@@ -137,7 +137,7 @@ pub struct ObservedVoxel {
     /// Mean of the world points of those pixels: where the frame saw the surface inside the voxel.
     pub centroid: [f32; 3],
     /// Unit world-frame surface normal of those pixels, from the frame's depth; zero where they give none
-    /// or disagree (an edge, a corner).
+    /// or disagree (an edge, a corner), and when no seed needs it (`gaussian.seed_thickness` = 1).
     pub normal: [f32; 3],
     pub pixels: u32,
 }

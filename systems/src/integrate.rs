@@ -44,10 +44,17 @@ pub fn voxels_of_points(points: &[Option<Vec3>], voxel_size: f32) -> Vec<Option<
     points.iter().map(|p| p.map(|p| voxel_of(p, voxel_size))).collect()
 }
 
-/// The unique voxels of a frame with their mean colour, the mean of their points and their normal, sorted
-/// by coordinate. `points` and `voxels` are per pixel (see [`world_point_per_pixel`], [`voxels_of_points`]).
-pub fn observed_voxels(frame: &Frame, points: &[Option<Vec3>], voxels: &[Option<IVec3>]) -> Vec<ObservedVoxel> {
-    let normals = world_normal_per_pixel(frame);
+/// The unique voxels of a frame with their mean colour, the mean of their points and, with `with_normals`,
+/// their normal (zero without), sorted by coordinate. `points` and `voxels` are per pixel (see
+/// [`world_point_per_pixel`], [`voxels_of_points`]).
+pub fn observed_voxels(
+    frame: &Frame,
+    points: &[Option<Vec3>],
+    voxels: &[Option<IVec3>],
+    with_normals: bool,
+) -> Vec<ObservedVoxel> {
+    // The normals cost a pass over the depth image with its neighbours: only when a seed uses them.
+    let normals = if with_normals { world_normal_per_pixel(frame) } else { vec![Vec3::ZERO; voxels.len()] };
     // (colour sum, point sum, normal sum, pixels); the point sum in f64, so that thousands of points far from
     // the origin average without losing the millimetres.
     let mut acc: HashMap<IVec3, ([f32; 3], [f64; 3], Vec3, u32)> = HashMap::new();
@@ -138,7 +145,9 @@ pub fn integrate_frame(
     let Some(frame) = current.frame.as_ref() else { return };
     let points = world_point_per_pixel(frame, config.voxel.max_depth);
     let voxels = voxels_of_points(&points, config.voxel.size);
-    frame_voxels.observed = observed_voxels(frame, &points, &voxels);
+    // Only disc seeds (`seed_thickness` below 1) read a voxel's normal.
+    let with_normals = config.gaussian.seed_thickness < 1.0;
+    frame_voxels.observed = observed_voxels(frame, &points, &voxels, with_normals);
     frame_voxels.of_observation = current
         .observations
         .iter()

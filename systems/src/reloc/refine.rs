@@ -530,15 +530,9 @@ mod tests {
         assert!((u - 0.5).abs() < 1e-6 && (v - 0.5).abs() < 1e-6);
     }
 
-    #[test]
-    fn masked_loss_counts_only_confident_pixels_and_rejects_depth_outliers() {
-        let k = Intrinsics { width: 4, height: 1, fx: 4.0, fy: 4.0, cx: 2.0, cy: 0.5 };
-        let level = Level { intrinsics: k, color: vec![[0.5; 3]; 4], depth: vec![2.0, 2.0, 0.0, 2.0] };
-        let color = vec![[0.6, 0.5, 0.4]; 4];
-        // Pixel 1 has low alpha, pixel 2 no observed depth, pixel 3 a residual of 1 m (an outlier).
-        let depth = vec![2.02, 2.0, 2.0, 3.0];
-        let alpha = vec![0.99, 0.5, 0.99, 0.99];
-        let settings = RefineSettings {
+    /// The settings the masked loss reads (λ8 = 0.98, λ9 = 0.5), the optimizer's left at rest.
+    fn loss_settings(outlier_factor: f32, depth_over_alpha: bool) -> RefineSettings {
+        RefineSettings {
             iterations: 1,
             silhouette: 0.98,
             lambda_depth: 0.5,
@@ -548,9 +542,20 @@ mod tests {
             early_stop_patience: 0,
             early_stop_tolerance: 0.0,
             geometric_rounds: 0,
-            outlier_factor: 10.0,
-            depth_over_alpha: false,
-        };
+            outlier_factor,
+            depth_over_alpha,
+        }
+    }
+
+    #[test]
+    fn masked_loss_counts_only_confident_pixels_and_rejects_depth_outliers() {
+        let k = Intrinsics { width: 4, height: 1, fx: 4.0, fy: 4.0, cx: 2.0, cy: 0.5 };
+        let level = Level { intrinsics: k, color: vec![[0.5; 3]; 4], depth: vec![2.0, 2.0, 0.0, 2.0] };
+        let color = vec![[0.6, 0.5, 0.4]; 4];
+        // Pixel 1 has low alpha, pixel 2 no observed depth, pixel 3 a residual of 1 m (an outlier).
+        let depth = vec![2.02, 2.0, 2.0, 3.0];
+        let alpha = vec![0.99, 0.5, 0.99, 0.99];
+        let settings = loss_settings(10.0, false);
         let loss = masked_loss(&color, &depth, &alpha, &level, &settings);
         assert_eq!(loss.pixels, 1);
         assert!((loss.loss - (0.2 + 0.5 * 0.02)).abs() < 1e-5, "{}", loss.loss);
@@ -571,19 +576,7 @@ mod tests {
         // would be a kink, so each pixel sits off it.
         let depth = vec![1.95, 1.52, 2.90];
         let alpha = vec![0.985, 0.99, 0.995];
-        let settings = RefineSettings {
-            iterations: 1,
-            silhouette: 0.98,
-            lambda_depth: 0.5,
-            lr_translation: 0.0,
-            lr_rotation: 0.0,
-            pyramid_levels: 1,
-            early_stop_patience: 0,
-            early_stop_tolerance: 0.0,
-            geometric_rounds: 0,
-            outlier_factor: 0.0,
-            depth_over_alpha: true,
-        };
+        let settings = loss_settings(0.0, true);
         let loss = masked_loss(&color, &depth, &alpha, &level, &settings);
         assert_eq!(loss.pixels, 3);
         let want: f32 = (0..3).map(|i| 0.1 + 0.5 * (depth[i] / alpha[i] - level.depth[i]).abs()).sum::<f32>() / 3.0;
