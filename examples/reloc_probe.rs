@@ -11,7 +11,7 @@
 //! 0 off), tol, out (outlier factor), ld (λ9), da (depth over alpha, 0 the sum Σ wᵢzᵢ), geo (dense-alignment rounds, 0 = the paper's refinement alone).
 //! NEAR=1 starts as tracking does (no wide ICP). MAP=DIR loads a saved map of the mapping session (`dgsg map`)
 //! instead of mapping it; SESSION=N takes the frames of session N (default 1, the first revisit; 0 the mapping
-//! session). DIAG=1 prints, instead, how the map rendered at each frame's recorded pose agrees with it.
+//! session); the map's own `[raster]` and `[reloc]` then apply. DIAG=1 prints, instead, how the map rendered at each frame's recorded pose agrees with it.
 use dgsg::engine::Engine;
 use dgsg::metrics::pose_error;
 use dgsg::sources::SourceItem;
@@ -62,8 +62,14 @@ fn main() {
     }
     let scene = engine.world.resource::<SplatScene>();
     let renderer = engine.world.resource::<SplatRenderer>();
-    let base = RefineSettings::from(&Config::default().reloc);
-    let raster = Config::default().raster;
+    // The map's own configuration when it is a saved one (its rasterizer options and `[reloc]`), so the
+    // probe measures what `dgsg update` does on it.
+    let map_config = match std::env::var_os("MAP") {
+        Some(dir) => dgsg::map::map_config(std::path::Path::new(&dir)).unwrap(),
+        None => Config::default(),
+    };
+    let base = RefineSettings::from(&map_config.reloc);
+    let raster = map_config.raster;
     let variants: Vec<(String, RefineSettings)> = std::env::var("VARIANTS")
         .unwrap_or("base".into())
         .split(';')

@@ -50,6 +50,14 @@ fn perturbed(pose: &Affine3A, cm: f32, deg: f32) -> Affine3A {
     Affine3A::from_translation(direction * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
 }
 
+/// The medians of the translation and of the rotation errors, each over all errors.
+fn medians(errors: &mut [(f64, f64)]) -> (f64, f64) {
+    errors.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let t = errors[errors.len() / 2].0;
+    errors.sort_by(|a, b| a.1.total_cmp(&b.1));
+    (t, errors[errors.len() / 2].1)
+}
+
 fn refine_from(engine: &Engine, frame: &Frame, start: Affine3A) -> refine::Refined {
     let config = engine.config();
     let settings = RefineSettings::from(&config.reloc);
@@ -78,11 +86,55 @@ fn refinement_from_20_cm_and_10_degrees_on_tiny_ends_under_1_cm_and_half_a_degre
             e
         })
         .collect();
-    errors.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let median_t = errors[errors.len() / 2].0;
-    errors.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let median_r = errors[errors.len() / 2].1;
+    let (median_t, median_r) = medians(&mut errors);
     assert!(median_t < 1.0 && median_r < 0.5, "tiny: median {median_t:.2} cm, {median_r:.3}°");
+}
+
+/// A tracked start (the previous pose moved by the odometry) is a few centimetres off. From 4 cm and 0.5° in
+/// three directions, every tiny revisit frame refines within 2 cm and 1°, and the median under 1 cm and
+/// 0.5°. The dense alignment's grey term has a basin of a pixel or two (4 cm is 3 px on tiny's 160×120
+/// frames): with it at full weight from the first render, frame 2 from the first direction stopped 5.4 cm
+/// off in a minimum of the colour, the slip that once kept the surface seeds from being the default.
+#[test]
+fn tracked_starts_4_cm_off_on_tiny_refine_within_the_tracking_basin() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate("tiny", dir.path());
+    let (engine, frames) = mapped(&seq);
+    let config = engine.config();
+    let settings = RefineSettings::from(&config.reloc);
+    let scene = engine.world.resource::<SplatScene>();
+    let renderer = engine.world.resource::<SplatRenderer>();
+    let directions = [
+        (Vec3::new(0.6, -0.48, 0.64), Vec3::new(-0.3, 0.8, 0.52)),
+        (Vec3::new(-0.7, 0.1, 0.3), Vec3::new(0.9, 0.1, -0.2)),
+        (Vec3::new(0.2, 0.9, -0.4), Vec3::new(0.1, -0.3, 0.95)),
+    ];
+    let mut errors = Vec::new();
+    for (i, frame) in frames.iter().enumerate() {
+        let truth = frame.world_from_camera.unwrap();
+        let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
+        for (k, (direction, axis)) in directions.iter().enumerate() {
+            let rotation = Quat::from_axis_angle(axis.normalize(), 0.5f32.to_radians());
+            let start =
+                Affine3A::from_translation(direction.normalize() * 0.04) * truth * Affine3A::from_quat(rotation);
+            let refined = dgsg_systems::reloc::refine_from(
+                renderer.0.as_ref(),
+                scene,
+                &levels,
+                start,
+                false,
+                &settings,
+                &config.raster,
+            )
+            .unwrap();
+            let (t, r) = pose_error(&refined.world_from_camera, &truth);
+            eprintln!("tiny frame {i}, direction {k}: {t:.2} cm {r:.3}°");
+            assert!(t < 2.0 && r < 1.0, "tiny frame {i}, direction {k}: tracked to {t:.2} cm, {r:.3}°");
+            errors.push((t, r));
+        }
+    }
+    let (median_t, median_r) = medians(&mut errors);
+    assert!(median_t < 1.0 && median_r < 0.5, "tiny tracking: median {median_t:.2} cm, {median_r:.3}°");
 }
 
 /// Refinement of each listed revisit frame from its true pose moved by 20 cm and 10°: under 1 cm and 0.5°
@@ -105,10 +157,7 @@ fn check_refinement(engine: &Engine, name: &str, frames: &[Frame], which: &[usiz
         assert!(t < 2.0 && r < 1.0, "{name} frame {i}: refined to {t:.2} cm, {r:.3}°");
         errors.push((t, r));
     }
-    errors.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let median_t = errors[errors.len() / 2].0;
-    errors.sort_by(|a, b| a.1.total_cmp(&b.1));
-    let median_r = errors[errors.len() / 2].1;
+    let (median_t, median_r) = medians(&mut errors);
     assert!(median_t < 1.0 && median_r < 0.5, "{name}: median {median_t:.2} cm, {median_r:.3}°");
 }
 

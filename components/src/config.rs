@@ -143,17 +143,16 @@ pub struct GaussianInitConfig {
     pub opacity: f32,
     /// Where a new voxel's Gaussian starts (see [`SeedPosition`]).
     pub seed: SeedPosition,
-    /// A new Gaussian's extent along the surface normal the frame measured in its voxel, as a share of s0:
-    /// 1 (the default) gives the paper's spheres; below 1, discs across the normal (spheres where the voxel's
-    /// pixels disagree on one: edges, corners). With `seed = "centroid"` and 0.2 (a fifth keeps the disc
-    /// within `loss.r_allow`) the office's floor rendered within 0.3 cm of itself instead of 1.0–1.5 cm
-    /// above, and its revisit relocalized at 1.12 cm with no frame lost; but on the tiny room's sparse map
-    /// tracking then slipped 5 cm on one frame, so these stay options (docs/BENCHMARKS.md).
+    /// A new Gaussian's extent along the surface normal the frame measured in its voxel, as a share of s0
+    /// (beyond the paper): 1 gives the paper's spheres; below 1, discs across the normal (spheres where the
+    /// voxel's pixels disagree on one: edges, corners). The default 0.2 (a fifth keeps the disc within
+    /// `loss.r_allow`) with `seed = "centroid"` rendered the office's floor within 0.3 cm of itself instead
+    /// of 1.0–1.5 cm above, and its revisit relocalized with no frame lost instead of 16 (docs/BENCHMARKS.md).
     pub seed_thickness: f32,
 }
 impl Default for GaussianInitConfig {
     fn default() -> Self {
-        Self { log_scale: (0.015f32).ln(), opacity: 0.5, seed: SeedPosition::VoxelCenter, seed_thickness: 1.0 }
+        Self { log_scale: (0.015f32).ln(), opacity: 0.5, seed: SeedPosition::Centroid, seed_thickness: 0.2 }
     }
 }
 
@@ -161,13 +160,14 @@ impl Default for GaussianInitConfig {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
 pub enum SeedPosition {
-    /// The mean of the frame's points that fell into the voxel (beyond the paper): on the surface the frame
-    /// measured. The mapping loss weighs depth lightly (λ5 = 0.1), so a seed's offset outlives the
-    /// optimization where few views see it: on the office, centre seeds left the floor 1.0–1.5 cm high in
-    /// the parts mapped last, and pose refinement against that map 1–4 cm off (see `seed_thickness`).
-    Centroid,
-    /// The voxel's centre (the paper, Sec. III-C, and the default): up to half a voxel off the surface.
+    /// The mean of the frame's points that fell into the voxel (beyond the paper, and the default): on the
+    /// surface the frame measured. The mapping loss weighs depth lightly (λ5 = 0.1), so a seed's offset
+    /// outlives the optimization where few views see it: on the office, centre seeds left the floor
+    /// 1.0–1.5 cm high in the parts mapped last, and pose refinement against that map 1–4 cm off (see
+    /// `seed_thickness`).
     #[default]
+    Centroid,
+    /// The voxel's centre (the paper, Sec. III-C): up to half a voxel off the surface.
     VoxelCenter,
 }
 
@@ -336,8 +336,8 @@ pub struct RelocConfig {
     /// Beyond the paper: retrieval also ranks views of the map rendered at poses sampled over the mapped
     /// floor (`reloc::map_views`), `top_k` of them beside the archived ones, rendered once per revisit when
     /// the archived views have failed. It places a revisit that starts where no mapping view stood (the
-    /// office's first 16 frames) on maps seeded on the surface (`gaussian.seed = "centroid"`); on the
-    /// paper's seeds the office's map-view start drifted to 5 cm and more, so it is off by default.
+    /// office's first 16 frames) on maps seeded on the surface (`gaussian.seed = "centroid"`, the default);
+    /// on the paper's seeds the office's map-view start drifted to 5 cm and more: turn it off with them.
     pub map_views: bool,
     /// Refinement iterations (the paper's 200), over all pyramid levels together.
     pub iterations: u32,
@@ -386,7 +386,7 @@ impl Default for RelocConfig {
         Self {
             localizer: LocalizerKind::Retrieval,
             top_k: 8,
-            map_views: false,
+            map_views: true,
             iterations: 200,
             silhouette: 0.98,
             lambda_depth: 0.5,

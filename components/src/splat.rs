@@ -296,8 +296,9 @@ pub struct RasterSettings {
     /// Screen-space tangent clamp of the EWA Jacobian, as a multiple of the field of view's half-tangent on
     /// each side: keeps the affine approximation sane for Gaussians far outside the frustum.
     pub frustum_clamp: f32,
-    /// Beyond the reference, off by default: each Gaussian's depth at a pixel is its depth plane there
-    /// (`dgsg_systems::splat::project`) instead of the depth of its mean over the whole footprint.
+    /// Beyond the reference (on by default): each Gaussian's depth at a pixel is its depth plane there
+    /// (`dgsg_systems::splat::project`) instead of the depth of its mean over the whole footprint. With the
+    /// paper's voxel-centre seeds it is best left off (docs/ARCHITECTURE.md).
     pub depth_planes: bool,
 }
 
@@ -310,7 +311,7 @@ impl Default for RasterSettings {
             alpha_max: 0.99,
             transmittance_min: 1e-4,
             frustum_clamp: 1.3,
-            depth_planes: false,
+            depth_planes: true,
         }
     }
 }

@@ -325,7 +325,8 @@ fn a_flat_gaussian_renders_the_depth_of_its_plane_at_every_pixel() {
     let opts = RenderOptions { background: [0.0; 3], settings };
     let (out, _) = forward(&params, None, &cam, &opts).unwrap();
     // Without depth planes, every pixel of the disc gets its centre's depth.
-    let (flat, _) = forward(&params, None, &cam, &RenderOptions::default()).unwrap();
+    let without = dgsg_components::splat::RasterSettings { depth_planes: false, ..Default::default() };
+    let (flat, _) = forward(&params, None, &cam, &RenderOptions { background: [0.0; 3], settings: without }).unwrap();
     assert!(flat.depth.iter().zip(&flat.alpha).filter(|(_, a)| **a > 0.3).all(|(d, a)| (d / a - 2.0).abs() < 1e-4));
     let origin = Vec3::from(cam.world_from_camera.translation);
     let (mut errors, mut spread) = (Vec::new(), 0.0f32);

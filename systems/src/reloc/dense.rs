@@ -32,6 +32,12 @@ const HUBER_PHOTOMETRIC: f64 = 0.05;
 /// weight of 0.04, 1 cm and 0.25° with 10, from starts 3 cm and 1.5° off); its colours were optimized
 /// against the mapping views and fix the pose to millimetres. Geometry still holds textureless regions.
 const PHOTOMETRIC_WEIGHT: f64 = 10.0;
+/// The photometric weight of the first of several rounds: a grey error of 0.05 then weighs as 1.6 cm of
+/// depth, so geometry leads. The grey term's basin is the width of the render's gradient, a pixel or two:
+/// from a tracked start 4 cm off (3 px at 1.5 m in a 160-pixel frame) the full weight held the tiny room's
+/// frame in a minimum of the colour 5 cm from the truth, where geometry alone comes within a centimetre;
+/// the later rounds, at the full weight, then remove what the map's geometry biases.
+const GEOMETRY_LED_WEIGHT: f64 = 0.1;
 
 /// The map rendered at a reference pose, as the alignment reads it.
 struct Reference {
@@ -133,10 +139,12 @@ pub fn align_to_map(
         .collect();
     let mut pose = start;
     let mut last = None;
-    for _ in 0..rounds {
+    for round in 0..rounds {
         let model = reference(renderer, scene, subset, k, pose, min_alpha, raster)?;
+        // With more than one round, the first is led by geometry (see `GEOMETRY_LED_WEIGHT`).
+        let photometric_weight = if round == 0 && rounds > 1 { GEOMETRY_LED_WEIGHT } else { PHOTOMETRIC_WEIGHT };
         for _ in 0..iterations {
-            let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose) else {
+            let Some((step, pairs)) = gauss_newton_step(&model, &points, &frame_grey, &pose, photometric_weight) else {
                 return Ok(last);
             };
             pose = super::rigid(step * pose);
@@ -158,6 +166,7 @@ fn gauss_newton_step(
     points: &[(usize, Vec3)],
     frame_grey: &[f32],
     pose: &Affine3A,
+    photometric_weight: f64,
 ) -> Option<(Affine3A, usize)> {
     let k = model.intrinsics;
     let (w, h) = (k.width as i64, k.height as i64);
@@ -196,7 +205,7 @@ fn gauss_newton_step(
         let d_p = Vec3::from(rotation_t.transpose() * glam::Vec3A::from(d_q));
         let rot = p.cross(d_p);
         let jac_p = [-d_p.x as f64, -d_p.y as f64, -d_p.z as f64, -rot.x as f64, -rot.y as f64, -rot.z as f64];
-        accumulate(&mut a, &mut b, &jac_p, r_p, PHOTOMETRIC_WEIGHT * huber(r_p, HUBER_PHOTOMETRIC));
+        accumulate(&mut a, &mut b, &jac_p, r_p, photometric_weight * huber(r_p, HUBER_PHOTOMETRIC));
         pairs += 1;
     }
     // Six unknowns, and each pixel pair is noisy: ask for a few hundred.

@@ -7,7 +7,7 @@
 //! camera_from_world and J the Jacobian of the perspective projection at the mean, whose x/z, y/z are clamped
 //! to a widened frustum.
 //!
-//! With `depth_planes` (off by default: see docs/ARCHITECTURE.md), depth is a plane per Gaussian, not the
+//! With `depth_planes` (the default: see docs/ARCHITECTURE.md), depth is a plane per Gaussian, not the
 //! depth of its mean: under the same affine approximation, the pixel
 //! offset Δ = J W δ and the depth offset δz = w_z·δ (w_z the third row of W) of a point δ from the mean are
 //! jointly Gaussian, and the depth where the ray of pixel Δ meets the Gaussian's peak density is the
