@@ -42,12 +42,23 @@ fn mapped(seq: &Path) -> (Engine, Vec<Frame>) {
     (engine, frames)
 }
 
+/// Oblique (direction, rotation axis) pairs a pose is moved along; the first is the default.
+const PERTURBATIONS: [([f32; 3], [f32; 3]); 3] = [
+    ([0.6, -0.48, 0.64], [-0.3, 0.8, 0.52]),
+    ([-0.7, 0.1, 0.3], [0.9, 0.1, -0.2]),
+    ([0.2, 0.9, -0.4], [0.1, -0.3, 0.95]),
+];
+
+/// `pose` moved by `cm` centimetres and `deg` degrees along the `k`-th of [`PERTURBATIONS`].
+fn perturbed_along(pose: &Affine3A, cm: f32, deg: f32, k: usize) -> Affine3A {
+    let (direction, axis) = PERTURBATIONS[k];
+    let rotation = Quat::from_axis_angle(Vec3::from(axis).normalize(), deg.to_radians());
+    Affine3A::from_translation(Vec3::from(direction).normalize() * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
+}
+
 /// `pose` moved by `cm` centimetres and `deg` degrees, about a fixed oblique axis and direction.
 fn perturbed(pose: &Affine3A, cm: f32, deg: f32) -> Affine3A {
-    let direction = Vec3::new(0.6, -0.48, 0.64).normalize();
-    let axis = Vec3::new(-0.3, 0.8, 0.52).normalize();
-    let rotation = Quat::from_axis_angle(axis, deg.to_radians());
-    Affine3A::from_translation(direction * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
+    perturbed_along(pose, cm, deg, 0)
 }
 
 /// The medians of the translation and of the rotation errors, each over all errors.
@@ -58,13 +69,14 @@ fn medians(errors: &mut [(f64, f64)]) -> (f64, f64) {
     (t, errors[errors.len() / 2].1)
 }
 
-fn refine_from(engine: &Engine, frame: &Frame, start: Affine3A) -> refine::Refined {
+/// Refines `start` against the engine's map; `far` as for a localizer's start, else as tracking does.
+fn refine_from(engine: &Engine, frame: &Frame, start: Affine3A, far: bool) -> refine::Refined {
     let config = engine.config();
     let settings = RefineSettings::from(&config.reloc);
     let scene = engine.world.resource::<SplatScene>();
     let renderer = engine.world.resource::<SplatRenderer>();
     let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
-    dgsg_systems::reloc::refine_from(renderer.0.as_ref(), scene, &levels, start, true, &settings, &config.raster)
+    dgsg_systems::reloc::refine_from(renderer.0.as_ref(), scene, &levels, start, far, &settings, &config.raster)
         .unwrap()
 }
 
@@ -79,7 +91,7 @@ fn refinement_from_20_cm_and_10_degrees_on_tiny_ends_under_1_cm_and_half_a_degre
     let mut errors: Vec<(f64, f64)> = (0..frames.len())
         .map(|i| {
             let truth = frames[i].world_from_camera.unwrap();
-            let refined = refine_from(&engine, &frames[i], perturbed(&truth, 20.0, 10.0));
+            let refined = refine_from(&engine, &frames[i], perturbed(&truth, 20.0, 10.0), true);
             let e = pose_error(&refined.world_from_camera, &truth);
             eprintln!("tiny frame {i}: {:.2} cm {:.3}°", e.0, e.1);
             assert!(e.0 < 2.0 && e.1 < 1.0, "tiny frame {i}: refined to {:.2} cm, {:.3}°", e.0, e.1);
@@ -100,33 +112,11 @@ fn tracked_starts_4_cm_off_on_tiny_refine_within_the_tracking_basin() {
     let dir = tempfile::tempdir().unwrap();
     let seq = generate("tiny", dir.path());
     let (engine, frames) = mapped(&seq);
-    let config = engine.config();
-    let settings = RefineSettings::from(&config.reloc);
-    let scene = engine.world.resource::<SplatScene>();
-    let renderer = engine.world.resource::<SplatRenderer>();
-    let directions = [
-        (Vec3::new(0.6, -0.48, 0.64), Vec3::new(-0.3, 0.8, 0.52)),
-        (Vec3::new(-0.7, 0.1, 0.3), Vec3::new(0.9, 0.1, -0.2)),
-        (Vec3::new(0.2, 0.9, -0.4), Vec3::new(0.1, -0.3, 0.95)),
-    ];
     let mut errors = Vec::new();
     for (i, frame) in frames.iter().enumerate() {
         let truth = frame.world_from_camera.unwrap();
-        let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, settings.pyramid_levels);
-        for (k, (direction, axis)) in directions.iter().enumerate() {
-            let rotation = Quat::from_axis_angle(axis.normalize(), 0.5f32.to_radians());
-            let start =
-                Affine3A::from_translation(direction.normalize() * 0.04) * truth * Affine3A::from_quat(rotation);
-            let refined = dgsg_systems::reloc::refine_from(
-                renderer.0.as_ref(),
-                scene,
-                &levels,
-                start,
-                false,
-                &settings,
-                &config.raster,
-            )
-            .unwrap();
+        for k in 0..PERTURBATIONS.len() {
+            let refined = refine_from(&engine, frame, perturbed_along(&truth, 4.0, 0.5, k), false);
             let (t, r) = pose_error(&refined.world_from_camera, &truth);
             eprintln!("tiny frame {i}, direction {k}: {t:.2} cm {r:.3}°");
             assert!(t < 2.0 && r < 1.0, "tiny frame {i}, direction {k}: tracked to {t:.2} cm, {r:.3}°");
@@ -148,7 +138,7 @@ fn check_refinement(engine: &Engine, name: &str, frames: &[Frame], which: &[usiz
         let frame = &frames[i];
         let truth = frame.world_from_camera.unwrap();
         let start = perturbed(&truth, 20.0, 10.0);
-        let refined = refine_from(engine, frame, start);
+        let refined = refine_from(engine, frame, start, true);
         let (t, r) = pose_error(&refined.world_from_camera, &truth);
         eprintln!(
             "{name} frame {i}: {t:.2} cm {r:.3}° after {} iterations, loss {:.4}",
