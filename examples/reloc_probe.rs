@@ -11,7 +11,10 @@
 //! 0 off), tol, out (outlier factor), ld (λ9), da (depth over alpha, 0 the sum Σ wᵢzᵢ), geo (dense-alignment rounds, 0 = the paper's refinement alone).
 //! NEAR=1 starts as tracking does (no wide ICP). MAP=DIR loads a saved map of the mapping session (`dgsg map`)
 //! instead of mapping it; SESSION=N takes the frames of session N (default 1, the first revisit; 0 the mapping
-//! session); the map's own `[raster]` and `[reloc]` then apply. DIAG=1 prints, instead, how the map rendered at each frame's recorded pose agrees with it.
+//! session); the map's own `[raster]` and `[reloc]` then apply. Instead of refining, DIAG=1 prints how the map
+//! rendered at each frame's recorded pose agrees with it, SCAN=1 the masked loss along each camera axis through
+//! the recorded pose, STATS=1 the work counts and times of one polish iteration there (TMIN=t renders it with
+//! transmittance_min t).
 use dgsg::engine::Engine;
 use dgsg::metrics::pose_error;
 use dgsg::sources::SourceItem;
@@ -106,6 +109,42 @@ fn main() {
     if std::env::var_os("DIAG").is_some() {
         for &i in &which {
             print_agreement(i, &frames[i.min(frames.len() - 1)], scene, renderer, &raster);
+        }
+        return;
+    }
+    if std::env::var_os("STATS").is_some() {
+        // Work counts and times of one polish iteration (render + pose-only backward) at the recorded pose.
+        for &i in &which {
+            let frame = &frames[i.min(frames.len() - 1)];
+            let truth = frame.world_from_camera.unwrap();
+            let level = &refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, 1)[0];
+            let rows =
+                refine::rows_in_view(scene, &frame.intrinsics, &truth, dgsg_systems::reloc::TRACKING_VIEW_MARGIN);
+            let camera = dgsg_components::splat::SplatCamera { intrinsics: level.intrinsics, world_from_camera: truth };
+            let mut options = raster.options();
+            if let Ok(t) = std::env::var("TMIN") {
+                options.settings.transmittance_min = t.parse().unwrap();
+            }
+            let (mut tf, mut tb) = (f64::INFINITY, f64::INFINITY);
+            let mut stats = None;
+            for _ in 0..5 {
+                let t0 = std::time::Instant::now();
+                let (out, saved) =
+                    dgsg_systems::splat::forward(scene.params(), Some(&rows), &camera, &options).unwrap();
+                tf = tf.min(t0.elapsed().as_secs_f64());
+                let l = refine::masked_loss(&out.color, &out.depth, &out.alpha, level, &base);
+                let t1 = std::time::Instant::now();
+                dgsg_systems::splat::backward_pose(scene.params(), &saved, &l.grads).unwrap();
+                tb = tb.min(t1.elapsed().as_secs_f64());
+                stats = Some(saved.stats);
+            }
+            println!(
+                "frame {i}: rows {} {:?} forward {:.1} ms backward_pose {:.1} ms",
+                rows.len(),
+                stats.unwrap(),
+                tf * 1e3,
+                tb * 1e3
+            );
         }
         return;
     }

@@ -393,7 +393,7 @@ impl Default for RelocConfig {
             lr_translation: 0.01,
             lr_rotation: 0.01,
             pyramid_levels: 3,
-            early_stop_patience: 6,
+            early_stop_patience: 3,
             early_stop_tolerance: 1e-3,
             geometric_rounds: 2,
             outlier_factor: 10.0,

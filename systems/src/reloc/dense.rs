@@ -27,14 +27,19 @@ const MAX_PAIR_DISTANCE: f32 = 0.08;
 const HUBER_GEOMETRIC: f64 = 0.01;
 const HUBER_PHOTOMETRIC: f64 = 0.05;
 /// Weight of a squared grey residual against a squared point-to-plane residual in metres: a grey error of
-/// 0.05 weighs as much as 16 cm of depth. The map's surfaces were seeded on a 3 cm voxel grid, and its
-/// geometry alone pulls the pose a few centimetres off (measured on the living room: 3 cm and 0.5° with a
-/// weight of 0.04, 1 cm and 0.25° with 10, from starts 3 cm and 1.5° off); its colours were optimized
-/// against the mapping views and fix the pose to millimetres. Geometry still holds textureless regions.
-const PHOTOMETRIC_WEIGHT: f64 = 10.0;
+/// 0.05 weighs as much as 5 cm of depth. The map's surfaces were seeded on a 3 cm voxel grid, and its
+/// geometry alone pulls the pose a few centimetres off; its colours were optimized against the mapping views
+/// and fix the pose to millimetres. But the grey term's minima are as narrow as the texture is fine: on the
+/// office (floor noise at 8 cm, a keyboard's 2 cm checks, 5 cm desk stripes) a weight of 10 left frames that
+/// started 1 cm off 1.0–5.1 cm off after the alignment (median 1.9), a weight of 1 0.4–2.0 cm (median 1.2),
+/// and its tracked revisit ended 0.96 cm off at the median with 1, 1.25 cm with 2. The living room and the
+/// tabletop are within a millimetre or two at every weight tried (docs/BENCHMARKS.md, "Fewer polish
+/// iterations"); the tiny room's coarse map is the one that wants more of the colour (its hardest frame from
+/// tracked starts: 1.8–2.1 cm with 1, 1.6 cm with 10). Geometry still holds textureless regions.
+const PHOTOMETRIC_WEIGHT: f64 = 1.0;
 /// The photometric weight of the first of several rounds: a grey error of 0.05 then weighs as 1.6 cm of
 /// depth, so geometry leads. The grey term's basin is the width of the render's gradient, a pixel or two:
-/// from a tracked start 4 cm off (3 px at 1.5 m in a 160-pixel frame) the full weight held the tiny room's
+/// from a tracked start 4 cm off (3 px at 1.5 m in a 160-pixel frame) a weight of 10 held the tiny room's
 /// frame in a minimum of the colour 5 cm from the truth, where geometry alone comes within a centimetre;
 /// the later rounds, at the full weight, then remove what the map's geometry biases.
 const GEOMETRY_LED_WEIGHT: f64 = 0.1;

@@ -362,11 +362,13 @@ pub fn refine_pose(
             raster,
         )? {
             pose = found.world_from_camera;
-            // Dense alignment at full resolution leaves millimetres: the masked refinement then polishes at full
-            // resolution only, with a tenth of the step (the coarse levels' large steps would only leave the
-            // optimum), and keeps the aligned pose unless it lowers the loss.
+            // Dense alignment at full resolution leaves millimetres to a centimetre: the masked refinement then
+            // polishes at full resolution only, with a fifth of the step (2 mm and 0.11° with the default rates:
+            // the coarse levels' large steps would only leave the optimum; with a tenth the early stop came as
+            // soon and the office's revisit ended 1.06 cm off at the median instead of 0.96, docs/BENCHMARKS.md),
+            // and keeps the aligned pose unless it lowers the loss.
             levels = &levels[..1];
-            lr_start = 0.1;
+            lr_start = POLISH_STEP;
         }
     }
     let align_s = aligning.elapsed().as_secs_f64();
@@ -427,6 +429,9 @@ pub fn refine_pose(
     }))
 }
 
+/// The polish's learning rates after a dense alignment, as a share of `[reloc] lr_translation` and
+/// `lr_rotation` (see `refine_pose`).
+const POLISH_STEP: f32 = 0.2;
 /// Renders of the map for the wide ICP of a far start (each round re-renders at the improved pose).
 const FAR_ROUNDS: u32 = 3;
 /// Gauss–Newton steps per render of the dense alignment: it converges in 3–6 from a centimetre.
