@@ -107,7 +107,7 @@ fn refinement_from_20_cm_and_10_degrees_on_tiny_ends_under_1_cm_and_half_a_degre
 /// 0.5°. (Frame 3 is the coarse map's worst, 1.2 cm off even from the far path; from these starts it ends
 /// 1.56 cm off from the first direction with the grey weight at 10, 1.8–2.1 cm from the three at the
 /// default 1.) The dense alignment's grey term has a basin of a pixel or two (4 cm is 3 px on tiny's 160×120
-/// frames): with it at full weight from the first render, frame 2 from the first direction stopped 5.4 cm
+/// frames): with it at weight 10 from the first render, frame 2 from the first direction stopped 5.4 cm
 /// off in a minimum of the colour, the slip that once kept the surface seeds from being the default.
 #[test]
 fn tracked_starts_4_cm_off_on_tiny_refine_within_the_tracking_basin() {
