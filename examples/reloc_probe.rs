@@ -16,22 +16,12 @@
 //! the recorded pose, STATS=1 the work counts and times of one polish iteration there (TMIN=t renders it with
 //! transmittance_min t).
 use dgsg::engine::Engine;
-use dgsg::metrics::pose_error;
+use dgsg::metrics::{perturbed_pose, pose_error};
 use dgsg::sources::SourceItem;
 use dgsg_components::backend::SplatRenderer;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::{Config, Frame};
 use dgsg_systems::reloc::refine::{self, RefineSettings};
-use glam::{Affine3A, Quat, Vec3};
-
-fn perturbed(pose: &Affine3A, cm: f32, deg: f32, k: usize) -> Affine3A {
-    let dirs = [Vec3::new(0.6, -0.48, 0.64), Vec3::new(-0.7, 0.1, 0.3), Vec3::new(0.2, 0.9, -0.4)];
-    let axes = [Vec3::new(-0.3, 0.8, 0.52), Vec3::new(0.9, 0.1, -0.2), Vec3::new(0.1, -0.3, 0.95)];
-    let direction = dirs[k % 3].normalize();
-    let axis = axes[k % 3].normalize();
-    let rotation = Quat::from_axis_angle(axis, deg.to_radians());
-    Affine3A::from_translation(direction * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
-}
 
 fn main() {
     let Some(seq) = std::env::args().nth(1).map(std::path::PathBuf::from) else {
@@ -188,7 +178,7 @@ fn main() {
         for (k, &i) in which.iter().enumerate() {
             let frame = &frames[i.min(frames.len() - 1)];
             let truth = frame.world_from_camera.unwrap();
-            let start = perturbed(&truth, cm, deg, k);
+            let start = perturbed_pose(&truth, cm, deg, k);
             let rows = refine::rows_in_view(scene, &frame.intrinsics, &start, 0.35);
             let levels = refine::pyramid(frame.intrinsics, &frame.color, &frame.depth, s.pyramid_levels);
             let far = std::env::var_os("NEAR").is_none();

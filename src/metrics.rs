@@ -391,6 +391,24 @@ pub fn pose_error(estimate: &glam::Affine3A, truth: &glam::Affine3A) -> (f64, f6
     (t, (dgsg_systems::reloc::rotation_angle(estimate, truth) as f64).to_degrees())
 }
 
+/// Oblique (direction, rotation axis) pairs that relocalization starts are moved along, shared by the tests
+/// and `examples/reloc_probe.rs` so that their figures start from the same poses.
+pub const PERTURBATIONS: [([f32; 3], [f32; 3]); 3] = [
+    ([0.6, -0.48, 0.64], [-0.3, 0.8, 0.52]),
+    ([-0.7, 0.1, 0.3], [0.9, 0.1, -0.2]),
+    ([0.2, 0.9, -0.4], [0.1, -0.3, 0.95]),
+];
+
+/// `pose` moved by `cm` centimetres (in world axes) and turned by `deg` degrees (in camera axes) along the
+/// `k`-th of [`PERTURBATIONS`] (cyclically).
+pub fn perturbed_pose(pose: &glam::Affine3A, cm: f32, deg: f32, k: usize) -> glam::Affine3A {
+    let (direction, axis) = PERTURBATIONS[k % PERTURBATIONS.len()];
+    let rotation = glam::Quat::from_axis_angle(glam::Vec3::from(axis).normalize(), deg.to_radians());
+    glam::Affine3A::from_translation(glam::Vec3::from(direction).normalize() * cm / 100.0)
+        * *pose
+        * glam::Affine3A::from_quat(rotation)
+}
+
 /// Revisit frames with a refined pose under both (cm, degrees) count as relocalized (the usual 5 cm / 5°).
 const SUCCESS_CM: f64 = 5.0;
 const SUCCESS_DEG: f64 = 5.0;

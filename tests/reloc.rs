@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use dgsg::engine::Engine;
-use dgsg::metrics::pose_error;
+use dgsg::metrics::{PERTURBATIONS, perturbed_pose, pose_error};
 use dgsg::sources::SourceItem;
 use dgsg_components::backend::SplatRenderer;
 use dgsg_components::keyframe::ViewArchive;
@@ -14,7 +14,7 @@ use dgsg_components::scene::SplatScene;
 use dgsg_components::{Config, Frame};
 use dgsg_systems::reloc::refine::{self, RefineSettings};
 use dgsg_systems::reloc::retrieval::RetrievalLocalizer;
-use glam::{Affine3A, Quat, Vec3};
+use glam::{Affine3A, Vec3};
 
 /// A scenario generated into `dir` (both sessions).
 fn generate(name: &str, dir: &Path) -> PathBuf {
@@ -42,23 +42,9 @@ fn mapped(seq: &Path) -> (Engine, Vec<Frame>) {
     (engine, frames)
 }
 
-/// Oblique (direction, rotation axis) pairs a pose is moved along; the first is the default.
-const PERTURBATIONS: [([f32; 3], [f32; 3]); 3] = [
-    ([0.6, -0.48, 0.64], [-0.3, 0.8, 0.52]),
-    ([-0.7, 0.1, 0.3], [0.9, 0.1, -0.2]),
-    ([0.2, 0.9, -0.4], [0.1, -0.3, 0.95]),
-];
-
-/// `pose` moved by `cm` centimetres and `deg` degrees along the `k`-th of [`PERTURBATIONS`].
-fn perturbed_along(pose: &Affine3A, cm: f32, deg: f32, k: usize) -> Affine3A {
-    let (direction, axis) = PERTURBATIONS[k];
-    let rotation = Quat::from_axis_angle(Vec3::from(axis).normalize(), deg.to_radians());
-    Affine3A::from_translation(Vec3::from(direction).normalize() * cm / 100.0) * *pose * Affine3A::from_quat(rotation)
-}
-
 /// `pose` moved by `cm` centimetres and `deg` degrees, about a fixed oblique axis and direction.
 fn perturbed(pose: &Affine3A, cm: f32, deg: f32) -> Affine3A {
-    perturbed_along(pose, cm, deg, 0)
+    perturbed_pose(pose, cm, deg, 0)
 }
 
 /// The medians of the translation and of the rotation errors, each over all errors.
@@ -118,7 +104,7 @@ fn tracked_starts_4_cm_off_on_tiny_refine_within_the_tracking_basin() {
     for (i, frame) in frames.iter().enumerate() {
         let truth = frame.world_from_camera.unwrap();
         for k in 0..PERTURBATIONS.len() {
-            let refined = refine_from(&engine, frame, perturbed_along(&truth, 4.0, 0.5, k), false);
+            let refined = refine_from(&engine, frame, perturbed_pose(&truth, 4.0, 0.5, k), false);
             let (t, r) = pose_error(&refined.world_from_camera, &truth);
             eprintln!("tiny frame {i}, direction {k}: {t:.2} cm {r:.3}°");
             assert!(t < 2.5 && r < 1.0, "tiny frame {i}, direction {k}: tracked to {t:.2} cm, {r:.3}°");
