@@ -71,6 +71,10 @@ pub struct ChangeRecord {
     /// Centre of the instance's Gaussians before (removed, moved) and after (added, moved) the change, world.
     pub from: Option<[f32; 3]>,
     pub to: Option<[f32; 3]>,
+    /// Size of the instance's box (its Gaussians' means between the 5 % and 95 % quantiles per axis) when the
+    /// change was applied, metres: what a move's size check compared.
+    #[serde(default)]
+    pub size: Option<[f32; 3]>,
     /// The checks that decided it (a removal's last `change.evidence_frames`).
     pub checks: Vec<ConsistencyCheck>,
     /// Why, in a few words (a removal that took its supporter with it says so).

@@ -23,6 +23,7 @@ use dgsg_components::instance::{
 };
 use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
+use dgsg_components::config::GraphConfig;
 use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::BTreeSet;
@@ -88,9 +89,8 @@ pub struct SettledAdditions {
     pub moved: BTreeSet<u32>,
 }
 
-/// Mean sRGB colour of an instance's Gaussians (clamped to [0, 1]).
-pub fn instance_color(scene: &SplatScene, instance: Entity) -> Vec3 {
-    let rows = scene.rows_of(instance);
+/// Mean sRGB colour of the Gaussians of `rows` (clamped to [0, 1]): an instance's core.
+pub fn instance_color(scene: &SplatScene, rows: &[u32]) -> Vec3 {
     let params = scene.params();
     let sum: Vec3 = rows
         .iter()
@@ -101,16 +101,28 @@ pub fn instance_color(scene: &SplatScene, instance: Entity) -> Vec3 {
     sum / rows.len().max(1) as f32
 }
 
-/// Centre and size of an instance's Gaussians (their means, between the 5 % and 95 % quantiles per axis).
-pub fn instance_extent(scene: &SplatScene, instance: Entity) -> Option<(Vec3, Vec3)> {
-    let params = scene.params();
-    let points: Vec<Vec3> = scene
-        .rows_of(instance)
-        .iter()
-        .map(|&r| Vec3::from(params.means[r as usize]))
-        .filter(|p| p.is_finite())
-        .collect();
-    let (min, max) = crate::graph::bounds::robust_box(&points, EXTENT_QUANTILE)?;
+/// Centre and size of an instance: its graph node's box ([`crate::graph::instance_box`]: the Gaussians its
+/// voxels consistently voted for), or, for an instance with none yet, all its Gaussians' means between the
+/// 5 % and 95 % quantiles per axis. The node's box, because Gaussians re-labelled by a few spilled masks of
+/// a revisit (the table around a laptop) would double an object's size.
+pub fn instance_extent(
+    scene: &SplatScene,
+    instance: Entity,
+    id: u32,
+    voxel_index: &VoxelIndex,
+    blocks: &Query<&VoxelBlock>,
+    config: &GraphConfig,
+) -> Option<(Vec3, Vec3)> {
+    let (min, max) = crate::graph::instance_box(instance, id, scene, voxel_index, blocks, config).or_else(|| {
+        let params = scene.params();
+        let points: Vec<Vec3> = scene
+            .rows_of(instance)
+            .iter()
+            .map(|&r| Vec3::from(params.means[r as usize]))
+            .filter(|p| p.is_finite())
+            .collect();
+        crate::graph::bounds::robust_box(&points, EXTENT_QUANTILE)
+    })?;
     Some(((min + max) / 2.0, max - min))
 }
 
@@ -127,22 +139,33 @@ pub fn sizes_match(a: Vec3, b: Vec3) -> bool {
         .all(|(&x, y)| x <= MOVE_SIZE_FACTOR * y + MOVE_SIZE_SLACK && y <= MOVE_SIZE_FACTOR * x + MOVE_SIZE_SLACK)
 }
 
-/// Whether a removed instance could be `category`/`feature`/`size`/`color` moved; its feature cosine if so.
-pub fn is_same_object(
+/// Whether a removed instance could be `category`/`feature`/`size`/`color` moved: its feature cosine if so,
+/// else the first check that failed, in words (for the change log).
+pub fn match_removed(
     removed: &RemovedInstance,
     category: Option<&str>,
     feature: &[f32],
     size: Vec3,
     color: Vec3,
-) -> Option<f32> {
+) -> Result<f32, String> {
     if let (Some(a), Some(b)) = (removed.category.as_deref(), category)
         && a != b
     {
-        return None;
+        return Err(format!("category {b} is not {a}"));
     }
     let similarity = cosine(&removed.feature, feature);
-    let same_color = removed.color.distance(color) <= MOVE_MAX_COLOR_DISTANCE;
-    (similarity >= MOVE_MIN_FEATURE_COSINE && sizes_match(removed.size, size) && same_color).then_some(similarity)
+    if similarity < MOVE_MIN_FEATURE_COSINE {
+        return Err(format!("feature cosine {similarity:.2} < {MOVE_MIN_FEATURE_COSINE}"));
+    }
+    if !sizes_match(removed.size, size) {
+        let cm = |v: Vec3| format!("{:.0}×{:.0}×{:.0} cm", v.x * 100.0, v.y * 100.0, v.z * 100.0);
+        return Err(format!("size {} against {}", cm(size), cm(removed.size)));
+    }
+    let distance = removed.color.distance(color);
+    if distance > MOVE_MAX_COLOR_DISTANCE {
+        return Err(format!("colour {distance:.2} apart (> {MOVE_MAX_COLOR_DISTANCE})"));
+    }
+    Ok(similarity)
 }
 
 type NewInstance<'a> =
@@ -188,31 +211,55 @@ pub fn settle_additions(
         let Ok((_, mut id, fused, mut detections, mut observations, born)) = instances.get_mut(entity) else {
             continue;
         };
-        let Some((center, size)) = instance_extent(&scene, entity) else { continue };
+        let Some((center, size)) =
+            instance_extent(&scene, entity, id.0, &voxel_index, &blocks.as_readonly(), &config.graph)
+        else {
+            continue;
+        };
         let category = crate::graph::perceived_category(&observations);
-        let color = instance_color(&scene, entity);
-        let best = removed
+        let core = super::core::core_rows(&scene, entity, id.0, &voxel_index, &blocks.as_readonly(), &config);
+        let color = instance_color(&scene, &core);
+        let verdicts: Vec<(usize, Result<f32, String>)> = removed
             .0
             .iter()
             .enumerate()
             .filter(|(_, r)| !r.adopted && r.session == session)
-            .filter_map(|(i, r)| is_same_object(r, category.as_deref(), &fused.feature, size, color).map(|s| (i, s)))
+            .map(|(i, r)| (i, match_removed(r, category.as_deref(), &fused.feature, size, color)))
+            .collect();
+        let best = verdicts
+            .iter()
+            .filter_map(|(i, v)| v.as_ref().ok().map(|&s| (*i, s)))
             .max_by(|a, b| a.1.total_cmp(&b.1));
         let Some((which, similarity)) = best else {
-            if !settled.added.insert(new_id) {
-                continue;
+            // The change log says why the closest candidate (by feature) was not this object moved.
+            let closest = verdicts
+                .iter()
+                .filter_map(|(i, v)| v.as_ref().err().map(|why| (&removed.0[*i], why)))
+                .max_by(|a, b| cosine(&a.0.feature, &fused.feature).total_cmp(&cosine(&b.0.feature, &fused.feature)));
+            let mut reason = format!("new: first seen in frame {}, detected {} times", born.frame, detections.0);
+            if let Some((candidate, why)) = closest {
+                reason += &format!("; not instance {} moved: {why}", candidate.id);
             }
-            log.records.push(ChangeRecord {
-                session,
-                frame,
-                instance: new_id,
-                kind: ChangeKind::Added,
-                category,
-                from: None,
-                to: Some(center.to_array()),
-                checks: Vec::new(),
-                reason: format!("new: first seen in frame {}, detected {} times", born.frame, detections.0),
-            });
+            if settled.added.insert(new_id) {
+                log.records.push(ChangeRecord {
+                    session,
+                    frame,
+                    instance: new_id,
+                    kind: ChangeKind::Added,
+                    category,
+                    from: None,
+                    to: Some(center.to_array()),
+                    size: Some(size.to_array()),
+                    checks: Vec::new(),
+                    reason,
+                });
+            } else if let Some(record) =
+                log.records.iter_mut().rev().find(|r| r.instance == new_id && r.kind == ChangeKind::Added)
+            {
+                record.to = Some(center.to_array());
+                record.size = Some(size.to_array());
+                record.reason = reason;
+            }
             continue;
         };
         let old = &mut removed.0[which];
@@ -244,6 +291,7 @@ pub fn settle_additions(
             Some(record) => {
                 record.kind = ChangeKind::Moved;
                 record.to = Some(center.to_array());
+                record.size = Some(size.to_array());
                 record.reason = reason;
             }
             None => log.records.push(ChangeRecord {
@@ -254,6 +302,7 @@ pub fn settle_additions(
                 category,
                 from: Some(from.to_array()),
                 to: Some(center.to_array()),
+                size: Some(size.to_array()),
                 checks: Vec::new(),
                 reason,
             }),
@@ -350,12 +399,15 @@ mod tests {
         };
         let size = Vec3::new(0.4, 0.5, 0.85);
         let brown = Vec3::new(0.3, 0.25, 0.15);
-        assert!(is_same_object(&removed, Some("chair"), &[0.99, 0.1], size, brown).is_some());
-        assert!(is_same_object(&removed, None, &[0.99, 0.1], size, brown).is_some());
-        assert!(is_same_object(&removed, Some("table"), &[0.99, 0.1], size, brown).is_none());
-        assert!(is_same_object(&removed, Some("chair"), &[0.6, 0.8], size, brown).is_none());
-        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], Vec3::new(2.0, 1.0, 0.9), brown).is_none());
+        let refusal = |category: Option<&str>, feature: &[f32], size: Vec3, color: Vec3| {
+            match_removed(&removed, category, feature, size, color).err().unwrap_or_default()
+        };
+        assert!(match_removed(&removed, Some("chair"), &[0.99, 0.1], size, brown).is_ok());
+        assert!(match_removed(&removed, None, &[0.99, 0.1], size, brown).is_ok());
+        assert!(refusal(Some("table"), &[0.99, 0.1], size, brown).starts_with("category"));
+        assert!(refusal(Some("chair"), &[0.6, 0.8], size, brown).starts_with("feature"));
+        assert!(refusal(Some("chair"), &[1.0, 0.0], Vec3::new(2.0, 1.0, 0.9), brown).starts_with("size"));
         // A yellow chair brought in is not the brown one moved.
-        assert!(is_same_object(&removed, Some("chair"), &[1.0, 0.0], size, Vec3::new(0.85, 0.7, 0.15)).is_none());
+        assert!(refusal(Some("chair"), &[1.0, 0.0], size, Vec3::new(0.85, 0.7, 0.15)).starts_with("colour"));
     }
 }

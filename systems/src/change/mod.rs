@@ -12,11 +12,15 @@
 //! Additions and moves ([`identity`]): a confirmed instance the revisit found is logged as added, or, when
 //! it matches an instance removed in this session, takes over its identity (a move).
 //!
+//! An instance is judged, and removed, by its core ([`core`]): its Gaussians inside its node's box, not
+//! every Gaussian its label spread to.
+//!
 //! Systems: [`check_consistency`] (scores and evidence), [`removal::apply_removals`],
 //! [`identity::settle_additions`], then the scene's extract, so Integrate, Associate and Densify see the map
 //! without what was removed.
 
 pub mod consistency;
+pub mod core;
 pub mod identity;
 pub mod local_refine;
 pub mod removal;
@@ -28,6 +32,7 @@ use dgsg_components::frame::FeedStatus;
 use dgsg_components::instance::{FusedFeature, InstanceId};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatCamera, Subset};
+use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 use dgsg_components::{Config, CurrentFrame};
 
 use crate::associate::cosine;
@@ -50,6 +55,8 @@ pub fn check_consistency(
     mut log: ResMut<ChangeLog>,
     mut pending: ResMut<PendingRemovals>,
     mut failures: ResMut<RenderFailures>,
+    voxel_index: Res<VoxelIndex>,
+    blocks: Query<&VoxelBlock>,
     mut instances: Query<(Entity, &InstanceId, &FusedFeature, Option<&mut ChangeEvidence>)>,
 ) {
     pending.0.clear();
@@ -82,7 +89,8 @@ pub fn check_consistency(
     let mut order: Vec<(Entity, u32)> = instances.iter().map(|(e, id, ..)| (e, id.0)).collect();
     order.sort_by_key(|&(_, id)| id);
     for (entity, id) in order {
-        let instance_rows = scene.rows_of(entity);
+        // The object, not every Gaussian its label spread to (see `core`).
+        let instance_rows = core::core_rows(&scene, entity, id, &voxel_index, &blocks, &config);
         if instance_rows.is_empty() {
             continue;
         }
@@ -91,7 +99,7 @@ pub fn check_consistency(
         if share <= c.min_in_view {
             continue;
         }
-        let alone = match renderer.render(&scene, Subset::Rows(instance_rows), &camera, &options) {
+        let alone = match renderer.render(&scene, Subset::Rows(&instance_rows), &camera, &options) {
             Ok(r) => r.images,
             Err(e) => {
                 failures.record("detect_change", renderer.name(), &e);

@@ -1,4 +1,5 @@
-//! Removal of the instances change detection found gone: their Gaussians pruned, their voxel votes cleared
+//! Removal of the instances change detection found gone: their Gaussians pruned (the core's, see
+//! [`super::core`]; the others carried the label onto another surface and stay, relabelled), their voxel votes cleared
 //! and the voxels' links to their Gaussians dropped (so that what is there now can be seeded again), the
 //! instance despawned (its graph node goes at the next build), the change logged. An Asset takes with it the
 //! instances its node supported or contained that were not seen consistent in this session.
@@ -8,6 +9,7 @@ use bevy_ecs::prelude::*;
 use dgsg_components::CurrentFrame;
 use dgsg_components::change::{ChangeEvidence, ChangeKind, ChangeLog, ChangeRecord};
 use dgsg_components::frame::FeedStatus;
+use dgsg_components::gaussian::{OfInstance, SeededBy};
 use dgsg_components::graph::GraphNode;
 use dgsg_components::graph::{GraphParent, NodeOf, Role};
 use dgsg_components::instance::{DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations};
@@ -29,6 +31,7 @@ type RemovedItem<'a> =
 #[allow(clippy::too_many_arguments)]
 pub fn apply_removals(
     mut commands: Commands,
+    config: Res<dgsg_components::Config>,
     status: Res<FeedStatus>,
     current: Res<CurrentFrame>,
     scene: Res<SplatScene>,
@@ -39,6 +42,7 @@ pub fn apply_removals(
     mut removed: ResMut<RemovedInstances>,
     mut blocks: Query<&mut VoxelBlock>,
     instances: Query<RemovedItem>,
+    seeded_by: Query<&SeededBy>,
     nodes: Query<(Entity, &NodeOf, &GraphNode, Option<&GraphParent>)>,
 ) {
     if pending.0.is_empty() {
@@ -55,8 +59,8 @@ pub fn apply_removals(
             continue;
         }
         let Ok((_, observations, evidence, feature, detections)) = instances.get(entity) else { continue };
-        let rows = scene.rows_of(entity);
-        let extent = instance_extent(&scene, entity);
+        let core = super::core::core_rows(&scene, entity, id, &voxel_index, &blocks.as_readonly(), &config);
+        let extent = instance_extent(&scene, entity, id, &voxel_index, &blocks.as_readonly(), &config.graph);
         let center = extent.map(|(c, _)| c.to_array());
         let category = observations.and_then(crate::graph::perceived_category);
         if let Some((center, size)) = extent {
@@ -68,20 +72,23 @@ pub fn apply_removals(
                 feature: feature.feature.clone(),
                 size,
                 center,
-                color: instance_color(&scene, entity),
+                color: instance_color(&scene, &core),
                 observations: observations.map(|o| o.0.clone()).unwrap_or_default(),
                 detections: detections.0,
                 adopted: false,
-                gaussians: scene.params().gather(rows),
+                gaussians: scene.params().gather(&core),
             });
         }
-        let gaussians: EntityHashSet = rows.iter().map(|&r| scene.entity(r)).collect();
+        let gaussians: EntityHashSet = core.iter().map(|&r| scene.entity(r)).collect();
         clear_voxels(&mut blocks, &mut voxel_index, id, &gaussians);
         // In row order, not the set's hash order: despawns swap-remove rows, and the order they come in
         // decides the rows' layout (which must not depend on the entities' ids).
-        for &r in rows {
+        for &r in &core {
             commands.entity(scene.entity(r)).despawn();
         }
+        // The rest of what carried its label is another surface: it stays, with its voxel's vote now.
+        let strays = scene.rows_of(entity).iter().map(|&r| scene.entity(r)).filter(|g| !gaussians.contains(g));
+        relabel_strays(&mut commands, strays, &seeded_by, &blocks.as_readonly(), &index);
         commands.entity(entity).despawn();
         index.entities.remove(&id);
         log.records.push(ChangeRecord {
@@ -92,6 +99,7 @@ pub fn apply_removals(
             category,
             from: center,
             to: None,
+            size: extent.map(|(_, size)| size.to_array()),
             checks: evidence.map(|e| e.checks.iter().copied().collect()).unwrap_or_default(),
             reason,
         });
@@ -109,6 +117,28 @@ pub fn apply_removals(
                 queue.push((of.0, child_id.0, format!("went with its supporter, instance {id}")));
             }
         }
+    }
+}
+
+/// Gives each of `strays` (Gaussians of a removed instance outside its core) the instance its seeding voxel
+/// votes for now that the removed one's votes are gone, or no instance where none is left.
+fn relabel_strays(
+    commands: &mut Commands,
+    strays: impl Iterator<Item = Entity>,
+    seeded_by: &Query<&SeededBy>,
+    blocks: &Query<&VoxelBlock>,
+    index: &InstanceIndex,
+) {
+    for gaussian in strays {
+        let voted = seeded_by
+            .get(gaussian)
+            .ok()
+            .and_then(|s| blocks.get(s.block).ok().map(|b| crate::densify::voted_instance(&b.voxels[s.voxel as usize])))
+            .and_then(|id| index.entities.get(&id).copied());
+        match voted {
+            Some(instance) => commands.entity(gaussian).insert(OfInstance(instance)),
+            None => commands.entity(gaussian).remove::<OfInstance>(),
+        };
     }
 }
 

@@ -356,6 +356,22 @@ fn instance_gaussians(
     out
 }
 
+/// An instance's box as its graph node has it (min, max): its Gaussians whose voxels consistently voted for
+/// it (see [`bounds::consistently_voted`]), between the `graph.box_quantile` quantiles per axis. `None` when
+/// none is consistently voted.
+pub fn instance_box(
+    instance: Entity,
+    id: u32,
+    scene: &SplatScene,
+    voxel_index: &VoxelIndex,
+    blocks: &Query<&VoxelBlock>,
+    config: &dgsg_components::config::GraphConfig,
+) -> Option<(Vec3, Vec3)> {
+    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks);
+    let centers = bounds::consistently_voted(&owned.voted, config.min_vote_share, config.min_voxel_votes);
+    bounds::robust_box(&centers, config.box_quantile)
+}
+
 /// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
 /// `graph.min_detections` times, their best views and
 /// descriptions, and the hierarchy; nodes of instances that are gone are despawned.
