@@ -167,6 +167,10 @@ pub struct FrameAssociations {
 pub struct DensifyRegion {
     pub stamp: Option<(u32, usize)>,
     pub voxels: std::collections::HashSet<IVec3>,
+    /// The voxels of observations that went to an instance the revisit found, with its id: where such a
+    /// voxel already holds a Gaussian of an instance of an earlier session (the table under a laptop put on
+    /// it, in the same 3 cm voxel), Densify seeds one for the new instance there too.
+    pub found: std::collections::HashMap<IVec3, u32>,
 }
 
 /// Global voxel coordinate of a world point.

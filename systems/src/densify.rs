@@ -6,7 +6,7 @@ use dgsg_components::Config;
 use dgsg_components::config::SeedPosition;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn, logit, sh0_from_rgb};
-use dgsg_components::instance::InstanceIndex;
+use dgsg_components::instance::{Born, InstanceIndex};
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
 use glam::{Quat, Vec3};
 
@@ -34,6 +34,8 @@ pub fn densify_new_voxels(
     index: Res<VoxelIndex>,
     instances: Res<InstanceIndex>,
     mut blocks: Query<&mut VoxelBlock>,
+    labels: Query<&OfInstance>,
+    born: Query<&Born>,
 ) {
     // In a revisit, only what is new (see `DensifyRegion`); in a mapping session, every voxel.
     let stamp = current.frame.as_ref().map(|f| (status.session(), f.index));
@@ -64,9 +66,22 @@ pub fn densify_new_voxels(
         let Ok(mut voxels) = blocks.get_mut(block_entity) else { continue };
         let voxel = &mut voxels.voxels[voxel_index];
         voxel.seen += 1;
-        if voxel.gaussian.is_some() || (restricted && !region.voxels.contains(&observed.voxel)) {
+        if restricted && !region.voxels.contains(&observed.voxel) {
             continue;
         }
+        // The instance a revisit found here, where the voxel already holds a Gaussian of an older instance:
+        // a new object in the voxel of the surface it stands on (a 2 cm laptop on a table). Its own Gaussian
+        // takes the voxel's link; the old one stays, labelled as it was (the surface beneath).
+        let found = region.found.get(&observed.voxel).and_then(|id| instances.entities.get(id).copied());
+        let reseed_for = match (voxel.gaussian, found) {
+            (None, _) => None,
+            (Some(existing), Some(instance))
+                if restricted && older_owner(existing, status.session(), &labels, &born) =>
+            {
+                Some(instance)
+            }
+            (Some(_), _) => continue,
+        };
         // A disc in the plane the frame measured (local z along the normal), a sphere where it measured none.
         let normal = Vec3::from(observed.normal);
         let (rotation, log_scale) = if normal != Vec3::ZERO && thin < 0.0 {
@@ -88,23 +103,40 @@ pub fn densify_new_voxels(
             SeededBy { block: block_entity, voxel: voxel_index as u16 },
             SpawnedIn(status.session()),
         ));
-        if let Some(&instance) = instances.entities.get(&voted_instance(voxel)) {
+        if let Some(instance) = reseed_for.or_else(|| instances.entities.get(&voted_instance(voxel)).copied()) {
             gaussian.insert(OfInstance(instance));
         }
         voxel.gaussian = Some(gaussian.id());
     }
 }
 
+/// Whether Gaussian `gaussian` belongs to an instance found before `session` (or to none).
+fn older_owner(gaussian: Entity, session: u32, labels: &Query<&OfInstance>, born: &Query<&Born>) -> bool {
+    match labels.get(gaussian) {
+        Ok(label) => born.get(label.0).is_ok_and(|b| b.session < session),
+        // Unlabelled (background), or pruned: its voxel link is a tombstone.
+        Err(_) => true,
+    }
+}
+
 /// Keeps each re-observed Gaussian on the instance its voxel votes for now: when later views split what an
-/// early view merged, the Gaussians follow the voxel statistics to the instance that won.
+/// early view merged, the Gaussians follow the voxel statistics to the instance that won. Except a Gaussian
+/// of an instance this session found, where the vote is still an older instance's: those votes were cast
+/// on what was there before (the table top under a laptop brought in), and a revisit is too short to
+/// outvote a whole mapping session.
+#[allow(clippy::too_many_arguments)]
 pub fn relabel_observed_gaussians(
     mut commands: Commands,
+    status: Res<FeedStatus>,
     frame_voxels: Res<FrameVoxels>,
     index: Res<VoxelIndex>,
     instances: Res<InstanceIndex>,
     blocks: Query<&VoxelBlock>,
     labels: Query<Option<&OfInstance>>,
+    born: Query<&Born>,
 ) {
+    let session = status.session();
+    let born_now = |instance: Entity| born.get(instance).is_ok_and(|b| b.session == session);
     let mut current: Option<(glam::IVec3, &VoxelBlock)> = None;
     for observed in &frame_voxels.observed {
         let (block, local) = block_and_local(observed.voxel);
@@ -121,8 +153,12 @@ pub fn relabel_observed_gaussians(
         let Some(&instance) = instances.entities.get(&voted_instance(voxel)) else { continue };
         // Pruned Gaussians keep their voxel link as a tombstone; they are gone from the world.
         let Ok(label) = labels.get(gaussian) else { continue };
-        if label.map(|l| l.0) != Some(instance) {
-            commands.entity(gaussian).insert(OfInstance(instance));
+        match label.map(|l| l.0) {
+            Some(now) if now == instance => {}
+            Some(now) if session > 0 && born_now(now) && !born_now(instance) => {}
+            _ => {
+                commands.entity(gaussian).insert(OfInstance(instance));
+            }
         }
     }
 }

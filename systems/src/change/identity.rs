@@ -17,13 +17,13 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::change::{ChangeKind, ChangeLog, ChangeRecord};
+use dgsg_components::config::GraphConfig;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::instance::{
     Born, DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations, ViewObservation,
 };
 use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
-use dgsg_components::config::GraphConfig;
 use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::BTreeSet;
@@ -226,10 +226,8 @@ pub fn settle_additions(
             .filter(|(_, r)| !r.adopted && r.session == session)
             .map(|(i, r)| (i, match_removed(r, category.as_deref(), &fused.feature, size, color)))
             .collect();
-        let best = verdicts
-            .iter()
-            .filter_map(|(i, v)| v.as_ref().ok().map(|&s| (*i, s)))
-            .max_by(|a, b| a.1.total_cmp(&b.1));
+        let best =
+            verdicts.iter().filter_map(|(i, v)| v.as_ref().ok().map(|&s| (*i, s))).max_by(|a, b| a.1.total_cmp(&b.1));
         let Some((which, similarity)) = best else {
             // The change log says why the closest candidate (by feature) was not this object moved.
             let closest = verdicts
@@ -333,14 +331,15 @@ pub fn residual_densify_region(
     let session = status.session();
     region.stamp = Some((session, frame.index));
     region.voxels.clear();
+    region.found.clear();
     if associations.stamp == region.stamp {
         for (instance, voxels) in associations.instances.iter().zip(&frame_voxels.of_observation) {
-            let found_now = instance
-                .and_then(|id| index.entities.get(&id))
-                .and_then(|&e| born.get(e).ok())
-                .is_some_and(|b| b.session == session);
+            let Some(id) = *instance else { continue };
+            let found_now =
+                index.entities.get(&id).and_then(|&e| born.get(e).ok()).is_some_and(|b| b.session == session);
             if found_now {
                 region.voxels.extend(voxels.iter().copied());
+                region.found.extend(voxels.iter().map(|&v| (v, id)));
             }
         }
     }

@@ -13,7 +13,8 @@
 //! it matches an instance removed in this session, takes over its identity (a move).
 //!
 //! An instance is judged, and removed, by its core ([`core`]): its Gaussians inside its node's box, not
-//! every Gaussian its label spread to.
+//! every Gaussian its label spread to; against the map as the session found it (without the instances the
+//! revisit found, which are not judged themselves).
 //!
 //! Systems: [`check_consistency`] (scores and evidence), [`removal::apply_removals`],
 //! [`identity::settle_additions`], then the scene's extract, so Integrate, Associate and Densify see the map
@@ -25,11 +26,12 @@ pub mod identity;
 pub mod local_refine;
 pub mod removal;
 
+use bevy_ecs::entity::EntityHashSet;
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{ImageCrop, ImageEncoderBackend, RenderFailures, SplatRenderer};
 use dgsg_components::change::{ChangeEvidence, ChangeLog, ConsistencyCheck, ConsistencyScores};
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::instance::{FusedFeature, InstanceId};
+use dgsg_components::instance::{Born, FusedFeature, InstanceId};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{SplatCamera, Subset};
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
@@ -57,6 +59,7 @@ pub fn check_consistency(
     mut failures: ResMut<RenderFailures>,
     voxel_index: Res<VoxelIndex>,
     blocks: Query<&VoxelBlock>,
+    born: Query<(Entity, &Born)>,
     mut instances: Query<(Entity, &InstanceId, &FusedFeature, Option<&mut ChangeEvidence>)>,
 ) {
     pending.0.clear();
@@ -70,7 +73,15 @@ pub fn check_consistency(
     let options = config.raster.options();
     let camera = SplatCamera { intrinsics: frame.intrinsics, world_from_camera: pose };
     let (width, height) = (frame.intrinsics.width, frame.intrinsics.height);
-    let rows = crate::reloc::refine::rows_in_view(&scene, &frame.intrinsics, &pose, 0.0);
+    // The map as this session found it: what the revisit itself added (the instances it found) is what the
+    // frame shows, not what it is checked against. A mug put where a laptop stood hides half the laptop in
+    // a render that holds the mug; against the old map those pixels show something in front of it
+    // (occluded), and the laptop's other half still says that it is gone.
+    let found_now: EntityHashSet = born.iter().filter(|(_, b)| b.session == status.session()).map(|(e, _)| e).collect();
+    let rows: Vec<u32> = crate::reloc::refine::rows_in_view(&scene, &frame.intrinsics, &pose, 0.0)
+        .into_iter()
+        .filter(|&r| scene.instance(r).is_none_or(|e| !found_now.contains(&e)))
+        .collect();
     let map = match renderer.render(&scene, Subset::Rows(&rows), &camera, &options) {
         Ok(r) => r.images,
         Err(e) => {
@@ -89,6 +100,10 @@ pub fn check_consistency(
     let mut order: Vec<(Entity, u32)> = instances.iter().map(|(e, id, ..)| (e, id.0)).collect();
     order.sort_by_key(|&(_, id)| id);
     for (entity, id) in order {
+        // What this session found is judged by its detections, not against the map it was not in.
+        if found_now.contains(&entity) {
+            continue;
+        }
         // The object, not every Gaussian its label spread to (see `core`).
         let instance_rows = core::core_rows(&scene, entity, id, &voxel_index, &blocks, &config);
         if instance_rows.is_empty() {
