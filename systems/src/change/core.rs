@@ -16,28 +16,57 @@ use glam::Vec3;
 /// are in its mask in fewer views than its middle, belongs to it.
 pub const CORE_MARGIN_VOXELS: f32 = 1.0;
 
-/// The rows of `instance`'s core (see the module documentation), in row order. An instance with no
-/// consistently voted Gaussian (one detected in a few frames) is all core.
-pub fn core_rows(
+/// Quantile of the Gaussians' means bounding an instance without a node box (each side): stray Gaussians
+/// do not set its size.
+const EXTENT_QUANTILE: f32 = 0.05;
+
+/// An instance's core: its rows, in row order, and its node box when it has one.
+#[derive(Clone, Debug, Default)]
+pub struct Core {
+    pub rows: Vec<u32>,
+    pub node_box: Option<(Vec3, Vec3)>,
+}
+
+impl Core {
+    /// Centre and size: the node box, or, for an instance with none yet, its Gaussians' means between the
+    /// 5 % and 95 % quantiles per axis. The node's box, because Gaussians re-labelled by a few spilled masks
+    /// (the table around a laptop) would double an object's size.
+    pub fn extent(&self, scene: &SplatScene) -> Option<(Vec3, Vec3)> {
+        let (min, max) = self.node_box.or_else(|| {
+            let means = &scene.params().means;
+            let points: Vec<Vec3> =
+                self.rows.iter().map(|&r| Vec3::from(means[r as usize])).filter(|p| p.is_finite()).collect();
+            crate::graph::bounds::robust_box(&points, EXTENT_QUANTILE)
+        })?;
+        Some(((min + max) / 2.0, max - min))
+    }
+}
+
+/// `instance`'s core (see the module documentation). An instance with no consistently voted Gaussian (one
+/// detected in a few frames) is all core.
+pub fn core_of(
     scene: &SplatScene,
     instance: Entity,
     id: u32,
     voxel_index: &VoxelIndex,
     blocks: &Query<&VoxelBlock>,
     config: &Config,
-) -> Vec<u32> {
+) -> Core {
     let rows = scene.rows_of(instance);
-    let Some((min, max)) = crate::graph::instance_box(instance, id, scene, voxel_index, blocks, &config.graph) else {
-        return rows.to_vec();
+    let node_box = crate::graph::instance_box(instance, id, scene, voxel_index, blocks, &config.graph);
+    let Some((min, max)) = node_box else {
+        return Core { rows: rows.to_vec(), node_box };
     };
     let margin = Vec3::splat(CORE_MARGIN_VOXELS * config.voxel.size);
     let (lo, hi) = (min - margin, max + margin);
     let means = &scene.params().means;
-    rows.iter()
+    let rows = rows
+        .iter()
         .copied()
         .filter(|&r| {
             let p = Vec3::from(means[r as usize]);
             p.cmpge(lo).all() && p.cmple(hi).all()
         })
-        .collect()
+        .collect();
+    Core { rows, node_box }
 }

@@ -17,7 +17,6 @@
 
 use bevy_ecs::prelude::*;
 use dgsg_components::change::{ChangeKind, ChangeLog, ChangeRecord};
-use dgsg_components::config::GraphConfig;
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::instance::{
     Born, DetectionCount, FusedFeature, InstanceId, InstanceIndex, Observations, ViewObservation,
@@ -38,8 +37,6 @@ pub const MOVE_SIZE_SLACK: f32 = 0.06;
 /// Euclidean sRGB distance of two mean colours that still count as one object: lighting and a partial view
 /// shift an object's mean colour by about 0.1; a red and a yellow apple are 0.6 apart.
 pub const MOVE_MAX_COLOR_DISTANCE: f32 = 0.25;
-/// Quantile of the Gaussians' means bounding an instance (each side): stray Gaussians do not set its size.
-const EXTENT_QUANTILE: f32 = 0.05;
 
 /// What is kept of a removed instance, for a later addition that turns out to be the same object moved.
 #[derive(Clone, Debug)]
@@ -99,31 +96,6 @@ pub fn instance_color(scene: &SplatScene, rows: &[u32]) -> Vec3 {
         })
         .sum();
     sum / rows.len().max(1) as f32
-}
-
-/// Centre and size of an instance: its graph node's box ([`crate::graph::instance_box`]: the Gaussians its
-/// voxels consistently voted for), or, for an instance with none yet, all its Gaussians' means between the
-/// 5 % and 95 % quantiles per axis. The node's box, because Gaussians re-labelled by a few spilled masks of
-/// a revisit (the table around a laptop) would double an object's size.
-pub fn instance_extent(
-    scene: &SplatScene,
-    instance: Entity,
-    id: u32,
-    voxel_index: &VoxelIndex,
-    blocks: &Query<&VoxelBlock>,
-    config: &GraphConfig,
-) -> Option<(Vec3, Vec3)> {
-    let (min, max) = crate::graph::instance_box(instance, id, scene, voxel_index, blocks, config).or_else(|| {
-        let params = scene.params();
-        let points: Vec<Vec3> = scene
-            .rows_of(instance)
-            .iter()
-            .map(|&r| Vec3::from(params.means[r as usize]))
-            .filter(|p| p.is_finite())
-            .collect();
-        crate::graph::bounds::robust_box(&points, EXTENT_QUANTILE)
-    })?;
-    Some(((min + max) / 2.0, max - min))
 }
 
 /// Whether two boxes' sizes are compatible (see the module documentation).
@@ -211,14 +183,10 @@ pub fn settle_additions(
         let Ok((_, mut id, fused, mut detections, mut observations, born)) = instances.get_mut(entity) else {
             continue;
         };
-        let Some((center, size)) =
-            instance_extent(&scene, entity, id.0, &voxel_index, &blocks.as_readonly(), &config.graph)
-        else {
-            continue;
-        };
+        let core = super::core::core_of(&scene, entity, id.0, &voxel_index, &blocks.as_readonly(), &config);
+        let Some((center, size)) = core.extent(&scene) else { continue };
         let category = crate::graph::perceived_category(&observations);
-        let core = super::core::core_rows(&scene, entity, id.0, &voxel_index, &blocks.as_readonly(), &config);
-        let color = instance_color(&scene, &core);
+        let color = instance_color(&scene, &core.rows);
         let verdicts: Vec<(usize, Result<f32, String>)> = removed
             .0
             .iter()

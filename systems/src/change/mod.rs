@@ -105,7 +105,7 @@ pub fn check_consistency(
             continue;
         }
         // The object, not every Gaussian its label spread to (see `core`).
-        let instance_rows = core::core_rows(&scene, entity, id, &voxel_index, &blocks, &config);
+        let instance_rows = core::core_of(&scene, entity, id, &voxel_index, &blocks, &config).rows;
         if instance_rows.is_empty() {
             continue;
         }

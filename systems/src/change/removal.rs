@@ -17,7 +17,7 @@ use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
 
 use super::PendingRemovals;
-use super::identity::{RemovedInstance, RemovedInstances, instance_color, instance_extent};
+use super::identity::{RemovedInstance, RemovedInstances, instance_color};
 
 /// Whether an instance was seen consistent in `session` (a check that passed).
 fn seen_consistent(evidence: Option<&ChangeEvidence>, session: u32) -> bool {
@@ -59,8 +59,9 @@ pub fn apply_removals(
             continue;
         }
         let Ok((_, observations, evidence, feature, detections)) = instances.get(entity) else { continue };
-        let core = super::core::core_rows(&scene, entity, id, &voxel_index, &blocks.as_readonly(), &config);
-        let extent = instance_extent(&scene, entity, id, &voxel_index, &blocks.as_readonly(), &config.graph);
+        let core = super::core::core_of(&scene, entity, id, &voxel_index, &blocks.as_readonly(), &config);
+        let extent = core.extent(&scene);
+        let core = core.rows;
         let center = extent.map(|(c, _)| c.to_array());
         let category = observations.and_then(crate::graph::perceived_category);
         if let Some((center, size)) = extent {
