@@ -71,8 +71,9 @@ pub struct ChangeRecord {
     /// Centre of the instance's Gaussians before (removed, moved) and after (added, moved) the change, world.
     pub from: Option<[f32; 3]>,
     pub to: Option<[f32; 3]>,
-    /// Size of the instance's box (its Gaussians' means between the 5 % and 95 % quantiles per axis) when the
-    /// change was applied, metres: what a move's size check compared.
+    /// Size of the instance's box (its graph node's box; for an instance without one, its Gaussians' means
+    /// between the 5 % and 95 % quantiles per axis) when the change was applied, metres: what a move's size
+    /// check compared.
     #[serde(default)]
     pub size: Option<[f32; 3]>,
     /// The checks that decided it (a removal's last `change.evidence_frames`).

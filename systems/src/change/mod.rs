@@ -104,6 +104,11 @@ pub fn check_consistency(
         if found_now.contains(&entity) {
             continue;
         }
+        // No Gaussian of it in view: nor of its core, whose voxels need not be walked.
+        let all_means = scene.rows_of(entity).iter().map(|&r| params.means[r as usize]);
+        if consistency::in_view_share(all_means, &frame.intrinsics, &pose, config.raster.near) == 0.0 {
+            continue;
+        }
         // The object, not every Gaussian its label spread to (see `core`).
         let instance_rows = core::core_of(&scene, entity, id, &voxel_index, &blocks, &config).rows;
         if instance_rows.is_empty() {
