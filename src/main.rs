@@ -29,7 +29,8 @@ enum Command {
         /// The paper's ablation: association without the rendered-mask IoU term (λ2 = 0).
         #[arg(long)]
         ablate_mask_iou: bool,
-        /// With --out: write the held-out views (ground truth | render | error ×4) to OUT/renders/.
+        /// With --out: write the held-out views (ground truth | render | error ×4) to OUT/renders/ (a
+        /// revisit's, after its update, to OUT/renders/<session>/).
         #[arg(long)]
         renders: bool,
         /// Save the map into this map folder at the end (a new generation when it holds one).

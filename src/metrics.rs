@@ -8,14 +8,14 @@ use dgsg_components::keyframe::{Keyframe, KeyframeImages};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::SplatCamera;
 use dgsg_components::voxel::VoxelBlock;
-use dgsg_systems::evaluate::{EvalView, HeldOutViews, render_views, score_renders, view_metrics};
+use dgsg_systems::evaluate::{EvalView, HeldOutViews, masked_psnr, render_views, score_renders, view_metrics};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use crate::engine::Engine;
 use crate::run::RunReport;
-use crate::sequence::{GtRole, SceneGroundTruth};
+use crate::sequence::{GtRole, SceneChange, SceneGroundTruth};
 
 #[derive(Clone, Debug, Default, serde::Serialize)]
 pub struct Metrics(pub BTreeMap<String, Value>);
@@ -101,6 +101,7 @@ pub fn collect_mapping_with(
             frame_index: k.frame_index,
             camera: SplatCamera { intrinsics: k.intrinsics, world_from_camera: k.world_from_camera },
             color: images.color.clone(),
+            gt_instances: None,
         })
         .collect();
     let options = world.resource::<dgsg_components::Config>().raster.options();
@@ -170,34 +171,138 @@ pub fn scene_metrics(
 /// (their recorded poses), with the map as the revisit found it (`recon.psnr_before`) and as it left it
 /// (`recon.{psnr,ssim,psnr_before,ssim_before,heldout_frames}`), and the instances, segmentation and scene
 /// graph against the session's own ground truth (`instances.*`, `semseg.*`, `graph.*`, as the mapping
-/// session's keys).
+/// session's keys). With the session's ground-truth `changes` and instance images, the held-out PSNR is
+/// also split into the changed region and the rest (see [`changed_regions`]). With `renders`, the held-out
+/// views after the update go to `renders/<session>/`.
 pub fn collect_revisit(
     engine: &mut Engine,
     session: &str,
     scene: Option<&SceneGroundTruth>,
     cloud: Option<&GroundTruthCloud>,
-) -> Metrics {
+    changes: &[SceneChange],
+    renders: Option<&Path>,
+) -> anyhow::Result<Metrics> {
     let mut m = Metrics::default();
     let world = &mut engine.world;
     for (key, value) in scene_metrics(world, session, scene, cloud).0 {
         m.0.insert(format!("revisit.{session}.{key}"), value);
     }
-    let Some(held) = world.get_resource::<dgsg_systems::evaluate::RevisitHeldOut>() else { return m };
+    let Some(held) = world.get_resource::<dgsg_systems::evaluate::RevisitHeldOut>() else { return Ok(m) };
     let options = world.resource::<dgsg_components::Config>().raster.options();
     let renderer = world.resource::<SplatRenderer>().0.as_ref();
     let prefix = format!("revisit.{session}.recon");
     m.set(&format!("{prefix}.heldout_frames"), held.views.len());
-    if let Some((psnr, ssim)) = view_metrics(world.resource::<SplatScene>(), &held.views, renderer, &options) {
+    let after = render_views(world.resource::<SplatScene>(), &held.views, renderer, &options);
+    if let Some((psnr, ssim)) = score_renders(&after, &held.views) {
         m.set(&format!("{prefix}.psnr"), psnr);
         m.set(&format!("{prefix}.ssim"), ssim);
     }
-    if let Some(before) = held.before.as_ref()
-        && let Some((psnr, ssim)) = view_metrics(before, &held.views, renderer, &options)
+    let before = held.before.as_ref().map(|b| render_views(b, &held.views, renderer, &options));
+    if let Some(before) = before.as_ref()
+        && let Some((psnr, ssim)) = score_renders(before, &held.views)
     {
         m.set(&format!("{prefix}.psnr_before"), psnr);
         m.set(&format!("{prefix}.ssim_before"), ssim);
     }
-    m
+    if let Some(changed) = scene.and_then(|scene| changed_regions(scene, session, changes, &held.views)) {
+        let unchanged: Vec<Vec<bool>> = changed.iter().map(|c| c.iter().map(|v| !v).collect()).collect();
+        let pixels = changed.iter().map(Vec::len).sum::<usize>().max(1);
+        let share = changed.iter().map(|c| c.iter().filter(|v| **v).count()).sum::<usize>() as f64 / pixels as f64;
+        m.set(&format!("{prefix}.changed_pixel_share"), share);
+        for (name, renders) in [("", Some(&after)), ("_before", before.as_ref())] {
+            let Some(renders) = renders else { continue };
+            if let Some(psnr) = masked_psnr(renders, &held.views, &changed) {
+                m.set(&format!("{prefix}.psnr_changed{name}"), psnr);
+            }
+            if let Some(psnr) = masked_psnr(renders, &held.views, &unchanged) {
+                m.set(&format!("{prefix}.psnr_unchanged{name}"), psnr);
+            }
+        }
+    }
+    // Beside the mapping session's views, one folder per revisit: the map as the revisit left it. A native
+    // sequence's session may be named anything: the folder keeps only the characters safe in a path.
+    if let Some(dir) = renders {
+        let folder: String =
+            session.chars().map(|c| if c.is_ascii_alphanumeric() || c == '_' || c == '-' { c } else { '_' }).collect();
+        write_renders(&dir.join(folder), &after, &held.views)?;
+    }
+    Ok(m)
+}
+
+/// Per view, the pixels a revisit's ground-truth changes touch: where an object added or moved in `session`
+/// shows now (its ids in the view's instance image), and where a removed or moved object stood in the
+/// session before, as the image box of its old axis-aligned box's corners (a hull: it also takes what
+/// stood in front of the old place; corners behind the camera are left out). The rest is what the revisit
+/// found as the map had it: there the update should change nothing, and the map's quality on these views
+/// is what the changed region is to be compared with. `None` without instance images, without changes or
+/// when the session has no predecessor in `scene.sessions`.
+pub fn changed_regions(
+    scene: &SceneGroundTruth,
+    session: &str,
+    changes: &[SceneChange],
+    views: &[EvalView],
+) -> Option<Vec<Vec<bool>>> {
+    let at = scene.sessions.iter().position(|s| s.name == session)?;
+    let previous = &scene.sessions[at.checked_sub(1)?].name;
+    if changes.is_empty() {
+        return None;
+    }
+    let mut now: std::collections::HashSet<u32> = Default::default();
+    let mut old_boxes: Vec<(glam::Vec3, glam::Vec3)> = Vec::new();
+    for change in changes {
+        let (object, was_there, is_there) = match *change {
+            SceneChange::Remove { object } => (object, true, false),
+            SceneChange::Move { object, .. } => (object, true, true),
+            SceneChange::Add { object } => (object, false, true),
+        };
+        if is_there {
+            now.insert(object);
+        }
+        if was_there && let Some(state) = scene.object(object).and_then(|o| o.state_in(previous)) {
+            old_boxes.push((glam::Vec3::from(state.aabb_min), glam::Vec3::from(state.aabb_max)));
+        }
+    }
+    views
+        .iter()
+        .map(|view| {
+            let ids = view.gt_instances.as_ref()?;
+            let intrinsics = view.camera.intrinsics;
+            let (w, h) = (intrinsics.width, intrinsics.height);
+            if ids.width != w || ids.height != h {
+                return None;
+            }
+            let mut mask: Vec<bool> = ids.pixels.iter().map(|&id| now.contains(&(id as u32))).collect();
+            let camera_from_world = view.camera.world_from_camera.inverse();
+            for (min, max) in &old_boxes {
+                let corners = (0..8).map(|k| {
+                    glam::Vec3::new(
+                        if k & 1 == 0 { min.x } else { max.x },
+                        if k & 2 == 0 { min.y } else { max.y },
+                        if k & 4 == 0 { min.z } else { max.z },
+                    )
+                });
+                // A corner nearer than 1 cm is behind the image plane for this purpose.
+                let pixels: Vec<[f32; 2]> = corners
+                    .map(|c| camera_from_world.transform_point3(c))
+                    .filter(|c| c.z > 0.01)
+                    .map(|c| intrinsics.project(c))
+                    .collect();
+                if pixels.is_empty() {
+                    continue;
+                }
+                let lo = |a: usize| pixels.iter().map(|p| p[a]).fold(f32::INFINITY, f32::min).floor().max(0.0) as u32;
+                let hi = |a: usize, n: u32| {
+                    pixels.iter().map(|p| p[a]).fold(f32::NEG_INFINITY, f32::max).ceil().clamp(0.0, n as f32) as u32
+                };
+                for y in lo(1).min(h)..hi(1, h) {
+                    for x in lo(0).min(w)..hi(0, w) {
+                        mask[(y * w + x) as usize] = true;
+                    }
+                }
+            }
+            Some(mask)
+        })
+        .collect()
 }
 
 /// Segmentation scores as metrics. Without a single matched primitive every class ratio is 0/0: the
@@ -670,6 +775,72 @@ mod tests {
         assert_eq!(caption_names_object_color("a white vase", &vase), Some(true));
         assert_eq!(caption_names_object_color("a light teal vase", &vase), Some(true));
         assert_eq!(caption_names_object_color("a red vase", &vase), Some(false));
+    }
+
+    #[test]
+    fn a_revisit_view_splits_into_what_changed_and_what_did_not() {
+        use dgsg_components::frame::Intrinsics;
+        use dgsg_components::image::{ColorImage, LabelImage};
+        let (w, h) = (40u32, 30u32);
+        let intrinsics = Intrinsics { width: w, height: h, fx: 30.0, fy: 30.0, cx: 20.0, cy: 15.0 };
+        // Object 1 stood 2 m in front of the camera in "map" and is gone in "revisit"; object 2 was added
+        // (its pixels: the left column band); object 3 did not change (the right band).
+        let mut removed = object(1, GtRole::Ordinary, None);
+        removed.states = vec![crate::sequence::GtObjectState {
+            session: "map".into(),
+            aabb_min: [-0.1, -0.1, 1.9],
+            aabb_max: [0.1, 0.1, 2.1],
+            position: [0.0, 0.1, 2.0],
+            yaw: 0.0,
+            parent: None,
+            relation: None,
+        }];
+        let scene = SceneGroundTruth {
+            room_min: [-3.0; 3],
+            room_max: [3.0; 3],
+            objects: vec![removed, object(2, GtRole::Ordinary, None), object(3, GtRole::Ordinary, None)],
+            sessions: ["map", "revisit"]
+                .map(|name| crate::sequence::GtSession { name: name.into(), points: None })
+                .to_vec(),
+        };
+        let ids: Vec<u16> = (0..w * h)
+            .map(|p| {
+                if p % w < 5 {
+                    2
+                } else if p % w >= 35 {
+                    3
+                } else {
+                    0
+                }
+            })
+            .collect();
+        let view = EvalView {
+            frame_index: 0,
+            camera: SplatCamera { intrinsics, world_from_camera: glam::Affine3A::IDENTITY },
+            color: ColorImage { width: w, height: h, pixels: vec![[128; 3]; (w * h) as usize] },
+            gt_instances: Some(LabelImage { width: w, height: h, pixels: ids }),
+        };
+        let changes = [SceneChange::Remove { object: 1 }, SceneChange::Add { object: 2 }];
+        let masks = changed_regions(&scene, "revisit", &changes, std::slice::from_ref(&view)).unwrap();
+        let at = |x: u32, y: u32| masks[0][(y * w + x) as usize];
+        // The old place: ±0.1 m at 1.9 m is ±1.6 px around the centre.
+        assert!(at(20, 15) && at(18, 14) && !at(23, 15) && !at(20, 18));
+        assert!(at(0, 0) && at(4, 29), "the added object's pixels");
+        assert!(!at(36, 15) && !at(10, 5), "the unchanged object and the rest");
+        // No predecessor session, or no change: nothing to split.
+        assert!(changed_regions(&scene, "map", &changes, std::slice::from_ref(&view)).is_none());
+        assert!(changed_regions(&scene, "revisit", &[], std::slice::from_ref(&view)).is_none());
+
+        // A render that is right except where the scene changed scores 100 dB outside the region.
+        let truth = 128.0 / 255.0;
+        let render: Vec<[f32; 3]> = masks[0].iter().map(|&c| if c { [0.0; 3] } else { [truth; 3] }).collect();
+        let unchanged: Vec<bool> = masks[0].iter().map(|c| !c).collect();
+        let renders = [Some(render)];
+        let views = std::slice::from_ref(&view);
+        assert_eq!(masked_psnr(&renders, views, std::slice::from_ref(&unchanged)), Some(100.0));
+        let changed = masked_psnr(&renders, views, &masks).unwrap();
+        assert!((changed - 10.0 * (1.0 / (truth as f64).powi(2)).log10()).abs() < 1e-3, "{changed}");
+        assert_eq!(masked_psnr(&renders, views, &[vec![false; (w * h) as usize]]), None);
     }
 
     #[test]

@@ -54,7 +54,8 @@ pub struct RunOptions {
     /// The output folder: run.json, metrics.json, graph.json (and renders/), written as one unit.
     pub out: Option<PathBuf>,
     pub progress: bool,
-    /// Write the held-out views (ground truth | render | error) as PNGs into `out/renders/`.
+    /// Write the held-out views (ground truth | render | error) as PNGs into `out/renders/` (a revisit's into
+    /// `out/renders/<session>/`).
     pub renders: bool,
     /// Set (by a Ctrl-C handler, say) to stop after the current frame and write what was computed.
     pub stop: Option<Arc<AtomicBool>>,
@@ -332,20 +333,30 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
             };
             scores.write(&mut grounding_metrics, &prefix);
         }
+        // The revisit's ground-truth changes (none for a layout without them), for its metrics.
+        let changes = if session.mode == SessionMode::Revisit && ended {
+            crate::dynamic::session_changes(&options.source, &session.name)
+        } else {
+            Vec::new()
+        };
         if session.mode == SessionMode::Revisit && ended {
-            revisit_metrics.extend(crate::metrics::collect_revisit(
+            match crate::metrics::collect_revisit(
                 engine,
                 &session.name,
                 scene.as_ref(),
                 cloud.as_ref(),
-            ));
+                &changes,
+                renders.as_deref(),
+            ) {
+                Ok(m) => revisit_metrics.extend(m),
+                Err(e) => stop = stop.or(Some(Stop::Failed(format!("session {} metrics: {e:#}", session.name)))),
+            }
         }
         if let (Some(scene), Some(cloud)) = (scene.as_ref().filter(|_| ended), cloud.as_ref()) {
             let now = crate::dynamic::session_match(&mut engine.world, cloud, &session.name);
             if session.mode == SessionMode::Revisit
                 && let Some(before) = matches.last()
             {
-                let changes = crate::dynamic::session_changes(&options.source, &session.name);
                 let scores = crate::dynamic::score_revisit(scene, before, &now, &changes);
                 scores.write(&mut revisit_metrics, &format!("revisit.{}.dynamic", session.name));
                 dynamic.add(&scores);

@@ -110,6 +110,11 @@ pub struct ChangeConfig {
     /// Adam steps of the localized refinement when a revisit ends (the paper's 200), over its keyframes,
     /// the loss inside the update region only; 0 skips it.
     pub refine_iterations: u32,
+    /// Whether Refine also moves the Gaussians Densify seeded on surfaces the revisit saw first (beyond the
+    /// paper, whose M_new is the changed objects'): they are new to the map as an addition is, and seeded
+    /// from one frame's depth they were never fitted. Frozen, the living room's revisit held-out PSNR after
+    /// the update was 28.0 dB; free, 29.4 (mapping 32.1; docs/BENCHMARKS.md).
+    pub refine_first_seen: bool,
 }
 impl Default for ChangeConfig {
     fn default() -> Self {
@@ -128,6 +133,7 @@ impl Default for ChangeConfig {
             remove_after: 3,
             evidence_frames: 5,
             refine_iterations: 200,
+            refine_first_seen: true,
         }
     }
 }

@@ -2,18 +2,20 @@
 //! given views (PSNR, SSIM with the loss's 11-tap Gaussian window).
 
 use bevy_ecs::prelude::*;
-use dgsg_components::image::ColorImage;
+use dgsg_components::image::{ColorImage, LabelImage};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{RenderOptions, SplatBackend, SplatCamera, Subset};
 use dgsg_components::{Config, CurrentFrame};
 use rayon::prelude::*;
 
-/// A view with its ground-truth colour.
+/// A view with its ground-truth colour (and instance ids, where the source has them and a metric reads
+/// them: a revisit's held-out views, split into what changed and what did not).
 #[derive(Clone, Debug)]
 pub struct EvalView {
     pub frame_index: usize,
     pub camera: SplatCamera,
     pub color: ColorImage,
+    pub gt_instances: Option<LabelImage>,
 }
 
 /// The held-out frames of the mapping session(s), kept for the end-of-run reconstruction metrics.
@@ -29,6 +31,7 @@ pub fn keep_held_out_view(config: Res<Config>, current: Res<CurrentFrame>, mut v
             frame_index: frame.index,
             camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
             color: frame.color.clone(),
+            gt_instances: None,
         });
     }
 }
@@ -63,6 +66,7 @@ pub fn keep_revisit_held_out_view(
             frame_index: frame.index,
             camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
             color: frame.color.clone(),
+            gt_instances: frame.gt_instances.clone(),
         });
     }
 }
@@ -120,6 +124,26 @@ pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> O
         .collect();
     let n = scores.len() as f64;
     Some((scores.iter().map(|s| s.0).sum::<f64>() / n, scores.iter().map(|s| s.1).sum::<f64>() / n))
+}
+
+/// PSNR in dB over the pixels `masks` select in every view, their squared errors pooled (one MSE over all
+/// of them, so that a view where the region is a few pixels weighs as little as it covers); `None` when no
+/// pixel is selected or a render failed.
+pub fn masked_psnr(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView], masks: &[Vec<bool>]) -> Option<f64> {
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for ((render, view), mask) in renders.iter().zip(views).zip(masks) {
+        let render = render.as_ref()?;
+        for ((r, t), _) in render.iter().zip(&view.color.pixels).zip(mask).filter(|(_, m)| **m) {
+            sum += (0..3).map(|c| (r[c].clamp(0.0, 1.0) as f64 - t[c] as f64 / 255.0).powi(2)).sum::<f64>();
+            count += 3;
+        }
+    }
+    if count == 0 {
+        return None;
+    }
+    let mse = sum / count as f64;
+    // As `psnr`: 100 dB stands for a perfect region.
+    Some(if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() })
 }
 
 /// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).

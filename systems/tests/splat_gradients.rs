@@ -221,3 +221,41 @@ fn gradients_without_background_or_alpha_loss_match_finite_differences() {
     check_group("means (no alpha terms)", &means, 1e-2, 1e-3);
     check_group("opacity_logits (no alpha terms)", &opacities, 1e-2, 1e-3);
 }
+
+#[test]
+fn gradients_of_a_loss_on_part_of_the_image_match_finite_differences() {
+    // Weights only in the top-left 16 × 16 tile (a masked loss, as Refine's crops and the relocalizer's
+    // masks give): the backward pass skips the tiles with no gradient, and what it returns must still be
+    // the whole gradient, zero for Gaussians the region does not see.
+    let mut rng = Rng::new(5);
+    let cam = camera(48, 40);
+    let params = random_scene(&mut rng, &cam, 16, [2.0, 3.5], [0.05, 0.2]);
+    let options = smooth_options([0.2, 0.3, 0.4]);
+    let mut v = weight_images(&mut rng, 48, 40);
+    for p in 0..(48 * 40) {
+        if p % 48 >= 16 || p / 48 >= 16 {
+            v.v_color[p] = [0.0; 3];
+            v.v_depth[p] = 0.0;
+            v.v_alpha[p] = 0.0;
+        }
+    }
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    let grads = backward(&params, &saved, &v).unwrap().gaussians;
+    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32)| {
+        let mut plus = params.clone();
+        perturb(&mut plus, 1e-3);
+        let mut minus = params.clone();
+        perturb(&mut minus, -1e-3);
+        (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / 2e-3
+    };
+    let mut means = Vec::new();
+    let mut opacities = Vec::new();
+    for i in 0..params.len() {
+        for k in 0..3 {
+            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
+        }
+        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e)));
+    }
+    check_group("means (part of the image)", &means, 1e-2, 1e-3);
+    check_group("opacity_logits (part of the image)", &opacities, 1e-2, 1e-3);
+}

@@ -3,7 +3,8 @@
 //! (its parameters bit-identical before and after).
 //!
 //! - The Gaussians that may move: those of instances the revisit found (additions and moved objects), and
-//!   those Densify spawned in this revisit where a removed instance was (what the removal uncovered).
+//!   those Densify spawned in this revisit where a removed instance was (what the removal uncovered) and,
+//!   with `change.refine_first_seen` (the default), on surfaces the map had never observed.
 //! - M_new in a keyframe: where those Gaussians render (alpha above the silhouette threshold);
 //!   M_remove: where the Gaussians of the instances removed in this revisit rendered (from the copy kept at
 //!   removal), so that what now shows there is fitted.
@@ -122,13 +123,15 @@ impl Crop {
 }
 
 /// The rows free to move in `session`'s refinement: the Gaussians of instances the revisit found (additions
-/// and moved objects), and those Densify spawned in this revisit inside `uncovered` (the boxes of what it
-/// removed: see `RemovedInstances::uncovered_boxes`). Surfaces the revisit merely saw for the first time are
-/// not changes and stay as Densify made them. Visits only the revisit's own instances and Gaussians.
+/// and moved objects), and those Densify spawned in this revisit — inside `uncovered` (the boxes of what it
+/// removed: see `RemovedInstances::uncovered_boxes`), and anywhere with `first_seen` (surfaces the map had
+/// never observed, seeded from one frame and never fitted). Visits only the revisit's own instances and
+/// Gaussians.
 pub fn free_rows(
     scene: &SplatScene,
     session: u32,
     uncovered: &[(glam::Vec3, glam::Vec3)],
+    first_seen: bool,
     spawned: &Query<(Entity, &SpawnedIn)>,
     born: &Query<(Entity, &Born)>,
 ) -> Vec<bool> {
@@ -138,11 +141,11 @@ pub fn free_rows(
             free[row as usize] = true;
         }
     }
-    if !uncovered.is_empty() {
+    if first_seen || !uncovered.is_empty() {
         let means = &scene.params().means;
         for (gaussian, _) in spawned.iter().filter(|(_, s)| s.0 == session) {
             if let Some(row) = scene.row(gaussian)
-                && inside_any(uncovered, glam::Vec3::from(means[row as usize]))
+                && (first_seen || inside_any(uncovered, glam::Vec3::from(means[row as usize])))
             {
                 free[row as usize] = true;
             }
@@ -176,7 +179,7 @@ pub fn refine_update_region(
     let renderer = renderer.0.as_ref();
     let options = config.raster.options();
     let uncovered = removed.uncovered_boxes(session, config.voxel.size);
-    let free = free_rows(&scene, session, &uncovered, &spawned, &born);
+    let free = free_rows(&scene, session, &uncovered, config.change.refine_first_seen, &spawned, &born);
     let free_list: Vec<u32> = free.iter().enumerate().filter(|(_, f)| **f).map(|(r, _)| r as u32).collect();
     let gone: Vec<SplatScene> = removed
         .0

@@ -62,6 +62,22 @@ pub fn assign_parents(
         .collect()
 }
 
+/// Lifts the bottom of a supported node's box (`min.z`) to the surface it rests on, at `surface` metres (its
+/// parent's top):
+/// a thing standing on a table does not reach into it. Masks spill a few pixels past an object's outline
+/// onto what it stands on, so the Gaussians of the table top around a mug's base vote for the mug, and its
+/// box reached 2–5 cm into the table (the tabletop's mugs, plates and books: IoU with their true boxes
+/// 0.3–0.5, most of it the bottom). Leaves the box as it is when the surface is not inside it with at least
+/// `MIN_NODE_EXTENT` of the box above (a box wholly above its support is already right, and one that would
+/// be flattened is better kept). Returns whether it moved.
+pub fn rest_on_support(min: &mut Vec3, max: Vec3, surface: f32) -> bool {
+    if surface > min.z && surface < max.z - super::bounds::MIN_NODE_EXTENT {
+        min.z = surface;
+        return true;
+    }
+    false
+}
+
 /// The height of the highest of `asset_points` under the footprint of the box `[min, max]` (grown by
 /// `margin` on each side) and not above the child's centre height `center_z`.
 pub fn surface_under(asset_points: &[Vec3], min: Vec3, max: Vec3, center_z: f32, margin: f32) -> Option<f32> {
@@ -85,6 +101,21 @@ mod tests {
     fn node(role: Role, min: [f32; 3], max: [f32; 3]) -> HierarchyNode {
         let (min, max) = (Vec3::from(min), Vec3::from(max));
         HierarchyNode { role, min, max, center: (min + max) / 2.0 }
+    }
+
+    #[test]
+    fn a_supported_box_starts_at_its_surface() {
+        // A mug whose box reaches 4 cm into the table top at 0.75.
+        let (mut min, max) = (Vec3::new(0.4, 0.4, 0.71), Vec3::new(0.5, 0.5, 0.86));
+        assert!(rest_on_support(&mut min, max, 0.75));
+        assert_eq!(min, Vec3::new(0.4, 0.4, 0.75));
+        // Already above its surface, or so flat that lifting would flatten it: unchanged.
+        let (mut above, top) = (Vec3::new(0.0, 0.0, 0.76), Vec3::new(0.1, 0.1, 0.9));
+        assert!(!rest_on_support(&mut above, top, 0.75));
+        assert_eq!(above.z, 0.76);
+        let (mut flat, flat_top) = (Vec3::new(0.0, 0.0, 0.74), Vec3::new(0.3, 0.3, 0.76));
+        assert!(!rest_on_support(&mut flat, flat_top, 0.75));
+        assert_eq!(flat.z, 0.74);
     }
 
     #[test]

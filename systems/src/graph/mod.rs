@@ -14,7 +14,7 @@ use bevy_ecs::prelude::*;
 use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Description};
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::rgb_from_sh0;
-use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation};
+use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation, Relation};
 use dgsg_components::instance::{DetectionCount, InstanceId, Observations};
 use dgsg_components::keyframe::{ArchivedView, ViewArchive, ViewKey};
 use dgsg_components::scene::SplatScene;
@@ -23,7 +23,7 @@ use dgsg_components::{Config, CurrentFrame};
 use glam::Vec3;
 use std::collections::HashMap;
 
-use hierarchy::{HierarchyNode, assign_parents, surface_under};
+use hierarchy::{HierarchyNode, assign_parents, rest_on_support, surface_under};
 
 /// Archived depth keeps every 4th pixel in x and y: enough to tell which Gaussians a view saw, at 1/16 of
 /// the memory.
@@ -561,6 +561,18 @@ pub fn build_scene_graph(
         let c = &hierarchy[child];
         surface_under(points, c.min, c.max, c.center.z, margin)
     });
+    // A supported node's box starts at the top of its parent's box (see `rest_on_support`); the hierarchy
+    // above was decided on the boxes as measured. The top of the box, a quantile, and not the highest
+    // parent Gaussian under the node, which one stray Gaussian decides: that lifted the living room's
+    // upright book 6 cm off its table.
+    for (child, parent) in parents.iter().enumerate() {
+        if let Some((asset, Relation::Supported)) = *parent {
+            let draft = &mut drafts[child];
+            if rest_on_support(&mut draft.min, draft.max, hierarchy[asset].max.z) {
+                draft.center = (draft.min + draft.max) / 2.0;
+            }
+        }
+    }
 
     // Write the nodes: update the existing ones, spawn the new ones, despawn those of vanished instances.
     let mut node_of_instance: HashMap<Entity, Entity> = nodes.iter().map(|(n, of)| (of.0, n)).collect();

@@ -165,6 +165,7 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
         background_share: [1.0; TILE_PIXELS],
     });
     let mut row_end = [0u32; T];
+    let mut any_gradient = false;
     for r in 0..T {
         let y = oy as usize + r;
         for l in 0..T {
@@ -182,8 +183,14 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
             }
             s.v_depth[q] = v_images.v_depth[p];
             s.v_alpha[q] = v_images.v_alpha[p];
+            any_gradient |= v_images.v_color[p] != [0.0; 3] || v_images.v_depth[p] != 0.0 || v_images.v_alpha[p] != 0.0;
             row_end[r] = row_end[r].max(contrib_end[p]);
         }
+    }
+    // A tile whose pixels all have a zero gradient (outside a masked loss's reach: Refine's crops, the
+    // relocalizer's masks) gives every intersection a zero gradient, which `out` already holds.
+    if !any_gradient {
+        return;
     }
     let tile_end = row_end.iter().copied().max().unwrap_or(0) as usize;
     let (centres, columns) = tile_columns(ox);
