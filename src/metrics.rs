@@ -274,15 +274,9 @@ pub fn changed_regions(
             let mut mask: Vec<bool> = ids.pixels.iter().map(|&id| now.contains(&(id as u32))).collect();
             let camera_from_world = view.camera.world_from_camera.inverse();
             for (min, max) in &old_boxes {
-                let corners = (0..8).map(|k| {
-                    glam::Vec3::new(
-                        if k & 1 == 0 { min.x } else { max.x },
-                        if k & 2 == 0 { min.y } else { max.y },
-                        if k & 4 == 0 { min.z } else { max.z },
-                    )
-                });
                 // A corner nearer than 1 cm is behind the image plane for this purpose.
-                let pixels: Vec<[f32; 2]> = corners
+                let pixels: Vec<[f32; 2]> = dgsg_systems::graph::bounds::box_corners(*min, *max)
+                    .into_iter()
                     .map(|c| camera_from_world.transform_point3(c))
                     .filter(|c| c.z > 0.01)
                     .map(|c| intrinsics.project(c))

@@ -73,13 +73,20 @@ pub fn keep_revisit_held_out_view(
 
 /// PSNR in dB of a render (clamped to [0, 1], as it would be displayed) against 8-bit ground truth.
 pub fn psnr(rendered: &[[f32; 3]], target: &ColorImage) -> f64 {
-    let mse = rendered
-        .iter()
-        .zip(&target.pixels)
-        .map(|(r, t)| (0..3).map(|c| (r[c].clamp(0.0, 1.0) as f64 - t[c] as f64 / 255.0).powi(2)).sum::<f64>())
-        .sum::<f64>()
+    let mse = rendered.iter().zip(&target.pixels).map(|(r, t)| squared_error(r, t)).sum::<f64>()
         / (3 * rendered.len().max(1)) as f64;
-    // A perfect render would give +∞; 100 dB stands for it so that means stay finite.
+    psnr_of_mse(mse)
+}
+
+/// The squared error of a rendered pixel (clamped to [0, 1], as displayed) against an 8-bit one, summed over
+/// the channels.
+fn squared_error(rendered: &[f32; 3], target: &[u8; 3]) -> f64 {
+    (0..3).map(|c| (rendered[c].clamp(0.0, 1.0) as f64 - target[c] as f64 / 255.0).powi(2)).sum()
+}
+
+/// PSNR in dB of a mean squared error on [0, 1] values. A perfect render would give +∞; 100 dB stands for it
+/// so that means stay finite.
+fn psnr_of_mse(mse: f64) -> f64 {
     if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() }
 }
 
@@ -134,16 +141,14 @@ pub fn masked_psnr(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView], masks:
     for ((render, view), mask) in renders.iter().zip(views).zip(masks) {
         let render = render.as_ref()?;
         for ((r, t), _) in render.iter().zip(&view.color.pixels).zip(mask).filter(|(_, m)| **m) {
-            sum += (0..3).map(|c| (r[c].clamp(0.0, 1.0) as f64 - t[c] as f64 / 255.0).powi(2)).sum::<f64>();
+            sum += squared_error(r, t);
             count += 3;
         }
     }
     if count == 0 {
         return None;
     }
-    let mse = sum / count as f64;
-    // As `psnr`: 100 dB stands for a perfect region.
-    Some(if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() })
+    Some(psnr_of_mse(sum / count as f64))
 }
 
 /// Mean PSNR and SSIM of the map rendered at `views` (0 views: `None`).

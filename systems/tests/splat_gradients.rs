@@ -51,6 +51,35 @@ fn check_group(name: &str, pairs: &[(f64, f64)], rtol: f64, atol: f64) {
     assert!(worst.0 <= 1.0, "{name}: entry {} analytic {a} vs finite difference {fd} (scale {scale})", worst.1);
 }
 
+/// The means' and opacity logits' gradients of one backward pass against central differences (step 1e-3).
+fn check_means_and_opacities(
+    what: &str,
+    params: &GaussianParams,
+    cam: &SplatCamera,
+    options: &RenderOptions,
+    v: &ImageGrads,
+) {
+    let (_, saved) = forward(params, None, cam, options).unwrap();
+    let grads = backward(params, &saved, v).unwrap().gaussians;
+    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32)| {
+        let mut plus = params.clone();
+        perturb(&mut plus, 1e-3);
+        let mut minus = params.clone();
+        perturb(&mut minus, -1e-3);
+        (scalar(&plus, cam, options, v) - scalar(&minus, cam, options, v)) / 2e-3
+    };
+    let mut means = Vec::new();
+    let mut opacities = Vec::new();
+    for i in 0..params.len() {
+        for k in 0..3 {
+            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
+        }
+        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e)));
+    }
+    check_group(&format!("means ({what})"), &means, 1e-2, 1e-3);
+    check_group(&format!("opacity_logits ({what})"), &opacities, 1e-2, 1e-3);
+}
+
 #[test]
 fn gaussian_parameter_gradients_match_finite_differences() {
     let mut rng = Rng::new(1);
@@ -201,25 +230,7 @@ fn gradients_without_background_or_alpha_loss_match_finite_differences() {
     options.settings.depth_planes = false;
     let mut v = weight_images(&mut rng, 48, 40);
     v.v_alpha.iter_mut().for_each(|a| *a = 0.0);
-    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
-    let grads = backward(&params, &saved, &v).unwrap().gaussians;
-    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32)| {
-        let mut plus = params.clone();
-        perturb(&mut plus, 1e-3);
-        let mut minus = params.clone();
-        perturb(&mut minus, -1e-3);
-        (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / 2e-3
-    };
-    let mut means = Vec::new();
-    let mut opacities = Vec::new();
-    for i in 0..params.len() {
-        for k in 0..3 {
-            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
-        }
-        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e)));
-    }
-    check_group("means (no alpha terms)", &means, 1e-2, 1e-3);
-    check_group("opacity_logits (no alpha terms)", &opacities, 1e-2, 1e-3);
+    check_means_and_opacities("no alpha terms", &params, &cam, &options, &v);
 }
 
 #[test]
@@ -239,23 +250,5 @@ fn gradients_of_a_loss_on_part_of_the_image_match_finite_differences() {
             v.v_alpha[p] = 0.0;
         }
     }
-    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
-    let grads = backward(&params, &saved, &v).unwrap().gaussians;
-    let fd = |perturb: &dyn Fn(&mut GaussianParams, f32)| {
-        let mut plus = params.clone();
-        perturb(&mut plus, 1e-3);
-        let mut minus = params.clone();
-        perturb(&mut minus, -1e-3);
-        (scalar(&plus, &cam, &options, &v) - scalar(&minus, &cam, &options, &v)) / 2e-3
-    };
-    let mut means = Vec::new();
-    let mut opacities = Vec::new();
-    for i in 0..params.len() {
-        for k in 0..3 {
-            means.push((grads.v_means[i][k] as f64, fd(&|p, e| p.means[i][k] += e)));
-        }
-        opacities.push((grads.v_opacity_logits[i] as f64, fd(&|p, e| p.opacity_logits[i] += e)));
-    }
-    check_group("means (part of the image)", &means, 1e-2, 1e-3);
-    check_group("opacity_logits (part of the image)", &opacities, 1e-2, 1e-3);
+    check_means_and_opacities("part of the image", &params, &cam, &options, &v);
 }

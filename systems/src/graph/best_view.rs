@@ -72,12 +72,7 @@ pub fn box_mask_coverage(min: Vec3, max: Vec3, view: &ArchivedView, mask_pixels:
     let camera_from_world = view.world_from_camera.inverse();
     let k = view.intrinsics;
     let (mut lo, mut hi) = ([f32::MAX; 2], [f32::MIN; 2]);
-    for corner in 0..8 {
-        let p = Vec3::new(
-            if corner & 1 == 0 { min.x } else { max.x },
-            if corner & 2 == 0 { min.y } else { max.y },
-            if corner & 4 == 0 { min.z } else { max.z },
-        );
+    for p in super::bounds::box_corners(min, max) {
         let c = camera_from_world.transform_point3(p);
         // The rasterizer's 1 cm near plane.
         if c.z <= 0.01 {

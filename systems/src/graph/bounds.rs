@@ -27,6 +27,17 @@ pub fn robust_box(points: &[Vec3], q: f32) -> Option<(Vec3, Vec3)> {
     Some((min, max))
 }
 
+/// The eight corners of the box `[min, max]`: bit 0 of the index picks x, bit 1 y, bit 2 z (0 min, 1 max).
+pub fn box_corners(min: Vec3, max: Vec3) -> [Vec3; 8] {
+    std::array::from_fn(|i| {
+        Vec3::new(
+            if i & 1 == 0 { min.x } else { max.x },
+            if i & 2 == 0 { min.y } else { max.y },
+            if i & 4 == 0 { min.z } else { max.z },
+        )
+    })
+}
+
 /// A node box with two extents under this is a point or a line, not an object (a floor patch that became
 /// a 12 × 1 × 1 cm "sofa" on the living room): no node. Flat objects (a rug, a sheet of paper) keep one thin
 /// extent and stay.

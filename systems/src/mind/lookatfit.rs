@@ -147,13 +147,7 @@ pub fn fit_in_image(vertices: &[Vec3], world_from_camera: &Affine3A, k: &Intrins
 /// The eight corners of a node's box.
 pub fn box_vertices(node: &MindNode) -> [Vec3; 8] {
     let (lo, hi) = node.bounds();
-    std::array::from_fn(|i| {
-        Vec3::new(
-            if i & 1 == 0 { lo.x } else { hi.x },
-            if i & 2 == 0 { lo.y } else { hi.y },
-            if i & 4 == 0 { lo.z } else { hi.z },
-        )
-    })
+    crate::graph::bounds::box_corners(lo, hi)
 }
 
 #[cfg(test)]
