@@ -270,7 +270,27 @@ fn load_config(path: Option<&PathBuf>) -> anyhow::Result<Config> {
 /// Exit status of a run stopped by Ctrl-C or SIGTERM (128 + SIGINT, the shell's convention).
 const EXIT_INTERRUPTED: u8 = 130;
 
+/// Keeps freed blocks of a few megabytes in the heap for reuse. glibc serves a block over its mmap threshold
+/// (dynamic, from 128 KiB) with a fresh mapping and unmaps it on free, and gives the top of the heap back to
+/// the kernel past its trim threshold; an optimization step allocates and frees several such buffers (the
+/// per-Gaussian gradients, the loss's images), so each step paid again for page faults and for the kernel
+/// clearing the pages. The most glibc allows for the mmap threshold (32 MiB) and a 1 GiB trim threshold
+/// keep them; what is larger is rare (the rasterizer's workspaces are pooled). Measured: a revisit's
+/// Refine on the living room, 14.2 → 11.6 s (docs/BENCHMARKS.md).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() -> std::process::ExitCode {
+    keep_freed_memory();
     // Vulkan drivers probe the Wayland display while wgpu lists adapters, and without XDG_RUNTIME_DIR
     // libwayland prints "error: XDG_RUNTIME_DIR is invalid or not set" on every run of a headless machine,
     // for a display dgsg never uses. A private empty folder makes the probe fail quietly.
@@ -278,7 +298,7 @@ fn main() -> std::process::ExitCode {
         // SAFETY: getuid has no preconditions.
         let quiet = std::env::temp_dir().join(format!("dgsg-runtime-{}", unsafe { libc::getuid() }));
         if std::fs::create_dir_all(&quiet).is_ok() {
-            // SAFETY: the first statement of main, before any thread is started.
+            // SAFETY: at the start of main, before any thread is started.
             unsafe { std::env::set_var("XDG_RUNTIME_DIR", &quiet) };
         }
     }

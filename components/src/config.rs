@@ -465,6 +465,11 @@ pub struct GraphConfig {
     /// Node boxes span this quantile to its complement of the instance's Gaussian centres per axis, so a
     /// few stray Gaussians do not inflate them (0: the full extent).
     pub box_quantile: f32,
+    /// Each Gaussian reaches this many standard deviations from its centre in a node's box (see
+    /// `graph::bounds::extent_box`): the centres alone fall short of an object's outline. 0: the box of the
+    /// centres. 0.5 from a sweep of 0, 0.5 and 1 (docs/BENCHMARKS.md): at 1 thin things (a rug, a laptop)
+    /// grow as thick as their Gaussians are wide.
+    pub box_sigmas: f32,
     /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
     /// ("coffee table" → "table"), else its role comes from the map's geometry (see `graph/roles.rs`).
@@ -482,6 +487,7 @@ impl Default for GraphConfig {
             min_vote_share: 0.5,
             min_voxel_votes: 2,
             box_quantile: 0.02,
+            box_sigmas: 0.5,
             roles: Default::default(),
         }
     }
@@ -1015,6 +1021,9 @@ impl Config {
         }
         if !(self.graph.box_quantile.is_finite() && (0.0..0.5).contains(&self.graph.box_quantile)) {
             return Err(err("graph.box_quantile", shown(self.graph.box_quantile), "a number in [0, 0.5)"));
+        }
+        if !(self.graph.box_sigmas.is_finite() && (0.0..=3.0).contains(&self.graph.box_sigmas)) {
+            return Err(err("graph.box_sigmas", shown(self.graph.box_sigmas), "a number from 0 to 3"));
         }
         if self.graph.caption_concurrency == 0 || self.graph.caption_concurrency > 64 {
             return Err(err(

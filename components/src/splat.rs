@@ -438,6 +438,56 @@ pub enum SplatError {
     StaleSavedState,
 }
 
+/// The screen tiles a render must draw (row-major over the [`TILE_SIZE`] grid of the image): a loss that
+/// counts only some pixels needs only the tiles its counted pixels can reach.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TileMask {
+    pub tiles_x: u32,
+    pub tiles_y: u32,
+    pub needed: Vec<bool>,
+}
+
+impl TileMask {
+    /// The tiles within `reach` pixels (along each axis) of a pixel `mask` sets, for a `width` × `height`
+    /// image: `reach` is how far the loss looks around a counted pixel (the SSIM window's half-width).
+    ///
+    /// # Panics
+    /// When `mask` does not hold `width · height` pixels.
+    pub fn around(mask: &[bool], width: u32, height: u32, reach: u32) -> Self {
+        assert_eq!(mask.len(), width as usize * height as usize, "mask size");
+        let (tiles_x, tiles_y) = (width.div_ceil(TILE_SIZE), height.div_ceil(TILE_SIZE));
+        let mut needed = vec![false; tiles_x as usize * tiles_y as usize];
+        for (i, _) in mask.iter().enumerate().filter(|(_, m)| **m) {
+            let (x, y) = (i as u32 % width, i as u32 / width);
+            // Every tile the square of side 2·reach + 1 touches (more than 2 × 2 when reach ≥ TILE_SIZE).
+            let (tx0, tx1) = (x.saturating_sub(reach) / TILE_SIZE, (x + reach).min(width - 1) / TILE_SIZE);
+            let (ty0, ty1) = (y.saturating_sub(reach) / TILE_SIZE, (y + reach).min(height - 1) / TILE_SIZE);
+            for ty in ty0..=ty1 {
+                for tx in tx0..=tx1 {
+                    needed[(ty * tiles_x + tx) as usize] = true;
+                }
+            }
+        }
+        Self { tiles_x, tiles_y, needed }
+    }
+
+    /// Share of the tiles needed.
+    pub fn share(&self) -> f32 {
+        self.needed.iter().filter(|n| **n).count() as f32 / self.needed.len().max(1) as f32
+    }
+}
+
+/// A tile mask of the grid of `camera`'s image, as every backend requires.
+pub fn check_tile_mask(tiles: &TileMask, camera: &SplatCamera) -> Result<(), SplatError> {
+    let (w, h) = (camera.intrinsics.width, camera.intrinsics.height);
+    let (tiles_x, tiles_y) = (w.div_ceil(TILE_SIZE), h.div_ceil(TILE_SIZE));
+    let expected = tiles_x as usize * tiles_y as usize;
+    if tiles.tiles_x != tiles_x || tiles.tiles_y != tiles_y || tiles.needed.len() != expected {
+        return Err(SplatError::Length { what: "tile mask (tiles of the image)", got: tiles.needed.len(), expected });
+    }
+    Ok(())
+}
+
 /// Which Gaussians of a scene a render draws.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Subset<'a> {
@@ -485,6 +535,23 @@ pub trait SplatBackend: Send + Sync {
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Rendered, SplatError>;
+
+    /// [`render`](SplatBackend::render) where only the tiles `tiles` marks matter: those come out exactly as
+    /// `render` draws them, and a backend may leave the others empty (background colour, alpha 0, no
+    /// Gaussian), so a backward pass through them gives zero gradient. For losses that count only part of
+    /// the image (a revisit's refinement); the default draws everything. A mask of another grid size is an
+    /// error.
+    fn render_tiles(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+        tiles: &TileMask,
+    ) -> Result<Rendered, SplatError> {
+        check_tile_mask(tiles, camera)?;
+        self.render(scene, subset, camera, options)
+    }
 
     /// Gradients of a scalar loss given its gradients with respect to the images of `rendered`, which must
     /// come from this backend's `render` of the same scene; one entry per row of the scene.

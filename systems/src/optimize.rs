@@ -14,7 +14,7 @@ use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages, KeyframeState};
 use dgsg_components::rng::SplitMix64;
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{ImageGrads, Rendered, SplatBackend, SplatCamera, SplatError, Subset};
+use dgsg_components::splat::{ImageGrads, Rendered, SplatBackend, SplatCamera, SplatError, Subset, TileMask};
 use dgsg_components::{Config, CurrentFrame, Intrinsics};
 use glam::{Affine3A, Quat};
 
@@ -80,6 +80,8 @@ pub struct View<'a> {
     /// The rows to render (all when `None`): those that can reach the view, so that a step costs what the
     /// camera sees rather than the whole map.
     pub rows: Option<Vec<u32>>,
+    /// The tiles to render (all when `None`): those the masked loss can reach (see [`View::with_mask`]).
+    pub tiles: Option<TileMask>,
 }
 
 impl<'a> View<'a> {
@@ -90,7 +92,18 @@ impl<'a> View<'a> {
             depth: &depth.pixels,
             mask: None,
             rows: None,
+            tiles: None,
         }
+    }
+
+    /// The view with the loss counting only `mask`'s pixels, and the render drawing only the tiles within
+    /// the loss's `reach` of them (SSIM's window half-width): no other pixel enters the loss or its gradient,
+    /// so the steps are the same as with the whole image drawn.
+    pub fn with_mask(mut self, mask: Vec<bool>, reach: u32) -> Self {
+        let (w, h) = (self.camera.intrinsics.width, self.camera.intrinsics.height);
+        self.tiles = Some(TileMask::around(&mask, w, h, reach));
+        self.mask = Some(mask);
+        self
     }
 }
 
@@ -120,7 +133,11 @@ pub fn optimize_views(
     for it in 0..iterations as usize {
         let view = &views[it % views.len()];
         let subset = view.rows.as_deref().map_or(Subset::All, Subset::Rows);
-        let rendered = match renderer.render(scene, subset, &view.camera, &options) {
+        let rendered = match &view.tiles {
+            Some(tiles) => renderer.render_tiles(scene, subset, &view.camera, &options, tiles),
+            None => renderer.render(scene, subset, &view.camera, &options),
+        };
+        let rendered = match rendered {
             Ok(r) => r,
             Err(e) => {
                 out.failures.push(e);

@@ -193,6 +193,7 @@ fn optimize_views_hands_each_step_to_a_backend_that_runs_adam_itself() {
         depth: &observed.depth,
         mask: None,
         rows: Some((0..120).filter(|r| r % 3 != 0).collect()),
+        tiles: None,
     };
     let config = Config::default();
     let frozen: Vec<bool> = (0..120).map(|r| r % 5 == 0).collect();
@@ -208,4 +209,63 @@ fn optimize_views_hands_each_step_to_a_backend_that_runs_adam_itself() {
     assert_eq!(a.last_loss.to_bits(), b.last_loss.to_bits());
     assert_eq!(on_device.params(), on_host.params());
     assert_eq!(on_device.generation(), on_host.generation());
+}
+
+/// A render of only the tiles a masked loss can reach gives that loss the same value and every Gaussian the
+/// same gradient as the full render: drawn tiles are bit-identical, and nothing outside them enters the loss.
+#[test]
+fn a_masked_loss_through_a_tile_render_has_the_full_renders_value_and_gradients() {
+    use dgsg_components::splat::{TILE_SIZE, TileMask};
+    use dgsg_systems::splat::{SimdLevel, forward_tiles_with};
+    let mut rng = Rng::new(7);
+    let cam = camera(96, 80);
+    let options = RenderOptions::default();
+    let target_scene = random_scene(&mut rng, &cam, 200, [1.5, 3.0], [0.02, 0.1]);
+    let (target, _) = forward(&target_scene, None, &cam, &options).unwrap();
+    let mut params = target_scene.clone();
+    for i in 0..params.len() {
+        params.sh0[i][0] += 0.3 * rng.normal();
+        params.means[i][2] += 0.02 * rng.normal();
+    }
+    // Two blobs far apart (a moved object's old and new place): most tiles lie beyond the loss's reach.
+    let (w, h) = (cam.intrinsics.width, cam.intrinsics.height);
+    let mask: Vec<bool> = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            (x - 20.0).hypot(y - 18.0) < 7.0 || (x - 70.0).hypot(y - 60.0) < 9.0
+        })
+        .collect();
+    let reach = dgsg_systems::loss::ssim::WINDOW as u32 / 2;
+    let tiles = TileMask::around(&mask, w, h, reach);
+    assert!(tiles.share() < 0.6, "the test needs tiles to skip ({})", tiles.share());
+    let view =
+        TargetView { color: &target.color, depth: Some(&target.depth), mask: Some(&mask), intrinsics: cam.intrinsics };
+    let config = LossConfig::default();
+
+    let (full, full_saved) = forward(&params, None, &cam, &options).unwrap();
+    let (part, part_saved) =
+        forward_tiles_with(&params, None, &cam, &options, Some(&tiles), SimdLevel::detect()).unwrap();
+    for (i, (a, b)) in full.color.iter().zip(&part.color).enumerate() {
+        let tile = ((i as u32 / w) / TILE_SIZE) * tiles.tiles_x + (i as u32 % w) / TILE_SIZE;
+        if tiles.needed[tile as usize] {
+            assert_eq!(a, b, "pixel {i} of a drawn tile");
+        } else {
+            assert_eq!(*b, options.background, "pixel {i} of a skipped tile");
+            assert_eq!(part.alpha[i], 0.0);
+        }
+    }
+    let full_loss = total_loss(&full, &view, &params.log_scales, &config);
+    let part_loss = total_loss(&part, &view, &params.log_scales, &config);
+    assert_eq!(full_loss.terms, part_loss.terms);
+    let full_grads = backward(&params, &full_saved, &full_loss.v_images).unwrap().gaussians;
+    let part_grads = backward(&params, &part_saved, &part_loss.v_images).unwrap().gaussians;
+    assert!(full_grads.v_means.iter().any(|g| *g != [0.0; 3]), "the loss must reach some Gaussian");
+    assert_eq!(full_grads.v_means, part_grads.v_means);
+    assert_eq!(full_grads.v_log_scales, part_grads.v_log_scales);
+    assert_eq!(full_grads.v_rotations, part_grads.v_rotations);
+    assert_eq!(full_grads.v_sh0, part_grads.v_sh0);
+    assert_eq!(full_grads.v_opacity_logits, part_grads.v_opacity_logits);
+    // A mask of another image's grid is refused.
+    let other = TileMask::around(&vec![true; 16 * 16], 16, 16, reach);
+    assert!(forward_tiles_with(&params, None, &cam, &options, Some(&other), SimdLevel::detect()).is_err());
 }

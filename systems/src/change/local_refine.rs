@@ -83,9 +83,10 @@ pub fn keep_revisit_keyframe(
     });
 }
 
-/// Pixels the crop keeps around the update region: the SSIM window's half-width, so the loss at the
-/// region's border sees the same neighbourhood as on the whole image.
-const CROP_MARGIN: u32 = 5;
+/// How far the loss reads around a counted pixel: the SSIM window's half-width (the normal term reads one
+/// pixel). The crop keeps this much around the update region, so the loss at the region's border sees the
+/// same neighbourhood as on the whole image, and the render draws the tiles this close to the region.
+const LOSS_REACH: u32 = crate::loss::ssim::WINDOW as u32 / 2;
 
 /// A keyframe cropped to its update region.
 struct Crop {
@@ -97,12 +98,12 @@ struct Crop {
 }
 
 impl Crop {
-    /// The crop of `k` to the box of `mask` grown by [`CROP_MARGIN`]; `None` for an empty mask.
+    /// The crop of `k` to the box of `mask` grown by [`LOSS_REACH`]; `None` for an empty mask.
     fn of(k: &RevisitKeyframe, mask: &[bool]) -> Option<Self> {
         let (w, h) = (k.intrinsics.width, k.intrinsics.height);
         let [x0, y0, x1, y1] = super::consistency::mask_box(mask, w)?;
-        let (x0, y0) = (x0.saturating_sub(CROP_MARGIN), y0.saturating_sub(CROP_MARGIN));
-        let (x1, y1) = ((x1 + CROP_MARGIN).min(w), (y1 + CROP_MARGIN).min(h));
+        let (x0, y0) = (x0.saturating_sub(LOSS_REACH), y0.saturating_sub(LOSS_REACH));
+        let (x1, y1) = ((x1 + LOSS_REACH).min(w), (y1 + LOSS_REACH).min(h));
         let bbox = [x0, y0, x1, y1];
         let (cw, ch) = (x1 - x0, y1 - y0);
         let intrinsics = Intrinsics {
@@ -219,8 +220,8 @@ pub fn refine_update_region(
     let views: Vec<View> = crops
         .iter()
         .map(|c| {
-            let mut view = View::new(c.intrinsics, c.world_from_camera, &c.color, &c.depth);
-            view.mask = Some(c.mask.clone());
+            let mut view =
+                View::new(c.intrinsics, c.world_from_camera, &c.color, &c.depth).with_mask(c.mask.clone(), LOSS_REACH);
             // Rows that can reach the crop: the rest contribute nothing to its render or its gradient.
             view.rows = Some(crate::reloc::refine::rows_in_view(&scene, &c.intrinsics, &c.world_from_camera, 0.0));
             view

@@ -168,11 +168,30 @@ pub fn archive_view(current: Res<CurrentFrame>, status: Res<FeedStatus>, mut arc
     );
 }
 
-/// An instance's Gaussians as the graph sees them: centres with the votes their voxel gave the instance.
+/// An instance's Gaussians as the graph sees them: centres and half extents (`graph.box_sigmas`), with the
+/// votes their voxel gave the instance.
 #[derive(Default)]
 struct InstanceGaussians {
-    voted: Vec<(Vec3, bounds::VoxelSupport)>,
+    voted: Vec<((Vec3, Vec3), bounds::VoxelSupport)>,
     color_sum: Vec3,
+}
+
+/// The Gaussians of an instance that its node's geometry uses (see [`bounds::consistently_voted`]).
+struct Supported {
+    centers: Vec<Vec3>,
+    half_extents: Vec<Vec3>,
+}
+
+impl Supported {
+    fn of(owned: &InstanceGaussians, config: &dgsg_components::config::GraphConfig) -> Self {
+        let kept = bounds::consistently_voted(&owned.voted, config.min_vote_share, config.min_voxel_votes);
+        let (centers, half_extents) = kept.into_iter().unzip();
+        Self { centers, half_extents }
+    }
+
+    fn node_box(&self, config: &dgsg_components::config::GraphConfig) -> Option<(Vec3, Vec3)> {
+        bounds::extent_box(&self.centers, &self.half_extents, config.box_quantile)
+    }
 }
 
 /// A node before it is written to the world.
@@ -325,6 +344,7 @@ fn instance_gaussians(
     scene: &SplatScene,
     voxel_index: &VoxelIndex,
     blocks: &Query<&VoxelBlock>,
+    box_sigmas: f32,
 ) -> InstanceGaussians {
     let rows = scene.rows_of(instance);
     let mut support: bevy_ecs::entity::EntityHashMap<bounds::VoxelSupport> = Default::default();
@@ -350,15 +370,17 @@ fn instance_gaussians(
             continue;
         }
         let s = support.get(&scene.entity(row)).copied().unwrap_or(bounds::VoxelSupport { votes: 0, seen: 0 });
-        out.voted.push((mean, s));
-        out.color_sum += rgb_from_sh0(Vec3::from(params.sh0[row as usize])).clamp(Vec3::ZERO, Vec3::ONE);
+        let row = row as usize;
+        let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
+        out.voted.push(((mean, half), s));
+        out.color_sum += rgb_from_sh0(Vec3::from(params.sh0[row])).clamp(Vec3::ZERO, Vec3::ONE);
     }
     out
 }
 
 /// An instance's box as its graph node has it (min, max): its Gaussians whose voxels consistently voted for
-/// it (see [`bounds::consistently_voted`]), between the `graph.box_quantile` quantiles per axis. `None` when
-/// none is consistently voted.
+/// it (see [`bounds::consistently_voted`]), their ends (`graph.box_sigmas`) between the `graph.box_quantile`
+/// quantiles per axis (see [`bounds::extent_box`]). `None` when none is consistently voted.
 pub fn instance_box(
     instance: Entity,
     id: u32,
@@ -367,9 +389,8 @@ pub fn instance_box(
     blocks: &Query<&VoxelBlock>,
     config: &dgsg_components::config::GraphConfig,
 ) -> Option<(Vec3, Vec3)> {
-    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks);
-    let centers = bounds::consistently_voted(&owned.voted, config.min_vote_share, config.min_voxel_votes);
-    bounds::robust_box(&centers, config.box_quantile)
+    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, config.box_sigmas);
+    Supported::of(&owned, config).node_box(config)
 }
 
 /// The Graph stage's build: nodes for the live instances that own Gaussians and were detected at least
@@ -399,15 +420,13 @@ pub fn build_scene_graph(
         instances.iter().filter(|(_, _, detections, _)| detections.0 >= config.graph.min_detections).collect();
     let by_instance: HashMap<Entity, InstanceGaussians> = confirmed
         .iter()
-        .map(|&(entity, id, ..)| (entity, instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks)))
+        .map(|&(entity, id, ..)| {
+            (entity, instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks, config.graph.box_sigmas))
+        })
         .filter(|(_, g)| !g.voted.is_empty())
         .collect();
-    let supported: HashMap<Entity, Vec<Vec3>> = by_instance
-        .iter()
-        .map(|(&instance, g)| {
-            (instance, bounds::consistently_voted(&g.voted, config.graph.min_vote_share, config.graph.min_voxel_votes))
-        })
-        .collect();
+    let supported: HashMap<Entity, Supported> =
+        by_instance.iter().map(|(&instance, g)| (instance, Supported::of(g, &config.graph))).collect();
 
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
@@ -416,11 +435,12 @@ pub fn build_scene_graph(
     let mut drafts: Vec<Draft> = Vec::new();
     let mut jobs: Vec<CaptionJob> = Vec::new();
     for &(entity, id, _, observations) in &confirmed {
-        let (Some(owned), Some(centers)) = (by_instance.get(&entity), supported.get(&entity)) else {
+        let (Some(owned), Some(kept)) = (by_instance.get(&entity), supported.get(&entity)) else {
             continue;
         };
+        let centers = &kept.centers;
         // No consistently voted Gaussian: the instance is an accumulation of one-off detections.
-        let Some((min, max)) = bounds::robust_box(centers, config.graph.box_quantile) else {
+        let Some((min, max)) = kept.node_box(&config.graph) else {
             continue;
         };
         if bounds::is_degenerate(max - min) {
@@ -557,7 +577,7 @@ pub fn build_scene_graph(
     }
     let margin = config.voxel.size;
     let parents = assign_parents(&hierarchy, |asset, child| {
-        let points = supported.get(&drafts[asset].instance)?;
+        let points = &supported.get(&drafts[asset].instance)?.centers;
         let c = &hierarchy[child];
         surface_under(points, c.min, c.max, c.center.z, margin)
     });

@@ -38,7 +38,7 @@ pub mod workspace;
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
     GaussianParams, ImageGrads, NO_GAUSSIAN, RasterSettings, RenderOptions, RenderOutput, Rendered, SavedForward,
-    SplatBackend, SplatCamera, SplatError, SplatGrads, Subset,
+    SplatBackend, SplatCamera, SplatError, SplatGrads, Subset, TileMask, check_tile_mask,
 };
 
 use camera::CameraModel;
@@ -207,7 +207,25 @@ pub fn forward_with(
     options: &RenderOptions,
     simd: SimdLevel,
 ) -> Result<(RenderOutput, CpuForward), SplatError> {
+    forward_tiles_with(params, subset, camera, options, None, simd)
+}
+
+/// [`forward`] drawing only the tiles `tiles` marks (all with `None`): the others keep the empty tile's
+/// images (background, T = 1, no contributor) and an empty intersection range, so the backward pass has
+/// nothing to do there. A drawn tile is bit-identical to the full render's, since a tile reads only its own
+/// intersections.
+pub fn forward_tiles_with(
+    params: &GaussianParams,
+    subset: Option<&[u32]>,
+    camera: &SplatCamera,
+    options: &RenderOptions,
+    tiles: Option<&TileMask>,
+    simd: SimdLevel,
+) -> Result<(RenderOutput, CpuForward), SplatError> {
     check_forward_inputs(params, camera, options)?;
+    if let Some(tiles) = tiles {
+        check_tile_mask(tiles, camera)?;
+    }
     let workspace::Workspace {
         mut chunks,
         mut projected,
@@ -244,6 +262,12 @@ pub fn forward_with(
     }
     sort::tiles::sort_by_tile_into(&isects, grid.count(), &mut tile_cursor, &mut sorted);
     sort::tiles::tile_ranges_into(&sorted.tile_of_isect, grid.count(), &mut ranges);
+    if let Some(tiles) = tiles {
+        // The skipped tiles' intersections stay in the sorted list (their gradients stay zero), unread.
+        for (range, _) in ranges.iter_mut().zip(&tiles.needed).filter(|(_, needed)| !**needed) {
+            range[1] = range[0];
+        }
+    }
     let mut images = rasterize::rasterize(&projected, &sorted, &ranges, &grid, options.background, settings, simd);
 
     let dominant = images
@@ -390,6 +414,20 @@ impl SplatBackend for CpuSplat {
         options: &RenderOptions,
     ) -> Result<Rendered, SplatError> {
         let (images, saved) = forward(scene.params(), subset.rows(scene), camera, options)?;
+        Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+    }
+
+    fn render_tiles(
+        &self,
+        scene: &SplatScene,
+        subset: Subset,
+        camera: &SplatCamera,
+        options: &RenderOptions,
+        tiles: &TileMask,
+    ) -> Result<Rendered, SplatError> {
+        let rows = subset.rows(scene);
+        let (images, saved) =
+            forward_tiles_with(scene.params(), rows, camera, options, Some(tiles), SimdLevel::detect())?;
         Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
     }
 

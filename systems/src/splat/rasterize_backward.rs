@@ -64,7 +64,8 @@ pub fn rasterize_backward(
     // Zeroed, from the backend's pool (see `workspace`); the caller gives it back after the reduction.
     let mut grads = super::workspace::take_isect_grads(sorted.compact_of_isect.len());
     let alpha_terms = needs_alpha_terms(background, v_images);
-    // Split the buffer into the tiles' own slices (tiles are contiguous and in order in the sorted list).
+    // Split the buffer into the tiles' own slices (tiles are in order in the sorted list). A tile the forward
+    // pass skipped (`forward_tiles_with`) has an empty range before its intersections: they keep zero.
     let mut jobs = Vec::with_capacity(grid.count());
     let mut rest = &mut grads[..];
     let mut at = 0u32;
@@ -73,8 +74,9 @@ pub fn rasterize_backward(
         if len == 0 {
             continue;
         }
-        debug_assert_eq!(r[0], at, "tile ranges must be contiguous");
-        let (mine, tail) = std::mem::take(&mut rest).split_at_mut(len);
+        debug_assert!(r[0] >= at, "tile ranges must be in order");
+        let (_, from_start) = std::mem::take(&mut rest).split_at_mut((r[0] - at) as usize);
+        let (mine, tail) = from_start.split_at_mut(len);
         rest = tail;
         at = r[1];
         jobs.push((tile, mine));
