@@ -57,10 +57,13 @@ pub struct VoxelConfig {
     pub size: f32,
     /// Depth beyond which measurements are not integrated, metres.
     pub max_depth: f32,
+    /// Beyond the paper: a mask's pixels on the far side of an occlusion edge (what the outline spilled onto
+    /// behind the object) vote for no voxel (`integrate::mask_without_spill`).
+    pub drop_mask_spill: bool,
 }
 impl Default for VoxelConfig {
     fn default() -> Self {
-        Self { size: 0.03, max_depth: 10.0 }
+        Self { size: 0.03, max_depth: 10.0, drop_mask_spill: true }
     }
 }
 

@@ -124,6 +124,46 @@ fn voxel_normal(sum: Vec3, count: u32) -> [f32; 3] {
     sum.normalize_or_zero().to_array()
 }
 
+/// Two neighbouring pixels lie across an occlusion edge when their depths differ by more than this share of
+/// the depth (the rule the normals above use too): 10 cm at 2 m, where a surface seen at 80° from its
+/// normal steps about 4 cm per pixel of a 320-pixel-wide image.
+const OCCLUSION_JUMP: f32 = 0.05;
+
+/// The mask without the pixels that spilled past the object's outline onto what lies behind it. Such a
+/// pixel sees the wall behind a monitor, or the floor beside a chair's leg; voted for the object in every
+/// frame where the outline crosses it (and seen only there, the object hiding it otherwise), its voxel
+/// became the object's: half the office's monitor instances were the wall 29 cm behind them. Dropped: a
+/// masked pixel with a masked 8-neighbour nearer than it by more than [`OCCLUSION_JUMP`] of its depth (the
+/// far side of an occlusion edge), and a masked pixel next to one of those on the same surface (within the
+/// jump of its depth), since a detector's outline misses by a pixel or two (the scenario's noise by up to
+/// `boundary_px` = 1). Only jumps between neighbours count, so a surface seen at a grazing angle, whose
+/// depth climbs steadily, keeps its pixels; pixels without depth stay (they vote nothing).
+pub fn mask_without_spill(mask: &[bool], depth: &[f32], width: usize) -> Vec<bool> {
+    debug_assert_eq!(mask.len(), depth.len());
+    let height = mask.len() / width.max(1);
+    let usable = |j: usize| mask[j] && depth[j] > 0.0;
+    let neighbours = |i: usize| {
+        let (x, y) = (i % width, i / width);
+        let (x0, x1) = (x.saturating_sub(1), (x + 1).min(width - 1));
+        let (y0, y1) = (y.saturating_sub(1), (y + 1).min(height - 1));
+        (y0..=y1).flat_map(move |ny| (x0..=x1).map(move |nx| ny * width + nx)).filter(move |&j| j != i)
+    };
+    let far_side: Vec<bool> = (0..mask.len())
+        .map(|i| usable(i) && neighbours(i).any(|j| usable(j) && depth[i] - depth[j] > OCCLUSION_JUMP * depth[i]))
+        .collect();
+    (0..mask.len())
+        .map(|i| {
+            if !mask[i] || far_side[i] {
+                return false;
+            }
+            let d = depth[i];
+            let next_to_spill =
+                usable(i) && neighbours(i).any(|j| far_side[j] && (depth[j] - d).abs() <= OCCLUSION_JUMP * d);
+            !next_to_spill
+        })
+        .collect()
+}
+
 /// The unique voxels under a mask, sorted.
 pub fn mask_voxels(mask: &[bool], voxels: &[Option<IVec3>]) -> Vec<IVec3> {
     let mut out: Vec<IVec3> = mask.iter().zip(voxels).filter_map(|(&on, v)| if on { *v } else { None }).collect();
@@ -151,7 +191,16 @@ pub fn integrate_frame(
     frame_voxels.of_observation = current
         .observations
         .iter()
-        .map(|obs| if obs.mask.len() == voxels.len() { mask_voxels(&obs.mask.pixels, &voxels) } else { Vec::new() })
+        .map(|obs| {
+            if obs.mask.len() != voxels.len() {
+                return Vec::new();
+            }
+            if !config.voxel.drop_mask_spill {
+                return mask_voxels(&obs.mask.pixels, &voxels);
+            }
+            let kept = mask_without_spill(&obs.mask.pixels, &frame.depth.pixels, frame.depth.width as usize);
+            mask_voxels(&kept, &voxels)
+        })
         .collect();
     // Activate the blocks the frame touches. Block entities are created through commands; the schedule
     // applies them before the next stage, which is the first to read block components.
@@ -163,5 +212,47 @@ pub fn integrate_frame(
         }
         last_block = Some(block);
         index.blocks.entry(block).or_insert_with(|| commands.spawn((BlockCoord(block), VoxelBlock::default())).id());
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 12 × 8 image: a board 1 m away in columns 4..8 before a wall at 1.3 m, its mask spilled two
+    /// pixels onto the wall on the left and one on the right.
+    fn board_before_a_wall() -> (Vec<bool>, Vec<f32>, usize) {
+        let width = 12;
+        let depth: Vec<f32> = (0..width * 8).map(|i| if (4..8).contains(&(i % width)) { 1.0 } else { 1.3 }).collect();
+        let mask: Vec<bool> = (0..width * 8).map(|i| (2..9).contains(&(i % width))).collect();
+        (mask, depth, width)
+    }
+
+    #[test]
+    fn spill_onto_the_wall_behind_is_dropped_and_the_object_kept() {
+        let (mask, depth, width) = board_before_a_wall();
+        let kept = mask_without_spill(&mask, &depth, width);
+        for (i, &k) in kept.iter().enumerate() {
+            assert_eq!(k, (4..8).contains(&(i % width)), "pixel {i} (column {})", i % width);
+        }
+    }
+
+    #[test]
+    fn a_surface_seen_at_a_grazing_angle_and_a_mask_on_one_surface_keep_every_pixel() {
+        // A floor seen steeply: depth climbs 4 % per row, under the 5 % of an occlusion edge.
+        let width = 10;
+        let depth: Vec<f32> = (0..width * 10).map(|i| 2.0 * 1.04f32.powi((i / width) as i32)).collect();
+        let mask = vec![true; depth.len()];
+        assert_eq!(mask_without_spill(&mask, &depth, width), mask);
+        // A mug standing on a table: where they touch the depths agree, and the table beside the mug's
+        // foot is not behind it. Only pixels past a jump go.
+        let flat = vec![1.5f32; 100];
+        let mut with_holes = mask.clone();
+        with_holes[55] = false;
+        assert_eq!(mask_without_spill(&with_holes, &flat, 10), with_holes);
+        // Pixels without depth stay: they vote for no voxel.
+        let mut missing = flat.clone();
+        missing[12] = 0.0;
+        assert_eq!(mask_without_spill(&mask, &missing, 10), mask);
     }
 }
