@@ -15,7 +15,7 @@ use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Desc
 use dgsg_components::frame::FeedStatus;
 use dgsg_components::gaussian::rgb_from_sh0;
 use dgsg_components::graph::{BestView, GraphNode, GraphParent, NodeOf, ParentRelation, Relation};
-use dgsg_components::instance::{DetectionCount, InstanceId, Observations};
+use dgsg_components::instance::{Born, DetectionCount, InstanceId, Observations};
 use dgsg_components::keyframe::{ArchivedView, ViewArchive, ViewKey};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::voxel::{VoxelBlock, VoxelIndex};
@@ -345,6 +345,7 @@ fn instance_gaussians(
     voxel_index: &VoxelIndex,
     blocks: &Query<&VoxelBlock>,
     box_sigmas: f32,
+    arrived_later: Option<u32>,
 ) -> InstanceGaussians {
     let rows = scene.rows_of(instance);
     let mut support: bevy_ecs::entity::EntityHashMap<bounds::VoxelSupport> = Default::default();
@@ -356,10 +357,13 @@ fn instance_gaussians(
                 continue;
             }
             let slot = voxel.candidate_ids.iter().position(|&c| c == id);
-            support.insert(
-                g,
-                bounds::VoxelSupport { votes: slot.map_or(0, |k| voxel.candidate_hits[k]), seen: voxel.seen },
-            );
+            let votes = slot.map_or(0, |k| voxel.candidate_hits[k]);
+            // An instance that arrived after the first session (`arrived_later`: its detection count): its
+            // voxels' `seen` also counts the frames of the sessions before, when it was not there (a laptop
+            // put on a table that the mapping session saw 40 times). The frames that could have voted for
+            // it are at most the frames it was detected in.
+            let seen = arrived_later.map_or(voxel.seen, |detections| voxel.seen.min(detections));
+            support.insert(g, bounds::VoxelSupport { votes, seen });
         }
     }
     let params = scene.params();
@@ -389,7 +393,8 @@ pub fn instance_box(
     blocks: &Query<&VoxelBlock>,
     config: &dgsg_components::config::GraphConfig,
 ) -> Option<(Vec3, Vec3)> {
-    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, config.box_sigmas);
+    // DetectChange asks for the instances of earlier sessions only (what a revisit found is not judged).
+    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, config.box_sigmas, None);
     Supported::of(&owned, config).node_box(config)
 }
 
@@ -409,6 +414,7 @@ pub fn build_scene_graph(
     instances: Query<InstanceItem>,
     nodes: Query<(Entity, &NodeOf)>,
     blocks: Query<&VoxelBlock>,
+    born: Query<&Born>,
 ) {
     let final_build = status.ended;
     let offline = offline::OfflineCaptioner::new(&config.graph);
@@ -420,8 +426,11 @@ pub fn build_scene_graph(
         instances.iter().filter(|(_, _, detections, _)| detections.0 >= config.graph.min_detections).collect();
     let by_instance: HashMap<Entity, InstanceGaussians> = confirmed
         .iter()
-        .map(|&(entity, id, ..)| {
-            (entity, instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks, config.graph.box_sigmas))
+        .map(|&(entity, id, detections, _)| {
+            let arrived_later = born.get(entity).is_ok_and(|b| b.session > 0).then_some(detections.0);
+            let owned =
+                instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks, config.graph.box_sigmas, arrived_later);
+            (entity, owned)
         })
         .filter(|(_, g)| !g.voted.is_empty())
         .collect();
