@@ -393,7 +393,9 @@ pub fn instance_box(
     blocks: &Query<&VoxelBlock>,
     config: &dgsg_components::config::GraphConfig,
 ) -> Option<(Vec3, Vec3)> {
-    // DetectChange asks for the instances of earlier sessions only (what a revisit found is not judged).
+    // With `seen` uncapped, also for an instance born after the first session (its graph node caps it, see
+    // `build_scene_graph`): DetectChange and removals read this box of earlier sessions' instances, and the
+    // move check of an addition reads its size from it as before; capping there too is not measured yet.
     let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, config.box_sigmas, None);
     Supported::of(&owned, config).node_box(config)
 }
