@@ -473,6 +473,15 @@ pub struct GraphConfig {
     /// centres. 0.5 from a sweep of 0, 0.5 and 1 (docs/BENCHMARKS.md): at 1 thin things (a rug, a laptop)
     /// grow as thick as their Gaussians are wide.
     pub box_sigmas: f32,
+    /// A node's geometry also leaves out the Gaussians that the instance's own masks do not cover in at
+    /// least this share of the views that saw them (`graph/silhouette.rs`): a voxel votes as a whole, so a
+    /// border voxel brings the table top around a mug's base into the mug. 0.5: a majority of the views;
+    /// 0: off.
+    pub mask_share: f32,
+    /// At most this many views of an instance's last session are checked (evenly spaced over it). 16: the
+    /// check costs centres × views projections per build, and 16 views from along a trajectory are enough
+    /// for a majority that a detector's occasional bad mask does not decide.
+    pub mask_views: u32,
     /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
     /// ("coffee table" → "table"), else its role comes from the map's geometry (see `graph/roles.rs`).
@@ -491,6 +500,8 @@ impl Default for GraphConfig {
             min_voxel_votes: 2,
             box_quantile: 0.02,
             box_sigmas: 0.5,
+            mask_share: 0.5,
+            mask_views: 16,
             roles: Default::default(),
         }
     }
@@ -977,6 +988,7 @@ impl Config {
             ("association.tau", self.association.tau),
             ("loss.lambda_ssim", self.loss.lambda_ssim),
             ("graph.min_vote_share", self.graph.min_vote_share),
+            ("graph.mask_share", self.graph.mask_share),
         ];
         for (field, v) in unit {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
@@ -1101,6 +1113,9 @@ impl Config {
         }
         if self.graph.top_k_views == 0 {
             return Err(err("graph.top_k_views", "0".into(), "an integer ≥ 1"));
+        }
+        if self.graph.mask_views == 0 {
+            return Err(err("graph.mask_views", "0".into(), "an integer ≥ 1"));
         }
         if (self.mind.parser == MindStepKind::Vlm || self.mind.reasoner == MindStepKind::Vlm)
             && self.vlm.model.is_empty()
@@ -1239,6 +1254,8 @@ mod tests {
             ("[raster]\nalpha_max = 1.0", "raster.alpha_max"),
             ("[raster]\nalpha_min = 0.995", "raster.alpha_min"),
             ("[source]\nread_ahead = 100000", "source.read_ahead"),
+            ("[graph]\nmask_share = 1.5", "graph.mask_share"),
+            ("[graph]\nmask_views = 0", "graph.mask_views"),
         ] {
             let e = Config::from_toml_str(toml, "m.toml").unwrap_err().to_string();
             assert!(e.contains(field) && e.contains("m.toml"), "{toml}: {e}");

@@ -33,31 +33,32 @@ fn visibility_tolerance(depth: f32) -> f32 {
 /// How many of `points` (world) the archived view saw: in front of the camera, inside the image, and not
 /// behind the depth the camera measured there.
 pub fn visible_count(points: &[Vec3], view: &ArchivedView) -> u32 {
-    let k = view.intrinsics;
     let camera_from_world: Affine3A = view.world_from_camera.inverse();
+    points.iter().filter(|&&p| visible_pixel(p, &camera_from_world, view).is_some()).count() as u32
+}
+
+/// The pixel where the archived view saw the world point `p` (`camera_from_world` is the inverse of the
+/// view's pose, passed in so that a loop over points inverts it once), or `None` when the view did not
+/// see it: behind the 1 cm near plane, outside the image, or behind the depth measured there.
+pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<(u32, u32)> {
+    let k = view.intrinsics;
     let stride = view.depth_stride.max(1);
-    let mut count = 0;
-    for &p in points {
-        let c = camera_from_world.transform_point3(p);
-        // OpenCV camera: z forward; 1 cm near plane, as the rasterizer's.
-        if c.z <= 0.01 {
-            continue;
-        }
-        let [u, v] = k.project(c);
-        if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
-            continue;
-        }
-        let (du, dv) = (
-            (u as u32 / stride).min(view.depth.width.saturating_sub(1)),
-            (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
-        );
-        let measured = if view.depth.is_empty() { 0.0 } else { *view.depth.get(du, dv) };
-        // No measurement there (a hole in the depth): trust the frustum test alone.
-        if measured <= 0.0 || c.z <= measured + visibility_tolerance(measured) {
-            count += 1;
-        }
+    let c = camera_from_world.transform_point3(p);
+    // OpenCV camera: z forward; 1 cm near plane, as the rasterizer's.
+    if c.z <= 0.01 {
+        return None;
     }
-    count
+    let [u, v] = k.project(c);
+    if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
+        return None;
+    }
+    let (du, dv) = (
+        (u as u32 / stride).min(view.depth.width.saturating_sub(1)),
+        (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
+    );
+    let measured = if view.depth.is_empty() { 0.0 } else { *view.depth.get(du, dv) };
+    // No measurement there (a hole in the depth): trust the frustum test alone.
+    (measured <= 0.0 || c.z <= measured + visibility_tolerance(measured)).then_some((u as u32, v as u32))
 }
 
 /// How much of a view's mask a box accounts for: the rectangle around the box's eight corners projected

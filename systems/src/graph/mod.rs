@@ -9,6 +9,7 @@ pub mod hierarchy;
 pub mod masked_view;
 pub mod offline;
 pub mod roles;
+pub mod silhouette;
 
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{CaptionRequest, Captioner, CaptionerBackend, Description};
@@ -186,6 +187,28 @@ impl Supported {
     fn of(owned: &InstanceGaussians, config: &dgsg_components::config::GraphConfig) -> Self {
         let kept = bounds::consistently_voted(&owned.voted, config.min_vote_share, config.min_voxel_votes);
         let (centers, half_extents) = kept.into_iter().unzip();
+        Self { centers, half_extents }
+    }
+
+    /// Leaves out the Gaussians the instance's own masks do not cover (see [`silhouette`]); as it was when
+    /// the check is off (`graph.mask_share` = 0) or would leave nothing (masks and map that disagree
+    /// everywhere, as a pose far off would make them: the votes stand).
+    fn within_masks(
+        self,
+        observations: &[dgsg_components::instance::ViewObservation],
+        archive: &ViewArchive,
+        config: &dgsg_components::config::GraphConfig,
+    ) -> Self {
+        if config.mask_share <= 0.0 {
+            return self;
+        }
+        let views = silhouette::checked_views(observations, config.mask_views as usize);
+        let keep = silhouette::covered_by_masks(&self.centers, observations, &views, archive, config.mask_share);
+        if !keep.contains(&true) {
+            return self;
+        }
+        let (centers, half_extents) =
+            self.centers.into_iter().zip(self.half_extents).zip(keep).filter(|(_, k)| *k).map(|(g, _)| g).unzip();
         Self { centers, half_extents }
     }
 
@@ -436,8 +459,13 @@ pub fn build_scene_graph(
         })
         .filter(|(_, g)| !g.voted.is_empty())
         .collect();
-    let supported: HashMap<Entity, Supported> =
-        by_instance.iter().map(|(&instance, g)| (instance, Supported::of(g, &config.graph))).collect();
+    let supported: HashMap<Entity, Supported> = confirmed
+        .iter()
+        .filter_map(|&(entity, _, _, observations)| {
+            let kept = Supported::of(by_instance.get(&entity)?, &config.graph);
+            Some((entity, kept.within_masks(&observations.0, &archive, &config.graph)))
+        })
+        .collect();
 
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
@@ -587,7 +615,8 @@ pub fn build_scene_graph(
         }
     }
     let margin = config.voxel.size;
-    let parents = assign_parents(&hierarchy, |asset, child| {
+    // A mask's spill reaches a voxel into what an object rests on (see `hierarchy::relation`).
+    let parents = assign_parents(&hierarchy, config.voxel.size, |asset, child| {
         let points = &supported.get(&drafts[asset].instance)?.centers;
         let c = &hierarchy[child];
         surface_under(points, c.min, c.max, c.center.z, margin)
@@ -595,11 +624,14 @@ pub fn build_scene_graph(
     // A supported node's box starts at the top of its parent's box (see `rest_on_support`); the hierarchy
     // above was decided on the boxes as measured. The top of the box, a quantile, and not the highest
     // parent Gaussian under the node, which one stray Gaussian decides: that lifted the living room's
-    // upright book 6 cm off its table.
+    // upright book 6 cm off its table. Nor the median or the densest height of the parent's Gaussians
+    // near its top, which put the office's desks and the tabletop's table 1–2 cm under their true tops
+    // (the Gaussians of a top's edge and its seeds on voxel centres), where the box's top is 0.2–1.1 cm over.
     for (child, parent) in parents.iter().enumerate() {
         if let Some((asset, Relation::Supported)) = *parent {
+            let surface = hierarchy[asset].max.z;
             let draft = &mut drafts[child];
-            if rest_on_support(&mut draft.min, draft.max, hierarchy[asset].max.z) {
+            if rest_on_support(&mut draft.min, draft.max, surface, margin) {
                 draft.center = (draft.min + draft.max) / 2.0;
             }
         }

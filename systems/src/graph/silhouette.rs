@@ -1,0 +1,157 @@
+//! Which of an instance's Gaussians its own masks cover: a node's geometry at the resolution of the masks,
+//! not of the voxels.
+//!
+//! An instance owns the Gaussians of the voxels that voted for it, and a voxel votes as a whole: one that a
+//! mask covers in part (an object's outline runs through most of its border voxels) brings every Gaussian
+//! in it, the table top's around a keyboard or a mug's base as well as the object's. With 3 cm voxels that
+//! grew the box of a 7 cm mug or a 14 cm deep keyboard by up to a voxel on each side (the office's
+//! keyboards 20–22 cm deep, a mug 19 × 16 cm for 9 × 9; IoU with their true boxes 0.24–0.38). A Gaussian
+//! centre projects to a pixel, and the masks of the views that saw it say whether it is the object: kept
+//! when at least `min_share` of those views have it inside the instance's mask, or within
+//! [`OUTLINE_REACH_PX`] of it.
+
+use super::best_view::visible_pixel;
+use dgsg_components::instance::{MaskCrop, ViewObservation};
+use dgsg_components::keyframe::ViewArchive;
+use glam::Vec3;
+
+/// How far outside a mask (in pixels, either axis) a centre still counts as inside. The Gaussians on an
+/// object's outline are the ones that give its box its width, and their centres sit at the outline, where a
+/// detector's mask edge jitters (the scenario oracle's by ±1 px) and a centre rounds to one pixel: with no
+/// reach the majority of views put part of a rim out (the tabletop's revisit: Acc@0.5 75 % with none, 85 %
+/// with two pixels). Two pixels are 2–3 cm where the living room's camera is 3–4 m away, which brought
+/// neighbours back in (its Acc@0.5 81 / 75 % in the two sessions, 85 / 78 % with none and with one).
+pub const OUTLINE_REACH_PX: u32 = 1;
+
+/// Whether pixel (u, v) is in `mask` or within [`OUTLINE_REACH_PX`] of a pixel that is.
+fn near_mask(mask: &MaskCrop, u: u32, v: u32) -> bool {
+    if mask.contains(u, v) {
+        return true;
+    }
+    let r = OUTLINE_REACH_PX;
+    let [x0, y0, x1, y1] = mask.bbox;
+    if u + r < x0 || v + r < y0 || u >= x1 + r || v >= y1 + r {
+        return false;
+    }
+    (v.saturating_sub(r)..=v + r).any(|y| (u.saturating_sub(r)..=u + r).any(|x| mask.contains(x, y)))
+}
+
+/// The views a Gaussian is checked in: of `observations`, those of the last session that observed the
+/// instance (a moved instance keeps the views from before its move, whose masks are where it stood, and a
+/// revisit's views show the map as it is now), at most `max_views` of them, evenly spaced over the session
+/// so that they look from different places. Indices into `observations`.
+pub fn checked_views(observations: &[ViewObservation], max_views: usize) -> Vec<usize> {
+    let Some(last_session) = observations.iter().map(|o| o.view.session).max() else {
+        return Vec::new();
+    };
+    let of_session: Vec<usize> =
+        (0..observations.len()).filter(|&i| observations[i].view.session == last_session).collect();
+    if of_session.len() <= max_views {
+        return of_session;
+    }
+    // Evenly spaced, first and last included.
+    (0..max_views).map(|k| of_session[k * (of_session.len() - 1) / (max_views - 1).max(1)]).collect()
+}
+
+/// For each of `centers`, whether the masks of the `views` (indices into `observations`) that saw it had
+/// it inside in at least `min_share` of them. A centre no checked view saw is kept: nothing speaks against
+/// it (its voxel's votes brought it). Views the archive does not hold are left out.
+pub fn covered_by_masks(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    views: &[usize],
+    archive: &ViewArchive,
+    min_share: f32,
+) -> Vec<bool> {
+    let mut seen = vec![0u32; centers.len()];
+    let mut inside = vec![0u32; centers.len()];
+    for &i in views {
+        let observation = &observations[i];
+        let Some(view) = archive.0.get(&observation.view) else {
+            continue;
+        };
+        let camera_from_world = view.world_from_camera.inverse();
+        for (g, &p) in centers.iter().enumerate() {
+            if let Some((u, v)) = visible_pixel(p, &camera_from_world, view) {
+                seen[g] += 1;
+                inside[g] += u32::from(near_mask(&observation.mask, u, v));
+            }
+        }
+    }
+    seen.iter().zip(&inside).map(|(&s, &n)| s == 0 || n as f32 >= min_share * s as f32).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dgsg_components::frame::Intrinsics;
+    use dgsg_components::image::{DepthImage, MaskImage};
+    use dgsg_components::keyframe::{ArchivedView, ViewKey};
+    use glam::{Affine3A, Mat3};
+
+    /// A camera at `eye` looking down −z of the world (its +z forward is world −z), 64 × 48 pixels.
+    fn view_from_above(eye: Vec3, floor_depth: f32) -> ArchivedView {
+        let intrinsics = Intrinsics { fx: 50.0, fy: 50.0, cx: 32.0, cy: 24.0, width: 64, height: 48 };
+        // Camera x = world x, camera y = world −y, camera z = world −z.
+        let rotation = Mat3::from_cols(Vec3::X, -Vec3::Y, -Vec3::Z);
+        let world_from_camera = Affine3A::from_mat3_translation(rotation, eye);
+        let depth = DepthImage::filled(64, 48, floor_depth);
+        ArchivedView { world_from_camera, intrinsics, depth, depth_stride: 1, color_jpeg: Vec::new() }
+    }
+
+    fn observation(session: u32, frame: usize, view: &ArchivedView, mask: &MaskImage) -> ViewObservation {
+        ViewObservation {
+            view: ViewKey { session, frame },
+            world_from_camera: view.world_from_camera,
+            mask_pixels: mask.pixels.iter().filter(|&&m| m).count() as u32,
+            image_pixels: 64 * 48,
+            label: None,
+            mask: MaskCrop::from_mask(mask, [0, 0, 64, 48]),
+        }
+    }
+
+    #[test]
+    fn gaussians_outside_the_masks_are_left_out_and_unseen_ones_kept() {
+        // A 1 m high camera over the floor; the mask covers pixel columns 20..44 (world x −0.24..0.24 at 1 m).
+        let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
+        let mut mask = MaskImage::filled(64, 48, false);
+        for y in 0..48 {
+            for x in 20..44 {
+                let i = mask.index(x, y);
+                mask.pixels[i] = true;
+            }
+        }
+        let mut archive = ViewArchive::default();
+        let observations: Vec<ViewObservation> = (0..3)
+            .map(|f| {
+                let o = observation(0, f, &view, &mask);
+                archive.0.insert(o.view, view.clone());
+                o
+            })
+            .collect();
+        // At 1 m a pixel is 2 cm: the mask's last column, 43, spans x 0.22..0.24.
+        let centers = [
+            Vec3::new(0.0, 0.0, 0.05), // the object, inside the mask
+            Vec3::new(0.4, 0.0, 0.0),  // the floor next to it: outside
+            Vec3::new(0.25, 0.0, 0.0), // the floor one pixel past the outline: within the reach
+            Vec3::new(0.31, 0.0, 0.0), // four pixels past it: outside
+            Vec3::new(0.0, 0.0, -0.5), // under the floor: no view saw it, kept
+            Vec3::new(5.0, 0.0, 0.0),  // outside the image: kept
+        ];
+        let views = checked_views(&observations, 16);
+        assert_eq!(views, vec![0, 1, 2]);
+        let kept = covered_by_masks(&centers, &observations, &views, &archive, 0.5);
+        assert_eq!(kept, vec![true, false, true, false, true, true]);
+    }
+
+    #[test]
+    fn the_views_checked_are_the_last_sessions_evenly_spaced() {
+        let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
+        let mask = MaskImage::filled(64, 48, false);
+        let mut observations: Vec<ViewObservation> = (0..4).map(|f| observation(0, f, &view, &mask)).collect();
+        observations.extend((0..10).map(|f| observation(1, f, &view, &mask)));
+        assert_eq!(checked_views(&observations, 4), vec![4, 7, 10, 13]);
+        assert_eq!(checked_views(&observations[..4], 16), vec![0, 1, 2, 3]);
+        assert!(checked_views(&[], 4).is_empty());
+    }
+}
