@@ -625,8 +625,8 @@ pub fn build_scene_graph(
     // above was decided on the boxes as measured. The top of the box, a quantile, and not the highest
     // parent Gaussian under the node, which one stray Gaussian decides: that lifted the living room's
     // upright book 6 cm off its table. Nor the median or the densest height of the parent's Gaussians
-    // near its top, which put the office's desks and the tabletop's table 1–2 cm under their true tops
-    // (the Gaussians of a top's edge and its seeds on voxel centres), where the box's top is 0.2–1.1 cm over.
+    // near its top (both tried): they put the office's desks and the tabletop's table 1–2 cm under their
+    // true tops, where the box's top is 0.2–1.1 cm over them.
     for (child, parent) in parents.iter().enumerate() {
         if let Some((asset, Relation::Supported)) = *parent {
             let surface = hierarchy[asset].max.z;
