@@ -84,6 +84,11 @@ pub fn observed_voxels(
     out
 }
 
+/// Two neighbouring pixels lie across an occlusion edge when their depths differ by more than this share of
+/// the depth (for the pixel normals and for a mask's spill): 10 cm at 2 m, where a surface seen at 80° from
+/// its normal steps about 4 cm per pixel of a 320-pixel-wide image.
+const OCCLUSION_JUMP: f32 = 0.05;
+
 /// Unit world-frame normal of every pixel from the frame's depth (central differences, see
 /// `loss::normal`), zero where a neighbour is missing or lies across a depth jump.
 fn world_normal_per_pixel(frame: &Frame) -> Vec<Vec3> {
@@ -99,12 +104,11 @@ fn world_normal_per_pixel(frame: &Frame) -> Vec<Vec3> {
             if n == Vec3::ZERO {
                 return Vec3::ZERO;
             }
-            // Neighbours more than 5 % of the depth away lie across an occlusion edge: their normal is not
-            // the surface's.
+            // Neighbours across an occlusion edge: their normal is not the surface's.
             let (x, y, d) = (i % w, i / w, depth[i]);
             let jump = [(x - 1, y), (x + 1, y), (x, y - 1), (x, y + 1)]
                 .iter()
-                .any(|&(nx, ny)| (depth[ny * w + nx] - d).abs() > 0.05 * d);
+                .any(|&(nx, ny)| (depth[ny * w + nx] - d).abs() > OCCLUSION_JUMP * d);
             if jump { Vec3::ZERO } else { world_from_camera.transform_vector3(n).normalize_or_zero() }
         })
         .collect()
@@ -123,11 +127,6 @@ fn voxel_normal(sum: Vec3, count: u32) -> [f32; 3] {
     }
     sum.normalize_or_zero().to_array()
 }
-
-/// Two neighbouring pixels lie across an occlusion edge when their depths differ by more than this share of
-/// the depth (the rule the normals above use too): 10 cm at 2 m, where a surface seen at 80° from its
-/// normal steps about 4 cm per pixel of a 320-pixel-wide image.
-const OCCLUSION_JUMP: f32 = 0.05;
 
 /// The mask without the pixels that spilled past the object's outline onto what lies behind it. Such a
 /// pixel sees the wall behind a monitor, or the floor beside a chair's leg; voted for the object in every

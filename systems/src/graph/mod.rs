@@ -405,9 +405,11 @@ fn instance_gaussians(
     out
 }
 
-/// An instance's box as its graph node has it (min, max): its Gaussians whose voxels consistently voted for
-/// it (see [`bounds::consistently_voted`]), their ends (`graph.box_sigmas`) between the `graph.box_quantile`
-/// quantiles per axis (see [`bounds::extent_box`]). `None` when none is consistently voted.
+/// An instance's box from its Gaussians whose voxels consistently voted for it (see
+/// [`bounds::consistently_voted`]), their ends (`graph.box_sigmas`) between the `graph.box_quantile`
+/// quantiles per axis (see [`bounds::extent_box`]). `None` when none is consistently voted. Its graph node's
+/// box starts from the same, then also leaves out what the instance's masks do not cover and rests on its
+/// support (see `build_scene_graph`), which need the observations and the hierarchy.
 pub fn instance_box(
     instance: Entity,
     id: u32,
@@ -616,7 +618,7 @@ pub fn build_scene_graph(
     }
     let margin = config.voxel.size;
     // A mask's spill reaches a voxel into what an object rests on (see `hierarchy::relation`).
-    let parents = assign_parents(&hierarchy, config.voxel.size, |asset, child| {
+    let parents = assign_parents(&hierarchy, margin, |asset, child| {
         let points = &supported.get(&drafts[asset].instance)?.centers;
         let c = &hierarchy[child];
         surface_under(points, c.min, c.max, c.center.z, margin)

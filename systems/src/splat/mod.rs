@@ -401,6 +401,20 @@ pub fn backward_pose(
     Ok(camera::pose_gradient(&camera_grad, &saved.model))
 }
 
+/// [`SplatBackend::render`] and [`SplatBackend::render_tiles`] of [`CpuSplat`]: the forward pass, its
+/// saved state boxed for the backward.
+fn render_cpu(
+    scene: &SplatScene,
+    subset: Subset,
+    camera: &SplatCamera,
+    options: &RenderOptions,
+    tiles: Option<&TileMask>,
+) -> Result<Rendered, SplatError> {
+    let rows = subset.rows(scene);
+    let (images, saved) = forward_tiles_with(scene.params(), rows, camera, options, tiles, SimdLevel::detect())?;
+    Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+}
+
 impl SplatBackend for CpuSplat {
     fn name(&self) -> &str {
         "cpu"
@@ -413,8 +427,7 @@ impl SplatBackend for CpuSplat {
         camera: &SplatCamera,
         options: &RenderOptions,
     ) -> Result<Rendered, SplatError> {
-        let (images, saved) = forward(scene.params(), subset.rows(scene), camera, options)?;
-        Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+        render_cpu(scene, subset, camera, options, None)
     }
 
     fn render_tiles(
@@ -425,10 +438,7 @@ impl SplatBackend for CpuSplat {
         options: &RenderOptions,
         tiles: &TileMask,
     ) -> Result<Rendered, SplatError> {
-        let rows = subset.rows(scene);
-        let (images, saved) =
-            forward_tiles_with(scene.params(), rows, camera, options, Some(tiles), SimdLevel::detect())?;
-        Ok(Rendered { images, saved: SavedForward(Box::new(saved)) })
+        render_cpu(scene, subset, camera, options, Some(tiles))
     }
 
     fn backward(
