@@ -478,9 +478,10 @@ pub struct GraphConfig {
     /// border voxel brings the table top around a mug's base into the mug. 0.5: a majority of the views;
     /// 0: off.
     pub mask_share: f32,
-    /// At most this many views of an instance's last session are checked (evenly spaced over it). 16: the
-    /// check costs centres × views projections per build, and 16 views from along a trajectory are enough
-    /// for a majority that a detector's occasional bad mask does not decide.
+    /// At most this many views of each session since the instance stands where it is are checked (evenly
+    /// spaced over the session). 16: the check costs centres × views projections per build, and 16 views
+    /// from along a trajectory are enough for a majority that a detector's occasional bad mask does not
+    /// decide.
     pub mask_views: u32,
     /// Category → role ("asset", "standalone" or "ordinary"), added to (and overriding) the built-in
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word

@@ -196,14 +196,15 @@ impl Supported {
     fn within_masks(
         self,
         observations: &[dgsg_components::instance::ViewObservation],
+        placed_in: u32,
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Self {
         if config.mask_share <= 0.0 {
             return self;
         }
-        let views = silhouette::checked_views(observations, config.mask_views as usize);
-        let keep = silhouette::covered_by_masks(&self.centers, observations, &views, archive, config.mask_share);
+        let sessions = silhouette::checked_views(observations, placed_in, config.mask_views as usize);
+        let keep = silhouette::covered_by_sessions(&self.centers, observations, &sessions, archive, config.mask_share);
         if !keep.contains(&true) {
             return self;
         }
@@ -465,7 +466,8 @@ pub fn build_scene_graph(
         .iter()
         .filter_map(|&(entity, _, _, observations)| {
             let kept = Supported::of(by_instance.get(&entity)?, &config.graph);
-            Some((entity, kept.within_masks(&observations.0, &archive, &config.graph)))
+            let placed_in = born.get(entity).map_or(0, |b| b.session);
+            Some((entity, kept.within_masks(&observations.0, placed_in, &archive, &config.graph)))
         })
         .collect();
 

@@ -36,21 +36,50 @@ fn near_mask(mask: &MaskCrop, u: u32, v: u32) -> bool {
     (v.saturating_sub(r)..=v + r).any(|y| (u.saturating_sub(r)..=u + r).any(|x| mask.contains(x, y)))
 }
 
-/// The views a Gaussian is checked in: of `observations`, those of the last session that observed the
-/// instance (a moved instance keeps the views from before its move, whose masks are where it stood, and a
-/// revisit's views show the map as it is now), at most `max_views` of them, evenly spaced over the session
-/// so that they look from different places. Indices into `observations`.
-pub fn checked_views(observations: &[ViewObservation], max_views: usize) -> Vec<usize> {
-    let Some(last_session) = observations.iter().map(|o| o.view.session).max() else {
-        return Vec::new();
-    };
-    let of_session: Vec<usize> =
-        (0..observations.len()).filter(|&i| observations[i].view.session == last_session).collect();
-    if of_session.len() <= max_views {
-        return of_session;
+/// The views a Gaussian is checked in, one list per session: of `observations`, those taken since the
+/// instance stands where it is (sessions from `placed_in`, its `Born` session, on: a moved instance keeps
+/// the views from before its move, whose masks are where it stood, and is born again where the revisit
+/// found it), at most `max_views` per session, evenly spaced over it so that they look from different
+/// places. Each session judges on its own (see [`covered_by_sessions`]). Indices into `observations`.
+pub fn checked_views(observations: &[ViewObservation], placed_in: u32, max_views: usize) -> Vec<Vec<usize>> {
+    let mut sessions: Vec<u32> = observations.iter().map(|o| o.view.session).filter(|&s| s >= placed_in).collect();
+    sessions.sort_unstable();
+    sessions.dedup();
+    sessions
+        .into_iter()
+        .map(|session| {
+            let of_session: Vec<usize> =
+                (0..observations.len()).filter(|&i| observations[i].view.session == session).collect();
+            if of_session.len() <= max_views {
+                return of_session;
+            }
+            // Evenly spaced, first and last included.
+            (0..max_views).map(|k| of_session[k * (of_session.len() - 1) / (max_views - 1).max(1)]).collect()
+        })
+        .collect()
+}
+
+/// For each of `centers`, whether every session of `sessions` (see [`checked_views`]) whose views saw it
+/// had it inside the masks in at least `min_share` of them. A session's views look from where its
+/// trajectory went, so what one never saw (under a desk's top next to a keyboard, where the revisit did not
+/// look) another may have seen outside the masks: the office's keyboard kept 3.5 cm of desk on each side
+/// with its last session's views alone. Pooled into one majority instead, a session that saw the object
+/// from further away (a pixel of outline reach is more centimetres there) outvoted a closer one (the
+/// tabletop's bottle on the cabinet grew 8 → 12 cm deep).
+pub fn covered_by_sessions(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    sessions: &[Vec<usize>],
+    archive: &ViewArchive,
+    min_share: f32,
+) -> Vec<bool> {
+    let mut keep = vec![true; centers.len()];
+    for views in sessions {
+        for (k, covered) in keep.iter_mut().zip(covered_by_masks(centers, observations, views, archive, min_share)) {
+            *k &= covered;
+        }
     }
-    // Evenly spaced, first and last included.
-    (0..max_views).map(|k| of_session[k * (of_session.len() - 1) / (max_views - 1).max(1)]).collect()
+    keep
 }
 
 /// For each of `centers`, whether the masks of the `views` (indices into `observations`) that saw it had
@@ -138,20 +167,81 @@ mod tests {
             Vec3::new(0.0, 0.0, -0.5), // under the floor: no view saw it, kept
             Vec3::new(5.0, 0.0, 0.0),  // outside the image: kept
         ];
-        let views = checked_views(&observations, 16);
-        assert_eq!(views, vec![0, 1, 2]);
-        let kept = covered_by_masks(&centers, &observations, &views, &archive, 0.5);
+        let sessions = checked_views(&observations, 0, 16);
+        assert_eq!(sessions, vec![vec![0, 1, 2]]);
+        let kept = covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5);
         assert_eq!(kept, vec![true, false, true, false, true, true]);
     }
 
     #[test]
-    fn the_views_checked_are_the_last_sessions_evenly_spaced() {
+    fn the_views_checked_are_those_since_the_instance_was_placed_evenly_spaced() {
         let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
         let mask = MaskImage::filled(64, 48, false);
         let mut observations: Vec<ViewObservation> = (0..4).map(|f| observation(0, f, &view, &mask)).collect();
         observations.extend((0..10).map(|f| observation(1, f, &view, &mask)));
-        assert_eq!(checked_views(&observations, 4), vec![4, 7, 10, 13]);
-        assert_eq!(checked_views(&observations[..4], 16), vec![0, 1, 2, 3]);
-        assert!(checked_views(&[], 4).is_empty());
+        // Placed in session 1 (born there, or moved there): the views of session 0 show where it was.
+        assert_eq!(checked_views(&observations, 1, 4), vec![vec![4, 7, 10, 13]]);
+        // There since session 0: each session's views, evenly spaced over it.
+        assert_eq!(checked_views(&observations, 0, 4), vec![vec![0, 1, 2, 3], vec![4, 7, 10, 13]]);
+        assert_eq!(checked_views(&observations[..4], 0, 16), vec![vec![0, 1, 2, 3]]);
+        assert!(checked_views(&observations[..4], 1, 16).is_empty());
+        assert!(checked_views(&[], 0, 4).is_empty());
+    }
+
+    #[test]
+    fn every_session_that_saw_a_gaussian_must_have_it_inside_its_masks() {
+        // Session 0 looks from 1 m above the origin with a mask over columns 20..44 (x −0.24..0.24); session 1
+        // from above x = 2 m, whose image reaches x 1.36..2.64 (nothing of the object), with a mask over its
+        // columns 0..12 (x 1.36..1.6).
+        let near = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
+        let aside = view_from_above(Vec3::new(2.0, 0.0, 1.0), 1.0);
+        let columns = |from: u32, to: u32| {
+            let mut mask = MaskImage::filled(64, 48, false);
+            for y in 0..48 {
+                for x in from..to {
+                    let i = mask.index(x, y);
+                    mask.pixels[i] = true;
+                }
+            }
+            mask
+        };
+        let (mask_near, mask_aside) = (columns(20, 44), columns(0, 12));
+        let mut archive = ViewArchive::default();
+        let mut observations = Vec::new();
+        for f in 0..3 {
+            let o = observation(0, f, &near, &mask_near);
+            archive.0.insert(o.view, near.clone());
+            observations.push(o);
+        }
+        for f in 0..3 {
+            let o = observation(1, f, &aside, &mask_aside);
+            archive.0.insert(o.view, aside.clone());
+            observations.push(o);
+        }
+        let centers = [
+            Vec3::new(0.0, 0.0, 0.0), // inside session 0's masks, outside session 1's image: kept
+            Vec3::new(1.4, 0.0, 0.0), // outside session 0's image, inside session 1's masks: kept
+            Vec3::new(2.0, 0.0, 0.0), // outside session 0's image, outside session 1's masks: left out
+            Vec3::new(0.0, 0.5, 0.0), // outside session 0's image (y 0.48 is its edge), outside session 1's: kept
+            Vec3::new(0.3, 0.0, 0.0), // outside session 0's masks, outside session 1's image: left out
+        ];
+        let sessions = checked_views(&observations, 0, 16);
+        assert_eq!(sessions.len(), 2);
+        assert_eq!(
+            covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5),
+            vec![true, true, false, true, false]
+        );
+        // One session that saw a centre outside its masks decides even where all views pooled would not:
+        // x = 1.4 is inside session 1's masks in 3 views and, seen by 2 more views of session 0 looking
+        // further along, outside of those.
+        let wide = view_from_above(Vec3::new(0.7, 0.0, 2.0), 2.0);
+        let mut observations = observations;
+        for f in 3..5 {
+            let o = observation(0, f, &wide, &MaskImage::filled(64, 48, false));
+            archive.0.insert(o.view, wide.clone());
+            observations.push(o);
+        }
+        let sessions = checked_views(&observations, 0, 16);
+        assert_eq!(covered_by_sessions(&centers[1..2], &observations, &sessions, &archive, 0.5), vec![false]);
     }
 }
