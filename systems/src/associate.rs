@@ -291,6 +291,18 @@ pub fn associate_observations(
         for e in &decision.render_failures {
             failures.record("associate", renderer.0.name(), e);
         }
+        if tracing::enabled!(tracing::Level::TRACE) {
+            let mut terms: Vec<_> = decision.terms.iter().map(|(id, t)| (*id, t.geo, t.iou, t.sem)).collect();
+            terms.sort_by_key(|t| t.0);
+            tracing::trace!(
+                frame = frame.index,
+                label = obs.label.as_deref().unwrap_or(""),
+                area = obs.area,
+                voxels = voxels.len(),
+                "{:?}; candidates (id, geo, iou, sem): {terms:?}",
+                decision.association
+            );
+        }
         let (instance_id, score) = match decision.association {
             Association::Skip => {
                 associations.instances.push(None);

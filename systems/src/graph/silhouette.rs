@@ -235,7 +235,6 @@ mod tests {
         // x = 1.4 is inside session 1's masks in 3 views and, seen by 2 more views of session 0 looking
         // further along, outside of those.
         let wide = view_from_above(Vec3::new(0.7, 0.0, 2.0), 2.0);
-        let mut observations = observations;
         for f in 3..5 {
             let o = observation(0, f, &wide, &MaskImage::filled(64, 48, false));
             archive.0.insert(o.view, wide.clone());
