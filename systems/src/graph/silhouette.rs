@@ -42,14 +42,14 @@ fn near_mask(mask: &MaskCrop, u: u32, v: u32) -> bool {
 /// found it), at most `max_views` per session, evenly spaced over it so that they look from different
 /// places. Each session judges on its own (see [`covered_by_sessions`]). Indices into `observations`.
 pub fn checked_views(observations: &[ViewObservation], placed_in: u32, max_views: usize) -> Vec<Vec<usize>> {
-    let mut sessions: Vec<u32> = observations.iter().map(|o| o.view.session).filter(|&s| s >= placed_in).collect();
-    sessions.sort_unstable();
-    sessions.dedup();
-    sessions
-        .into_iter()
-        .map(|session| {
-            let of_session: Vec<usize> =
-                (0..observations.len()).filter(|&i| observations[i].view.session == session).collect();
+    // One pass over the observations, grouped by session in ascending order.
+    let mut by_session: std::collections::BTreeMap<u32, Vec<usize>> = Default::default();
+    for (i, o) in observations.iter().enumerate().filter(|(_, o)| o.view.session >= placed_in) {
+        by_session.entry(o.view.session).or_default().push(i);
+    }
+    by_session
+        .into_values()
+        .map(|of_session| {
             if of_session.len() <= max_views {
                 return of_session;
             }
