@@ -194,10 +194,33 @@ pub struct LossConfig {
     pub lambda_scale: f32,
     /// Allowed ratio of largest to smallest scale before L_scale penalizes.
     pub r_allow: f32,
+    /// Beyond the paper, on by default: the depth and normal terms compare the frame with the rendered depth
+    /// divided by the accumulated alpha, D/A, where A exceeds one half (pixels under it have no rendered
+    /// depth to compare), instead of the sum D = Σ wᵢzᵢ(p). The sum falls short of the surface by (1 − A)·z,
+    /// so fitting it to the frame pushes the Gaussians behind the surface wherever A is short of 1 (an
+    /// object's outline, a thin or sparsely covered part); relocalization (`reloc.depth_over_alpha`) and
+    /// DetectChange read D/A. Measured with `lambda_flat` (docs/BENCHMARKS.md, "The mapping loss on the
+    /// surface"): held-out PSNR +0.1 to +0.9 dB, relocalization 0.8 → 0.5 cm (living room).
+    pub depth_over_alpha: bool,
+    /// Beyond the paper: the weight of the mean smallest scale (metres) of the Gaussians,
+    /// L_flat = (1/N) Σ min(s) (`dgsg_systems::loss::scale::flatness`), which flattens them onto their
+    /// surfaces; without it they grow round (the maps' smallest scales had their median at 1.1–1.4 cm), which
+    /// thickens thin objects' boxes and blurs new views. 1 keeps the tabletop's floor Gaussians at a median
+    /// smallest scale of 0.6 cm (1.3 without); 10 gave the same boxes at a lower PSNR. 0: off (the paper).
+    pub lambda_flat: f32,
 }
 impl Default for LossConfig {
     fn default() -> Self {
-        Self { lambda_ssim: 0.2, lambda_depth: 0.1, lambda_normal: 0.1, lambda_scale: 1.0, r_allow: 10.0 }
+        Self {
+            lambda_ssim: 0.2,
+            lambda_depth: 0.1,
+            lambda_normal: 0.1,
+            lambda_scale: 1.0,
+            r_allow: 10.0,
+            depth_over_alpha: true,
+            // See the field: the smallest weight measured that flattens (1 and 10 measured).
+            lambda_flat: 1.0,
+        }
     }
 }
 
@@ -370,12 +393,13 @@ pub struct RelocConfig {
     /// Pixels whose depth residual exceeds this multiple of the median residual are left out of the loss
     /// (what changed since the map was made); 0 keeps every masked pixel.
     pub outlier_factor: f32,
-    /// Beyond the paper, off by default: the depth term compares the frame with the rendered depth divided by
+    /// Beyond the paper, on by default: the depth term compares the frame with the rendered depth divided by
     /// the accumulated alpha (the weighted mean depth of the Gaussians a ray meets) instead of the sum Σ wᵢzᵢ,
-    /// which is short by the missing (1 − alpha) share: up to 2 % at the mask's alpha of 0.98. Mapping fits
-    /// the sum itself to the frames, so on maps made by this engine the sum is the better match: from the
+    /// which is short by the missing (1 − alpha) share: up to 2 % at the mask's alpha of 0.98. It matches
+    /// maps made with `loss.depth_over_alpha` (the default), whose Gaussians sit on the measured surface; on
+    /// maps fitted with the sum (`loss.depth_over_alpha = false`) the sum is the better match: from the
     /// recorded poses the refinement ended 0.55 cm (living room) and 1.16 cm (office) off with the sum, 0.72
-    /// and 1.38 cm with the division (docs/BENCHMARKS.md).
+    /// and 1.38 cm with the division (docs/BENCHMARKS.md), so turn both off together.
     pub depth_over_alpha: bool,
     /// Failure test: the mask must cover at least this share of the frame's pixels...
     pub min_mask_share: f32,
@@ -387,6 +411,14 @@ pub struct RelocConfig {
     /// loss cannot tell the two apart across rooms: a finely textured room's right pose can score higher
     /// than a plain room's wrong one.
     pub max_relative_loss: f32,
+    /// Beyond the paper: a localizer's answers (its pose and its alternatives, ranked by the map's coarse
+    /// loss at each) refined, up to this many, and the one that passes the failure test with the lowest
+    /// loss relative to the frame's contrast kept. A room seen from its far side can look like itself
+    /// turned round: one answer refined alone can settle in that alias and pass the test (the office's
+    /// revisit on one map: 2 m and 179° off, relative loss 0.24 against the test's 0.35). 1 refines the
+    /// best-ranked answer alone. Only the frames the localizer places (a revisit's first, and those after
+    /// a lost one) pay for it.
+    pub localizer_refinements: u32,
     /// The ONNX scene-coordinate localizer (`localizer = "onnx"`).
     pub onnx: OnnxLocalizerConfig,
 }
@@ -406,11 +438,13 @@ impl Default for RelocConfig {
             early_stop_tolerance: 1e-3,
             geometric_rounds: 2,
             outlier_factor: 10.0,
-            depth_over_alpha: false,
+            depth_over_alpha: true,
             min_mask_share: 0.15,
             max_loss: 0.25,
             // A third of the contrast: the render must explain two thirds of the frame's variation.
             max_relative_loss: 0.35,
+            // The answer and two alternatives: retrieval's answers beyond the third are rarely the right one.
+            localizer_refinements: 3,
             onnx: OnnxLocalizerConfig::default(),
         }
     }
@@ -979,6 +1013,7 @@ impl Config {
             ("loss.lambda_depth", self.loss.lambda_depth),
             ("loss.lambda_normal", self.loss.lambda_normal),
             ("loss.lambda_scale", self.loss.lambda_scale),
+            ("loss.lambda_flat", self.loss.lambda_flat),
         ];
         for (field, v) in non_negative {
             if !(v.is_finite() && (0.0..=1e3).contains(&v)) {

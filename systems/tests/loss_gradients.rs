@@ -207,7 +207,8 @@ fn total_loss_combines_the_terms_with_their_weights_and_gradients() {
         dominant: vec![0; n],
     };
     let log_scales = vec![[0.0, -3.0, 0.5], [0.0, 0.0, 0.0]];
-    let config = LossConfig::default();
+    // The paper's loss: the sum D, no flatness term (both checked on their own below).
+    let config = LossConfig { depth_over_alpha: false, lambda_flat: 0.0, ..Default::default() };
     let target = TargetView { color: &target_color, depth: Some(&target_depth), mask: None, intrinsics: k };
     let loss = total_loss(&rendered, &target, &log_scales, &config);
     let t = loss.terms;
@@ -234,4 +235,85 @@ fn total_loss_combines_the_terms_with_their_weights_and_gradients() {
     let colour_only = total_loss(&rendered, &TargetView { depth: None, ..target }, &log_scales, &config);
     assert_eq!((colour_only.terms.depth, colour_only.terms.normal), (0.0, 0.0));
     assert!(colour_only.v_images.v_depth.iter().all(|&g| g == 0.0));
+}
+
+/// With `depth_over_alpha` the geometric terms see D/A: their gradients reach the render's depth and alpha
+/// (checked by finite differences of the total), pixels with alpha under one half have none, and a render
+/// whose sum D falls short of the surface by (1 − A) scores as the surface itself.
+#[test]
+fn depth_over_alpha_terms_differentiate_through_depth_and_alpha() {
+    let mut rng = Rng::new(9);
+    let k = Intrinsics { width: 12, height: 10, fx: 14.0, fy: 15.0, cx: 6.3, cy: 4.8 };
+    let n = 12 * 10;
+    let target_depth = wavy_depth(&k, 0.3, 0.0);
+    let color = image(&mut rng, n);
+    // Alpha in (0.6, 1), but a few pixels under one half.
+    let alpha: Vec<f32> = (0..n).map(|p| if p % 17 == 3 { 0.3 } else { rng.uniform(0.6, 0.99) }).collect();
+    let surface = wavy_depth(&k, -0.2, 1.0);
+    let rendered = RenderOutput {
+        width: 12,
+        height: 10,
+        color: color.clone(),
+        depth: surface.iter().zip(&alpha).map(|(z, a)| z * a).collect(),
+        alpha: alpha.clone(),
+        dominant: vec![0; n],
+    };
+    let config = LossConfig { lambda_ssim: 0.0, lambda_scale: 0.0, depth_over_alpha: true, ..Default::default() };
+    let target = TargetView { color: &color, depth: Some(&target_depth), mask: None, intrinsics: k };
+    let total = |r: &RenderOutput| total_loss(r, &target, &[], &config).terms.total;
+    let loss = total_loss(&rendered, &target, &[], &config);
+    assert!(loss.terms.depth > 0.0 && loss.terms.normal > 0.0);
+    let scale = loss.v_images.v_depth.iter().chain(&loss.v_images.v_alpha).fold(0.0f32, |m, g| m.max(g.abs()));
+    assert!(scale > 0.0);
+    let eps = 1e-4;
+    for p in 0..n {
+        if alpha[p] < 0.5 {
+            assert_eq!((loss.v_images.v_depth[p], loss.v_images.v_alpha[p]), (0.0, 0.0), "pixel {p}");
+            continue;
+        }
+        let nudged = |depth: f32, alpha: f32| {
+            let mut r = rendered.clone();
+            r.depth[p] += depth;
+            r.alpha[p] += alpha;
+            total(&r)
+        };
+        let fd_depth = (nudged(eps, 0.0) - nudged(-eps, 0.0)) / (2.0 * eps);
+        let fd_alpha = (nudged(0.0, eps) - nudged(0.0, -eps)) / (2.0 * eps);
+        assert_close(&format!("depth pixel {p}"), loss.v_images.v_depth[p], fd_depth, scale);
+        assert_close(&format!("alpha pixel {p}"), loss.v_images.v_alpha[p], fd_alpha, scale);
+    }
+    // The same surface at full alpha: the same depth term (the pixels under one half left out of both).
+    let opaque = RenderOutput { depth: surface.clone(), alpha: vec![1.0; n], ..rendered.clone() };
+    let covered: Vec<bool> = alpha.iter().map(|&a| a > 0.5).collect();
+    let (at_full, _) = l1_depth(&opaque.depth, &target_depth, Some(&covered));
+    assert!((loss.terms.depth - at_full).abs() < 1e-5, "{} vs {at_full}", loss.terms.depth);
+    // The paper's sum instead sees the render short of the surface.
+    let summed = total_loss(&rendered, &target, &[], &LossConfig { depth_over_alpha: false, ..config });
+    assert!(summed.terms.depth > loss.terms.depth + 0.1);
+}
+
+/// The flatness term is the mean smallest standard deviation: its gradient, against finite differences,
+/// falls on each Gaussian's smallest log-scale alone.
+#[test]
+fn flatness_is_the_mean_smallest_scale_and_pulls_only_on_it() {
+    use dgsg_systems::loss::scale::flatness;
+    let log_scales = vec![[-3.0, -4.5, -2.0], [-2.5, -2.2, -3.5], [f32::NAN, 0.0, 0.0], [-4.0, -1.0, -1.5]];
+    let (value, grad) = flatness(&log_scales);
+    let expected = ((-4.5f32).exp() + (-3.5f32).exp() + (-4.0f32).exp()) / 3.0;
+    assert!((value - expected).abs() < 1e-7, "{value} vs {expected}");
+    assert_eq!(grad[2], [0.0; 3], "a non-finite Gaussian is left out");
+    let eps = 1e-3;
+    for i in [0, 1, 3] {
+        for k in 0..3 {
+            let at = |d: f32| {
+                let mut ls = log_scales.clone();
+                ls[i][k] += d;
+                flatness(&ls).0
+            };
+            let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+            assert_close(&format!("Gaussian {i} axis {k}"), grad[i][k], fd, 1e-3);
+            let smallest = (0..3).all(|j| log_scales[i][k] <= log_scales[i][j]);
+            assert_eq!(grad[i][k] != 0.0, smallest, "Gaussian {i} axis {k}");
+        }
+    }
 }

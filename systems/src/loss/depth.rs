@@ -1,6 +1,30 @@
 //! L1 depth: mean |D̂ − D| over pixels with a valid observation (D > 0 and finite; depth 0 means invalid).
 
 use super::{check_len, counts, sign};
+use dgsg_components::splat::RenderOutput;
+
+/// Rendered depth counts where the accumulated alpha exceeds this: the depth is divided by alpha, and at
+/// lower alpha it is mostly the background's zero.
+pub const RENDERED_ALPHA_MIN: f32 = 0.5;
+
+/// A render's depth divided by its alpha where alpha exceeds [`RENDERED_ALPHA_MIN`], 0 elsewhere.
+pub fn depth_over_alpha(images: &RenderOutput) -> Vec<f32> {
+    images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > RENDERED_ALPHA_MIN { d / a } else { 0.0 }).collect()
+}
+
+/// Chains the gradient `v_over` of a loss with respect to D/A (see [`depth_over_alpha`]) to the render's
+/// depth and alpha, adding `weight` times it to `v_depth` and `v_alpha`: ∂(D/A)/∂D = 1/A,
+/// ∂(D/A)/∂A = −D/A². Pixels at or under [`RENDERED_ALPHA_MIN`] have no D/A and get nothing.
+pub fn chain_over_alpha(images: &RenderOutput, v_over: &[f32], weight: f32, v_depth: &mut [f32], v_alpha: &mut [f32]) {
+    for p in 0..v_over.len() {
+        let a = images.alpha[p];
+        if a > RENDERED_ALPHA_MIN && v_over[p] != 0.0 {
+            let inv = 1.0 / a;
+            v_depth[p] += weight * v_over[p] * inv;
+            v_alpha[p] -= weight * v_over[p] * images.depth[p] * inv * inv;
+        }
+    }
+}
 
 /// Whether an observed depth is a measurement.
 #[inline]

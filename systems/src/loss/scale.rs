@@ -40,3 +40,26 @@ pub fn scale_anisotropy(log_scales: &[[f32; 3]], r_allow: f32) -> (f32, Vec<[f32
     }
     ((sum / violators.len() as f64) as f32, grad)
 }
+
+/// Beyond the paper (`loss.lambda_flat`): the mean smallest standard deviation
+/// of the Gaussians, metres, L = (1/N) Σ min(s), and ∂L/∂log_scales (s_min/N on the smallest log-scale of
+/// each). A surface's Gaussians are flat along its normal; without it they grow round (the maps' smallest
+/// scales have their median at 1.1–1.4 cm), which thickens thin objects' boxes. Non-finite log-scales are
+/// left out.
+pub fn flatness(log_scales: &[[f32; 3]]) -> (f32, Vec<[f32; 3]>) {
+    let mut grad = vec![[0.0f32; 3]; log_scales.len()];
+    let finite: Vec<usize> = (0..log_scales.len()).filter(|&i| log_scales[i].iter().all(|v| v.is_finite())).collect();
+    if finite.is_empty() {
+        return (0.0, grad);
+    }
+    let share = 1.0 / finite.len() as f32;
+    let mut sum = 0.0f64;
+    for &i in &finite {
+        let ls = log_scales[i];
+        let lo = (1..3).fold(0, |lo, k| if ls[k] < ls[lo] { k } else { lo });
+        let s = ls[lo].exp();
+        sum += s as f64;
+        grad[i][lo] = s * share;
+    }
+    ((sum * share as f64) as f32, grad)
+}

@@ -1,15 +1,17 @@
 //! The paper's joint loss:
 //! L = (1 − λ_ssim)·L1 + λ_ssim·(1 − SSIM) + λ_depth·L_depth + λ_normal·L_normal + λ_scale·L_scale,
-//! with the weights of `LossConfig` (paper: 0.2, 0.1, 0.1, 1.0; r_allow = 10).
+//! with the weights of `LossConfig` (paper: 0.2, 0.1, 0.1, 1.0; r_allow = 10). Beyond the paper, and on by
+//! default (see `LossConfig`): a term λ_flat·L_flat, the mean smallest scale (`loss.lambda_flat`), and the
+//! depth and normal terms taken on the rendered depth over alpha (`loss.depth_over_alpha`).
 
 use dgsg_components::config::LossConfig;
 use dgsg_components::frame::Intrinsics;
 use dgsg_components::splat::{ImageGrads, RenderOutput};
 
-use super::depth::l1_depth;
+use super::depth::{chain_over_alpha, depth_over_alpha, l1_depth};
 use super::l1::l1_color;
 use super::normal::normal_consistency;
-use super::scale::scale_anisotropy;
+use super::scale::{flatness, scale_anisotropy};
 use super::ssim::ssim;
 
 /// An observed view to compare a render with.
@@ -32,6 +34,8 @@ pub struct LossTerms {
     pub depth: f32,
     pub normal: f32,
     pub scale: f32,
+    /// The mean smallest scale, metres (`loss.lambda_flat`).
+    pub flat: f32,
     pub rgb: f32,
     pub total: f32,
 }
@@ -78,19 +82,33 @@ pub fn total_loss(
     }
     terms.rgb = w_l1 * terms.l1 + config.lambda_ssim * (1.0 - terms.ssim);
     if let Some(observed) = target.depth {
-        if config.lambda_depth != 0.0 {
-            let (value, grad) = l1_depth(&rendered.depth, observed, target.mask);
-            terms.depth = value;
-            for (out, g) in v.v_depth.iter_mut().zip(&grad) {
-                *out += config.lambda_depth * g;
+        // With `depth_over_alpha` the terms see D/A (0 where A ≤ ½), and only the pixels that have it.
+        let over_alpha = config.depth_over_alpha.then(|| depth_over_alpha(rendered));
+        let covered: Option<Vec<bool>> = over_alpha
+            .as_ref()
+            .map(|d| d.iter().enumerate().map(|(p, &d)| d > 0.0 && target.mask.is_none_or(|m| m[p])).collect());
+        let (depth, mask) = match (&over_alpha, &covered) {
+            (Some(d), Some(c)) => (d.as_slice(), Some(c.as_slice())),
+            _ => (rendered.depth.as_slice(), target.mask),
+        };
+        let add = |weight: f32, grad: &[f32], v: &mut ImageGrads| {
+            if over_alpha.is_some() {
+                chain_over_alpha(rendered, grad, weight, &mut v.v_depth, &mut v.v_alpha);
+            } else {
+                for (out, g) in v.v_depth.iter_mut().zip(grad) {
+                    *out += weight * g;
+                }
             }
+        };
+        if config.lambda_depth != 0.0 {
+            let (value, grad) = l1_depth(depth, observed, mask);
+            terms.depth = value;
+            add(config.lambda_depth, &grad, &mut v);
         }
         if config.lambda_normal != 0.0 {
-            let (value, grad) = normal_consistency(&rendered.depth, observed, &target.intrinsics, target.mask);
+            let (value, grad) = normal_consistency(depth, observed, &target.intrinsics, mask);
             terms.normal = value;
-            for (out, g) in v.v_depth.iter_mut().zip(&grad) {
-                *out += config.lambda_normal * g;
-            }
+            add(config.lambda_normal, &grad, &mut v);
         }
     }
     let mut v_log_scales = vec![[0.0f32; 3]; log_scales.len()];
@@ -101,7 +119,17 @@ pub fn total_loss(
             *out = g.map(|x| config.lambda_scale * x);
         }
     }
+    if config.lambda_flat != 0.0 {
+        let (value, grad) = flatness(log_scales);
+        terms.flat = value;
+        for (out, g) in v_log_scales.iter_mut().zip(&grad) {
+            for k in 0..3 {
+                out[k] += config.lambda_flat * g[k];
+            }
+        }
+    }
     terms.total = terms.rgb
+        + config.lambda_flat * terms.flat
         + config.lambda_depth * terms.depth
         + config.lambda_normal * terms.normal
         + config.lambda_scale * terms.scale;

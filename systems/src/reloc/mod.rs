@@ -37,9 +37,7 @@ use retrieval::RetrievalLocalizer;
 /// Depth beyond which neither a frame's, a view's nor a render's depth is used: far readings are the noisiest.
 pub const MAX_DEPTH: f32 = 8.0;
 
-/// Rendered depth counts where the accumulated alpha exceeds this: the depth is divided by alpha, and at
-/// lower alpha it is mostly the background's zero.
-pub const RENDERED_ALPHA_MIN: f32 = 0.5;
+pub use crate::loss::depth::{RENDERED_ALPHA_MIN, depth_over_alpha};
 
 /// Rec. 601 luma of a colour in [0, 1].
 #[inline]
@@ -51,11 +49,6 @@ pub fn luma([r, g, b]: [f32; 3]) -> f32 {
 #[inline]
 pub fn luma_u8(c: [u8; 3]) -> f32 {
     luma(c.map(|v| v as f32 / 255.0))
-}
-
-/// A render's depth divided by its alpha where alpha exceeds [`RENDERED_ALPHA_MIN`], 0 elsewhere.
-pub fn depth_over_alpha(images: &dgsg_components::splat::RenderOutput) -> Vec<f32> {
-    images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > RENDERED_ALPHA_MIN { d / a } else { 0.0 }).collect()
 }
 
 /// The pose with its rotation re-orthonormalized, so that products of many updates stay rigid.
@@ -163,10 +156,14 @@ pub fn relocalize_frame(
         // costs less than a wrong one.
     }
     let renderer = renderer.0.as_ref();
+    // The best passing refinement so far: its origin, start and result.
+    let mut held: Option<(PoseOrigin, Affine3A, Refined)> = None;
     for (origin, with_map_views) in attempts {
         let t0 = Instant::now();
-        let start = match origin {
-            PoseOrigin::Tracking => reloc.last.map(|(pose, odometry)| tracked_start(pose, odometry, frame)),
+        let starts: Vec<Affine3A> = match origin {
+            PoseOrigin::Tracking => {
+                reloc.last.map(|(pose, odometry)| tracked_start(pose, odometry, frame)).into_iter().collect()
+            }
             PoseOrigin::Localizer | PoseOrigin::Fallback => {
                 let map = MapAccess { scene: &scene, renderer, options: config.raster.options() };
                 let map = with_map_views.then_some(map);
@@ -175,40 +172,71 @@ pub fn relocalize_frame(
                     (Some(backend), PoseOrigin::Localizer) => backend.0.as_mut(),
                     _ => &mut fallback.0,
                 };
+                let keep = config.reloc.localizer_refinements.max(1) as usize;
                 match localizer.localize(&request) {
-                    Ok(found) => found.map(|c| most_consistent(renderer, &scene, choice_level, &c, &settings, &config)),
+                    Ok(found) => found
+                        .map(|c| ranked_starts(renderer, &scene, choice_level, &c, &settings, &config, keep))
+                        .unwrap_or_default(),
                     Err(e) => {
                         tracing::warn!("frame {}: localizer {} failed: {e}", frame.index, localizer.name());
-                        None
+                        Vec::new()
                     }
                 }
             }
         };
         record.coarse_s += t0.elapsed().as_secs_f64();
-        let Some(start) = start else { continue };
+        let Some(&first_start) = starts.first() else { continue };
         if record.coarse.is_none() || origin != PoseOrigin::Tracking {
-            record.coarse = Some(start);
+            record.coarse = Some(first_start);
             record.origin = Some(origin);
         }
-        let t1 = Instant::now();
         let far = origin != PoseOrigin::Tracking;
-        let refined = refine_from(renderer, &scene, refinement_levels, start, far, &settings, &config.raster);
-        record.refine_s += t1.elapsed().as_secs_f64();
-        match refined {
-            Ok(refined) => {
-                record.iterations += refined.iterations;
-                record.align_s += refined.align_s;
-                record.loss = refined.loss;
-                record.mask_share = refined.mask_share;
-                record.contrast = refined.contrast;
-                if refined_ok(&refined, &config.reloc) {
-                    record.refined = Some(refined.world_from_camera);
-                    break;
+        // Of the starts' refinements, the passing one with the lowest loss relative to the frame's contrast.
+        let mut best: Option<(Affine3A, Refined)> = None;
+        for start in starts {
+            let t1 = Instant::now();
+            let refined = refine_from(renderer, &scene, refinement_levels, start, far, &settings, &config.raster);
+            record.refine_s += t1.elapsed().as_secs_f64();
+            match refined {
+                Ok(refined) => {
+                    record.iterations += refined.iterations;
+                    record.align_s += refined.align_s;
+                    if refined_ok(&refined, &config.reloc) {
+                        let relative = |r: &Refined| r.loss / r.contrast;
+                        if best.as_ref().is_none_or(|(_, b)| relative(&refined) < relative(b)) {
+                            best = Some((start, refined));
+                        }
+                    } else {
+                        record.loss = refined.loss;
+                        record.mask_share = refined.mask_share;
+                        record.contrast = refined.contrast;
+                        record.refused = Some(refined.world_from_camera);
+                    }
                 }
-                record.refused = Some(refined.world_from_camera);
+                Err(e) => failures.record("relocalize", renderer.name(), &e),
             }
-            Err(e) => failures.record("relocalize", renderer.name(), &e),
         }
+        let Some((start, refined)) = best else { continue };
+        // A tracked pose that passes is taken. A placed one is taken at once only when it explains the frame
+        // twice as well as the test asks; otherwise the next attempts (the fallback, the map's rendered
+        // views) are tried too and the best of all kept: a room's alias can pass the test (the office from
+        // its far side, turned round, at 0.24) where the right pose scores about 0.1.
+        let relative = refined.loss / refined.contrast;
+        let confident = origin == PoseOrigin::Tracking || relative <= 0.5 * config.reloc.max_relative_loss;
+        if held.as_ref().is_none_or(|(_, _, r)| relative < r.loss / r.contrast) {
+            held = Some((origin, start, refined));
+        }
+        if confident {
+            break;
+        }
+    }
+    if let Some((origin, start, refined)) = held {
+        record.coarse = Some(start);
+        record.origin = Some(origin);
+        record.loss = refined.loss;
+        record.mask_share = refined.mask_share;
+        record.contrast = refined.contrast;
+        record.refined = Some(refined.world_from_camera);
     }
     match record.refined {
         Some(pose) => {
@@ -230,18 +258,20 @@ pub fn relocalize_frame(
     reloc.records.push(record);
 }
 
-/// Of a localizer's answer and its alternatives, the pose at which the map's render explains the frame best
-/// (the masked loss at the coarsest pyramid level: one cheap render each).
-fn most_consistent(
+/// A localizer's answer and its alternatives ranked by how well the map's render at each explains the frame
+/// (the masked loss at the coarsest pyramid level: one cheap render each), the best `keep` of them; past
+/// the best, poses whose view of the map covers too little of the frame are left out.
+fn ranked_starts(
     renderer: &dyn SplatBackend,
     scene: &SplatScene,
     coarsest: &refine::Level,
     coarse: &dgsg_components::reloc::CoarsePose,
     settings: &RefineSettings,
     config: &Config,
-) -> Affine3A {
+    keep: usize,
+) -> Vec<Affine3A> {
     if coarse.alternatives.is_empty() {
-        return coarse.world_from_camera;
+        return vec![coarse.world_from_camera];
     }
     let options = config.raster.options();
     let loss_at = |pose: &Affine3A| -> f32 {
@@ -257,12 +287,20 @@ fn most_consistent(
             Err(_) => f32::INFINITY,
         }
     };
-    std::iter::once(coarse.world_from_camera)
+    let mut ranked: Vec<(f32, Affine3A)> = std::iter::once(coarse.world_from_camera)
         .chain(coarse.alternatives.iter().copied())
         .map(|pose| (loss_at(&pose), pose))
-        .min_by(|a, b| a.0.total_cmp(&b.0))
-        .map(|(_, pose)| pose)
-        .unwrap_or(coarse.world_from_camera)
+        .collect();
+    // Stable: equal losses keep the localizer's order. Past the first, only poses that cover enough of the
+    // frame are worth a refinement.
+    ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
+    ranked
+        .into_iter()
+        .enumerate()
+        .filter(|(i, (loss, _))| *i == 0 || loss.is_finite())
+        .take(keep.max(1))
+        .map(|(_, (_, pose))| pose)
+        .collect()
 }
 
 /// The previous refined pose moved by the odometry's increment since the previous frame; without odometry,
