@@ -5,8 +5,11 @@
 //! - [`refine`]: Gaussian pose refinement against the frozen map with the masked RGB-D loss;
 //! - [`relocalize_frame`]: tracking through a revisit — the first frame (and any after a failure) starts from
 //!   the configured localizer, later ones from the previous refined pose moved by the odometry increment; a
-//!   pose that fails the test falls back to retrieval, and a frame still failing is lost: its pose is
-//!   cleared, so the update stages skip it, and it is counted.
+//!   pose that fails the test falls back to retrieval (then to the map's rendered views), and a frame still
+//!   failing is lost: its pose is cleared, so the update stages skip it, and it is counted. A placed (not
+//!   tracked) pose refines up to `reloc.localizer_refinements` of the localizer's answers, and unless the
+//!   best explains the frame twice as well as the test asks, the later sources are tried too and the best
+//!   passing pose of all is kept.
 
 pub mod dense;
 pub mod icp;
