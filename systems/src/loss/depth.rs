@@ -12,16 +12,24 @@ pub fn depth_over_alpha(images: &RenderOutput) -> Vec<f32> {
     images.depth.iter().zip(&images.alpha).map(|(&d, &a)| if a > RENDERED_ALPHA_MIN { d / a } else { 0.0 }).collect()
 }
 
+/// The gradient `v` of a loss with respect to one pixel's D/A, chained to its depth D and alpha A:
+/// (∂/∂D, ∂/∂A) = (v/A, −v·D/A²). Relocalization's masked loss and the mapping loss share it.
+#[inline]
+pub fn over_alpha_chain(v: f32, depth: f32, alpha: f32) -> (f32, f32) {
+    let inv = 1.0 / alpha;
+    (v * inv, -v * depth * inv * inv)
+}
+
 /// Chains the gradient `v_over` of a loss with respect to D/A (see [`depth_over_alpha`]) to the render's
-/// depth and alpha, adding `weight` times it to `v_depth` and `v_alpha`: ∂(D/A)/∂D = 1/A,
-/// ∂(D/A)/∂A = −D/A². Pixels at or under [`RENDERED_ALPHA_MIN`] have no D/A and get nothing.
+/// depth and alpha (see [`over_alpha_chain`]), adding `weight` times it to `v_depth` and `v_alpha`. Pixels
+/// at or under [`RENDERED_ALPHA_MIN`] have no D/A and get nothing.
 pub fn chain_over_alpha(images: &RenderOutput, v_over: &[f32], weight: f32, v_depth: &mut [f32], v_alpha: &mut [f32]) {
     for p in 0..v_over.len() {
         let a = images.alpha[p];
         if a > RENDERED_ALPHA_MIN && v_over[p] != 0.0 {
-            let inv = 1.0 / a;
-            v_depth[p] += weight * v_over[p] * inv;
-            v_alpha[p] -= weight * v_over[p] * images.depth[p] * inv * inv;
+            let (d, da) = over_alpha_chain(weight * v_over[p], images.depth[p], a);
+            v_depth[p] += d;
+            v_alpha[p] += da;
         }
     }
 }

@@ -48,18 +48,25 @@ pub fn scale_anisotropy(log_scales: &[[f32; 3]], r_allow: f32) -> (f32, Vec<[f32
 /// left out.
 pub fn flatness(log_scales: &[[f32; 3]]) -> (f32, Vec<[f32; 3]>) {
     let mut grad = vec![[0.0f32; 3]; log_scales.len()];
-    let finite: Vec<usize> = (0..log_scales.len()).filter(|&i| log_scales[i].iter().all(|v| v.is_finite())).collect();
-    if finite.is_empty() {
-        return (0.0, grad);
+    let value = add_flatness(log_scales, 1.0, &mut grad);
+    (value, grad)
+}
+
+/// [`flatness`]'s value, its gradient times `weight` added to `v_log_scales` in place (the optimizer's
+/// buffer: no per-Gaussian allocation at each iteration).
+pub fn add_flatness(log_scales: &[[f32; 3]], weight: f32, v_log_scales: &mut [[f32; 3]]) -> f32 {
+    let finite = |ls: &[f32; 3]| ls.iter().all(|v| v.is_finite());
+    let count = log_scales.iter().filter(|ls| finite(ls)).count();
+    if count == 0 {
+        return 0.0;
     }
-    let share = 1.0 / finite.len() as f32;
+    let share = 1.0 / count as f32;
     let mut sum = 0.0f64;
-    for &i in &finite {
-        let ls = log_scales[i];
+    for (ls, out) in log_scales.iter().zip(v_log_scales.iter_mut()).filter(|(ls, _)| finite(ls)) {
         let lo = (1..3).fold(0, |lo, k| if ls[k] < ls[lo] { k } else { lo });
         let s = ls[lo].exp();
         sum += s as f64;
-        grad[i][lo] = s * share;
+        out[lo] += weight * (s * share);
     }
-    ((sum * share as f64) as f32, grad)
+    (sum * share as f64) as f32
 }

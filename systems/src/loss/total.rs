@@ -11,7 +11,7 @@ use dgsg_components::splat::{ImageGrads, RenderOutput};
 use super::depth::{chain_over_alpha, depth_over_alpha, l1_depth};
 use super::l1::l1_color;
 use super::normal::normal_consistency;
-use super::scale::{flatness, scale_anisotropy};
+use super::scale::{add_flatness, scale_anisotropy};
 use super::ssim::ssim;
 
 /// An observed view to compare a render with.
@@ -120,13 +120,7 @@ pub fn total_loss(
         }
     }
     if config.lambda_flat != 0.0 {
-        let (value, grad) = flatness(log_scales);
-        terms.flat = value;
-        for (out, g) in v_log_scales.iter_mut().zip(&grad) {
-            for k in 0..3 {
-                out[k] += config.lambda_flat * g[k];
-            }
-        }
+        terms.flat = add_flatness(log_scales, config.lambda_flat, &mut v_log_scales);
     }
     terms.total = terms.rgb
         + config.lambda_flat * terms.flat

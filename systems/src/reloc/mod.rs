@@ -83,6 +83,12 @@ pub const TRACKING_VIEW_MARGIN: f32 = 0.1;
 /// The pyramid level (1/4 resolution) at which a localizer's alternatives are compared: one cheap render each.
 const CHOICE_LEVEL: u32 = 2;
 
+/// A refinement's loss relative to the frame's contrast in its mask: what the failure test bounds by
+/// `reloc.max_relative_loss`, and what ranks the poses that pass it.
+fn relative_loss(refined: &Refined) -> f32 {
+    refined.loss / refined.contrast
+}
+
 /// Whether a refinement's result passes the failure test of `[reloc]`.
 pub fn refined_ok(refined: &Refined, config: &RelocConfig) -> bool {
     refined.mask_share >= config.min_mask_share
@@ -205,8 +211,7 @@ pub fn relocalize_frame(
                     record.iterations += refined.iterations;
                     record.align_s += refined.align_s;
                     if refined_ok(&refined, &config.reloc) {
-                        let relative = |r: &Refined| r.loss / r.contrast;
-                        if best.as_ref().is_none_or(|(_, b)| relative(&refined) < relative(b)) {
+                        if best.as_ref().is_none_or(|(_, b)| relative_loss(&refined) < relative_loss(b)) {
                             best = Some((start, refined));
                         }
                     } else {
@@ -224,9 +229,9 @@ pub fn relocalize_frame(
         // twice as well as the test asks; otherwise the next attempts (the fallback, the map's rendered
         // views) are tried too and the best of all kept: a room's alias can pass the test (the office from
         // its far side, turned round, at 0.24) where the right pose scores about 0.1.
-        let relative = refined.loss / refined.contrast;
+        let relative = relative_loss(&refined);
         let confident = origin == PoseOrigin::Tracking || relative <= 0.5 * config.reloc.max_relative_loss;
-        if held.as_ref().is_none_or(|(_, _, r)| relative < r.loss / r.contrast) {
+        if held.as_ref().is_none_or(|(_, _, r)| relative < relative_loss(r)) {
             held = Some((origin, start, refined));
         }
         if confident {

@@ -212,10 +212,8 @@ pub fn masked_loss(
         }
         let v_depth_at = settings.lambda_depth * sign(dd);
         if settings.depth_over_alpha {
-            // ∂(D/A)/∂D = 1/A, ∂(D/A)/∂A = −D/A².
-            let inv_alpha = 1.0 / rendered_alpha[i];
-            grads.v_depth[i] = v_depth_at * inv_alpha;
-            grads.v_alpha[i] = -v_depth_at * rendered_depth[i] * inv_alpha * inv_alpha;
+            (grads.v_depth[i], grads.v_alpha[i]) =
+                crate::loss::depth::over_alpha_chain(v_depth_at, rendered_depth[i], rendered_alpha[i]);
         } else {
             grads.v_depth[i] = v_depth_at;
         }
