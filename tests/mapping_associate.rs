@@ -9,7 +9,9 @@ use dgsg::engine::Engine;
 use dgsg_components::gaussian::{Gaussian, OfInstance};
 use dgsg_components::instance::{DetectionCount, InstanceId};
 use dgsg_components::{Config, CurrentFrame, Frame, Image, Intrinsics, Observation};
-use dgsg_systems::associate::{cosine, fuse_feature, mask_iou, vote};
+use dgsg_systems::associate::{Candidate, ScoreTerms, cosine, fragment_group, fuse_feature, mask_iou, vote};
+
+use std::collections::HashMap;
 
 const W: u32 = 64;
 const H: u32 = 48;
@@ -115,6 +117,40 @@ fn voxel_slots_evict_the_weakest_with_space_saving_counts() {
     assert_eq!(v.total_hits, 6);
     assert!((v.probability(7) - 2.0 / 6.0).abs() < 1e-6);
     assert_eq!(v.probability(8), 0.0);
+}
+
+#[test]
+fn young_fragments_of_one_object_are_scored_together_and_confirmed_instances_never() {
+    let config = Config::default();
+    const MUG: &[f32] = &[1.0, 0.0];
+    const TABLE: &[f32] = &[0.0, 1.0];
+    let candidate =
+        |feature: &'static [f32], detections| Candidate { entity: Entity::PLACEHOLDER, feature, detections };
+    // Two fragments of a mug, one detection each, and the table it stands on. Alone each fragment scores
+    // 0.4·0.15 + 0.4·0.3 + 0.2·1 = 0.38 < τ = 0.4 (the living room's mug at frame 65).
+    let mut features: HashMap<u32, Candidate> = HashMap::new();
+    features.insert(14, candidate(MUG, 1));
+    features.insert(52, candidate(MUG, 1));
+    features.insert(6, candidate(TABLE, 30));
+    let mut terms = HashMap::new();
+    terms.insert(14, ScoreTerms { geo: 0.15, iou: 0.3, sem: 1.0 });
+    terms.insert(52, ScoreTerms { geo: 0.15, iou: 0.1, sem: 1.0 });
+    terms.insert(6, ScoreTerms { geo: 0.6, iou: 0.1, sem: 0.0 });
+    assert!(terms.values().all(|t| t.total(&config.association) < config.association.tau));
+    // Together: 0.4·(0.15 + 0.15) + 0.4·0.3 + 0.2·1 = 0.44, into the older fragment.
+    let (kept, score, merged) = fragment_group(&terms, &features, MUG, &config).expect("one object");
+    assert_eq!((kept, merged), (14, vec![52]));
+    assert!((score - 0.44).abs() < 1e-6, "{score}");
+    // A fragment that is already a confirmed object (3 detections) is not a fragment: no group.
+    features.insert(52, candidate(MUG, config.graph.min_detections));
+    assert_eq!(fragment_group(&terms, &features, MUG, &config), None);
+    // Nor one whose feature is another object's.
+    features.insert(52, candidate(TABLE, 1));
+    assert_eq!(fragment_group(&terms, &features, MUG, &config), None);
+    // Together still under τ: no group.
+    features.insert(52, candidate(MUG, 1));
+    terms.insert(52, ScoreTerms { geo: 0.0, iou: 0.0, sem: 1.0 });
+    assert_eq!(fragment_group(&terms, &features, MUG, &config), None);
 }
 
 #[test]

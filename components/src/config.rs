@@ -78,10 +78,14 @@ pub struct AssociationConfig {
     pub tau: f32,
     /// Observations with fewer mask pixels are ignored.
     pub min_mask_pixels: u32,
+    /// Beyond the paper: an observation that no instance explains above τ alone may join unconfirmed
+    /// fragments of one object scored together (their votes add; `associate::fragment_group`), so a
+    /// small object seen in few frames becomes one instance and not one per detection. false: the paper.
+    pub group_fragments: bool,
 }
 impl Default for AssociationConfig {
     fn default() -> Self {
-        Self { lambda_geo: 0.4, lambda_iou: 0.4, lambda_sem: 0.2, tau: 0.4, min_mask_pixels: 50 }
+        Self { lambda_geo: 0.4, lambda_iou: 0.4, lambda_sem: 0.2, tau: 0.4, min_mask_pixels: 50, group_fragments: true }
     }
 }
 
@@ -507,6 +511,14 @@ pub struct GraphConfig {
     /// centres. 0.5 from a sweep of 0, 0.5 and 1 (docs/BENCHMARKS.md): at 1 thin things (a rug, a laptop)
     /// grow as thick as their Gaussians are wide.
     pub box_sigmas: f32,
+    /// A node's box also spans, across each view's line of sight, the surface its masks cover (the mask
+    /// pixels placed by the archived depth, `graph/mask_extent.rs`), within a voxel of the Gaussians' box:
+    /// the Gaussians resolve an outline to their 3 cm voxels, a mask to a pixel. false: the Gaussians' box.
+    pub box_from_masks: bool,
+    /// A node's geometry also takes the Gaussians of voxels that voted for the instance consistently but
+    /// whose Gaussian is labelled with another instance (a voxel holds one Gaussian, and a small object
+    /// shares its voxels with what it stands on). false: the instance's own Gaussians only.
+    pub share_voxels: bool,
     /// A node's geometry also leaves out the Gaussians that the instance's own masks do not cover in at
     /// least this share of the views that saw them (`graph/silhouette.rs`): a voxel votes as a whole, so a
     /// border voxel brings the table top around a mug's base into the mug. 0.5: a majority of the views;
@@ -535,6 +547,8 @@ impl Default for GraphConfig {
             min_voxel_votes: 2,
             box_quantile: 0.02,
             box_sigmas: 0.5,
+            box_from_masks: true,
+            share_voxels: true,
             mask_share: 0.5,
             mask_views: 16,
             roles: Default::default(),

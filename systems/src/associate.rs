@@ -137,6 +137,61 @@ pub fn geometric_scores(voxels: &[IVec3], lookup: &VoxelLookup) -> HashMap<u32, 
     sums.into_iter().map(|(id, s)| (id, s / n)).collect()
 }
 
+/// An instance as `decide` scores it: its entity, fused feature and detections so far.
+#[derive(Clone, Copy, Debug)]
+pub struct Candidate<'a> {
+    pub entity: Entity,
+    pub feature: &'a [f32],
+    pub detections: u32,
+}
+
+/// Fragments of one object that an observation explains together (beyond the paper). An object seen
+/// small (the living room's mug on its side table: 30–80 pixels, detected in a dozen frames of 90) starts
+/// an instance at its first detection; at the next its voxels' votes are mostly the table's (3 cm voxels
+/// hold both), the young instance's rendered mask is a few Gaussians, so its score stays under τ and the
+/// detection starts another, which splits the object's votes further: the mug ended as five instances of
+/// one detection each, none a node. The fragments that the observation's feature and each other's agree
+/// on ([`MERGE_MIN_FEATURE_COSINE`]) and that are not yet confirmed objects (fewer detections than
+/// `graph.min_detections`) are scored as one: their geometric terms add (they are shares of the same
+/// voxels' votes, so the sum is at most 1), the mask and semantic terms are the best fragment's (the
+/// union's mask would match at least as well). Above τ the observation joins the oldest fragment and the
+/// others merge into it. Confirmed instances never enter a group: two books on a shelf stay two.
+/// Returns (the instance kept, the group's score, the fragments merged into it).
+pub fn fragment_group(
+    terms: &HashMap<u32, ScoreTerms>,
+    features: &HashMap<u32, Candidate>,
+    observed: &[f32],
+    config: &Config,
+) -> Option<(u32, f32, Vec<u32>)> {
+    let mut young: Vec<u32> = terms
+        .keys()
+        .copied()
+        .filter(|id| {
+            features.get(id).is_some_and(|c| {
+                c.detections < config.graph.min_detections && cosine(observed, c.feature) >= MERGE_MIN_FEATURE_COSINE
+            })
+        })
+        .collect();
+    young.sort_unstable();
+    let &oldest = young.first()?;
+    let kept = features.get(&oldest)?.feature;
+    young.retain(|id| {
+        *id == oldest || features.get(id).is_some_and(|c| cosine(kept, c.feature) >= MERGE_MIN_FEATURE_COSINE)
+    });
+    if young.len() < 2 {
+        return None;
+    }
+    let (mut geo, mut iou, mut sem) = (0.0f32, 0.0f32, 0.0f32);
+    for id in &young {
+        let t = terms[id];
+        geo += t.geo;
+        iou = iou.max(t.iou);
+        sem = sem.max(t.sem);
+    }
+    let score = ScoreTerms { geo: geo.min(1.0), iou, sem }.total(&config.association);
+    (score > config.association.tau).then(|| (oldest, score, young[1..].to_vec()))
+}
+
 /// What `decide` concluded for one observation.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Decision {
@@ -156,7 +211,7 @@ pub fn decide(
     observations: &[Observation],
     voxels_of_observation: &[Vec<IVec3>],
     lookup: &VoxelLookup,
-    features: &HashMap<u32, (Entity, &[f32])>,
+    features: &HashMap<u32, Candidate>,
     scene: &SplatScene,
     renderer: &dyn SplatBackend,
     camera: Option<&SplatCamera>,
@@ -178,7 +233,7 @@ pub fn decide(
             }
             let weights = &config.association;
             for (id, geo) in geometric_scores(voxels, lookup) {
-                let Some(&(entity, feature)) = features.get(&id) else {
+                let Some(&Candidate { entity, feature, .. }) = features.get(&id) else {
                     continue;
                 };
                 let sem = cosine(&obs.feature, feature);
@@ -211,19 +266,28 @@ pub fn decide(
                 }
                 _ => Association::New,
             };
+            if decision.association == Association::New
+                && config.association.group_fragments
+                && let Some((instance_id, score, rest)) =
+                    fragment_group(&decision.terms, features, &obs.feature, config)
+            {
+                decision.association = Association::Fuse { instance_id, score };
+                decision.merge_with = rest;
+                return decision;
+            }
             // An observation that two instances both explain above τ shows that they are one object seen in
             // parts (a first view too partial for its rendered mask to match a later, fuller one). A
             // detection that merged two neighbouring objects also scores on both, so the instances must agree
             // semantically too.
             if let Association::Fuse { instance_id, .. } = decision.association {
-                let chosen = features.get(&instance_id).map(|f| f.1);
+                let chosen = features.get(&instance_id).map(|f| f.feature);
                 let mut merge_with: Vec<u32> = decision
                     .terms
                     .iter()
                     .filter(|&(&other, t)| {
                         other != instance_id
                             && t.total(&config.association) > config.association.tau
-                            && matches!((chosen, features.get(&other)), (Some(a), Some((_, b))) if cosine(a, b) >= MERGE_MIN_FEATURE_COSINE)
+                            && matches!((chosen, features.get(&other)), (Some(a), Some(b)) if cosine(a, b.feature) >= MERGE_MIN_FEATURE_COSINE)
                     })
                     .map(|(&other, _)| other)
                     .collect();
@@ -269,8 +333,12 @@ pub fn associate_observations(
         .map(|world_from_camera| SplatCamera { intrinsics: frame.intrinsics, world_from_camera });
     let decisions = {
         // The map as it was at the start of the frame: scores and merges read it, applying changes it.
-        let features: HashMap<u32, (Entity, &[f32])> =
-            instances.iter().map(|(e, id, f, ..)| (id.0, (e, f.feature.as_slice()))).collect();
+        let features: HashMap<u32, Candidate> = instances
+            .iter()
+            .map(|(entity, id, f, _, detections, _)| {
+                (id.0, Candidate { entity, feature: f.feature.as_slice(), detections: detections.0 })
+            })
+            .collect();
         let block_refs: HashMap<Entity, &VoxelBlock> =
             voxel_index.blocks.values().filter_map(|&e| blocks.get(e).ok().map(|b| (e, b))).collect();
         let lookup = VoxelLookup { index: &voxel_index, blocks: block_refs };

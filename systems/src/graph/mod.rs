@@ -6,6 +6,7 @@
 pub mod best_view;
 pub mod bounds;
 pub mod hierarchy;
+pub mod mask_extent;
 pub mod masked_view;
 pub mod offline;
 pub mod roles;
@@ -174,6 +175,8 @@ pub fn archive_view(current: Res<CurrentFrame>, status: Res<FeedStatus>, mut arc
 #[derive(Default)]
 struct InstanceGaussians {
     voted: Vec<((Vec3, Vec3), bounds::VoxelSupport)>,
+    /// Gaussians of larger instances in voxels that also voted for this one (see `instance_gaussians`).
+    borrowed: Vec<((Vec3, Vec3), bounds::VoxelSupport)>,
     color_sum: Vec3,
 }
 
@@ -185,8 +188,38 @@ struct Supported {
 
 impl Supported {
     fn of(owned: &InstanceGaussians, config: &dgsg_components::config::GraphConfig) -> Self {
-        let kept = bounds::consistently_voted(&owned.voted, config.min_vote_share, config.min_voxel_votes);
+        Self::consistent(&owned.voted, config)
+    }
+
+    /// The borrowed Gaussians (see `instance_gaussians`) that pass the same test.
+    fn borrowed(owned: &InstanceGaussians, config: &dgsg_components::config::GraphConfig) -> Self {
+        Self::consistent(&owned.borrowed, config)
+    }
+
+    fn consistent(
+        voted: &[((Vec3, Vec3), bounds::VoxelSupport)],
+        config: &dgsg_components::config::GraphConfig,
+    ) -> Self {
+        let kept = bounds::consistently_voted(voted, config.min_vote_share, config.min_voxel_votes);
         let (centers, half_extents) = kept.into_iter().unzip();
+        Self { centers, half_extents }
+    }
+
+    /// Only the Gaussians the instance's masks cover (see [`silhouette`]); none when the check is off.
+    fn covered(
+        self,
+        observations: &[dgsg_components::instance::ViewObservation],
+        placed_in: u32,
+        archive: &ViewArchive,
+        config: &dgsg_components::config::GraphConfig,
+    ) -> Self {
+        if config.mask_share <= 0.0 {
+            return Self { centers: Vec::new(), half_extents: Vec::new() };
+        }
+        let sessions = silhouette::checked_views(observations, placed_in, config.mask_views as usize);
+        let keep = silhouette::covered_by_sessions(&self.centers, observations, &sessions, archive, config.mask_share);
+        let (centers, half_extents) =
+            self.centers.into_iter().zip(self.half_extents).zip(keep).filter(|(_, k)| *k).map(|(g, _)| g).unzip();
         Self { centers, half_extents }
     }
 
@@ -357,6 +390,17 @@ fn fallback(offline: &offline::OfflineCaptioner, request: &CaptionRequest) -> De
     d
 }
 
+/// How `instance_gaussians` reads an instance's Gaussians.
+#[derive(Clone, Copy)]
+struct Selection {
+    /// `graph.box_sigmas`.
+    box_sigmas: f32,
+    /// The instance's detections, which cap each voxel's `seen`; `None`: uncapped.
+    detections: Option<u32>,
+    /// Whether larger instances' Gaussians in the voxels are borrowed (`graph.share_voxels`).
+    borrow_shared: bool,
+}
+
 type InstanceItem<'a> = (Entity, &'a InstanceId, &'a DetectionCount, &'a Observations);
 
 /// An instance's Gaussians from the scene, each with the votes its seeding voxel gave the instance. Only the
@@ -368,25 +412,46 @@ fn instance_gaussians(
     scene: &SplatScene,
     voxel_index: &VoxelIndex,
     blocks: &Query<&VoxelBlock>,
-    box_sigmas: f32,
-    arrived_later: Option<u32>,
+    selection: Selection,
 ) -> InstanceGaussians {
+    let Selection { box_sigmas, detections, borrow_shared } = selection;
     let rows = scene.rows_of(instance);
     let mut support: bevy_ecs::entity::EntityHashMap<bounds::VoxelSupport> = Default::default();
+    let mut borrowed: Vec<(u32, bounds::VoxelSupport)> = Vec::new();
     for block in voxel_index.blocks_of(id) {
         let Ok(block) = blocks.get(block) else { continue };
         for voxel in block.voxels.iter() {
             let Some(g) = voxel.gaussian else { continue };
-            if scene.row(g).and_then(|r| scene.instance(r)) != Some(instance) {
-                continue;
-            }
             let slot = voxel.candidate_ids.iter().position(|&c| c == id);
             let votes = slot.map_or(0, |k| voxel.candidate_hits[k]);
-            // An instance that arrived after the first session (`arrived_later`: its detection count): its
-            // voxels' `seen` also counts the frames of the sessions before, when it was not there (a laptop
-            // put on a table that the mapping session saw 40 times). The frames that could have voted for
-            // it are at most the frames it was detected in.
-            let seen = arrived_later.map_or(voxel.seen, |detections| voxel.seen.min(detections));
+            let row = scene.row(g);
+            let owner = row.and_then(|r| scene.instance(r));
+            if owner != Some(instance) {
+                // A voxel holds one Gaussian, labelled with the instance that voted most for it; a small
+                // object's voxels are shared with what it stands on or beside (the living room's mug on its
+                // side table: 18 of the Gaussians in its box were the table's, 15 its own, and its box was
+                // 4 × 3 cm for 9 × 9). A larger instance's Gaussian is borrowed for this one's box when the
+                // voxel voted for it consistently (the same test as for its own). Never a smaller one's: a
+                // desk that borrowed its keyboard's and laptop's Gaussians grew its top, and they rested
+                // on it above their true place.
+                let larger = owner.is_some_and(|o| scene.rows_of(o).len() > rows.len());
+                if borrow_shared
+                    && votes > 0
+                    && larger
+                    && let Some(row) = row
+                {
+                    let seen = detections.map_or(voxel.seen, |detections| voxel.seen.min(detections));
+                    borrowed.push((row, bounds::VoxelSupport { votes, seen }));
+                }
+                continue;
+            }
+            // With `detections` (the instance's detection count) a voxel's `seen` counts at most the frames
+            // that could have voted for the instance: an instance that arrived after the first session (a
+            // laptop put on a table that the mapping session saw 40 times) was not there in the frames before,
+            // and an object that a detector sees only from close by (the living room's mug on its side table,
+            // 30–80 pixels, detected in 5 frames of the 80 that saw its voxels) was not detected in the others:
+            // without the cap, neither had a voxel voted in half the frames that saw it, and got no node.
+            let seen = detections.map_or(voxel.seen, |detections| voxel.seen.min(detections));
             support.insert(g, bounds::VoxelSupport { votes, seen });
         }
     }
@@ -402,6 +467,14 @@ fn instance_gaussians(
         let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
         out.voted.push(((mean, half), s));
         out.color_sum += rgb_from_sh0(Vec3::from(params.sh0[row])).clamp(Vec3::ZERO, Vec3::ONE);
+    }
+    for (row, s) in borrowed {
+        let row = row as usize;
+        let mean = Vec3::from(params.means[row]);
+        if mean.is_finite() {
+            let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
+            out.borrowed.push(((mean, half), s));
+        }
     }
     out
 }
@@ -419,10 +492,11 @@ pub fn instance_box(
     blocks: &Query<&VoxelBlock>,
     config: &dgsg_components::config::GraphConfig,
 ) -> Option<(Vec3, Vec3)> {
-    // With `seen` uncapped, also for an instance born after the first session (its graph node caps it, see
-    // `build_scene_graph`): DetectChange and removals read this box of earlier sessions' instances, and the
-    // move check of an addition reads its size from it as before; capping there too is not measured yet.
-    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, config.box_sigmas, None);
+    // With `seen` uncapped (its graph node caps it by the detections, see `build_scene_graph`): DetectChange
+    // and removals read this box of earlier sessions' instances, and the move check of an addition reads its
+    // size from it as before; capping there too is not measured yet.
+    let selection = Selection { box_sigmas: config.box_sigmas, detections: None, borrow_shared: false };
+    let owned = instance_gaussians(instance, id, scene, voxel_index, blocks, selection);
     Supported::of(&owned, config).node_box(config)
 }
 
@@ -455,9 +529,12 @@ pub fn build_scene_graph(
     let by_instance: HashMap<Entity, InstanceGaussians> = confirmed
         .iter()
         .map(|&(entity, id, detections, _)| {
-            let arrived_later = born.get(entity).is_ok_and(|b| b.session > 0).then_some(detections.0);
-            let owned =
-                instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks, config.graph.box_sigmas, arrived_later);
+            let selection = Selection {
+                box_sigmas: config.graph.box_sigmas,
+                detections: Some(detections.0),
+                borrow_shared: config.graph.share_voxels,
+            };
+            let owned = instance_gaussians(entity, id.0, &scene, &voxel_index, &blocks, selection);
             (entity, owned)
         })
         .filter(|(_, g)| !g.voted.is_empty())
@@ -468,6 +545,20 @@ pub fn build_scene_graph(
             let kept = Supported::of(by_instance.get(&entity)?, &config.graph);
             let placed_in = born.get(entity).map_or(0, |b| b.session);
             Some((entity, kept.within_masks(&observations.0, placed_in, &archive, &config.graph)))
+        })
+        .collect();
+    // Used only where the instance's own Gaussians already make a node (below): a fragment that owns none
+    // of its voxels' Gaussians stays without one, or the graph would hold its object twice (the living
+    // room's revisit: one duplicate when borrowing could make a node).
+    let borrowed: HashMap<Entity, Supported> = confirmed
+        .iter()
+        .filter_map(|&(entity, _, _, observations)| {
+            let owned = by_instance.get(&entity).filter(|o| !o.borrowed.is_empty())?;
+            let placed_in = born.get(entity).map_or(0, |b| b.session);
+            // A borrowed Gaussian needs the instance's masks to cover it: it is another object's too.
+            let kept =
+                Supported::borrowed(owned, &config.graph).covered(&observations.0, placed_in, &archive, &config.graph);
+            (!kept.centers.is_empty()).then_some((entity, kept))
         })
         .collect();
 
@@ -485,6 +576,19 @@ pub fn build_scene_graph(
         // No consistently voted Gaussian: the instance is an accumulation of one-off detections.
         let Some((min, max)) = kept.node_box(&config.graph) else {
             continue;
+        };
+        let (min, max) = if config.graph.box_from_masks {
+            let placed_in = born.get(entity).map_or(0, |b| b.session);
+            let views = mask_extent::grown_views(&observations.0, placed_in, config.graph.mask_views as usize);
+            // A voxel of margin: the Gaussians' box falls short of the outline by at most about one.
+            let margin = config.voxel.size;
+            // A quarter of a voxel: a mask a pixel off then moves the box by a quarter of what the Gaussians
+            // resolve.
+            let max_pixel = config.voxel.size / 4.0;
+            let limits = mask_extent::Limits { margin, max_pixel, quantile: config.graph.box_quantile };
+            mask_extent::grown_to_masks(min, max, &observations.0, &views, &archive, limits)
+        } else {
+            (min, max)
         };
         if bounds::is_degenerate(max - min) {
             continue;
@@ -508,6 +612,19 @@ pub fn build_scene_graph(
             tracing::debug!(instance = id.0, ?coverage, "no node: the box accounts for little of the masks");
             continue;
         }
+        // The Gaussians borrowed from larger instances' voxels (see `instance_gaussians`) take part in the
+        // box's quantiles with the instance's own; the box only grows by them.
+        let (min, max) = match borrowed.get(&entity) {
+            Some(lent) => {
+                let all_centers: Vec<Vec3> = kept.centers.iter().chain(&lent.centers).copied().collect();
+                let all_halves: Vec<Vec3> = kept.half_extents.iter().chain(&lent.half_extents).copied().collect();
+                match bounds::extent_box(&all_centers, &all_halves, config.graph.box_quantile) {
+                    Some((lo, hi)) => (min.min(lo), max.max(hi)),
+                    None => (min, max),
+                }
+            }
+            None => (min, max),
+        };
         if final_build && tracing::enabled!(tracing::Level::DEBUG) {
             let candidates: Vec<String> = best_view::nearest_to_centroid(&observations.0, k)
                 .into_iter()
