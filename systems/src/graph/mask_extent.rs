@@ -11,7 +11,6 @@
 //! view bounds only the world axes that lie nearly across its line of sight ([`MAX_AXIS_ALONG_RAY`]), and
 //! the box only grows: what the Gaussians reach stays in.
 
-use super::silhouette;
 use dgsg_components::instance::ViewObservation;
 use dgsg_components::keyframe::{ArchivedView, ViewArchive};
 use glam::Vec3;
@@ -56,7 +55,6 @@ pub fn grown_to_masks(
     let (lo, hi) = (min - Vec3::splat(margin), max + Vec3::splat(margin));
     let mut lows: [Vec<f32>; 3] = Default::default();
     let mut highs: [Vec<f32>; 3] = Default::default();
-    let mut along: Vec<f32> = Vec::new();
     for &i in views {
         let observation = &observations[i];
         let Some(view) = archive.0.get(&observation.view) else {
@@ -79,12 +77,11 @@ pub fn grown_to_masks(
         if points.len() < MIN_VIEW_POINTS {
             continue;
         }
+        // Nearest-rank quantiles per axis, as the Gaussians' box takes them.
+        let Some((low, high)) = super::bounds::robust_box(&points, q) else { continue };
         for &a in &bounded {
-            along.clear();
-            along.extend(points.iter().map(|p| p[a]));
-            let (low, high) = quantiles(&mut along, q);
-            lows[a].push(low);
-            highs[a].push(high);
+            lows[a].push(low[a]);
+            highs[a].push(high[a]);
         }
     }
     let (mut min, mut max) = (min, max);
@@ -103,16 +100,6 @@ pub fn grown_to_masks(
 /// A view with fewer mask points than this inside the margin says nothing of the object's extent: its mask
 /// caught a sliver of it (the edge of the image, an occluder in front) or lies elsewhere.
 pub const MIN_VIEW_POINTS: usize = 16;
-
-/// The `q` and `1 − q` nearest-rank quantiles of a non-empty set, as the Gaussians' box takes them
-/// (`bounds::extent_box`).
-fn quantiles(values: &mut [f32], q: f32) -> (f32, f32) {
-    let n = values.len();
-    let k = ((q.clamp(0.0, 0.5) * n as f32).floor() as usize).min(n - 1);
-    let (_, &mut low, _) = values.select_nth_unstable_by(k, f32::total_cmp);
-    let (_, &mut high, _) = values.select_nth_unstable_by((n - 1 - k).max(k), f32::total_cmp);
-    (low, high)
-}
 
 /// The median of a non-empty set, the lower of the two middle values of an even one.
 fn lower_median(values: &mut [f32]) -> f32 {
@@ -168,12 +155,6 @@ pub fn mask_points<'a>(
             Some(view.world_from_camera.transform_point3(camera))
         },
     )
-}
-
-/// The views a node's box is grown over: those its mask check uses (see [`silhouette::checked_views`]),
-/// all sessions since the instance stands where it is.
-pub fn grown_views(observations: &[ViewObservation], placed_in: u32, max_views: usize) -> Vec<usize> {
-    silhouette::checked_views(observations, placed_in, max_views).into_iter().flatten().collect()
 }
 
 #[cfg(test)]
@@ -233,16 +214,22 @@ mod tests {
         }
     }
 
+    /// The object's rows (y 5..−5 cm) in one view whose mask covers `columns`, and the archive holding it.
+    fn seen_once(far_from: u32, columns: std::ops::Range<u32>) -> ([ViewObservation; 1], ViewArchive) {
+        let view = view(far_from);
+        let observations = [observation(&view, columns, 90..110)];
+        let mut archive = ViewArchive::default();
+        archive.0.insert(observations[0].view, view);
+        (observations, archive)
+    }
+
     #[test]
     fn a_box_grows_to_its_masks_across_the_line_of_sight_only() {
         // An object 20 × 10 cm seen from above: mask columns 80..120 (x −10..10 cm), rows 90..110 (y 5..−5 cm);
         // its Gaussians' box 16 × 6 cm, its top 5 mm under the surface the depth sees.
-        let view = view(200);
-        let observation = observation(&view, 80..120, 90..110);
-        let mut archive = ViewArchive::default();
-        archive.0.insert(observation.view, view);
+        let (observations, archive) = seen_once(200, 80..120);
         let (min, max) = (Vec3::new(-0.08, -0.03, -0.01), Vec3::new(0.08, 0.03, -0.005));
-        let (grown_min, grown_max) = grown_to_masks(min, max, &[observation], &[0], &archive, LIMITS);
+        let (grown_min, grown_max) = grown_to_masks(min, max, &observations, &[0], &archive, LIMITS);
         // The outermost pixels' centres: (80.5 − 100) / 200 = −9.75 cm, (119.5 − 100) / 200 = 9.75 cm.
         assert!((grown_min.x + 0.0975).abs() < 1e-4 && (grown_max.x - 0.0975).abs() < 1e-4, "{grown_min} {grown_max}");
         assert!((grown_min.y + 0.0475).abs() < 1e-4 && (grown_max.y - 0.0475).abs() < 1e-4, "{grown_min} {grown_max}");
@@ -254,12 +241,9 @@ mod tests {
     fn a_mask_spilled_onto_the_background_does_not_stretch_the_box() {
         // The same object; its mask spills 6 pixels past its right edge (columns 120..126) onto the floor
         // 2 m below, whose depth the archive holds from column 120 on.
-        let view = view(120);
-        let observation = observation(&view, 80..126, 90..110);
-        let mut archive = ViewArchive::default();
-        archive.0.insert(observation.view, view);
+        let (observations, archive) = seen_once(120, 80..126);
         let (min, max) = (Vec3::new(-0.08, -0.03, -0.01), Vec3::new(0.08, 0.03, 0.0));
-        let (grown_min, grown_max) = grown_to_masks(min, max, &[observation], &[0], &archive, LIMITS);
+        let (grown_min, grown_max) = grown_to_masks(min, max, &observations, &[0], &archive, LIMITS);
         // The spill's pixels take the floor's depth and fall outside the margin, except where the nearest
         // sample the mask covers is the object's (an outline pixel's cell sampled the floor): those reach a
         // pixel past the edge, not the spill's 12.75 cm.
@@ -293,15 +277,11 @@ mod tests {
 
     #[test]
     fn no_view_no_points_no_change() {
-        let view = view(200);
-        let observation = observation(&view, 80..120, 90..110);
+        let (observations, archive) = seen_once(200, 80..120);
         let (min, max) = (Vec3::new(-0.08, -0.03, -0.01), Vec3::new(0.08, 0.03, 0.0));
         // The archive does not hold the view.
-        let observations = [observation];
         assert_eq!(grown_to_masks(min, max, &observations, &[0], &ViewArchive::default(), LIMITS), (min, max));
         // A box far from what the mask saw (2 m aside): every point is outside the margin.
-        let mut archive = ViewArchive::default();
-        archive.0.insert(observations[0].view, view);
         let aside = Vec3::new(2.0, 0.0, 0.0);
         let grown = grown_to_masks(min + aside, max + aside, &observations, &[0], &archive, LIMITS);
         assert_eq!(grown, (min + aside, max + aside));

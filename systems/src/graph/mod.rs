@@ -205,44 +205,52 @@ impl Supported {
         Self { centers, half_extents }
     }
 
-    /// Only the Gaussians the instance's masks cover (see [`silhouette`]); none when the check is off.
+    /// Only the Gaussians the instance's masks cover (see [`silhouette`]) in its checked `sessions`' views
+    /// (see [`silhouette::checked_views`]); none when the check is off.
     fn covered(
         self,
         observations: &[dgsg_components::instance::ViewObservation],
-        placed_in: u32,
+        sessions: &[Vec<usize>],
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Self {
-        if config.mask_share <= 0.0 {
-            return Self { centers: Vec::new(), half_extents: Vec::new() };
+        match self.mask_verdicts(observations, sessions, archive, config) {
+            Some(keep) => self.keep(&keep),
+            None => Self { centers: Vec::new(), half_extents: Vec::new() },
         }
-        let sessions = silhouette::checked_views(observations, placed_in, config.mask_views as usize);
-        let keep = silhouette::covered_by_sessions(&self.centers, observations, &sessions, archive, config.mask_share);
-        let (centers, half_extents) =
-            self.centers.into_iter().zip(self.half_extents).zip(keep).filter(|(_, k)| *k).map(|(g, _)| g).unzip();
-        Self { centers, half_extents }
     }
 
-    /// Leaves out the Gaussians the instance's own masks do not cover (see [`silhouette`]); as it was when
-    /// the check is off (`graph.mask_share` = 0) or would leave nothing (masks and map that disagree
+    /// Leaves out the Gaussians the instance's own masks do not cover (see [`Self::covered`]); as it was
+    /// when the check is off (`graph.mask_share` = 0) or would leave nothing (masks and map that disagree
     /// everywhere, as a pose far off would make them: the votes stand).
     fn within_masks(
         self,
         observations: &[dgsg_components::instance::ViewObservation],
-        placed_in: u32,
+        sessions: &[Vec<usize>],
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Self {
-        if config.mask_share <= 0.0 {
-            return self;
+        match self.mask_verdicts(observations, sessions, archive, config) {
+            Some(keep) if keep.contains(&true) => self.keep(&keep),
+            _ => self,
         }
-        let sessions = silhouette::checked_views(observations, placed_in, config.mask_views as usize);
-        let keep = silhouette::covered_by_sessions(&self.centers, observations, &sessions, archive, config.mask_share);
-        if !keep.contains(&true) {
-            return self;
-        }
+    }
+
+    /// Per Gaussian, whether the masks cover it; `None` when the check is off.
+    fn mask_verdicts(
+        &self,
+        observations: &[dgsg_components::instance::ViewObservation],
+        sessions: &[Vec<usize>],
+        archive: &ViewArchive,
+        config: &dgsg_components::config::GraphConfig,
+    ) -> Option<Vec<bool>> {
+        (config.mask_share > 0.0)
+            .then(|| silhouette::covered_by_sessions(&self.centers, observations, sessions, archive, config.mask_share))
+    }
+
+    fn keep(self, keep: &[bool]) -> Self {
         let (centers, half_extents) =
-            self.centers.into_iter().zip(self.half_extents).zip(keep).filter(|(_, k)| *k).map(|(g, _)| g).unzip();
+            self.centers.into_iter().zip(self.half_extents).zip(keep).filter(|(_, k)| **k).map(|(g, _)| g).unzip();
         Self { centers, half_extents }
     }
 
@@ -424,6 +432,13 @@ fn instance_gaussians(
             let Some(g) = voxel.gaussian else { continue };
             let slot = voxel.candidate_ids.iter().position(|&c| c == id);
             let votes = slot.map_or(0, |k| voxel.candidate_hits[k]);
+            // With `detections` (the instance's detection count) a voxel's `seen` counts at most the frames
+            // that could have voted for the instance: an instance that arrived after the first session (a
+            // laptop put on a table that the mapping session saw 40 times) was not there in the frames before,
+            // and an object that a detector sees only from close by (the living room's mug on its side table,
+            // 30–80 pixels, detected in 5 frames of the 80 that saw its voxels) was not detected in the others:
+            // without the cap, neither had a voxel voted in half the frames that saw it, and got no node.
+            let seen = detections.map_or(voxel.seen, |detections| voxel.seen.min(detections));
             let row = scene.row(g);
             let owner = row.and_then(|r| scene.instance(r));
             if owner != Some(instance) {
@@ -434,24 +449,15 @@ fn instance_gaussians(
                 // voxel voted for it consistently (the same test as for its own). Never a smaller one's: a
                 // desk that borrowed its keyboard's and laptop's Gaussians grew its top, and they rested
                 // on it above their true place.
-                let larger = owner.is_some_and(|o| scene.rows_of(o).len() > rows.len());
                 if borrow_shared
                     && votes > 0
-                    && larger
-                    && let Some(row) = row
+                    && let (Some(row), Some(owner)) = (row, owner)
+                    && scene.rows_of(owner).len() > rows.len()
                 {
-                    let seen = detections.map_or(voxel.seen, |detections| voxel.seen.min(detections));
                     borrowed.push((row, bounds::VoxelSupport { votes, seen }));
                 }
                 continue;
             }
-            // With `detections` (the instance's detection count) a voxel's `seen` counts at most the frames
-            // that could have voted for the instance: an instance that arrived after the first session (a
-            // laptop put on a table that the mapping session saw 40 times) was not there in the frames before,
-            // and an object that a detector sees only from close by (the living room's mug on its side table,
-            // 30–80 pixels, detected in 5 frames of the 80 that saw its voxels) was not detected in the others:
-            // without the cap, neither had a voxel voted in half the frames that saw it, and got no node.
-            let seen = detections.map_or(voxel.seen, |detections| voxel.seen.min(detections));
             support.insert(g, bounds::VoxelSupport { votes, seen });
         }
     }
@@ -539,12 +545,21 @@ pub fn build_scene_graph(
         })
         .filter(|(_, g)| !g.voted.is_empty())
         .collect();
+    // The views each instance's geometry is checked against, per session since it stands where it is (its
+    // `Born` session on): the mask check, the borrowed Gaussians' and the growth to the masks read them.
+    let checked: HashMap<Entity, Vec<Vec<usize>>> = confirmed
+        .iter()
+        .filter(|(entity, ..)| by_instance.contains_key(entity))
+        .map(|&(entity, _, _, observations)| {
+            let placed_in = born.get(entity).map_or(0, |b| b.session);
+            (entity, silhouette::checked_views(&observations.0, placed_in, config.graph.mask_views as usize))
+        })
+        .collect();
     let supported: HashMap<Entity, Supported> = confirmed
         .iter()
         .filter_map(|&(entity, _, _, observations)| {
             let kept = Supported::of(by_instance.get(&entity)?, &config.graph);
-            let placed_in = born.get(entity).map_or(0, |b| b.session);
-            Some((entity, kept.within_masks(&observations.0, placed_in, &archive, &config.graph)))
+            Some((entity, kept.within_masks(&observations.0, checked.get(&entity)?, &archive, &config.graph)))
         })
         .collect();
     // Used only where the instance's own Gaussians already make a node (below): a fragment that owns none
@@ -554,10 +569,10 @@ pub fn build_scene_graph(
         .iter()
         .filter_map(|&(entity, _, _, observations)| {
             let owned = by_instance.get(&entity).filter(|o| !o.borrowed.is_empty())?;
-            let placed_in = born.get(entity).map_or(0, |b| b.session);
+            let sessions = checked.get(&entity)?;
             // A borrowed Gaussian needs the instance's masks to cover it: it is another object's too.
             let kept =
-                Supported::borrowed(owned, &config.graph).covered(&observations.0, placed_in, &archive, &config.graph);
+                Supported::borrowed(owned, &config.graph).covered(&observations.0, sessions, &archive, &config.graph);
             (!kept.centers.is_empty()).then_some((entity, kept))
         })
         .collect();
@@ -578,8 +593,8 @@ pub fn build_scene_graph(
             continue;
         };
         let (min, max) = if config.graph.box_from_masks {
-            let placed_in = born.get(entity).map_or(0, |b| b.session);
-            let views = mask_extent::grown_views(&observations.0, placed_in, config.graph.mask_views as usize);
+            // The mask check's views, all sessions since the instance stands where it is.
+            let views: Vec<usize> = checked.get(&entity).into_iter().flatten().flatten().copied().collect();
             // A voxel of margin: the Gaussians' box falls short of the outline by at most about one.
             let margin = config.voxel.size;
             // A quarter of a voxel: a mask a pixel off then moves the box by a quarter of what the Gaussians
