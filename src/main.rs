@@ -63,8 +63,9 @@ enum Command {
     Render {
         /// The map folder.
         map: PathBuf,
-        /// A camera-to-world pose: 16 numbers (a row-major 4×4) or 7 (tx ty tz qx qy qz qw), OpenCV camera.
-        #[arg(long)]
+        /// A file holding a camera-to-world pose: 16 numbers (a row-major 4×4) or 7 (tx ty tz qx qy qz qw, a
+        /// line of poses.txt without its index and timestamp), OpenCV camera.
+        #[arg(long, value_name = "FILE")]
         pose: Option<PathBuf>,
         /// The pose and camera of this frame of the map's keyframes or archived views.
         #[arg(long)]

@@ -210,17 +210,36 @@ material = { color = [0.2, 0.6, 0.9] }
 
 #[test]
 fn localized_refinement_leaves_every_gaussian_outside_the_update_region_bit_identical() {
+    let refined = refine_tiny_removal(Config::default());
+    assert_eq!(refined.split_children, 0, "no split by default: {refined:?}");
+}
+
+#[test]
+fn refinement_with_splits_fits_the_children_and_still_leaves_the_rest_bit_identical() {
+    let mut config = Config::default();
+    config.change.refine_split_rounds = 2;
+    // Every free Gaussian wide enough splits in each round.
+    config.optim.split_gradient = 0.0;
+    let refined = refine_tiny_removal(config);
+    assert!(refined.split_children > 0, "{refined:?}");
+}
+
+/// The tiny room's mapping session, then a revisit that removes a mug: checks that the refinement at the
+/// revisit's end moved only the update region (the revisit's own Gaussians, the splits' children, and the
+/// map's Gaussians inside what the removal uncovered), every other Gaussian bit-identical, and that each
+/// split's children are Gaussians of their parent's instance. Returns the refinement's report.
+fn refine_tiny_removal(base: Config) -> dgsg_systems::change::local_refine::RefineReport {
     use dgsg_components::scene::SplatScene;
     let dir = tempfile::tempdir().unwrap();
     let seq = tiny_with(dir.path(), "tiny_refine", "[[revisit.change]]\nremove = \"mug_2\"\n");
     // The mapping session, then the revisit frame by frame, so that the scene can be read just before the
     // session's end (the refinement runs when the revisit's feed ends).
-    let mut config = Config::default();
+    let mut config = base.clone();
     config.source.sessions = vec!["mapping".into()];
     let mut engine = Engine::new(config);
     assert!(dgsg::oracle::install_oracle(&mut engine, &seq).unwrap());
     dgsg::run::replay(&mut engine, &dgsg::run::RunOptions::new(&seq)).unwrap();
-    let sessions = dgsg::sources::open(&seq, &Config::default().source).unwrap();
+    let sessions = dgsg::sources::open(&seq, &base.source).unwrap();
     let revisit = sessions.into_iter().nth(1).unwrap();
     let mut frames = Vec::new();
     let mut source = revisit.source;
@@ -251,11 +270,30 @@ fn localized_refinement_leaves_every_gaussian_outside_the_update_region_bit_iden
         let mut spawned = engine.world.query::<(bevy_ecs::entity::Entity, &dgsg_components::gaussian::SpawnedIn)>();
         spawned.iter(&engine.world).filter(|(_, s)| s.0 == session).map(|(e, _)| e).collect()
     };
-    let after: std::collections::HashMap<_, _> = snapshot(&mut engine).into_iter().collect();
+    let uncovered = engine
+        .world
+        .resource::<dgsg_systems::change::identity::RemovedInstances>()
+        .uncovered_boxes(session, engine.world.resource::<Config>().voxel.size);
+    assert!(!uncovered.is_empty(), "the mug was removed");
+    let after_rows = snapshot(&mut engine);
+    // Children of splits: new Gaussians of this session, each of an instance that some parent had.
+    let known: std::collections::HashSet<_> = before.iter().map(|(e, _)| *e).collect();
+    let children: Vec<_> = after_rows.iter().map(|(e, _)| *e).filter(|e| !known.contains(e)).collect();
+    assert_eq!(children.len(), refined.split_children, "every child is in the scene");
+    for &child in &children {
+        let spawned = engine.world.get::<dgsg_components::gaussian::SpawnedIn>(child).map(|s| s.0);
+        assert_eq!(spawned, Some(session), "a child is a Gaussian of the revisit");
+        let gaussian = engine.world.get::<dgsg_components::gaussian::Gaussian>(child).expect("a Gaussian entity");
+        let scene = engine.world.resource::<SplatScene>();
+        let row = scene.row(child).expect("mirrored");
+        assert_eq!(gaussian.row(), scene.gaussian(row), "the entity holds the child's fitted values");
+    }
+    let after: std::collections::HashMap<_, _> = after_rows.into_iter().collect();
     let (mut frozen, mut moved) = (0, 0);
     for (entity, row) in &before {
         let Some(now) = after.get(entity) else { continue };
-        if free.contains(entity) {
+        let in_uncovered = dgsg_systems::change::identity::inside_any(&uncovered, glam::Vec3::from(row.mean));
+        if free.contains(entity) || in_uncovered {
             moved += (now != row) as usize;
             continue;
         }
@@ -276,4 +314,5 @@ fn localized_refinement_leaves_every_gaussian_outside_the_update_region_bit_iden
     }
     assert!(frozen > 1000, "{frozen} frozen Gaussians");
     assert!(moved > 0, "the update region moved");
+    refined
 }

@@ -122,6 +122,16 @@ pub struct ChangeConfig {
     /// from one frame's depth they were never fitted. Frozen, the living room's revisit held-out PSNR after
     /// the update was 28.0 dB; free, 29.4 (mapping 32.1; docs/BENCHMARKS.md).
     pub refine_first_seen: bool,
+    /// Whether Refine also moves the map's own Gaussians inside what a removal uncovered (the removed or
+    /// moved object's box grown by two voxels): beyond the paper, whose frozen set is everything but the
+    /// changed objects'. The surface beneath a removed object was fitted with the object in front of it.
+    pub refine_uncovered_map: bool,
+    /// Beyond the paper: Refine's steps are cut into this many + 1 parts, and after each part but the last
+    /// the free Gaussians whose position gradient stays high are split (`optim.split_gradient`,
+    /// `crate::optim::split` in dgsg-systems); 0: no splitting, the paper's Refine. Off by default: two
+    /// rounds were worth 0.05–0.32 dB of the revisits' held-out PSNR and cost up to 6 s of Refine
+    /// (docs/BENCHMARKS.md, Change detection, "ninth session").
+    pub refine_split_rounds: u32,
 }
 impl Default for ChangeConfig {
     fn default() -> Self {
@@ -141,6 +151,8 @@ impl Default for ChangeConfig {
             evidence_frames: 5,
             refine_iterations: 200,
             refine_first_seen: true,
+            refine_uncovered_map: true,
+            refine_split_rounds: 0,
         }
     }
 }
@@ -275,6 +287,11 @@ pub struct OptimConfig {
     pub prune_opacity: f32,
     /// Prune Gaussians whose largest scale grew beyond this, metres.
     pub prune_max_scale: f32,
+    /// Split a Gaussian whose mean image-space position gradient of the pixel-summed loss reached this
+    /// (where splitting runs: `change.refine_split_rounds`).
+    pub split_gradient: f32,
+    /// Split only a Gaussian whose smaller in-plane standard deviation is at least this, metres.
+    pub split_min_scale: f32,
 }
 impl Default for OptimConfig {
     fn default() -> Self {
@@ -289,6 +306,13 @@ impl Default for OptimConfig {
             epsilon: 1e-15,
             prune_opacity: 0.005,
             prune_max_scale: 0.5,
+            // The top 3.6–6.2 % of the free Gaussians in a revisit's first round on the three committed
+            // rooms (the statistic's median is 0.03–0.04, its 99th percentile 0.36–0.46): 3DGS too splits a
+            // few per cent of its Gaussians per densification step.
+            split_gradient: 0.25,
+            // The children are half as wide: 1.5 mm at the least, under half a pixel of a 320-pixel-wide
+            // camera (f ≈ 208) at 0.7 m, where a close-up view sees an object on a table.
+            split_min_scale: 0.003,
         }
     }
 }
@@ -988,7 +1012,7 @@ impl Config {
             expected: expected.to_string(),
         };
         // (field, value, lowest, highest, why the bounds): a value outside is refused with its field.
-        let ranges: [(&str, f32, f32, f32); 18] = [
+        let ranges: [(&str, f32, f32, f32); 20] = [
             // Finer than 5 mm is below any depth sensor's noise and multiplies the map 200×; coarser than
             // 50 cm cannot hold a chair.
             ("voxel.size", self.voxel.size, 0.005, 0.5),
@@ -1011,6 +1035,10 @@ impl Config {
             ("optim.epsilon", self.optim.epsilon, f32::MIN_POSITIVE, 1e-3),
             ("optim.prune_max_scale", self.optim.prune_max_scale, 1e-3, 100.0),
             ("optim.prune_opacity", self.optim.prune_opacity, 0.0, 1.0),
+            // A gradient is never negative; 0 splits every free Gaussian each round.
+            ("optim.split_gradient", self.optim.split_gradient, 0.0, 1e9),
+            // Below 0.1 mm no camera resolves a child; above 1 m nothing is that fine.
+            ("optim.split_min_scale", self.optim.split_min_scale, 1e-4, 1.0),
             ("raster.near", self.raster.near, 1e-4, 10.0),
             ("raster.blur", self.raster.blur, 0.0, 10.0),
             ("raster.frustum_clamp", self.raster.frustum_clamp, 1.0, 10.0),

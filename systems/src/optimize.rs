@@ -14,13 +14,16 @@ use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::keyframe::{Keyframe, KeyframeImages, KeyframeState};
 use dgsg_components::rng::SplitMix64;
 use dgsg_components::scene::SplatScene;
-use dgsg_components::splat::{ImageGrads, Rendered, SplatBackend, SplatCamera, SplatError, Subset, TileMask};
+use dgsg_components::splat::{
+    GaussianGrads, ImageGrads, Rendered, SplatBackend, SplatCamera, SplatError, Subset, TileMask,
+};
 use dgsg_components::{Config, CurrentFrame, Intrinsics};
 use glam::{Affine3A, Quat};
 
 use crate::loss::total::{TargetView, total_loss};
 use crate::optim::adam;
 use crate::optim::prune::keeps;
+use crate::optim::split::SplitStats;
 
 /// A session's optimization starts afresh: every Gaussian's Adam moments back to zero, the keyframes of
 /// earlier sessions despawned, so the window samples only this session's, and the session's first frame a
@@ -128,9 +131,28 @@ pub fn optimize_views(
     renderer: &dyn SplatBackend,
     config: &Config,
 ) -> Optimized {
+    optimize_views_gathering(scene, views, 0..iterations as usize, frozen, renderer, config, None)
+}
+
+/// [`optimize_views`] over the steps `steps` (step i optimizes against view i mod the count, so that a run
+/// cut into parts cycles the views as one run does), adding each step's position gradients to `stats` when
+/// given (see [`crate::optim::split`]). Gathering reads the gradients on the host, so a backend's
+/// [`dgsg_components::splat::DeviceAdam`] is not used for those steps: the same steps on every backend.
+pub fn optimize_views_gathering(
+    scene: &mut SplatScene,
+    views: &[View],
+    steps: std::ops::Range<usize>,
+    frozen: Option<&[bool]>,
+    renderer: &dyn SplatBackend,
+    config: &Config,
+    mut stats: Option<&mut SplitStats>,
+) -> Optimized {
     let options = config.raster.options();
     let mut out = Optimized { last_loss: f32::NAN, changed: vec![false; scene.len()], failures: Vec::new() };
-    for it in 0..iterations as usize {
+    if views.is_empty() {
+        return out;
+    }
+    for it in steps {
         let view = &views[it % views.len()];
         let subset = view.rows.as_deref().map_or(Subset::All, Subset::Rows);
         let rendered = match &view.tiles {
@@ -152,9 +174,17 @@ pub fn optimize_views(
         };
         let loss = total_loss(&rendered.images, &target, &scene.params().log_scales, &config.loss);
         let (v_images, v_log_scales) = (&loss.v_images, &loss.v_log_scales);
-        let moved = match renderer.device_adam() {
-            Some(device) => device.backward_adam(scene, &rendered, v_images, v_log_scales, &config.optim, frozen),
-            None => backward_then_adam(scene, &rendered, v_images, v_log_scales, renderer, &config.optim, frozen),
+        let moved = match (renderer.device_adam(), stats.as_deref_mut()) {
+            (Some(device), None) => {
+                device.backward_adam(scene, &rendered, v_images, v_log_scales, &config.optim, frozen)
+            }
+            (_, gathering) => host_gradients(scene, &rendered, v_images, v_log_scales, renderer).map(|grads| {
+                if let Some(stats) = gathering {
+                    let pixels = view.mask.as_ref().map_or(view.color.len(), |m| m.iter().filter(|&&c| c).count());
+                    stats.add(&grads, scene.params(), &view.camera, pixels);
+                }
+                adam_on_host(scene, &grads, &config.optim, frozen)
+            }),
         };
         let rows = match moved {
             Ok(rows) => rows,
@@ -186,13 +216,35 @@ pub fn backward_then_adam(
     optim: &OptimConfig,
     frozen: Option<&[bool]>,
 ) -> Result<Vec<u32>, SplatError> {
+    let grads = host_gradients(scene, rendered, v_images, v_log_scales, renderer)?;
+    Ok(adam_on_host(scene, &grads, optim, frozen))
+}
+
+/// `renderer`'s backward with the gradients read back, plus the loss's own gradient of the log-scales.
+fn host_gradients(
+    scene: &SplatScene,
+    rendered: &Rendered,
+    v_images: &ImageGrads,
+    v_log_scales: &[[f32; 3]],
+    renderer: &dyn SplatBackend,
+) -> Result<GaussianGrads, SplatError> {
     let mut grads = renderer.backward(scene, rendered, v_images)?.gaussians;
     grads.add_log_scales(v_log_scales);
+    Ok(grads)
+}
+
+/// Adam on the scene's parameters and moments; stamps and returns the rows that moved, ascending.
+fn adam_on_host(
+    scene: &mut SplatScene,
+    grads: &GaussianGrads,
+    optim: &OptimConfig,
+    frozen: Option<&[bool]>,
+) -> Vec<u32> {
     let (params, moments) = scene.params_and_moments_mut();
-    let moved = adam::step(moments, params, &grads, optim, frozen);
+    let moved = adam::step(moments, params, grads, optim, frozen);
     let rows: Vec<u32> = (0..moved.len() as u32).filter(|&r| moved[r as usize]).collect();
     scene.mark_changed(rows.iter().copied());
-    Ok(rows)
+    rows
 }
 
 /// The Optimize stage's system: on a keyframe, multi-view Adam on the scene, then pruning (despawns, which

@@ -15,7 +15,7 @@
 use bevy_ecs::prelude::*;
 use dgsg_components::backend::{RenderFailures, SplatRenderer};
 use dgsg_components::frame::{FeedStatus, Intrinsics};
-use dgsg_components::gaussian::{Gaussian, SpawnedIn};
+use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn};
 use dgsg_components::image::{ColorImage, DepthImage};
 use dgsg_components::instance::Born;
 use dgsg_components::scene::SplatScene;
@@ -25,7 +25,8 @@ use glam::Affine3A;
 
 use super::identity::{RemovedInstances, inside_any};
 use crate::associate::SILHOUETTE_ALPHA;
-use crate::optimize::{View, is_keyframe, optimize_views};
+use crate::optim::split::{SplitStats, quad_split, rows_to_split};
+use crate::optimize::{View, is_keyframe, optimize_views_gathering};
 
 /// One revisit keyframe.
 #[derive(Clone, Debug)]
@@ -51,6 +52,8 @@ pub struct RefineReport {
     pub session: u32,
     pub keyframes: usize,
     pub free_gaussians: usize,
+    /// Gaussians the splits added (`change.refine_split_rounds`).
+    pub split_children: usize,
     pub iterations: u32,
     pub seconds: f64,
     pub last_loss: f32,
@@ -126,13 +129,17 @@ impl Crop {
 /// The rows free to move in `session`'s refinement: the Gaussians of instances the revisit found (additions
 /// and moved objects), and those Densify spawned in this revisit — inside `uncovered` (the boxes of what it
 /// removed: see `RemovedInstances::uncovered_boxes`), and anywhere with `first_seen` (surfaces the map had
-/// never observed, seeded from one frame and never fitted). Visits only the revisit's own instances and
-/// Gaussians.
+/// never observed, seeded from one frame and never fitted); with `uncovered_map`, every Gaussian inside
+/// `uncovered` (the surface a removed object stood on or in front of, which the map had fitted with the
+/// object in the way: a floor under a chair painted the chair's colour where the chair's own Gaussians
+/// left gaps). Visits the revisit's own instances and Gaussians, and every row only with `uncovered_map`
+/// and something removed.
 pub fn free_rows(
     scene: &SplatScene,
     session: u32,
     uncovered: &[(glam::Vec3, glam::Vec3)],
     first_seen: bool,
+    uncovered_map: bool,
     spawned: &Query<(Entity, &SpawnedIn)>,
     born: &Query<(Entity, &Born)>,
 ) -> Vec<bool> {
@@ -152,12 +159,18 @@ pub fn free_rows(
             }
         }
     }
+    if uncovered_map && !uncovered.is_empty() {
+        for (f, mean) in free.iter_mut().zip(&scene.params().means) {
+            *f |= inside_any(uncovered, glam::Vec3::from(*mean));
+        }
+    }
     free
 }
 
 /// The Refine stage's system: runs once, when a revisit ends.
 #[allow(clippy::too_many_arguments)]
 pub fn refine_update_region(
+    mut commands: Commands,
     config: Res<Config>,
     status: Res<FeedStatus>,
     mut scene: ResMut<SplatScene>,
@@ -167,6 +180,7 @@ pub fn refine_update_region(
     mut failures: ResMut<RenderFailures>,
     spawned: Query<(Entity, &SpawnedIn)>,
     born: Query<(Entity, &Born)>,
+    links: Query<(Option<&OfInstance>, Option<&SeededBy>)>,
     mut gaussians: Query<&mut Gaussian>,
 ) {
     if !status.ended || status.error.is_some() {
@@ -180,7 +194,15 @@ pub fn refine_update_region(
     let renderer = renderer.0.as_ref();
     let options = config.raster.options();
     let uncovered = removed.uncovered_boxes(session, config.voxel.size);
-    let free = free_rows(&scene, session, &uncovered, config.change.refine_first_seen, &spawned, &born);
+    let free = free_rows(
+        &scene,
+        session,
+        &uncovered,
+        config.change.refine_first_seen,
+        config.change.refine_uncovered_map,
+        &spawned,
+        &born,
+    );
     let free_list: Vec<u32> = free.iter().enumerate().filter(|(_, f)| **f).map(|(r, _)| r as u32).collect();
     let gone: Vec<SplatScene> = removed
         .0
@@ -231,13 +253,55 @@ pub fn refine_update_region(
         return;
     }
     // Nothing outside the update region moves: frozen rows get no Adam step at all.
-    let frozen: Vec<bool> = free.iter().map(|f| !f).collect();
+    let mut frozen: Vec<bool> = free.iter().map(|f| !f).collect();
     let iterations = config.change.refine_iterations;
-    let optimized = optimize_views(&mut scene, &views, iterations, Some(&frozen), renderer, &config);
-    for e in &optimized.failures {
-        failures.record("refine", renderer.name(), e);
+    let mut views = views;
+    let mut changed = vec![false; scene.len()];
+    let mut last_loss = f32::NAN;
+    let mut children: Vec<Entity> = Vec::new();
+    let parts = split_parts(iterations, config.change.refine_split_rounds);
+    for (part, steps) in parts.iter().enumerate() {
+        let splitting = part + 1 < parts.len();
+        let mut stats = splitting.then(|| SplitStats::new(scene.len()));
+        let optimized = optimize_views_gathering(
+            &mut scene,
+            &views,
+            steps.clone(),
+            Some(&frozen),
+            renderer,
+            &config,
+            stats.as_mut(),
+        );
+        for e in &optimized.failures {
+            failures.record("refine", renderer.name(), e);
+        }
+        for (c, moved) in changed.iter_mut().zip(&optimized.changed) {
+            *c |= *moved;
+        }
+        if !optimized.last_loss.is_nan() {
+            last_loss = optimized.last_loss;
+        }
+        let Some(stats) = stats else { continue };
+        let split = split_free_rows(&mut commands, &mut scene, &stats, &frozen, &config, session, &links);
+        if split.is_empty() {
+            continue;
+        }
+        for &(parent, _) in &split {
+            changed[parent as usize] = true;
+        }
+        children.extend(split.iter().flat_map(|(_, c)| c.iter().copied()));
+        // The children are free and new; every view that could see the map before may see them.
+        frozen.resize(scene.len(), false);
+        changed.resize(scene.len(), false);
+        for (view, crop) in views.iter_mut().zip(&crops) {
+            view.rows =
+                Some(crate::reloc::refine::rows_in_view(&scene, &crop.intrinsics, &crop.world_from_camera, 0.0));
+        }
+        if let Err(e) = renderer.prepare(&scene) {
+            failures.record("refine", renderer.name(), &e);
+        }
     }
-    for (row, moved) in optimized.changed.iter().enumerate() {
+    for (row, moved) in changed.iter().enumerate() {
         if !moved {
             continue;
         }
@@ -245,13 +309,88 @@ pub fn refine_update_region(
             *gaussian = Gaussian::from_row(&scene.gaussian(row as u32));
         }
     }
+    // The children's entities were spawned with their first values; they leave with their last.
+    for &child in &children {
+        if let Some(row) = scene.row(child) {
+            commands.entity(child).insert(Gaussian::from_row(&scene.gaussian(row)));
+        }
+    }
     state.last = Some(RefineReport {
         session,
         keyframes: views.len(),
         free_gaussians: free_list.len(),
+        split_children: children.len(),
         iterations,
         seconds: t0.elapsed().as_secs_f64(),
-        last_loss: optimized.last_loss,
+        last_loss,
     });
     tracing::debug!("refined the update region of session {session}: {:?}", state.last);
+}
+
+/// Refine's steps cut into `rounds` + 1 parts of about equal length (fewer when there are too few steps),
+/// a split after each part but the last.
+fn split_parts(iterations: u32, rounds: u32) -> Vec<std::ops::Range<usize>> {
+    let parts = (rounds as usize + 1).min(iterations.max(1) as usize);
+    let n = iterations as usize;
+    (0..parts).map(|p| p * n / parts..(p + 1) * n / parts).collect()
+}
+
+/// Splits the free rows whose gradient stayed high (`crate::optim::split`): each parent's row becomes its
+/// first child in place, the other three are spawned as Gaussians of the parent's instance and voxel, born
+/// in `session`, and mirrored into `scene` at once so that the next steps fit them. Returns each split
+/// row with its new children's entities.
+fn split_free_rows(
+    commands: &mut Commands,
+    scene: &mut SplatScene,
+    stats: &SplitStats,
+    frozen: &[bool],
+    config: &Config,
+    session: u32,
+    links: &Query<(Option<&OfInstance>, Option<&SeededBy>)>,
+) -> Vec<(u32, [Entity; 3])> {
+    let rows = rows_to_split(
+        scene.params(),
+        stats,
+        Some(frozen),
+        config.optim.split_gradient,
+        config.optim.split_min_scale,
+        1,
+    );
+    if tracing::enabled!(tracing::Level::DEBUG) {
+        let mut means: Vec<f32> =
+            (0..scene.len()).filter(|&r| !frozen[r] && stats.steps[r] > 0).map(|r| stats.mean(r)).collect();
+        means.sort_by(f32::total_cmp);
+        let q = |p: f32| means.get(((means.len() as f32 * p) as usize).min(means.len().saturating_sub(1))).copied();
+        tracing::debug!(
+            "refine split statistic over {} free rows: median {:?}, p90 {:?}, p99 {:?}; {} rows to split",
+            means.len(),
+            q(0.5),
+            q(0.9),
+            q(0.99),
+            rows.len()
+        );
+    }
+    let mut out = Vec::with_capacity(rows.len());
+    for row in rows {
+        let parent = scene.entity(row);
+        let instance = scene.instance(row);
+        let [first, rest @ ..] = quad_split(&scene.gaussian(row));
+        scene.upsert(parent, first, instance);
+        let (of, seeded) = links.get(parent).map(|(o, s)| (o.copied(), s.copied())).unwrap_or((None, None));
+        let spawned = rest.map(|child| {
+            let mut entity = commands.spawn((Gaussian::from_row(&child), SpawnedIn(session)));
+            if let Some(of) = of {
+                entity.insert(of);
+            }
+            if let Some(seeded) = seeded {
+                entity.insert(seeded);
+            }
+            let id = entity.id();
+            scene.upsert(id, child, instance);
+            id
+        });
+        out.push((row, spawned));
+    }
+    tracing::debug!("refine split {} Gaussians", out.len());
+    out
 }

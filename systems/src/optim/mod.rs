@@ -2,3 +2,4 @@
 
 pub mod adam;
 pub mod prune;
+pub mod split;
