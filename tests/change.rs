@@ -210,8 +210,11 @@ material = { color = [0.2, 0.6, 0.9] }
 
 #[test]
 fn localized_refinement_leaves_every_gaussian_outside_the_update_region_bit_identical() {
-    let refined = refine_tiny_removal(Config::default());
-    assert_eq!(refined.split_children, 0, "no split by default: {refined:?}");
+    // The paper's Refine: no splits.
+    let mut config = Config::default();
+    config.change.refine_split_rounds = 0;
+    let refined = refine_tiny_removal(config);
+    assert_eq!(refined.split_children, 0, "{refined:?}");
 }
 
 #[test]

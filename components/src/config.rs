@@ -128,9 +128,10 @@ pub struct ChangeConfig {
     pub refine_uncovered_map: bool,
     /// Beyond the paper: Refine's steps are cut into this many + 1 parts, and after each part but the last
     /// the free Gaussians whose position gradient stays high are split (`optim.split_gradient`,
-    /// `crate::optim::split` in dgsg-systems); 0: no splitting, the paper's Refine. Off by default: two
-    /// rounds were worth 0.05–0.32 dB of the revisits' held-out PSNR and cost up to 6 s of Refine
-    /// (docs/BENCHMARKS.md, Change detection, "ninth session").
+    /// `crate::optim::split` in dgsg-systems); 0: no splitting, the paper's Refine. One round, at the half
+    /// of the steps: worth 0.10–0.35 dB of the revisits' held-out PSNR on the three committed rooms, where
+    /// two rounds made twice the children for the same or less (docs/BENCHMARKS.md, Change detection,
+    /// "ninth session").
     pub refine_split_rounds: u32,
 }
 impl Default for ChangeConfig {
@@ -152,7 +153,7 @@ impl Default for ChangeConfig {
             refine_iterations: 200,
             refine_first_seen: true,
             refine_uncovered_map: true,
-            refine_split_rounds: 0,
+            refine_split_rounds: 1,
         }
     }
 }

@@ -263,6 +263,7 @@ pub fn refine_update_region(
     for (part, steps) in parts.iter().enumerate() {
         let splitting = part + 1 < parts.len();
         let mut stats = splitting.then(|| SplitStats::new(scene.len()));
+        let part_start = std::time::Instant::now();
         let optimized = optimize_views_gathering(
             &mut scene,
             &views,
@@ -275,6 +276,12 @@ pub fn refine_update_region(
         for e in &optimized.failures {
             failures.record("refine", renderer.name(), e);
         }
+        tracing::debug!(
+            "refine part {part}: {} steps over {} rows in {:.2} s",
+            steps.len(),
+            scene.len(),
+            part_start.elapsed().as_secs_f64()
+        );
         for (c, moved) in changed.iter_mut().zip(&optimized.changed) {
             *c |= *moved;
         }
