@@ -186,6 +186,16 @@ struct Supported {
     half_extents: Vec<Vec3>,
 }
 
+/// What [`Supported::within_masks`] keeps where the masks say nothing.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum MaskFilter {
+    /// Only what the masks cover: nothing when the check is off (Gaussians borrowed from other instances
+    /// need the masks' word).
+    Strict,
+    /// The instance's own Gaussians: all when the check is off or would leave none.
+    Lenient,
+}
+
 impl Supported {
     fn of(owned: &InstanceGaussians, config: &dgsg_components::config::GraphConfig) -> Self {
         Self::consistent(&owned.voted, config)
@@ -206,33 +216,23 @@ impl Supported {
     }
 
     /// Only the Gaussians the instance's masks cover (see [`silhouette`]) in its checked `sessions`' views
-    /// (see [`silhouette::checked_views`]); none when the check is off.
-    fn covered(
-        self,
-        observations: &[dgsg_components::instance::ViewObservation],
-        sessions: &[Vec<usize>],
-        archive: &ViewArchive,
-        config: &dgsg_components::config::GraphConfig,
-    ) -> Self {
-        match self.mask_verdicts(observations, sessions, archive, config) {
-            Some(keep) => self.keep(&keep),
-            None => Self { centers: Vec::new(), half_extents: Vec::new() },
-        }
-    }
-
-    /// Leaves out the Gaussians the instance's own masks do not cover (see [`Self::covered`]); as it was
-    /// when the check is off (`graph.mask_share` = 0) or would leave nothing (masks and map that disagree
-    /// everywhere, as a pose far off would make them: the votes stand).
+    /// (see [`silhouette::checked_views`]). With [`MaskFilter::Strict`], none when the check is off; with
+    /// [`MaskFilter::Lenient`], all as they were when the check is off (`graph.mask_share` = 0) or would
+    /// leave nothing (masks and map that disagree everywhere, as a pose far off would make them: the votes
+    /// stand).
     fn within_masks(
         self,
+        filter: MaskFilter,
         observations: &[dgsg_components::instance::ViewObservation],
         sessions: &[Vec<usize>],
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Self {
-        match self.mask_verdicts(observations, sessions, archive, config) {
-            Some(keep) if keep.contains(&true) => self.keep(&keep),
-            _ => self,
+        match (self.mask_verdicts(observations, sessions, archive, config), filter) {
+            (Some(keep), MaskFilter::Strict) => self.keep(&keep),
+            (Some(keep), MaskFilter::Lenient) if keep.contains(&true) => self.keep(&keep),
+            (None, MaskFilter::Strict) => Self { centers: Vec::new(), half_extents: Vec::new() },
+            (_, MaskFilter::Lenient) => self,
         }
     }
 
@@ -559,7 +559,10 @@ pub fn build_scene_graph(
         .iter()
         .filter_map(|&(entity, _, _, observations)| {
             let kept = Supported::of(by_instance.get(&entity)?, &config.graph);
-            Some((entity, kept.within_masks(&observations.0, checked.get(&entity)?, &archive, &config.graph)))
+            Some((
+                entity,
+                kept.within_masks(MaskFilter::Lenient, &observations.0, checked.get(&entity)?, &archive, &config.graph),
+            ))
         })
         .collect();
     // Used only where the instance's own Gaussians already make a node (below): a fragment that owns none
@@ -571,8 +574,13 @@ pub fn build_scene_graph(
             let owned = by_instance.get(&entity).filter(|o| !o.borrowed.is_empty())?;
             let sessions = checked.get(&entity)?;
             // A borrowed Gaussian needs the instance's masks to cover it: it is another object's too.
-            let kept =
-                Supported::borrowed(owned, &config.graph).covered(&observations.0, sessions, &archive, &config.graph);
+            let kept = Supported::borrowed(owned, &config.graph).within_masks(
+                MaskFilter::Strict,
+                &observations.0,
+                sessions,
+                &archive,
+                &config.graph,
+            );
             (!kept.centers.is_empty()).then_some((entity, kept))
         })
         .collect();
