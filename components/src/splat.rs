@@ -562,6 +562,23 @@ pub trait SplatBackend: Send + Sync {
         v_images: &ImageGrads,
     ) -> Result<SplatGrads, SplatError>;
 
+    /// The per-Gaussian gradients of [`Self::backward`] where only the rows `frozen` does not mark are
+    /// needed (a refinement that moves part of the map): theirs must equal `backward`'s bit for bit; a frozen
+    /// row's may be left zero, and a backend may skip its work (the CPU's does). No pose gradient. The
+    /// default computes every row's. A `frozen` of another length than the scene is an error.
+    fn backward_free(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+        frozen: &[bool],
+    ) -> Result<GaussianGrads, SplatError> {
+        if frozen.len() != scene.len() {
+            return Err(SplatError::Length { what: "frozen", got: frozen.len(), expected: scene.len() });
+        }
+        Ok(self.backward(scene, rendered, v_images)?.gaussians)
+    }
+
     /// The camera-pose gradient alone (`SplatGrads::v_pose`), for refining a pose against a frozen map. A
     /// backend should skip the per-Gaussian gradients; the default computes them and keeps only the pose's.
     fn backward_pose(

@@ -8,6 +8,8 @@
 //! in [0, 1]. Gradient images are fixed pseudo-random colour and depth gradients in [−1, 1] and a zero alpha
 //! gradient, like the paper's losses (none of its terms depends on the alpha image), on a black background.
 //!
+//! `frozen_backward`: the backward pass alone, full and of one row in ten (Refine's frozen map).
+//!
 //! Run with `cargo bench -p dgsg-systems --bench splat`. Each benchmark prints its work counts (visible
 //! Gaussians, tile intersections, Gaussian–pixel evaluations of the forward kernel) once; the throughput
 //! criterion reports for `forward` is evaluations per second.
@@ -20,7 +22,7 @@ mod common;
 use common::{camera, gradient_images, scene};
 use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 use dgsg_components::splat::RenderOptions;
-use dgsg_systems::splat::{backward, forward};
+use dgsg_systems::splat::{backward, backward_free, forward};
 
 fn rasterizer(c: &mut Criterion) {
     let options = RenderOptions::default();
@@ -78,5 +80,25 @@ fn subset_mask(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, rasterizer, subset_mask);
+/// Refine's backward pass: most of the map frozen (here 9 rows in 10, about Refine's share on the living
+/// room's revisit), the full backward against the one that computes the free rows' gradients alone, at
+/// 320×240 with 10⁵ Gaussians.
+fn frozen_backward(c: &mut Criterion) {
+    let options = RenderOptions::default();
+    let mut group = c.benchmark_group("splat_cpu");
+    group.sampling_mode(SamplingMode::Flat).sample_size(10).warm_up_time(Duration::from_millis(500));
+    group.measurement_time(Duration::from_secs(3));
+    let params = scene(100_000);
+    let cam = camera(320, 240);
+    let v = gradient_images(320, 240);
+    let frozen: Vec<bool> = (0..params.len()).map(|i| i % 10 != 0).collect();
+    let (_, saved) = forward(&params, None, &cam, &options).unwrap();
+    group.bench_function("backward/320x240/100000", |b| b.iter(|| black_box(backward(&params, &saved, &v).unwrap())));
+    group.bench_function("backward_free/320x240/100000_one_in_ten_free", |b| {
+        b.iter(|| black_box(backward_free(&params, &saved, &v, &frozen).unwrap()))
+    });
+    group.finish();
+}
+
+criterion_group!(benches, rasterizer, subset_mask, frozen_backward);
 criterion_main!(benches);

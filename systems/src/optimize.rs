@@ -178,7 +178,7 @@ pub fn optimize_views_gathering(
             (Some(device), None) => {
                 device.backward_adam(scene, &rendered, v_images, v_log_scales, &config.optim, frozen)
             }
-            (_, gathering) => host_gradients(scene, &rendered, v_images, v_log_scales, renderer).map(|grads| {
+            (_, gathering) => host_gradients(scene, &rendered, v_images, v_log_scales, renderer, frozen).map(|grads| {
                 if let Some(stats) = gathering {
                     let pixels = view.mask.as_ref().map_or(view.color.len(), |m| m.iter().filter(|&&c| c).count());
                     stats.add(&grads, scene.params(), &view.camera, pixels);
@@ -216,19 +216,24 @@ pub fn backward_then_adam(
     optim: &OptimConfig,
     frozen: Option<&[bool]>,
 ) -> Result<Vec<u32>, SplatError> {
-    let grads = host_gradients(scene, rendered, v_images, v_log_scales, renderer)?;
+    let grads = host_gradients(scene, rendered, v_images, v_log_scales, renderer, frozen)?;
     Ok(adam_on_host(scene, &grads, optim, frozen))
 }
 
-/// `renderer`'s backward with the gradients read back, plus the loss's own gradient of the log-scales.
+/// `renderer`'s backward with the gradients read back, plus the loss's own gradient of the log-scales; with
+/// `frozen`, only the free rows' (Adam takes no step on the others, and the split statistic skips them).
 fn host_gradients(
     scene: &SplatScene,
     rendered: &Rendered,
     v_images: &ImageGrads,
     v_log_scales: &[[f32; 3]],
     renderer: &dyn SplatBackend,
+    frozen: Option<&[bool]>,
 ) -> Result<GaussianGrads, SplatError> {
-    let mut grads = renderer.backward(scene, rendered, v_images)?.gaussians;
+    let mut grads = match frozen {
+        Some(frozen) => renderer.backward_free(scene, rendered, v_images, frozen)?,
+        None => renderer.backward(scene, rendered, v_images)?.gaussians,
+    };
     grads.add_log_scales(v_log_scales);
     Ok(grads)
 }

@@ -10,7 +10,7 @@ mod common;
 use common::{Rng, camera, random_scene, smooth_options};
 use dgsg_components::splat::{GaussianParams, ImageGrads, RenderOptions, SplatCamera};
 use dgsg_systems::splat::camera::se3_exp;
-use dgsg_systems::splat::{backward, forward};
+use dgsg_systems::splat::{backward, backward_free, forward};
 
 fn weight_images(rng: &mut Rng, width: u32, height: u32) -> ImageGrads {
     let n = (width * height) as usize;
@@ -174,6 +174,42 @@ fn pose_only_backward_equals_the_full_backward_pose_gradient_and_finite_differen
         pairs.push((pose_only[k] as f64, (at(1.0) - at(-1.0)) / (2.0 * eps as f64)));
     }
     check_group("pose (pose-only backward)", &pairs, 1e-2, 1e-3);
+}
+
+#[test]
+fn backward_of_the_free_rows_equals_the_full_backward_there_bit_for_bit_and_leaves_the_frozen_at_zero() {
+    // With and without the transmittance-share terms (a background and an alpha gradient, or neither), on a
+    // subset (compact order ≠ row order) with default settings (the alpha clamp and early termination act).
+    for (seed, background, alpha_loss) in [(6, [0.2, 0.3, 0.4], true), (7, [0.0; 3], false)] {
+        let mut rng = Rng::new(seed);
+        let cam = camera(48, 40);
+        let params = random_scene(&mut rng, &cam, 60, [1.5, 3.5], [0.05, 0.25]);
+        let options = RenderOptions { background, ..RenderOptions::default() };
+        let mut v = weight_images(&mut rng, 48, 40);
+        if !alpha_loss {
+            v.v_alpha.iter_mut().for_each(|a| *a = 0.0);
+        }
+        let rows: Vec<u32> = (0..60).filter(|i| i % 5 != 0).collect();
+        let frozen: Vec<bool> = (0..60).map(|i| i % 3 != 1).collect();
+        let (_, saved) = forward(&params, Some(&rows), &cam, &options).unwrap();
+        let full = backward(&params, &saved, &v).unwrap().gaussians;
+        let free = backward_free(&params, &saved, &v, &frozen).unwrap();
+        let mut compared = 0;
+        for (i, &frozen_row) in frozen.iter().enumerate() {
+            let pick = |g: &dgsg_components::splat::GaussianGrads| {
+                (g.v_means[i], g.v_log_scales[i], g.v_rotations[i], g.v_sh0[i], g.v_opacity_logits[i])
+            };
+            if frozen_row {
+                assert_eq!(pick(&free), Default::default(), "seed {seed}: frozen row {i} got a gradient");
+            } else {
+                assert_eq!(pick(&free), pick(&full), "seed {seed}: free row {i} differs from the full backward");
+                compared += (full.v_means[i] != [0.0; 3]) as usize;
+            }
+        }
+        assert!(compared >= 10, "seed {seed}: only {compared} free rows with a gradient: the test would say little");
+        let short = backward_free(&params, &saved, &v, &frozen[..59]);
+        assert!(short.is_err(), "a frozen mask of the wrong length must be refused");
+    }
 }
 
 #[test]

@@ -37,8 +37,8 @@ pub mod workspace;
 
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::{
-    GaussianParams, ImageGrads, NO_GAUSSIAN, RasterSettings, RenderOptions, RenderOutput, Rendered, SavedForward,
-    SplatBackend, SplatCamera, SplatError, SplatGrads, Subset, TileMask, check_tile_mask,
+    GaussianGrads, GaussianParams, ImageGrads, NO_GAUSSIAN, RasterSettings, RenderOptions, RenderOutput, Rendered,
+    SavedForward, SplatBackend, SplatCamera, SplatError, SplatGrads, Subset, TileMask, check_tile_mask,
 };
 
 use camera::CameraModel;
@@ -335,6 +335,7 @@ fn isect_backward(
     params: &GaussianParams,
     saved: &CpuForward,
     v_images: &ImageGrads,
+    wanted: Option<&[bool]>,
 ) -> Result<Vec<rasterize_backward::IsectGrad>, SplatError> {
     check_params(params)?;
     if params.len() != saved.gaussian_count {
@@ -345,7 +346,7 @@ fn isect_backward(
         });
     }
     check_image_grads(v_images, saved.grid.width as usize * saved.grid.height as usize)?;
-    Ok(rasterize_backward::rasterize_backward(
+    Ok(rasterize_backward::rasterize_backward_some(
         &saved.projected,
         &saved.sorted,
         &saved.ranges,
@@ -356,12 +357,13 @@ fn isect_backward(
         saved.options.background,
         &saved.options.settings,
         saved.simd,
+        wanted,
     ))
 }
 
 /// The backward pass of [`forward`] for the same `params`.
 pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGrads) -> Result<SplatGrads, SplatError> {
-    let isect_grads = isect_backward(params, saved, v_images)?;
+    let isect_grads = isect_backward(params, saved, v_images, None)?;
     let settings = &saved.options.settings;
     let lookup = IsectLookup {
         rank_of_compact: &saved.rank_of_compact,
@@ -376,6 +378,44 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
     Ok(SplatGrads { gaussians, v_pose })
 }
 
+/// The parameter gradients of [`backward`] for the rows `frozen` does not mark, bit-identical to its; the
+/// frozen rows' are zero and not computed (neither their share of the tile kernel's sums nor their chain to
+/// the parameters). A refinement with most of the map frozen then pays the backward pass of its free part,
+/// and the walk through the frozen Gaussians that the state behind the free ones needs.
+pub fn backward_free(
+    params: &GaussianParams,
+    saved: &CpuForward,
+    v_images: &ImageGrads,
+    frozen: &[bool],
+) -> Result<GaussianGrads, SplatError> {
+    if frozen.len() != params.len() {
+        return Err(SplatError::Length { what: "frozen", got: frozen.len(), expected: params.len() });
+    }
+    let projected = &saved.projected;
+    let wanted_compact: Vec<bool> = projected.global_from_compact.iter().map(|&g| !frozen[g as usize]).collect();
+    let isect_grads = isect_backward(params, saved, v_images, Some(&wanted_compact))?;
+    let mut wanted_by_rank = vec![false; wanted_compact.len()];
+    for (&rank, &wanted) in saved.rank_of_compact.iter().zip(&wanted_compact) {
+        wanted_by_rank[rank as usize] = wanted;
+    }
+    let lookup = IsectLookup {
+        rank_of_compact: &saved.rank_of_compact,
+        offsets: &saved.isect_offsets,
+        sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
+        isect_grads: &isect_grads,
+    };
+    let (gaussians, _) = project_backward::project_backward_some(
+        params,
+        &saved.model,
+        &saved.options.settings,
+        projected,
+        &lookup,
+        Some(&wanted_by_rank),
+    );
+    workspace::give_isect_grads(isect_grads);
+    Ok(gaussians)
+}
+
 /// The camera-pose gradient alone of [`forward`]'s images: equal to [`backward`]'s `v_pose`, without the
 /// per-Gaussian gradients (pose refinement against a frozen map).
 pub fn backward_pose(
@@ -383,7 +423,7 @@ pub fn backward_pose(
     saved: &CpuForward,
     v_images: &ImageGrads,
 ) -> Result<[f32; 6], SplatError> {
-    let isect_grads = isect_backward(params, saved, v_images)?;
+    let isect_grads = isect_backward(params, saved, v_images, None)?;
     let lookup = IsectLookup {
         rank_of_compact: &saved.rank_of_compact,
         offsets: &saved.isect_offsets,
@@ -457,5 +497,15 @@ impl SplatBackend for CpuSplat {
         v_images: &ImageGrads,
     ) -> Result<[f32; 6], SplatError> {
         backward_pose(scene.params(), rendered.saved.downcast::<CpuForward>(self.name())?, v_images)
+    }
+
+    fn backward_free(
+        &self,
+        scene: &SplatScene,
+        rendered: &Rendered,
+        v_images: &ImageGrads,
+        frozen: &[bool],
+    ) -> Result<GaussianGrads, SplatError> {
+        backward_free(scene.params(), rendered.saved.downcast::<CpuForward>(self.name())?, v_images, frozen)
     }
 }

@@ -215,12 +215,20 @@ impl IsectLookup<'_> {
     /// processor overlaps them, where a lookup chain compact → rank → offset → slot → gradient would stall on
     /// every step.
     pub fn sum_by_rank(&self) -> Vec<IsectGrad> {
+        self.sum_by_rank_some(None)
+    }
+
+    /// [`Self::sum_by_rank`] of the ranks `wanted` marks (all with `None`); the others' sums are zero.
+    pub fn sum_by_rank_some(&self, wanted: Option<&[bool]>) -> Vec<IsectGrad> {
         let ranks = self.offsets.len().saturating_sub(1);
         (0..ranks)
             .into_par_iter()
             .with_min_len(1024)
             .map(|rank| {
                 let mut sum = [0.0f32; ISECT_GRAD_LEN];
+                if wanted.is_some_and(|w| !w[rank]) {
+                    return sum;
+                }
                 for u in self.offsets[rank]..self.offsets[rank + 1] {
                     let g = &self.isect_grads[self.sorted_from_unsorted[u] as usize];
                     for q in 0..ISECT_GRAD_LEN {
@@ -277,8 +285,21 @@ pub fn project_backward(
     projected: &Projected,
     lookup: &IsectLookup<'_>,
 ) -> (GaussianGrads, CameraFromWorldGrad) {
+    project_backward_some(params, camera, settings, projected, lookup, None)
+}
+
+/// [`project_backward`] of the Gaussians `wanted` marks by depth rank (all with `None`): theirs are the same
+/// bit for bit, every other Gaussian's gradients are zero and left out of the camera gradient.
+pub fn project_backward_some(
+    params: &GaussianParams,
+    camera: &CameraModel,
+    settings: &RasterSettings,
+    projected: &Projected,
+    lookup: &IsectLookup<'_>,
+    wanted_by_rank: Option<&[bool]>,
+) -> (GaussianGrads, CameraFromWorldGrad) {
     let n = params.len();
-    let v2d_by_rank = lookup.sum_by_rank();
+    let v2d_by_rank = lookup.sum_by_rank_some(wanted_by_rank);
     let mut grads = GaussianGrads::zeros(n);
     // Fixed chunks of global indices, each writing only its own slices; compact order is ascending global
     // order, so a chunk's compact Gaussians are one contiguous range found by binary search.

@@ -61,6 +61,42 @@ pub fn rasterize_backward(
     settings: &RasterSettings,
     simd: SimdLevel,
 ) -> Vec<IsectGrad> {
+    rasterize_backward_some(
+        projected,
+        sorted,
+        ranges,
+        grid,
+        final_transmittance,
+        contrib_end,
+        v_images,
+        background,
+        settings,
+        simd,
+        None,
+    )
+}
+
+/// [`rasterize_backward`] where only the compact Gaussians `wanted` marks (all with `None`) need their
+/// gradients: theirs are the same bit for bit, the others' intersections keep zero. The walk still steps
+/// through every Gaussian (the state behind each one depends on all of them), but skips the gradient
+/// arithmetic of the unwanted ones: a refinement with most of the map frozen pays for its free part.
+#[allow(clippy::too_many_arguments)]
+pub fn rasterize_backward_some(
+    projected: &Projected,
+    sorted: &TileSorted,
+    ranges: &[[u32; 2]],
+    grid: &TileGrid,
+    final_transmittance: &[f32],
+    contrib_end: &[u32],
+    v_images: &ImageGrads,
+    background: [f32; 3],
+    settings: &RasterSettings,
+    simd: SimdLevel,
+    wanted: Option<&[bool]>,
+) -> Vec<IsectGrad> {
+    if let Some(w) = wanted {
+        assert_eq!(w.len(), projected.len(), "rasterize_backward: one wanted flag per compact Gaussian");
+    }
     // Zeroed, from the backend's pool (see `workspace`); the caller gives it back after the reduction.
     let mut grads = super::workspace::take_isect_grads(sorted.compact_of_isect.len());
     let alpha_terms = needs_alpha_terms(background, v_images);
@@ -93,6 +129,7 @@ pub fn rasterize_backward(
             background,
             settings,
             alpha_terms,
+            wanted,
         };
         simd.dispatch(BackwardTile { inputs: &inputs, list, tile, out });
     });
@@ -111,6 +148,8 @@ struct TileInputs<'a> {
     /// A background colour or an alpha gradient is present: without either, the kernel skips the
     /// transmittance-share bookkeeping they need (the usual case: black background, no alpha loss).
     alpha_terms: bool,
+    /// Per compact Gaussian, whether its gradients are needed (all when `None`).
+    wanted: Option<&'a [bool]>,
 }
 
 struct BackwardTile<'a, 'b> {
@@ -153,7 +192,9 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
     tile: usize,
     out: &mut [IsectGrad],
 ) {
-    let TileInputs { projected, grid, final_transmittance, contrib_end, v_images, background, settings, .. } = *inputs;
+    let TileInputs {
+        projected, grid, final_transmittance, contrib_end, v_images, background, settings, wanted, ..
+    } = *inputs;
     let n = L::N;
     let [ox, oy] = grid.origin(tile);
     let mut s = Box::new(TileState {
@@ -215,6 +256,8 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
             gather_splats(projected, &list[block_start..k + 1], &mut block);
         }
         let splat = &block[k - block_start];
+        // Constant over this Gaussian's whole walk, so the branches on it below are predicted every time.
+        let wants = wanted.is_none_or(|w| w[list[k] as usize]);
         let [mx, my] = splat.xy;
         let conic = splat.conic;
         let [ca, cb, cc] = conic.map(L::splat);
@@ -263,33 +306,37 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 let t_i = t_next / one_minus;
                 let [rc0, rc1, rc2] = [0, 1, 2].map(|ch| L::load(&st.behind_color[ch][q..]));
                 let rz = L::load(&st.behind_depth[q..]);
-                let [vc0, vc1, vc2] = [0, 1, 2].map(|ch| L::load(&st.v_color[ch][q..]));
-                let vd = L::load(&st.v_depth[q..]);
-                let mut v_alpha_sum = vc0 * (col0 - rc0) + vc1 * (col1 - rc1) + vc2 * (col2 - rc2) + vd * (z - rz);
+                // The background seen through the rest, and the alpha image: both through B = T_N / Tᵢ₊₁.
+                let share = if ALPHA_TERMS { L::load(&st.background_share[q..]) } else { one };
+                if wants {
+                    let [vc0, vc1, vc2] = [0, 1, 2].map(|ch| L::load(&st.v_color[ch][q..]));
+                    let vd = L::load(&st.v_depth[q..]);
+                    let mut v_alpha_sum = vc0 * (col0 - rc0) + vc1 * (col1 - rc1) + vc2 * (col2 - rc2) + vd * (z - rz);
+                    if ALPHA_TERMS {
+                        let va = L::load(&st.v_alpha[q..]);
+                        v_alpha_sum = v_alpha_sum - share * (vc0 * bg0 + vc1 * bg1 + vc2 * bg2) + va * share;
+                    }
+                    let v_alpha = t_i * v_alpha_sum;
+                    let w = L::select(active, alpha * t_i, zero);
+                    acc[0] = acc[0] + w * vc0;
+                    acc[1] = acc[1] + w * vc1;
+                    acc[2] = acc[2] + w * vc2;
+                    let w_vd = w * vd;
+                    acc[3] = acc[3] + w_vd;
+                    acc[8] = acc[8] + w_vd * L::splat(dy_scalar);
+                    // Where the clamp at alpha_max is active, α does not move with opacity or position.
+                    let og = opacity * g;
+                    let v_og = L::select(active.and(og.lt(alpha_max)), v_alpha, zero);
+                    acc[4] = acc[4] + v_og * g;
+                    let v_power = v_og * og;
+                    let v_power_dy = v_power * L::splat(dy_scalar);
+                    acc[5] = acc[5] + v_power;
+                    acc[6] = acc[6] + v_power_dy;
+                    acc[7] = acc[7] + v_power_dy * L::splat(dy_scalar);
+                }
                 if ALPHA_TERMS {
-                    // The background seen through the rest, and the alpha image: both through B = T_N / Tᵢ₊₁.
-                    let share = L::load(&st.background_share[q..]);
-                    let va = L::load(&st.v_alpha[q..]);
-                    v_alpha_sum = v_alpha_sum - share * (vc0 * bg0 + vc1 * bg1 + vc2 * bg2) + va * share;
                     L::select(active, share * one_minus, share).store(&mut st.background_share[q..]);
                 }
-                let v_alpha = t_i * v_alpha_sum;
-                let w = L::select(active, alpha * t_i, zero);
-                acc[0] = acc[0] + w * vc0;
-                acc[1] = acc[1] + w * vc1;
-                acc[2] = acc[2] + w * vc2;
-                let w_vd = w * vd;
-                acc[3] = acc[3] + w_vd;
-                acc[8] = acc[8] + w_vd * L::splat(dy_scalar);
-                // Where the clamp at alpha_max is active, α does not move with opacity or position.
-                let og = opacity * g;
-                let v_og = L::select(active.and(og.lt(alpha_max)), v_alpha, zero);
-                acc[4] = acc[4] + v_og * g;
-                let v_power = v_og * og;
-                let v_power_dy = v_power * L::splat(dy_scalar);
-                acc[5] = acc[5] + v_power;
-                acc[6] = acc[6] + v_power_dy;
-                acc[7] = acc[7] + v_power_dy * L::splat(dy_scalar);
                 // Step the state from "behind i" to "behind i − 1" where this Gaussian contributed:
                 // R ← αc + (1 − α)R, written R + α(c − R).
                 L::select(active, rc0 + alpha * (col0 - rc0), rc0).store(&mut st.behind_color[0][q..]);
@@ -297,6 +344,9 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
                 L::select(active, rc2 + alpha * (col2 - rc2), rc2).store(&mut st.behind_color[2][q..]);
                 L::select(active, rz + alpha * (z - rz), rz).store(&mut st.behind_depth[q..]);
                 L::select(active, t_i, t_next).store(&mut st.transmittance[q..]);
+            }
+            if !wants {
+                continue;
             }
             // power = −½a·dx² − b·dx·dy − ½c·dy²;  ∂power/∂(mean x) = a·dx + b·dy, ∂power/∂(mean y) = b·dx + c·dy.
             let [a_c0, a_c1, a_c2, a_depth, a_opacity, s0, s1, s2, a_depth_dy] = acc;
@@ -321,6 +371,9 @@ fn backward_tile<L: Lanes, const ALPHA_TERMS: bool>(
         }
         // Left to right over the rectangle's columns in this tile: the columns outside hold exact zeros, so
         // this is the left-to-right sum over all 16 columns, for every lane width.
+        if !wants {
+            continue;
+        }
         let c0 = (rect[0].max(ox) - ox) as usize;
         let c1 = (rect[2].min(ox + T as u32) - ox) as usize;
         let slot = &mut out[k];
