@@ -351,6 +351,16 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 Ok(m) => revisit_metrics.extend(m),
                 Err(e) => stop = stop.or(Some(Stop::Failed(format!("session {} metrics: {e:#}", session.name)))),
             }
+            // What this session's Refine did (none when nothing changed), beside its metrics.
+            let refined = engine.world.get_resource::<dgsg_systems::change::local_refine::RevisitRefinement>();
+            if let Some(r) = refined.and_then(|r| r.last.as_ref()).filter(|r| r.session == after.session()) {
+                let prefix = format!("revisit.{}.refine", session.name);
+                revisit_metrics.set(&format!("{prefix}.keyframes"), r.keyframes);
+                revisit_metrics.set(&format!("{prefix}.free_gaussians"), r.free_gaussians);
+                revisit_metrics.set(&format!("{prefix}.split_children"), r.split_children);
+                revisit_metrics.set(&format!("{prefix}.iterations"), r.iterations);
+                revisit_metrics.set(&format!("{prefix}.time_s"), r.seconds);
+            }
         }
         if let (Some(scene), Some(cloud)) = (scene.as_ref().filter(|_| ended), cloud.as_ref()) {
             let now = crate::dynamic::session_match(&mut engine.world, cloud, &session.name);

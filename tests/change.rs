@@ -93,6 +93,10 @@ fn a_removed_mug_is_removed_and_nothing_else() {
     assert_eq!(metric(&m, "revisit.revisit.instances.gt_count"), metric(&m, "instances.gt_count") - 1.0);
     assert_eq!(metric(&m, "revisit.revisit.graph.nodes"), metric(&m, "graph.nodes") - 1.0, "{}", m.table());
     assert!(metric(&m, "revisit.revisit.semseg.miou") > 0.9 * metric(&m, "semseg.miou"), "{}", m.table());
+    // Refine ran over what the removal uncovered, and says so.
+    assert_eq!(metric(&m, "revisit.revisit.refine.iterations"), c.refine_iterations as f64);
+    assert!(metric(&m, "revisit.revisit.refine.keyframes") >= 1.0, "{}", m.table());
+    assert!(metric(&m, "revisit.revisit.refine.free_gaussians") >= 1.0, "{}", m.table());
 }
 
 #[test]
