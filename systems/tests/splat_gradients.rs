@@ -209,6 +209,9 @@ fn backward_of_the_free_rows_equals_the_full_backward_there_bit_for_bit_and_leav
         assert!(compared >= 10, "seed {seed}: only {compared} free rows with a gradient: the test would say little");
         let short = backward_free(&params, &saved, &v, &frozen[..59]);
         assert!(short.is_err(), "a frozen mask of the wrong length must be refused");
+        // Parameters of another scene than the forward pass's are refused too, not read past their end.
+        let fewer = params.gather(&(0..30).collect::<Vec<u32>>());
+        assert!(backward_free(&fewer, &saved, &v, &frozen[..30]).is_err());
     }
 }
 

@@ -392,7 +392,9 @@ pub fn backward_free(
         return Err(SplatError::Length { what: "frozen", got: frozen.len(), expected: params.len() });
     }
     let projected = &saved.projected;
-    let wanted_compact: Vec<bool> = projected.global_from_compact.iter().map(|&g| !frozen[g as usize]).collect();
+    // A row past `frozen` (a forward pass of another scene, which `isect_backward` refuses) is not wanted.
+    let wanted_compact: Vec<bool> =
+        projected.global_from_compact.iter().map(|&g| frozen.get(g as usize).is_some_and(|f| !f)).collect();
     let isect_grads = isect_backward(params, saved, v_images, Some(&wanted_compact))?;
     let mut wanted_by_rank = vec![false; wanted_compact.len()];
     for (&rank, &wanted) in saved.rank_of_compact.iter().zip(&wanted_compact) {
