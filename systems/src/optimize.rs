@@ -152,6 +152,12 @@ pub fn optimize_views_gathering(
     if views.is_empty() {
         return out;
     }
+    // The pixels each view's loss counts, for the split statistic (fixed per view).
+    let loss_pixels: Vec<usize> = if stats.is_some() {
+        views.iter().map(|v| v.mask.as_ref().map_or(v.color.len(), |m| m.iter().filter(|&&c| c).count())).collect()
+    } else {
+        Vec::new()
+    };
     for it in steps {
         let view = &views[it % views.len()];
         let subset = view.rows.as_deref().map_or(Subset::All, Subset::Rows);
@@ -180,8 +186,7 @@ pub fn optimize_views_gathering(
             }
             (_, gathering) => host_gradients(scene, &rendered, v_images, v_log_scales, renderer, frozen).map(|grads| {
                 if let Some(stats) = gathering {
-                    let pixels = view.mask.as_ref().map_or(view.color.len(), |m| m.iter().filter(|&&c| c).count());
-                    stats.add(&grads, scene.params(), &view.camera, pixels);
+                    stats.add(&grads, scene.params(), &view.camera, loss_pixels[it % views.len()]);
                 }
                 adam_on_host(scene, &grads, &config.optim, frozen)
             }),

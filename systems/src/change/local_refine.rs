@@ -124,6 +124,11 @@ impl Crop {
             mask: super::consistency::crop(mask, w, bbox),
         })
     }
+
+    /// The rows of `scene` that can reach the crop: the others add nothing to its render or its gradient.
+    fn rows_in_view(&self, scene: &SplatScene) -> Vec<u32> {
+        crate::reloc::refine::rows_in_view(scene, &self.intrinsics, &self.world_from_camera, 0.0)
+    }
 }
 
 /// The rows free to move in `session`'s refinement: the Gaussians of instances the revisit found (additions
@@ -244,8 +249,7 @@ pub fn refine_update_region(
         .map(|c| {
             let mut view =
                 View::new(c.intrinsics, c.world_from_camera, &c.color, &c.depth).with_mask(c.mask.clone(), LOSS_REACH);
-            // Rows that can reach the crop: the rest contribute nothing to its render or its gradient.
-            view.rows = Some(crate::reloc::refine::rows_in_view(&scene, &c.intrinsics, &c.world_from_camera, 0.0));
+            view.rows = Some(c.rows_in_view(&scene));
             view
         })
         .collect();
@@ -301,8 +305,7 @@ pub fn refine_update_region(
         frozen.resize(scene.len(), false);
         changed.resize(scene.len(), false);
         for (view, crop) in views.iter_mut().zip(&crops) {
-            view.rows =
-                Some(crate::reloc::refine::rows_in_view(&scene, &crop.intrinsics, &crop.world_from_camera, 0.0));
+            view.rows = Some(crop.rows_in_view(&scene));
         }
         if let Err(e) = renderer.prepare(&scene) {
             failures.record("refine", renderer.name(), &e);

@@ -346,7 +346,7 @@ fn isect_backward(
         });
     }
     check_image_grads(v_images, saved.grid.width as usize * saved.grid.height as usize)?;
-    Ok(rasterize_backward::rasterize_backward_some(
+    Ok(rasterize_backward::rasterize_backward(
         &saved.projected,
         &saved.sorted,
         &saved.ranges,
@@ -372,7 +372,7 @@ pub fn backward(params: &GaussianParams, saved: &CpuForward, v_images: &ImageGra
         isect_grads: &isect_grads,
     };
     let (gaussians, camera_grad) =
-        project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup);
+        project_backward::project_backward(params, &saved.model, settings, &saved.projected, &lookup, None);
     workspace::give_isect_grads(isect_grads);
     let v_pose = camera::pose_gradient(&camera_grad, &saved.model);
     Ok(SplatGrads { gaussians, v_pose })
@@ -406,7 +406,7 @@ pub fn backward_free(
         sorted_from_unsorted: &saved.sorted.sorted_from_unsorted,
         isect_grads: &isect_grads,
     };
-    let (gaussians, _) = project_backward::project_backward_some(
+    let (gaussians, _) = project_backward::project_backward(
         params,
         &saved.model,
         &saved.options.settings,

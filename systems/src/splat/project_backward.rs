@@ -214,12 +214,9 @@ impl IsectLookup<'_> {
     /// only random reads are of the gradients themselves, and they are independent of each other — the
     /// processor overlaps them, where a lookup chain compact → rank → offset → slot → gradient would stall on
     /// every step.
-    pub fn sum_by_rank(&self) -> Vec<IsectGrad> {
-        self.sum_by_rank_some(None)
-    }
-
-    /// [`Self::sum_by_rank`] of the ranks `wanted` marks (all with `None`); the others' sums are zero.
-    pub fn sum_by_rank_some(&self, wanted: Option<&[bool]>) -> Vec<IsectGrad> {
+    ///
+    /// With `wanted`, only the ranks it marks are summed; the others' sums are zero.
+    pub fn sum_by_rank(&self, wanted: Option<&[bool]>) -> Vec<IsectGrad> {
         let ranks = self.offsets.len().saturating_sub(1);
         (0..ranks)
             .into_par_iter()
@@ -254,7 +251,7 @@ pub fn project_backward_pose(
     projected: &Projected,
     lookup: &IsectLookup<'_>,
 ) -> CameraFromWorldGrad {
-    let v2d_by_rank = lookup.sum_by_rank();
+    let v2d_by_rank = lookup.sum_by_rank(None);
     let compact = projected.global_from_compact.len();
     let chunks: Vec<usize> = (0..compact.div_ceil(POSE_CHUNK)).collect();
     let partial: Vec<CameraFromWorldGrad> = chunks
@@ -277,20 +274,10 @@ pub fn project_backward_pose(
     partial.iter().fold(CameraFromWorldGrad::default(), |acc, p| acc.merged(p))
 }
 
-/// Parameter gradients of every Gaussian (zero for those not projected) and the camera gradient.
+/// Parameter gradients of every Gaussian (zero for those not projected) and the camera gradient. With
+/// `wanted_by_rank`, only of the Gaussians it marks by depth rank: theirs are the same bit for bit, every
+/// other Gaussian's gradients are zero and left out of the camera gradient.
 pub fn project_backward(
-    params: &GaussianParams,
-    camera: &CameraModel,
-    settings: &RasterSettings,
-    projected: &Projected,
-    lookup: &IsectLookup<'_>,
-) -> (GaussianGrads, CameraFromWorldGrad) {
-    project_backward_some(params, camera, settings, projected, lookup, None)
-}
-
-/// [`project_backward`] of the Gaussians `wanted` marks by depth rank (all with `None`): theirs are the same
-/// bit for bit, every other Gaussian's gradients are zero and left out of the camera gradient.
-pub fn project_backward_some(
     params: &GaussianParams,
     camera: &CameraModel,
     settings: &RasterSettings,
@@ -299,7 +286,7 @@ pub fn project_backward_some(
     wanted_by_rank: Option<&[bool]>,
 ) -> (GaussianGrads, CameraFromWorldGrad) {
     let n = params.len();
-    let v2d_by_rank = lookup.sum_by_rank_some(wanted_by_rank);
+    let v2d_by_rank = lookup.sum_by_rank(wanted_by_rank);
     let mut grads = GaussianGrads::zeros(n);
     // Fixed chunks of global indices, each writing only its own slices; compact order is ascending global
     // order, so a chunk's compact Gaussians are one contiguous range found by binary search.

@@ -47,41 +47,12 @@ pub fn needs_alpha_terms(background: [f32; 3], v_images: &ImageGrads) -> bool {
 }
 
 /// Gradients for every intersection, in the tile-sorted order of `sorted`, given the forward pass's final
-/// transmittance and contributor ends per pixel.
-#[allow(clippy::too_many_arguments)]
-pub fn rasterize_backward(
-    projected: &Projected,
-    sorted: &TileSorted,
-    ranges: &[[u32; 2]],
-    grid: &TileGrid,
-    final_transmittance: &[f32],
-    contrib_end: &[u32],
-    v_images: &ImageGrads,
-    background: [f32; 3],
-    settings: &RasterSettings,
-    simd: SimdLevel,
-) -> Vec<IsectGrad> {
-    rasterize_backward_some(
-        projected,
-        sorted,
-        ranges,
-        grid,
-        final_transmittance,
-        contrib_end,
-        v_images,
-        background,
-        settings,
-        simd,
-        None,
-    )
-}
-
-/// [`rasterize_backward`] where only the compact Gaussians `wanted` marks (all with `None`) need their
-/// gradients: theirs are the same bit for bit, the others' intersections keep zero. The walk still steps
-/// through every Gaussian (the state behind each one depends on all of them), but skips the gradient
+/// transmittance and contributor ends per pixel. With `wanted`, only the compact Gaussians it marks need
+/// their gradients: theirs are the same bit for bit, the others' intersections keep zero. The walk still
+/// steps through every Gaussian (the state behind each one depends on all of them), but skips the gradient
 /// arithmetic of the unwanted ones: a refinement with most of the map frozen pays for its free part.
 #[allow(clippy::too_many_arguments)]
-pub fn rasterize_backward_some(
+pub fn rasterize_backward(
     projected: &Projected,
     sorted: &TileSorted,
     ranges: &[[u32; 2]],
