@@ -8,7 +8,9 @@ use dgsg_components::keyframe::{Keyframe, KeyframeImages};
 use dgsg_components::scene::SplatScene;
 use dgsg_components::splat::SplatCamera;
 use dgsg_components::voxel::VoxelBlock;
-use dgsg_systems::evaluate::{EvalView, HeldOutViews, masked_psnr, render_views, score_renders, view_metrics};
+use dgsg_systems::evaluate::{
+    EvalView, HeldOutViews, ViewRender, depth_l1_cm, masked_psnr, render_views, score_renders, view_metrics,
+};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -101,6 +103,8 @@ pub fn collect_mapping_with(
             frame_index: k.frame_index,
             camera: SplatCamera { intrinsics: k.intrinsics, world_from_camera: k.world_from_camera },
             color: images.color.clone(),
+            // Only the held-out views' depth is scored.
+            depth: Vec::new(),
             gt_instances: None,
         })
         .collect();
@@ -110,6 +114,10 @@ pub fn collect_mapping_with(
     if let Some((psnr, ssim)) = score_renders(&held_out_renders, &held_out) {
         m.set("recon.psnr", psnr);
         m.set("recon.ssim", ssim);
+    }
+    if let Some((l1, covered)) = depth_l1_cm(&held_out_renders, &held_out) {
+        m.set("recon.depth_l1_cm", l1);
+        m.set("recon.depth_covered", covered);
     }
     m.set("recon.heldout_frames", held_out.len());
     if let Some((psnr, _)) = view_metrics(splats, &training, renderer, &options) {
@@ -203,6 +211,11 @@ pub fn collect_revisit(
     {
         m.set(&format!("{prefix}.psnr_before"), psnr);
         m.set(&format!("{prefix}.ssim_before"), ssim);
+    }
+    for (name, renders) in [("", Some(&after)), ("_before", before.as_ref())] {
+        if let Some((l1, _)) = renders.and_then(|r| depth_l1_cm(r, &held.views)) {
+            m.set(&format!("{prefix}.depth_l1_cm{name}"), l1);
+        }
     }
     if let Some(changed) = scene.and_then(|scene| changed_regions(scene, session, changes, &held.views)) {
         let unchanged: Vec<Vec<bool>> = changed.iter().map(|c| c.iter().map(|v| !v).collect()).collect();
@@ -630,7 +643,7 @@ pub fn reloc_document(records: &[dgsg_components::reloc::RelocRecord]) -> RelocD
 
 /// Writes each view as `heldout_<frame>.png`: ground truth, render and the absolute error (×4, so that
 /// small errors show) side by side. A view whose render failed is left out.
-fn write_renders(dir: &Path, renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> anyhow::Result<()> {
+fn write_renders(dir: &Path, renders: &[Option<ViewRender>], views: &[EvalView]) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     for (render, view) in renders.iter().zip(views) {
         let Some(render) = render else { continue };
@@ -640,7 +653,7 @@ fn write_renders(dir: &Path, renders: &[Option<Vec<[f32; 3]>>], views: &[EvalVie
             for x in 0..w {
                 let i = (y * w + x) as usize;
                 let truth = view.color.pixels[i];
-                let shown = render[i].map(|c| (c * 255.0).round() as u8);
+                let shown = render.color[i].map(|c| (c * 255.0).round() as u8);
                 let error =
                     std::array::from_fn(|c| ((truth[c] as i32 - shown[c] as i32).unsigned_abs() * 4).min(255) as u8);
                 strip.put_pixel(x, y, image::Rgb(truth));
@@ -812,6 +825,7 @@ mod tests {
             frame_index: 0,
             camera: SplatCamera { intrinsics, world_from_camera: glam::Affine3A::IDENTITY },
             color: ColorImage { width: w, height: h, pixels: vec![[128; 3]; (w * h) as usize] },
+            depth: Vec::new(),
             gt_instances: Some(LabelImage { width: w, height: h, pixels: ids }),
         };
         let changes = [SceneChange::Remove { object: 1 }, SceneChange::Add { object: 2 }];
@@ -829,7 +843,7 @@ mod tests {
         let truth = 128.0 / 255.0;
         let render: Vec<[f32; 3]> = masks[0].iter().map(|&c| if c { [0.0; 3] } else { [truth; 3] }).collect();
         let unchanged: Vec<bool> = masks[0].iter().map(|c| !c).collect();
-        let renders = [Some(render)];
+        let renders = [Some(ViewRender { color: render, depth: Vec::new() })];
         let views = std::slice::from_ref(&view);
         assert_eq!(masked_psnr(&renders, views, std::slice::from_ref(&unchanged)), Some(100.0));
         let changed = masked_psnr(&renders, views, &masks).unwrap();

@@ -71,3 +71,22 @@ fn default_noise_keeps_segmentation_close_to_the_noise_free_run() {
     assert!(noisy.get_f64("recon.psnr_train").unwrap() > TINY_TRAIN_PSNR_DB);
     assert!(noisy.get_f64("recon.psnr").is_some(), "held-out frames are evaluated");
 }
+
+#[test]
+fn mapping_renders_the_measured_depth_closer_than_its_seeds() {
+    // The seeds sit on the measured points but render their blend of round 1.5 cm Gaussians; the mapping
+    // loss's depth term fits what the map renders. Scored on the held-out frame, which neither saw.
+    let dir = tempfile::tempdir().unwrap();
+    let seq = generate(dir.path(), true);
+    let mut seeds_only = Config::default();
+    seeds_only.keyframe.iterations = 0;
+    let depth_l1 = |config: Config| {
+        let m = replay_metrics(&seq, config);
+        (m.get_f64("recon.depth_l1_cm").unwrap(), m.get_f64("recon.depth_covered").unwrap())
+    };
+    let (seeded, _) = depth_l1(seeds_only);
+    let (mapped, covered) = depth_l1(Config::default());
+    eprintln!("tiny held-out depth L1: seeds {seeded:.2} cm, mapped {mapped:.2} cm ({:.1} % covered)", 100.0 * covered);
+    assert!(mapped < 0.8 * seeded, "mapped {mapped} cm against the seeds' {seeded} cm");
+    assert!(covered > 0.9, "the rendered depth covers {covered} of the measured pixels");
+}

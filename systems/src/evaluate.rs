@@ -1,5 +1,5 @@
 //! Evaluation helpers: the held-out views of a mapping session, and image metrics of the map rendered at
-//! given views (PSNR, SSIM with the loss's 11-tap Gaussian window).
+//! given views (PSNR, SSIM with the loss's 11-tap Gaussian window, the depth's L1 error).
 
 use bevy_ecs::prelude::*;
 use dgsg_components::image::{ColorImage, LabelImage};
@@ -15,7 +15,18 @@ pub struct EvalView {
     pub frame_index: usize,
     pub camera: SplatCamera,
     pub color: ColorImage,
+    /// The measured depth, metres, row-major (0 where there is none); empty where the view has none.
+    pub depth: Vec<f32>,
     pub gt_instances: Option<LabelImage>,
+}
+
+/// The map rendered at one view: its colour clamped to [0, 1] as it would be displayed, and its depth as the
+/// mapping loss reads it, D/A where the accumulated alpha exceeds one half and 0 elsewhere
+/// (`loss::depth::depth_over_alpha`).
+#[derive(Clone, Debug)]
+pub struct ViewRender {
+    pub color: Vec<[f32; 3]>,
+    pub depth: Vec<f32>,
 }
 
 /// The held-out frames of the mapping session(s), kept for the end-of-run reconstruction metrics.
@@ -31,6 +42,7 @@ pub fn keep_held_out_view(config: Res<Config>, current: Res<CurrentFrame>, mut v
             frame_index: frame.index,
             camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
             color: frame.color.clone(),
+            depth: frame.depth.pixels.clone(),
             gt_instances: None,
         });
     }
@@ -66,6 +78,7 @@ pub fn keep_revisit_held_out_view(
             frame_index: frame.index,
             camera: SplatCamera { intrinsics: frame.intrinsics, world_from_camera },
             color: frame.color.clone(),
+            depth: frame.depth.pixels.clone(),
             gt_instances: frame.gt_instances.clone(),
         });
     }
@@ -90,18 +103,20 @@ fn psnr_of_mse(mse: f64) -> f64 {
     if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() }
 }
 
-/// The map rendered at each of `views`, clamped to [0, 1] as it would be displayed (`None` where the
-/// renderer failed, with a warning).
+/// The map rendered at each of `views` (`None` where the renderer failed, with a warning).
 pub fn render_views(
     scene: &SplatScene,
     views: &[EvalView],
     renderer: &dyn SplatBackend,
     options: &RenderOptions,
-) -> Vec<Option<Vec<[f32; 3]>>> {
+) -> Vec<Option<ViewRender>> {
     views
         .par_iter()
         .map(|view| match renderer.render(scene, Subset::All, &view.camera, options) {
-            Ok(out) => Some(out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect()),
+            Ok(out) => Some(ViewRender {
+                color: out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect(),
+                depth: crate::loss::depth::depth_over_alpha(&out.images),
+            }),
             Err(e) => {
                 tracing::warn!(
                     "frame {}: renderer {} failed ({e}); the view scores 0",
@@ -114,8 +129,29 @@ pub fn render_views(
         .collect()
 }
 
+/// The mean absolute error in centimetres of the rendered depth against the measured, over the pixels of
+/// all views that have both (SplaTAM's "Depth L1", pooled over pixels), and the share of the measured
+/// pixels that have a rendered depth; `None` when no view has a measured pixel or a render failed.
+pub fn depth_l1_cm(renders: &[Option<ViewRender>], views: &[EvalView]) -> Option<(f64, f64)> {
+    let (mut sum, mut both, mut measured) = (0.0f64, 0usize, 0usize);
+    for (render, view) in renders.iter().zip(views) {
+        let render = render.as_ref()?;
+        for (&rendered, &observed) in render.depth.iter().zip(&view.depth) {
+            if !crate::loss::depth::valid_depth(observed) {
+                continue;
+            }
+            measured += 1;
+            if rendered > 0.0 {
+                sum += (rendered as f64 - observed as f64).abs();
+                both += 1;
+            }
+        }
+    }
+    (both > 0).then(|| (100.0 * sum / both as f64, both as f64 / measured as f64))
+}
+
 /// Mean PSNR and SSIM of `renders` against their views (a failed render scores 0); 0 views: `None`.
-pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> Option<(f64, f64)> {
+pub fn score_renders(renders: &[Option<ViewRender>], views: &[EvalView]) -> Option<(f64, f64)> {
     if views.is_empty() {
         return None;
     }
@@ -125,8 +161,8 @@ pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> O
         .map(|(render, view)| {
             let Some(render) = render else { return (0.0, 0.0) };
             let target: Vec<[f32; 3]> = view.color.pixels.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect();
-            let (ssim, _) = crate::loss::ssim::ssim(render, &target, view.color.width, view.color.height, None);
-            (psnr(render, &view.color), ssim as f64)
+            let (ssim, _) = crate::loss::ssim::ssim(&render.color, &target, view.color.width, view.color.height, None);
+            (psnr(&render.color, &view.color), ssim as f64)
         })
         .collect();
     let n = scores.len() as f64;
@@ -136,11 +172,11 @@ pub fn score_renders(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView]) -> O
 /// PSNR in dB over the pixels `masks` select in every view, their squared errors pooled (one MSE over all
 /// of them, so that a view where the region is a few pixels weighs as little as it covers); `None` when no
 /// pixel is selected or a render failed.
-pub fn masked_psnr(renders: &[Option<Vec<[f32; 3]>>], views: &[EvalView], masks: &[Vec<bool>]) -> Option<f64> {
+pub fn masked_psnr(renders: &[Option<ViewRender>], views: &[EvalView], masks: &[Vec<bool>]) -> Option<f64> {
     let (mut sum, mut count) = (0.0f64, 0usize);
     for ((render, view), mask) in renders.iter().zip(views).zip(masks) {
         let render = render.as_ref()?;
-        for ((r, t), _) in render.iter().zip(&view.color.pixels).zip(mask).filter(|(_, m)| **m) {
+        for ((r, t), _) in render.color.iter().zip(&view.color.pixels).zip(mask).filter(|(_, m)| **m) {
             sum += squared_error(r, t);
             count += 3;
         }
@@ -159,4 +195,36 @@ pub fn view_metrics(
     options: &RenderOptions,
 ) -> Option<(f64, f64)> {
     score_renders(&render_views(scene, views, renderer, options), views)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dgsg_components::Intrinsics;
+
+    fn view(depth: Vec<f32>) -> EvalView {
+        let intrinsics = Intrinsics { width: 2, height: 2, fx: 2.0, fy: 2.0, cx: 1.0, cy: 1.0 };
+        EvalView {
+            frame_index: 0,
+            camera: SplatCamera { intrinsics, world_from_camera: glam::Affine3A::IDENTITY },
+            color: ColorImage { width: 2, height: 2, pixels: vec![[0; 3]; 4] },
+            depth,
+            gt_instances: None,
+        }
+    }
+
+    #[test]
+    fn the_depth_error_pools_the_pixels_that_have_both_depths() {
+        // View 1: errors of 1 and 3 cm, a pixel without a measurement, one without a rendered depth.
+        // View 2: one exact pixel. Pooled: (1 + 3 + 0) / 3 cm, over 3 of the 4 measured pixels.
+        let views = [view(vec![2.0, 2.0, 0.0, 1.5]), view(vec![1.0, 0.0, 0.0, 0.0])];
+        let render = |depth: Vec<f32>| Some(ViewRender { color: vec![[0.0; 3]; 4], depth });
+        let renders = [render(vec![2.01, 1.97, 1.0, 0.0]), render(vec![1.0, 0.0, 0.0, 0.0])];
+        let (l1, covered) = depth_l1_cm(&renders, &views).unwrap();
+        assert!((l1 - 4.0 / 3.0).abs() < 1e-4, "{l1}");
+        assert!((covered - 0.75).abs() < 1e-9, "{covered}");
+        // A failed render, or nothing to compare: no figure.
+        assert_eq!(depth_l1_cm(&[renders[0].clone(), None], &views), None);
+        assert_eq!(depth_l1_cm(&renders[..1], &[view(vec![0.0; 4])]), None);
+    }
 }
