@@ -22,7 +22,7 @@ pub struct EvalView {
 
 /// The map rendered at one view: its colour clamped to [0, 1] as it would be displayed, and its depth as the
 /// mapping loss reads it, D/A where the accumulated alpha exceeds one half and 0 elsewhere
-/// (`loss::depth::depth_over_alpha`).
+/// (`loss::depth::depth_over_alpha`; empty for a view without a measured depth).
 #[derive(Clone, Debug)]
 pub struct ViewRender {
     pub color: Vec<[f32; 3]>,
@@ -103,7 +103,8 @@ fn psnr_of_mse(mse: f64) -> f64 {
     if mse <= 1e-10 { 100.0 } else { 10.0 * (1.0 / mse).log10() }
 }
 
-/// The map rendered at each of `views` (`None` where the renderer failed, with a warning).
+/// The map rendered at each of `views` (`None` where the renderer failed, with a warning); the depth only for
+/// the views that carry a measured one (empty otherwise: nothing would score it).
 pub fn render_views(
     scene: &SplatScene,
     views: &[EvalView],
@@ -115,7 +116,11 @@ pub fn render_views(
         .map(|view| match renderer.render(scene, Subset::All, &view.camera, options) {
             Ok(out) => Some(ViewRender {
                 color: out.images.color.iter().map(|c| c.map(|v| v.clamp(0.0, 1.0))).collect(),
-                depth: crate::loss::depth::depth_over_alpha(&out.images),
+                depth: if view.depth.is_empty() {
+                    Vec::new()
+                } else {
+                    crate::loss::depth::depth_over_alpha(&out.images)
+                },
             }),
             Err(e) => {
                 tracing::warn!(

@@ -159,7 +159,8 @@ pub fn optimize_views_gathering(
         Vec::new()
     };
     for it in steps {
-        let view = &views[it % views.len()];
+        let at = it % views.len();
+        let view = &views[at];
         let subset = view.rows.as_deref().map_or(Subset::All, Subset::Rows);
         let rendered = match &view.tiles {
             Some(tiles) => renderer.render_tiles(scene, subset, &view.camera, &options, tiles),
@@ -186,7 +187,7 @@ pub fn optimize_views_gathering(
             }
             (_, gathering) => host_gradients(scene, &rendered, v_images, v_log_scales, renderer, frozen).map(|grads| {
                 if let Some(stats) = gathering {
-                    stats.add(&grads, scene.params(), &view.camera, loss_pixels[it % views.len()]);
+                    stats.add(&grads, scene.params(), &view.camera, loss_pixels[at]);
                 }
                 adam_on_host(scene, &grads, &config.optim, frozen)
             }),
