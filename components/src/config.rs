@@ -544,6 +544,11 @@ pub struct GraphConfig {
     /// whose Gaussian is labelled with another instance (a voxel holds one Gaussian, and a small object
     /// shares its voxels with what it stands on). false: the instance's own Gaussians only.
     pub share_voxels: bool,
+    /// A node's geometry also takes the unlabelled Gaussians reached from its own through unlabelled ones
+    /// within a voxel, each where the instance's masks cover it in the views that see it
+    /// (`graph/adopt.rs`): a surface a later session saw first is seeded in voxels no mask may have voted
+    /// for. false: labelled Gaussians only.
+    pub adopt_unlabelled: bool,
     /// A node's geometry also leaves out the Gaussians that the instance's own masks do not cover in at
     /// least this share of the views that saw them (`graph/silhouette.rs`): a voxel votes as a whole, so a
     /// border voxel brings the table top around a mug's base into the mug. 0.5: a majority of the views;
@@ -574,6 +579,7 @@ impl Default for GraphConfig {
             box_sigmas: 0.5,
             box_from_masks: true,
             share_voxels: true,
+            adopt_unlabelled: true,
             mask_share: 0.5,
             mask_views: 16,
             roles: Default::default(),

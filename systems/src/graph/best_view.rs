@@ -61,6 +61,29 @@ pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView)
     (measured <= 0.0 || c.z <= measured + visibility_tolerance(measured)).then_some((u as u32, v as u32))
 }
 
+/// [`visible_pixel`] for a point that must lie on the surface the view measured, within
+/// [`visibility_tolerance`] in front of or behind it, where the view measured something: what the view's mask
+/// says of the pixel is about that surface, not about a point the surface hides (the wall behind a bin, in
+/// the bin's mask from the front).
+pub fn surface_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<(u32, u32)> {
+    let k = view.intrinsics;
+    let stride = view.depth_stride.max(1);
+    let c = camera_from_world.transform_point3(p);
+    if c.z <= 0.01 || view.depth.is_empty() {
+        return None;
+    }
+    let [u, v] = k.project(c);
+    if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
+        return None;
+    }
+    let (du, dv) = (
+        (u as u32 / stride).min(view.depth.width.saturating_sub(1)),
+        (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
+    );
+    let measured = *view.depth.get(du, dv);
+    (measured > 0.0 && (c.z - measured).abs() <= visibility_tolerance(measured)).then_some((u as u32, v as u32))
+}
+
 /// How much of a view's mask a box accounts for: the rectangle around the box's eight corners projected
 /// into the view, clipped to the image, over the mask's pixels. A box holds its object, so that rectangle
 /// covers the object's silhouette and the share is about 1 or more (less only where the mask spills past

@@ -3,6 +3,7 @@
 //! frames and at the end of every session; the configured captioner (a VLM, say) runs at session ends, the
 //! offline one for the nodes a periodic build sees first.
 
+pub mod adopt;
 pub mod best_view;
 pub mod bounds;
 pub mod hierarchy;
@@ -485,6 +486,24 @@ fn instance_gaussians(
     out
 }
 
+/// The map's Gaussians without an instance, with the half extents a node's box reaches (`box_sigmas`),
+/// hashed by `cell` (see [`adopt::Unlabelled`]).
+fn unlabelled_gaussians(scene: &SplatScene, box_sigmas: f32, cell: f32) -> adopt::Unlabelled {
+    let params = scene.params();
+    let (centers, half_extents) = scene
+        .instances_of_rows()
+        .iter()
+        .enumerate()
+        .filter(|(_, instance)| instance.is_none())
+        .map(|(row, _)| {
+            let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
+            (Vec3::from(params.means[row]), half)
+        })
+        .filter(|(mean, _)| mean.is_finite())
+        .unzip();
+    adopt::Unlabelled::new(centers, half_extents, cell)
+}
+
 /// An instance's box from its Gaussians whose voxels consistently voted for it (see
 /// [`bounds::consistently_voted`]), their ends (`graph.box_sigmas`) between the `graph.box_quantile`
 /// quantiles per axis (see [`bounds::extent_box`]). `None` when none is consistently voted. Its graph node's
@@ -585,6 +604,37 @@ pub fn build_scene_graph(
         })
         .collect();
 
+    // The unlabelled Gaussians the instance's masks cover, grown from its own (see `adopt`): like the
+    // borrowed ones, only where its own Gaussians make a node, and the box only grows by them.
+    let adopted: HashMap<Entity, Supported> = if config.graph.adopt_unlabelled {
+        let step = adopt::STEP_VOXELS * config.voxel.size;
+        let unlabelled = unlabelled_gaussians(&scene, config.graph.box_sigmas, step);
+        confirmed
+            .iter()
+            .filter_map(|&(entity, _, _, observations)| {
+                let seeds = &supported.get(&entity)?.centers;
+                let sessions = checked.get(&entity)?;
+                let taken = unlabelled.grow(seeds, adopt::MAX_ROUNDS, |centers| {
+                    silhouette::seen_inside_by_sessions(
+                        centers,
+                        &observations.0,
+                        sessions,
+                        &archive,
+                        adopt::SHARE,
+                        adopt::MIN_VIEWS,
+                    )
+                });
+                (!taken.is_empty()).then(|| {
+                    let centers = taken.iter().map(|&i| unlabelled.centers[i as usize]).collect();
+                    let half_extents = taken.iter().map(|&i| unlabelled.half_extents[i as usize]).collect();
+                    (entity, Supported { centers, half_extents })
+                })
+            })
+            .collect()
+    } else {
+        HashMap::new()
+    };
+
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
     // kept from an earlier build.
@@ -637,16 +687,19 @@ pub fn build_scene_graph(
         }
         // The Gaussians borrowed from larger instances' voxels (see `instance_gaussians`) take part in the
         // box's quantiles with the instance's own; the box only grows by them.
-        let (min, max) = match borrowed.get(&entity) {
-            Some(lent) => {
-                let all_centers: Vec<Vec3> = kept.centers.iter().chain(&lent.centers).copied().collect();
-                let all_halves: Vec<Vec3> = kept.half_extents.iter().chain(&lent.half_extents).copied().collect();
-                match bounds::extent_box(&all_centers, &all_halves, config.graph.box_quantile) {
-                    Some((lo, hi)) => (min.min(lo), max.max(hi)),
-                    None => (min, max),
-                }
+        // And by the unlabelled ones its masks cover (`adopted`).
+        let extra: Vec<&Supported> = [borrowed.get(&entity), adopted.get(&entity)].into_iter().flatten().collect();
+        let (min, max) = if extra.is_empty() {
+            (min, max)
+        } else {
+            let all_centers: Vec<Vec3> =
+                kept.centers.iter().chain(extra.iter().flat_map(|e| &e.centers)).copied().collect();
+            let all_halves: Vec<Vec3> =
+                kept.half_extents.iter().chain(extra.iter().flat_map(|e| &e.half_extents)).copied().collect();
+            match bounds::extent_box(&all_centers, &all_halves, config.graph.box_quantile) {
+                Some((lo, hi)) => (min.min(lo), max.max(hi)),
+                None => (min, max),
             }
-            None => (min, max),
         };
         if final_build && tracing::enabled!(tracing::Level::DEBUG) {
             let candidates: Vec<String> = best_view::nearest_to_centroid(&observations.0, k)

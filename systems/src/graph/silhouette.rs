@@ -10,7 +10,7 @@
 //! when at least `min_share` of those views have it inside the instance's mask, or within
 //! [`OUTLINE_REACH_PX`] of it.
 
-use super::best_view::visible_pixel;
+use super::best_view::{surface_pixel, visible_pixel};
 use dgsg_components::instance::{MaskCrop, ViewObservation};
 use dgsg_components::keyframe::ViewArchive;
 use glam::Vec3;
@@ -92,22 +92,75 @@ pub fn covered_by_masks(
     archive: &ViewArchive,
     min_share: f32,
 ) -> Vec<bool> {
+    mask_counts(centers, observations, views, archive, false)
+        .into_iter()
+        .map(|MaskCount { seen, inside }| seen == 0 || inside as f32 >= min_share * seen as f32)
+        .collect()
+}
+
+/// For each of `centers`, whether at least `min_seen` of the views of `sessions` saw it and every session
+/// whose views saw it had it inside the masks in at least `min_share` of them: [`covered_by_sessions`] for
+/// a point that nothing else puts in the instance (no vote brought it), where being unseen says nothing
+/// for it. A view sees such a point only where it lies on the surface the view measured
+/// (`best_view::surface_pixel`): one the surface hides proves nothing by falling in the mask.
+pub fn seen_inside_by_sessions(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    sessions: &[Vec<usize>],
+    archive: &ViewArchive,
+    min_share: f32,
+    min_seen: u32,
+) -> Vec<bool> {
+    let mut keep = vec![true; centers.len()];
     let mut seen = vec![0u32; centers.len()];
-    let mut inside = vec![0u32; centers.len()];
+    for views in sessions {
+        let counts = mask_counts(centers, observations, views, archive, true);
+        for ((k, total), count) in keep.iter_mut().zip(seen.iter_mut()).zip(counts) {
+            *k &= count.seen == 0 || count.inside as f32 >= min_share * count.seen as f32;
+            *total += count.seen;
+        }
+    }
+    keep.iter().zip(&seen).map(|(&k, &s)| k && s >= min_seen.max(1)).collect()
+}
+
+/// Of the views checked for one point: how many saw it, and how many of those had it inside the mask.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct MaskCount {
+    seen: u32,
+    inside: u32,
+}
+
+fn mask_counts(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    views: &[usize],
+    archive: &ViewArchive,
+    on_surface: bool,
+) -> Vec<MaskCount> {
+    let mut counts = vec![MaskCount::default(); centers.len()];
     for &i in views {
         let observation = &observations[i];
         let Some(view) = archive.0.get(&observation.view) else {
             continue;
         };
         let camera_from_world = view.world_from_camera.inverse();
-        for (g, &p) in centers.iter().enumerate() {
-            if let Some((u, v)) = visible_pixel(p, &camera_from_world, view) {
-                seen[g] += 1;
-                inside[g] += u32::from(near_mask(&observation.mask, u, v));
+        for (count, &p) in counts.iter_mut().zip(centers) {
+            let pixel = if on_surface {
+                surface_pixel(p, &camera_from_world, view)
+            } else {
+                visible_pixel(p, &camera_from_world, view)
+            };
+            if let Some((u, v)) = pixel {
+                count.seen += 1;
+                // A point nothing votes for takes no outline reach: with it, the floor under a side table,
+                // a pixel from its legs in most views, led from one Gaussian to the next to the wall.
+                let inside =
+                    if on_surface { observation.mask.contains(u, v) } else { near_mask(&observation.mask, u, v) };
+                count.inside += u32::from(inside);
             }
         }
     }
-    seen.iter().zip(&inside).map(|(&s, &n)| s == 0 || n as f32 >= min_share * s as f32).collect()
+    counts
 }
 
 #[cfg(test)]
@@ -171,6 +224,44 @@ mod tests {
         assert_eq!(sessions, vec![vec![0, 1, 2]]);
         let kept = covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5);
         assert_eq!(kept, vec![true, false, true, false, true, true]);
+    }
+
+    #[test]
+    fn a_point_nothing_votes_for_needs_views_that_saw_it_inside_the_masks() {
+        // The setting of the test above: masks over columns 20..44 (x −0.24..0.24 at 1 m).
+        let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
+        let mut mask = MaskImage::filled(64, 48, false);
+        for y in 0..48 {
+            for x in 20..44 {
+                let i = mask.index(x, y);
+                mask.pixels[i] = true;
+            }
+        }
+        let mut archive = ViewArchive::default();
+        let observations: Vec<ViewObservation> = (0..3)
+            .map(|f| {
+                let o = observation(0, f, &view, &mask);
+                archive.0.insert(o.view, view.clone());
+                o
+            })
+            .collect();
+        let centers = [
+            Vec3::new(0.0, 0.0, 0.05), // inside the masks in all three views
+            Vec3::new(0.4, 0.0, 0.0),  // outside
+            Vec3::new(0.0, 0.0, -0.5), // under the floor: no view saw it
+            Vec3::new(5.0, 0.0, 0.0),  // outside the image
+        ];
+        let sessions = checked_views(&observations, 0, 16);
+        let taken = |min_seen| seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, min_seen);
+        assert_eq!(taken(2), vec![true, false, false, false]);
+        assert_eq!(taken(3), vec![true, false, false, false]);
+        // More views than there are: nothing is taken.
+        assert_eq!(taken(4), vec![false; 4]);
+        // The voted test keeps what no view saw.
+        assert_eq!(
+            covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5),
+            vec![true, false, true, true]
+        );
     }
 
     #[test]
