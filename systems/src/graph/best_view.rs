@@ -37,10 +37,10 @@ pub fn visible_count(points: &[Vec3], view: &ArchivedView) -> u32 {
     points.iter().filter(|&&p| visible_pixel(p, &camera_from_world, view).is_some()).count() as u32
 }
 
-/// The pixel where the archived view saw the world point `p` (`camera_from_world` is the inverse of the
-/// view's pose, passed in so that a loop over points inverts it once), or `None` when the view did not
-/// see it: behind the 1 cm near plane, outside the image, or behind the depth measured there.
-pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<(u32, u32)> {
+/// The pixel the world point `p` projects to in the archived view, its depth in the camera and the depth
+/// the view measured there (0 where it measured nothing), or `None` behind the 1 cm near plane or outside
+/// the image.
+fn project_to_archive(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<((u32, u32), f32, f32)> {
     let k = view.intrinsics;
     let stride = view.depth_stride.max(1);
     let c = camera_from_world.transform_point3(p);
@@ -57,8 +57,16 @@ pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView)
         (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
     );
     let measured = if view.depth.is_empty() { 0.0 } else { *view.depth.get(du, dv) };
+    Some(((u as u32, v as u32), c.z, measured))
+}
+
+/// The pixel where the archived view saw the world point `p` (`camera_from_world` is the inverse of the
+/// view's pose, passed in so that a loop over points inverts it once), or `None` when the view did not
+/// see it: behind the 1 cm near plane, outside the image, or behind the depth measured there.
+pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<(u32, u32)> {
+    let (pixel, z, measured) = project_to_archive(p, camera_from_world, view)?;
     // No measurement there (a hole in the depth): trust the frustum test alone.
-    (measured <= 0.0 || c.z <= measured + visibility_tolerance(measured)).then_some((u as u32, v as u32))
+    (measured <= 0.0 || z <= measured + visibility_tolerance(measured)).then_some(pixel)
 }
 
 /// [`visible_pixel`] for a point that must lie on the surface the view measured, within
@@ -66,22 +74,8 @@ pub fn visible_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView)
 /// says of the pixel is about that surface, not about a point the surface hides (the wall behind a bin, in
 /// the bin's mask from the front).
 pub fn surface_pixel(p: Vec3, camera_from_world: &Affine3A, view: &ArchivedView) -> Option<(u32, u32)> {
-    let k = view.intrinsics;
-    let stride = view.depth_stride.max(1);
-    let c = camera_from_world.transform_point3(p);
-    if c.z <= 0.01 || view.depth.is_empty() {
-        return None;
-    }
-    let [u, v] = k.project(c);
-    if !(u >= 0.0 && v >= 0.0 && u < k.width as f32 && v < k.height as f32) {
-        return None;
-    }
-    let (du, dv) = (
-        (u as u32 / stride).min(view.depth.width.saturating_sub(1)),
-        (v as u32 / stride).min(view.depth.height.saturating_sub(1)),
-    );
-    let measured = *view.depth.get(du, dv);
-    (measured > 0.0 && (c.z - measured).abs() <= visibility_tolerance(measured)).then_some((u as u32, v as u32))
+    let (pixel, z, measured) = project_to_archive(p, camera_from_world, view)?;
+    (measured > 0.0 && (z - measured).abs() <= visibility_tolerance(measured)).then_some(pixel)
 }
 
 /// How much of a view's mask a box accounts for: the rectangle around the box's eight corners projected

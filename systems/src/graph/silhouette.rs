@@ -192,9 +192,9 @@ mod tests {
         }
     }
 
-    #[test]
-    fn gaussians_outside_the_masks_are_left_out_and_unseen_ones_kept() {
-        // A 1 m high camera over the floor; the mask covers pixel columns 20..44 (world x −0.24..0.24 at 1 m).
+    /// Three views from a 1 m high camera over the floor, each with a mask over pixel columns 20..44 (world x
+    /// −0.24..0.24 at 1 m).
+    fn three_views_of_a_board() -> (Vec<ViewObservation>, ViewArchive) {
         let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
         let mut mask = MaskImage::filled(64, 48, false);
         for y in 0..48 {
@@ -211,6 +211,12 @@ mod tests {
                 o
             })
             .collect();
+        (observations, archive)
+    }
+
+    #[test]
+    fn gaussians_outside_the_masks_are_left_out_and_unseen_ones_kept() {
+        let (observations, archive) = three_views_of_a_board();
         // At 1 m a pixel is 2 cm: the mask's last column, 43, spans x 0.22..0.24.
         let centers = [
             Vec3::new(0.0, 0.0, 0.05), // the object, inside the mask
@@ -228,23 +234,7 @@ mod tests {
 
     #[test]
     fn a_point_nothing_votes_for_needs_views_that_saw_it_inside_the_masks() {
-        // The setting of the test above: masks over columns 20..44 (x −0.24..0.24 at 1 m).
-        let view = view_from_above(Vec3::new(0.0, 0.0, 1.0), 1.0);
-        let mut mask = MaskImage::filled(64, 48, false);
-        for y in 0..48 {
-            for x in 20..44 {
-                let i = mask.index(x, y);
-                mask.pixels[i] = true;
-            }
-        }
-        let mut archive = ViewArchive::default();
-        let observations: Vec<ViewObservation> = (0..3)
-            .map(|f| {
-                let o = observation(0, f, &view, &mask);
-                archive.0.insert(o.view, view.clone());
-                o
-            })
-            .collect();
+        let (observations, archive) = three_views_of_a_board();
         let centers = [
             Vec3::new(0.0, 0.0, 0.05), // inside the masks in all three views
             Vec3::new(0.4, 0.0, 0.0),  // outside
