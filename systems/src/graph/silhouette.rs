@@ -240,17 +240,21 @@ mod tests {
             Vec3::new(0.4, 0.0, 0.0),  // outside
             Vec3::new(0.0, 0.0, -0.5), // under the floor: no view saw it
             Vec3::new(5.0, 0.0, 0.0),  // outside the image
+            Vec3::new(0.25, 0.0, 0.0), // one pixel past the outline: no reach for it
+            Vec3::new(0.0, 0.0, 0.5),  // inside the masks, but half a metre before the measured floor
         ];
         let sessions = checked_views(&observations, 0, 16);
         let taken = |min_seen| seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, min_seen);
-        assert_eq!(taken(2), vec![true, false, false, false]);
-        assert_eq!(taken(3), vec![true, false, false, false]);
+        let only_the_object = vec![true, false, false, false, false, false];
+        assert_eq!(taken(2), only_the_object);
+        assert_eq!(taken(3), only_the_object);
         // More views than there are: nothing is taken.
-        assert_eq!(taken(4), vec![false; 4]);
-        // The voted test keeps what no view saw.
+        assert_eq!(taken(4), vec![false; 6]);
+        // The voted test keeps what no view saw, reaches a pixel past the outline and takes what is in front
+        // of the measured surface.
         assert_eq!(
             covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5),
-            vec![true, false, true, true]
+            vec![true, false, true, true, true, true]
         );
     }
 
