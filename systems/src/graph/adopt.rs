@@ -32,7 +32,7 @@ pub const MIN_VIEWS: u32 = 2;
 /// ...and every view that saw it had it inside the mask: a point nothing voted for needs all the evidence
 /// there is. With half of them (the own Gaussians' test, `graph.mask_share`), the tabletop's 8 cm bottle
 /// took three Gaussians of the cabinet top's back edge, 8–13 cm behind it, that half its views had inside
-/// its mask (an outline a pixel wide is a centimetre there), and its box grew 10 cm deep.
+/// its mask, and its box grew 10 cm deep.
 pub const SHARE: f32 = 1.0;
 
 /// The map's unlabelled Gaussians (centres and the half extents a node's box reaches), hashed by cell.
