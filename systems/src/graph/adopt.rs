@@ -35,34 +35,27 @@ pub const MIN_VIEWS: u32 = 2;
 /// its mask, and its box grew 10 cm deep.
 pub const SHARE: f32 = 1.0;
 
-/// The map's unlabelled Gaussians (centres and the half extents a node's box reaches), hashed by cell.
+/// The map's unlabelled Gaussians (their scene rows and centres), hashed by cell.
 #[derive(Debug, Default)]
 pub struct Unlabelled {
+    pub rows: Vec<u32>,
     pub centers: Vec<Vec3>,
-    pub half_extents: Vec<Vec3>,
     cell: f32,
     cells: HashMap<IVec3, Vec<u32>>,
 }
 
 impl Unlabelled {
-    /// `cell`: the growth's step ([`STEP_VOXELS`] voxels in the graph's use).
-    pub fn new(centers: Vec<Vec3>, half_extents: Vec<Vec3>, cell: f32) -> Self {
-        debug_assert_eq!(centers.len(), half_extents.len());
+    /// `rows[i]` is the scene row of the Gaussian centred at `centers[i]`; `cell`: the growth's step
+    /// ([`STEP_VOXELS`] voxels in the graph's use).
+    pub fn new(rows: Vec<u32>, centers: Vec<Vec3>, cell: f32) -> Self {
+        debug_assert_eq!(rows.len(), centers.len());
         let mut cells: HashMap<IVec3, Vec<u32>> = HashMap::new();
         for (i, c) in centers.iter().enumerate() {
             if c.is_finite() {
                 cells.entry((*c / cell).floor().as_ivec3()).or_default().push(i as u32);
             }
         }
-        Self { centers, half_extents, cell, cells }
-    }
-
-    pub fn len(&self) -> usize {
-        self.centers.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.centers.is_empty()
+        Self { rows, centers, cell, cells }
     }
 
     /// The unlabelled Gaussians within one cell of `p`, not yet in `visited` (they are added to it).
@@ -128,8 +121,7 @@ mod tests {
         // Unlabelled Gaussians every 2 cm along x from 0 to 1 m; the instance's own end at x = −2 cm; the
         // masks cover x < 0.29.
         let centers = grid(0..51, 0.02);
-        let halves = vec![Vec3::splat(0.01); centers.len()];
-        let unlabelled = Unlabelled::new(centers, halves, 0.03);
+        let unlabelled = Unlabelled::new((0..51).collect(), centers, 0.03);
         let mut asked: Vec<Vec3> = Vec::new();
         let taken = unlabelled.grow(&[Vec3::new(-0.02, 0.0, 0.0)], 100, |c| {
             asked.extend_from_slice(c);
@@ -151,8 +143,7 @@ mod tests {
     fn rounds_bound_the_reach_and_far_gaussians_are_never_candidates() {
         let mut centers = grid(0..51, 0.02);
         centers.push(Vec3::new(0.0, 2.0, 0.0));
-        let halves = vec![Vec3::ZERO; centers.len()];
-        let unlabelled = Unlabelled::new(centers, halves, 0.03);
+        let unlabelled = Unlabelled::new((0..52).collect(), centers, 0.03);
         let taken = unlabelled.grow(&[Vec3::ZERO], 3, |c| vec![true; c.len()]);
         // Three rounds of at most 3 cm from x = 0: up to x = 0.08 (2 cm steps: 0 and 0.02 in the first).
         let max_x = taken.iter().map(|&i| unlabelled.centers[i as usize].x).fold(0.0f32, f32::max);

@@ -486,22 +486,44 @@ fn instance_gaussians(
     out
 }
 
-/// The map's Gaussians without an instance, with the half extents a node's box reaches (`box_sigmas`),
-/// hashed by `cell` (see [`adopt::Unlabelled`]).
-fn unlabelled_gaussians(scene: &SplatScene, box_sigmas: f32, cell: f32) -> adopt::Unlabelled {
-    let params = scene.params();
-    let (centers, half_extents) = scene
+/// The map's Gaussians without an instance, hashed by `cell` (see [`adopt::Unlabelled`]).
+fn unlabelled_gaussians(scene: &SplatScene, cell: f32) -> adopt::Unlabelled {
+    let means = &scene.params().means;
+    let (rows, centers) = scene
         .instances_of_rows()
         .iter()
         .enumerate()
         .filter(|(_, instance)| instance.is_none())
-        .map(|(row, _)| {
-            let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
-            (Vec3::from(params.means[row]), half)
-        })
-        .filter(|(mean, _)| mean.is_finite())
+        .map(|(row, _)| (row as u32, Vec3::from(means[row])))
+        .filter(|(_, mean)| mean.is_finite())
         .unzip();
-    adopt::Unlabelled::new(centers, half_extents, cell)
+    adopt::Unlabelled::new(rows, centers, cell)
+}
+
+/// The unlabelled Gaussians `instance`'s masks cover, grown from its own `seeds` (see [`adopt`]), with the
+/// half extents a node's box reaches (`box_sigmas`).
+fn adopted_gaussians(
+    unlabelled: &adopt::Unlabelled,
+    seeds: &[Vec3],
+    observations: &[dgsg_components::instance::ViewObservation],
+    sessions: &[Vec<usize>],
+    archive: &ViewArchive,
+    scene: &SplatScene,
+    box_sigmas: f32,
+) -> Supported {
+    let taken = unlabelled.grow(seeds, adopt::MAX_ROUNDS, |centers| {
+        silhouette::seen_inside_by_sessions(centers, observations, sessions, archive, adopt::SHARE, adopt::MIN_VIEWS)
+    });
+    let params = scene.params();
+    let centers = taken.iter().map(|&i| unlabelled.centers[i as usize]).collect();
+    let half_extents = taken
+        .iter()
+        .map(|&i| {
+            let row = unlabelled.rows[i as usize] as usize;
+            bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas)
+        })
+        .collect();
+    Supported { centers, half_extents }
 }
 
 /// An instance's box from its Gaussians whose voxels consistently voted for it (see
@@ -604,36 +626,9 @@ pub fn build_scene_graph(
         })
         .collect();
 
-    // The unlabelled Gaussians the instance's masks cover, grown from its own (see `adopt`): like the
-    // borrowed ones, only where its own Gaussians make a node, and the box only grows by them.
-    let adopted: HashMap<Entity, Supported> = if config.graph.adopt_unlabelled {
-        let step = adopt::STEP_VOXELS * config.voxel.size;
-        let unlabelled = unlabelled_gaussians(&scene, config.graph.box_sigmas, step);
-        confirmed
-            .iter()
-            .filter_map(|&(entity, _, _, observations)| {
-                let seeds = &supported.get(&entity)?.centers;
-                let sessions = checked.get(&entity)?;
-                let taken = unlabelled.grow(seeds, adopt::MAX_ROUNDS, |centers| {
-                    silhouette::seen_inside_by_sessions(
-                        centers,
-                        &observations.0,
-                        sessions,
-                        &archive,
-                        adopt::SHARE,
-                        adopt::MIN_VIEWS,
-                    )
-                });
-                (!taken.is_empty()).then(|| {
-                    let centers = taken.iter().map(|&i| unlabelled.centers[i as usize]).collect();
-                    let half_extents = taken.iter().map(|&i| unlabelled.half_extents[i as usize]).collect();
-                    (entity, Supported { centers, half_extents })
-                })
-            })
-            .collect()
-    } else {
-        HashMap::new()
-    };
+    // The unlabelled Gaussians, for the instances that make a node to adopt from (see `adopt`).
+    let unlabelled =
+        config.graph.adopt_unlabelled.then(|| unlabelled_gaussians(&scene, adopt::STEP_VOXELS * config.voxel.size));
 
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
@@ -687,8 +682,21 @@ pub fn build_scene_graph(
         }
         // The Gaussians borrowed from larger instances' voxels (see `instance_gaussians`) take part in the
         // box's quantiles with the instance's own; the box only grows by them.
-        // And by the unlabelled ones its masks cover (`adopted`).
-        let extra: Vec<&Supported> = [borrowed.get(&entity), adopted.get(&entity)].into_iter().flatten().collect();
+        // And by the unlabelled ones its masks cover, grown from its own (see `adopt`): like the borrowed
+        // ones, only once its own Gaussians make a node.
+        let adopted = unlabelled.as_ref().zip(checked.get(&entity)).map(|(unlabelled, sessions)| {
+            adopted_gaussians(
+                unlabelled,
+                &kept.centers,
+                &observations.0,
+                sessions,
+                &archive,
+                &scene,
+                config.graph.box_sigmas,
+            )
+        });
+        let adopted = adopted.filter(|a| !a.centers.is_empty());
+        let extra: Vec<&Supported> = borrowed.get(&entity).into_iter().chain(adopted.as_ref()).collect();
         let (min, max) = if extra.is_empty() {
             (min, max)
         } else {

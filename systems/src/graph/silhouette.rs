@@ -73,13 +73,10 @@ pub fn covered_by_sessions(
     archive: &ViewArchive,
     min_share: f32,
 ) -> Vec<bool> {
-    let mut keep = vec![true; centers.len()];
-    for views in sessions {
-        for (k, covered) in keep.iter_mut().zip(covered_by_masks(centers, observations, views, archive, min_share)) {
-            *k &= covered;
-        }
-    }
-    keep
+    by_sessions(centers, observations, sessions, archive, min_share, Evidence::Voted)
+        .into_iter()
+        .map(|(k, _)| k)
+        .collect()
 }
 
 /// For each of `centers`, whether the masks of the `views` (indices into `observations`) that saw it had
@@ -92,9 +89,9 @@ pub fn covered_by_masks(
     archive: &ViewArchive,
     min_share: f32,
 ) -> Vec<bool> {
-    mask_counts(centers, observations, views, archive, false)
+    mask_counts(centers, observations, views, archive, Evidence::Voted)
         .into_iter()
-        .map(|MaskCount { seen, inside }| seen == 0 || inside as f32 >= min_share * seen as f32)
+        .map(|count| count.enough(min_share))
         .collect()
 }
 
@@ -111,16 +108,43 @@ pub fn seen_inside_by_sessions(
     min_share: f32,
     min_seen: u32,
 ) -> Vec<bool> {
-    let mut keep = vec![true; centers.len()];
-    let mut seen = vec![0u32; centers.len()];
+    by_sessions(centers, observations, sessions, archive, min_share, Evidence::Unvoted)
+        .into_iter()
+        .map(|(k, seen)| k && seen >= min_seen.max(1))
+        .collect()
+}
+
+/// What a view's mask must show of a point: the two tests above.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Evidence {
+    /// A point its voxel's votes brought: seen where not hidden ([`visible_pixel`]), inside within
+    /// [`OUTLINE_REACH_PX`].
+    Voted,
+    /// A point nothing voted for: seen only on the measured surface ([`surface_pixel`]), inside the mask
+    /// itself. With the outline reach the living room's side table grew 25 cm to the wall behind it, a
+    /// Gaussian a pixel past the outline at a time.
+    Unvoted,
+}
+
+/// Per centre: whether every session whose views saw it had it inside the masks in at least `min_share`
+/// of them, and how many views of all sessions saw it.
+fn by_sessions(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    sessions: &[Vec<usize>],
+    archive: &ViewArchive,
+    min_share: f32,
+    evidence: Evidence,
+) -> Vec<(bool, u32)> {
+    let mut verdicts = vec![(true, 0u32); centers.len()];
     for views in sessions {
-        let counts = mask_counts(centers, observations, views, archive, true);
-        for ((k, total), count) in keep.iter_mut().zip(seen.iter_mut()).zip(counts) {
-            *k &= count.seen == 0 || count.inside as f32 >= min_share * count.seen as f32;
-            *total += count.seen;
+        for ((k, seen), count) in verdicts.iter_mut().zip(mask_counts(centers, observations, views, archive, evidence))
+        {
+            *k &= count.enough(min_share);
+            *seen += count.seen;
         }
     }
-    keep.iter().zip(&seen).map(|(&k, &s)| k && s >= min_seen.max(1)).collect()
+    verdicts
 }
 
 /// Of the views checked for one point: how many saw it, and how many of those had it inside the mask.
@@ -130,12 +154,19 @@ struct MaskCount {
     inside: u32,
 }
 
+impl MaskCount {
+    /// Inside in at least `min_share` of the views that saw it, or seen by none.
+    fn enough(self, min_share: f32) -> bool {
+        self.seen == 0 || self.inside as f32 >= min_share * self.seen as f32
+    }
+}
+
 fn mask_counts(
     centers: &[Vec3],
     observations: &[ViewObservation],
     views: &[usize],
     archive: &ViewArchive,
-    on_surface: bool,
+    evidence: Evidence,
 ) -> Vec<MaskCount> {
     let mut counts = vec![MaskCount::default(); centers.len()];
     for &i in views {
@@ -145,17 +176,16 @@ fn mask_counts(
         };
         let camera_from_world = view.world_from_camera.inverse();
         for (count, &p) in counts.iter_mut().zip(centers) {
-            let pixel = if on_surface {
-                surface_pixel(p, &camera_from_world, view)
-            } else {
-                visible_pixel(p, &camera_from_world, view)
+            let pixel = match evidence {
+                Evidence::Voted => visible_pixel(p, &camera_from_world, view),
+                Evidence::Unvoted => surface_pixel(p, &camera_from_world, view),
             };
             if let Some((u, v)) = pixel {
                 count.seen += 1;
-                // A point nothing votes for takes no outline reach: with it, the living room's side table
-                // grew 25 cm to the wall behind it, a Gaussian a pixel past the outline at a time.
-                let inside =
-                    if on_surface { observation.mask.contains(u, v) } else { near_mask(&observation.mask, u, v) };
+                let inside = match evidence {
+                    Evidence::Voted => near_mask(&observation.mask, u, v),
+                    Evidence::Unvoted => observation.mask.contains(u, v),
+                };
                 count.inside += u32::from(inside);
             }
         }
