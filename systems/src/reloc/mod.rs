@@ -7,9 +7,9 @@
 //!   the configured localizer, later ones from the previous refined pose moved by the odometry increment; a
 //!   pose that fails the test falls back to retrieval (then to the map's rendered views), and a frame still
 //!   failing is lost: its pose is cleared, so the update stages skip it, and it is counted. A placed (not
-//!   tracked) pose refines up to `reloc.localizer_refinements` of the localizer's answers, and unless the
-//!   best explains the frame twice as well as the test asks, the later sources are tried too and the best
-//!   passing pose of all is kept.
+//!   tracked) pose refines up to `reloc.localizer_refinements` of the localizer's answers, and is taken only
+//!   when the best explains the frame twice as well as the test asks ([`PLACED_SHARE`]); otherwise the later
+//!   sources are tried, and a frame none of them places so is lost.
 
 pub mod dense;
 pub mod icp;
@@ -89,12 +89,28 @@ fn relative_loss(refined: &Refined) -> f32 {
     refined.loss / refined.contrast
 }
 
+/// A pose a localizer placed (no earlier pose of the session to continue) is taken only at a relative loss
+/// of at most this share of `reloc.max_relative_loss`. Right placements scored 0.037–0.080 on the six
+/// revisits measured (the three scenarios, and recordings of them along other paths in
+/// `scenarios/paths/`); wrong ones that passed the test scored 0.21–0.26 (the office recording's room turned
+/// by 89°, 171 cm off; on earlier maps the office turned by 179°, and poses 31 and 42 cm off), all under its
+/// 0.35. Tracking from the 89° one agreed with the odometry to 2–3 cm over 2 m, since a room turned round is
+/// consistent with every relative motion, and 44 frames were integrated in the wrong place.
+pub const PLACED_SHARE: f32 = 0.5;
+
 /// Whether a refinement's result passes the failure test of `[reloc]`.
 pub fn refined_ok(refined: &Refined, config: &RelocConfig) -> bool {
     refined.mask_share >= config.min_mask_share
         && refined.loss.is_finite()
         && refined.loss <= config.max_loss
         && refined.loss <= config.max_relative_loss * refined.contrast
+}
+
+/// Whether a refinement of a start from `origin` gives the frame its pose: it passes the failure test, and
+/// a placed pose explains the frame at least [`PLACED_SHARE`] times as well as the test asks.
+pub fn taken(origin: PoseOrigin, refined: &Refined, config: &RelocConfig) -> bool {
+    refined_ok(refined, config)
+        && (origin == PoseOrigin::Tracking || relative_loss(refined) <= PLACED_SHARE * config.max_relative_loss)
 }
 
 /// The Relocalize stage's system: see the module documentation.
@@ -225,18 +241,20 @@ pub fn relocalize_frame(
             }
         }
         let Some((start, refined)) = best else { continue };
-        // A tracked pose that passes is taken. A placed one is taken at once only when it explains the frame
-        // twice as well as the test asks; otherwise the next attempts (the fallback, the map's rendered
-        // views) are tried too and the best of all kept: a room's alias can pass the test (the office from
-        // its far side, turned round, at 0.24) where the right pose scores about 0.1.
-        let relative = relative_loss(&refined);
-        let confident = origin == PoseOrigin::Tracking || relative <= 0.5 * config.reloc.max_relative_loss;
-        if held.as_ref().is_none_or(|(_, _, r)| relative < relative_loss(r)) {
-            held = Some((origin, start, refined));
+        // A tracked pose that passes is taken. A placed one only when it explains the frame at least
+        // `PLACED_SHARE` times as well as the test asks: a room's alias passes the test, and tracking then
+        // follows it for the rest of the session, since relative motion cannot tell a room from itself turned
+        // round (see `PLACED_SHARE`). Otherwise the next attempts (the fallback, the map's rendered views)
+        // are tried; a frame none of them places confidently is lost, and the next frame is placed anew.
+        if !taken(origin, &refined, &config.reloc) {
+            record.loss = refined.loss;
+            record.mask_share = refined.mask_share;
+            record.contrast = refined.contrast;
+            record.refused = Some(refined.world_from_camera);
+            continue;
         }
-        if confident {
-            break;
-        }
+        held = Some((origin, start, refined));
+        break;
     }
     if let Some((origin, start, refined)) = held {
         record.coarse = Some(start);
@@ -388,5 +406,44 @@ pub fn built_in_localizer(config: &RelocConfig) -> Option<Box<dyn CoarseLocalize
     match config.localizer {
         LocalizerKind::Prior => Some(Box::new(prior::PriorLocalizer)),
         LocalizerKind::Retrieval | LocalizerKind::Onnx => None,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn refined(relative: f32, mask_share: f32) -> Refined {
+        let contrast = 0.5;
+        Refined {
+            world_from_camera: Affine3A::IDENTITY,
+            loss: relative * contrast,
+            contrast,
+            mask_share,
+            iterations: 1,
+            align_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_placed_pose_must_explain_the_frame_twice_as_well_as_a_tracked_one() {
+        let config = RelocConfig::default();
+        let bound = config.max_relative_loss;
+        // The office recording's alias (89° off) passed the test at 0.213: refused as a placement, and it
+        // would be taken as a tracked pose.
+        let alias = refined(0.213, 0.22);
+        assert!(refined_ok(&alias, &config));
+        assert!(!taken(PoseOrigin::Localizer, &alias, &config));
+        assert!(!taken(PoseOrigin::Fallback, &alias, &config));
+        assert!(taken(PoseOrigin::Tracking, &alias, &config));
+        // A right placement (0.04–0.08 measured) is taken from every source.
+        let right = refined(0.08, 0.19);
+        for origin in [PoseOrigin::Localizer, PoseOrigin::Fallback, PoseOrigin::Tracking] {
+            assert!(taken(origin, &right, &config), "{origin:?}");
+        }
+        // At the share's edge, and past the test's bound or under its mask share: never.
+        assert!(taken(PoseOrigin::Localizer, &refined(PLACED_SHARE * bound * 0.999, 0.5), &config));
+        assert!(!taken(PoseOrigin::Tracking, &refined(bound * 1.01, 0.5), &config));
+        assert!(!taken(PoseOrigin::Tracking, &refined(0.05, config.min_mask_share * 0.5), &config));
     }
 }
