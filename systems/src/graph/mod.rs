@@ -229,7 +229,7 @@ impl Supported {
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Self {
-        match (self.mask_verdicts(observations, sessions, archive, config), filter) {
+        match (self.mask_verdicts(filter, observations, sessions, archive, config), filter) {
             (Some(keep), MaskFilter::Strict) => self.keep(&keep),
             (Some(keep), MaskFilter::Lenient) if keep.contains(&true) => self.keep(&keep),
             (None, MaskFilter::Strict) => Self { centers: Vec::new(), half_extents: Vec::new() },
@@ -237,16 +237,29 @@ impl Supported {
         }
     }
 
-    /// Per Gaussian, whether the masks cover it; `None` when the check is off.
+    /// Per Gaussian, whether the masks cover it; `None` when the check is off. [`MaskFilter::Strict`], for
+    /// another instance's Gaussians, asks what it asks of a Gaussian nobody owns (`adopt`): views that saw it
+    /// on their measured surface, inside the mask itself ([`silhouette::seen_inside_by_sessions`]). With the
+    /// own Gaussians' test (unseen kept, a pixel of outline reach) the living room's mug took the side
+    /// table's top in front of it: its box 4.1 cm too far forward on a recording along another path, 0.5 cm
+    /// short with this one.
     fn mask_verdicts(
         &self,
+        filter: MaskFilter,
         observations: &[dgsg_components::instance::ViewObservation],
         sessions: &[Vec<usize>],
         archive: &ViewArchive,
         config: &dgsg_components::config::GraphConfig,
     ) -> Option<Vec<bool>> {
-        (config.mask_share > 0.0)
-            .then(|| silhouette::covered_by_sessions(&self.centers, observations, sessions, archive, config.mask_share))
+        let share = config.mask_share;
+        (share > 0.0).then(|| match filter {
+            MaskFilter::Lenient => {
+                silhouette::covered_by_sessions(&self.centers, observations, sessions, archive, share)
+            }
+            MaskFilter::Strict => {
+                silhouette::seen_inside_by_sessions(&self.centers, observations, sessions, archive, share, 1)
+            }
+        })
     }
 
     fn keep(self, keep: &[bool]) -> Self {
@@ -614,7 +627,7 @@ pub fn build_scene_graph(
         .filter_map(|&(entity, _, _, observations)| {
             let owned = by_instance.get(&entity).filter(|o| !o.borrowed.is_empty())?;
             let sessions = checked.get(&entity)?;
-            // A borrowed Gaussian needs the instance's masks to cover it: it is another object's too.
+            // A borrowed Gaussian needs the instance's masks to show it: it is another object's too.
             let kept = Supported::borrowed(owned, &config.graph).within_masks(
                 MaskFilter::Strict,
                 &observations.0,
