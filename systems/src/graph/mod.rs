@@ -238,11 +238,12 @@ impl Supported {
     }
 
     /// Per Gaussian, whether the masks cover it; `None` when the check is off. [`MaskFilter::Strict`], for
-    /// another instance's Gaussians, asks what it asks of a Gaussian nobody owns (`adopt`): views that saw it
-    /// on their measured surface, inside the mask itself ([`silhouette::seen_inside_by_sessions`]). With the
-    /// own Gaussians' test (unseen kept, a pixel of outline reach) the living room's mug took the side
-    /// table's top in front of it: its box 4.1 cm too far forward on a recording along another path, 0.5 cm
-    /// short with this one.
+    /// another instance's Gaussians, asks views that saw it on their measured surface, inside the mask a
+    /// pixel off its outline ([`silhouette::seen_off_outline_by_sessions`]). With the own Gaussians' test
+    /// (unseen kept, a pixel of outline reach) the living room's mug took the side table's top in front of
+    /// it (its box 4.1 cm too far forward on a recording along another path, 0.5 cm short with this test);
+    /// with the mask's outline pixel, where a dilated mask takes what an occlusion edge puts beside the
+    /// object in the image, a book took the shelf's back panel 10 cm behind it (11.4 cm too deep, 1.4 cm).
     fn mask_verdicts(
         &self,
         filter: MaskFilter,
@@ -257,7 +258,7 @@ impl Supported {
                 silhouette::covered_by_sessions(&self.centers, observations, sessions, archive, share)
             }
             MaskFilter::Strict => {
-                silhouette::seen_inside_by_sessions(&self.centers, observations, sessions, archive, share, 1)
+                silhouette::seen_off_outline_by_sessions(&self.centers, observations, sessions, archive, share, 1)
             }
         })
     }

@@ -23,6 +23,19 @@ use glam::Vec3;
 /// neighbours back in (its Acc@0.5 81 / 75 % in the two sessions, 85 / 78 % with none and with one).
 pub const OUTLINE_REACH_PX: u32 = 1;
 
+/// Whether pixel (u, v) and its four neighbours are all in `mask`: a pixel off the outline, where a
+/// detector's mask edge jitters (the oracle's by a pixel either way) and an occlusion edge puts what lies
+/// behind the object next to it in the image.
+fn inside_mask_interior(mask: &MaskCrop, u: u32, v: u32) -> bool {
+    mask.contains(u, v)
+        && u > 0
+        && v > 0
+        && mask.contains(u - 1, v)
+        && mask.contains(u + 1, v)
+        && mask.contains(u, v - 1)
+        && mask.contains(u, v + 1)
+}
+
 /// Whether pixel (u, v) is in `mask` or within [`OUTLINE_REACH_PX`] of a pixel that is.
 fn near_mask(mask: &MaskCrop, u: u32, v: u32) -> bool {
     if mask.contains(u, v) {
@@ -114,12 +127,30 @@ pub fn seen_inside_by_sessions(
         .collect()
 }
 
-/// What a view's mask must show of a point: the two tests above.
+/// [`seen_inside_by_sessions`] for a point another instance owns: inside the mask a pixel off its outline
+/// ([`inside_mask_interior`]).
+pub fn seen_off_outline_by_sessions(
+    centers: &[Vec3],
+    observations: &[ViewObservation],
+    sessions: &[Vec<usize>],
+    archive: &ViewArchive,
+    min_share: f32,
+    min_seen: u32,
+) -> Vec<bool> {
+    by_sessions(centers, observations, sessions, archive, min_share, Evidence::Owned)
+        .into_iter()
+        .map(|(k, seen)| k && seen >= min_seen.max(1))
+        .collect()
+}
+
+/// What a view's mask must show of a point: the tests above.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Evidence {
     /// A point its voxel's votes brought: seen where not hidden ([`visible_pixel`]), inside within
     /// [`OUTLINE_REACH_PX`].
     Voted,
+    /// Another instance's point: as [`Evidence::Unvoted`], a pixel inside the mask's outline.
+    Owned,
     /// A point nothing voted for: seen only on the measured surface ([`surface_pixel`]), inside the mask
     /// itself. With the outline reach the living room's side table grew 25 cm to the wall behind it, a
     /// Gaussian a pixel past the outline at a time.
@@ -179,12 +210,14 @@ fn mask_counts(
             let pixel = match evidence {
                 Evidence::Voted => visible_pixel(p, &camera_from_world, view),
                 Evidence::Unvoted => surface_pixel(p, &camera_from_world, view),
+                Evidence::Owned => surface_pixel(p, &camera_from_world, view),
             };
             if let Some((u, v)) = pixel {
                 count.seen += 1;
                 let inside = match evidence {
                     Evidence::Voted => near_mask(&observation.mask, u, v),
                     Evidence::Unvoted => observation.mask.contains(u, v),
+                    Evidence::Owned => inside_mask_interior(&observation.mask, u, v),
                 };
                 count.inside += u32::from(inside);
             }
@@ -285,6 +318,29 @@ mod tests {
         assert_eq!(
             covered_by_sessions(&centers, &observations, &sessions, &archive, 0.5),
             vec![true, false, true, true, true, true]
+        );
+    }
+
+    #[test]
+    fn another_instances_point_needs_the_mask_a_pixel_inside_its_outline() {
+        let (observations, archive) = three_views_of_a_board();
+        // On the floor the views measured; the mask's columns are 20..44, 2 cm each at 1 m.
+        let centers = [
+            Vec3::new(0.0, 0.0, 0.0),  // well inside
+            Vec3::new(0.21, 0.0, 0.0), // column 42: its neighbour 43 is still in the mask
+            Vec3::new(0.23, 0.0, 0.0), // column 43, the mask's last: on the outline
+            Vec3::new(0.25, 0.0, 0.0), // column 44: outside
+            Vec3::new(0.0, 0.0, -0.5), // under the floor: no view saw it
+        ];
+        let sessions = checked_views(&observations, 0, 16);
+        assert_eq!(
+            seen_off_outline_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1),
+            vec![true, true, false, false, false]
+        );
+        // The unvoted test takes the outline's pixel.
+        assert_eq!(
+            seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1),
+            vec![true, true, true, false, false]
         );
     }
 
