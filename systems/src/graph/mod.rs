@@ -239,11 +239,12 @@ impl Supported {
 
     /// Per Gaussian, whether the masks cover it; `None` when the check is off. [`MaskFilter::Strict`], for
     /// another instance's Gaussians, asks views that saw it on their measured surface, inside the mask a
-    /// pixel off its outline ([`silhouette::seen_off_outline_by_sessions`]). With the own Gaussians' test
-    /// (unseen kept, a pixel of outline reach) the living room's mug took the side table's top in front of
-    /// it (its box 4.1 cm too far forward on a recording along another path, 0.5 cm short with this test);
-    /// with the mask's outline pixel, where a dilated mask takes what an occlusion edge puts beside the
-    /// object in the image, a book took the shelf's back panel 10 cm behind it (11.4 cm too deep, 1.4 cm).
+    /// pixel off its outline ([`silhouette::seen_inside_by_sessions`] with
+    /// [`silhouette::Inside::OffOutline`]). With the own Gaussians' test (unseen kept, a pixel of outline
+    /// reach) the living room's mug took the side table's top in front of it (its box 4.1 cm too far forward
+    /// on a recording along another path, 0.5 cm short with this test); with the mask's outline pixel, where
+    /// a dilated mask takes what an occlusion edge puts beside the object in the image, a book took the
+    /// shelf's back panel 10 cm behind it (11.4 cm too deep, 1.4 cm).
     fn mask_verdicts(
         &self,
         filter: MaskFilter,
@@ -258,7 +259,8 @@ impl Supported {
                 silhouette::covered_by_sessions(&self.centers, observations, sessions, archive, share)
             }
             MaskFilter::Strict => {
-                silhouette::seen_off_outline_by_sessions(&self.centers, observations, sessions, archive, share, 1)
+                let inside = silhouette::Inside::OffOutline;
+                silhouette::seen_inside_by_sessions(&self.centers, observations, sessions, archive, share, 1, inside)
             }
         })
     }
@@ -526,7 +528,16 @@ fn adopted_gaussians(
     box_sigmas: f32,
 ) -> Supported {
     let taken = unlabelled.grow(seeds, adopt::MAX_ROUNDS, |centers| {
-        silhouette::seen_inside_by_sessions(centers, observations, sessions, archive, adopt::SHARE, adopt::MIN_VIEWS)
+        let inside = silhouette::Inside::Mask;
+        silhouette::seen_inside_by_sessions(
+            centers,
+            observations,
+            sessions,
+            archive,
+            adopt::SHARE,
+            adopt::MIN_VIEWS,
+            inside,
+        )
     });
     let params = scene.params();
     let centers = taken.iter().map(|&i| unlabelled.centers[i as usize]).collect();

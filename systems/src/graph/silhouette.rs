@@ -110,9 +110,10 @@ pub fn covered_by_masks(
 
 /// For each of `centers`, whether at least `min_seen` of the views of `sessions` saw it and every session
 /// whose views saw it had it inside the masks in at least `min_share` of them: [`covered_by_sessions`] for
-/// a point that nothing else puts in the instance (no vote brought it), where being unseen says nothing
-/// for it. A view sees such a point only where it lies on the surface the view measured
-/// (`best_view::surface_pixel`): one the surface hides proves nothing by falling in the mask.
+/// a point that nothing else puts in the instance (no vote brought it, or another instance owns it), where
+/// being unseen says nothing for it. A view sees such a point only where it lies on the surface the view
+/// measured (`best_view::surface_pixel`): one the surface hides proves nothing by falling in the mask.
+/// `inside` says how far in the mask it must be.
 pub fn seen_inside_by_sessions(
     centers: &[Vec3],
     observations: &[ViewObservation],
@@ -120,27 +121,25 @@ pub fn seen_inside_by_sessions(
     archive: &ViewArchive,
     min_share: f32,
     min_seen: u32,
+    inside: Inside,
 ) -> Vec<bool> {
-    by_sessions(centers, observations, sessions, archive, min_share, Evidence::Unvoted)
+    let evidence = match inside {
+        Inside::Mask => Evidence::Unvoted,
+        Inside::OffOutline => Evidence::Owned,
+    };
+    by_sessions(centers, observations, sessions, archive, min_share, evidence)
         .into_iter()
         .map(|(k, seen)| k && seen >= min_seen.max(1))
         .collect()
 }
 
-/// [`seen_inside_by_sessions`] for a point another instance owns: inside the mask a pixel off its outline
-/// ([`inside_mask_interior`]).
-pub fn seen_off_outline_by_sessions(
-    centers: &[Vec3],
-    observations: &[ViewObservation],
-    sessions: &[Vec<usize>],
-    archive: &ViewArchive,
-    min_share: f32,
-    min_seen: u32,
-) -> Vec<bool> {
-    by_sessions(centers, observations, sessions, archive, min_share, Evidence::Owned)
-        .into_iter()
-        .map(|(k, seen)| k && seen >= min_seen.max(1))
-        .collect()
+/// How far inside a mask [`seen_inside_by_sessions`] wants a point.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Inside {
+    /// In the mask itself (a point nobody owns, `adopt`).
+    Mask,
+    /// In the mask and a pixel off its outline ([`inside_mask_interior`]; another instance's point).
+    OffOutline,
 }
 
 /// What a view's mask must show of a point: the tests above.
@@ -149,7 +148,8 @@ enum Evidence {
     /// A point its voxel's votes brought: seen where not hidden ([`visible_pixel`]), inside within
     /// [`OUTLINE_REACH_PX`].
     Voted,
-    /// Another instance's point: as [`Evidence::Unvoted`], a pixel inside the mask's outline.
+    /// Another instance's point: as [`Evidence::Unvoted`], a pixel inside the mask's outline
+    /// ([`Inside::OffOutline`]).
     Owned,
     /// A point nothing voted for: seen only on the measured surface ([`surface_pixel`]), inside the mask
     /// itself. With the outline reach the living room's side table grew 25 cm to the wall behind it, a
@@ -307,7 +307,9 @@ mod tests {
             Vec3::new(0.0, 0.0, 0.5),  // inside the masks, but half a metre before the measured floor
         ];
         let sessions = checked_views(&observations, 0, 16);
-        let taken = |min_seen| seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, min_seen);
+        let taken = |min_seen| {
+            seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, min_seen, Inside::Mask)
+        };
         let only_the_object = vec![true, false, false, false, false, false];
         assert_eq!(taken(2), only_the_object);
         assert_eq!(taken(3), only_the_object);
@@ -334,12 +336,12 @@ mod tests {
         ];
         let sessions = checked_views(&observations, 0, 16);
         assert_eq!(
-            seen_off_outline_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1),
+            seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1, Inside::OffOutline),
             vec![true, true, false, false, false]
         );
         // The unvoted test takes the outline's pixel.
         assert_eq!(
-            seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1),
+            seen_inside_by_sessions(&centers, &observations, &sessions, &archive, 0.5, 1, Inside::Mask),
             vec![true, true, true, false, false]
         );
     }
