@@ -487,7 +487,7 @@ fn instance_gaussians(
         }
         let s = support.get(&scene.entity(row)).copied().unwrap_or(bounds::VoxelSupport { votes: 0, seen: 0 });
         let row = row as usize;
-        let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
+        let half = half_extent_of_row(params, row, box_sigmas);
         out.voted.push(((mean, half), s));
         out.color_sum += rgb_from_sh0(Vec3::from(params.sh0[row])).clamp(Vec3::ZERO, Vec3::ONE);
     }
@@ -495,11 +495,16 @@ fn instance_gaussians(
         let row = row as usize;
         let mean = Vec3::from(params.means[row]);
         if mean.is_finite() {
-            let half = bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas);
+            let half = half_extent_of_row(params, row, box_sigmas);
             out.borrowed.push(((mean, half), s));
         }
     }
     out
+}
+
+/// The half extent a node's box reaches from the Gaussian in scene row `row` (see [`bounds::half_extent`]).
+fn half_extent_of_row(params: &dgsg_components::splat::GaussianParams, row: usize, box_sigmas: f32) -> Vec3 {
+    bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas)
 }
 
 /// The map's Gaussians without an instance, hashed by `cell` (see [`adopt::Unlabelled`]).
@@ -545,7 +550,7 @@ fn adopted_gaussians(
         .iter()
         .map(|&i| {
             let row = unlabelled.rows[i as usize] as usize;
-            bounds::half_extent(params.log_scales[row], params.rotations[row], box_sigmas)
+            half_extent_of_row(params, row, box_sigmas)
         })
         .collect();
     Supported { centers, half_extents }

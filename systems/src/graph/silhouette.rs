@@ -123,11 +123,7 @@ pub fn seen_inside_by_sessions(
     min_seen: u32,
     inside: Inside,
 ) -> Vec<bool> {
-    let evidence = match inside {
-        Inside::Mask => Evidence::Unvoted,
-        Inside::OffOutline => Evidence::Owned,
-    };
-    by_sessions(centers, observations, sessions, archive, min_share, evidence)
+    by_sessions(centers, observations, sessions, archive, min_share, Evidence::OnSurface(inside))
         .into_iter()
         .map(|(k, seen)| k && seen >= min_seen.max(1))
         .collect()
@@ -148,13 +144,11 @@ enum Evidence {
     /// A point its voxel's votes brought: seen where not hidden ([`visible_pixel`]), inside within
     /// [`OUTLINE_REACH_PX`].
     Voted,
-    /// Another instance's point: as [`Evidence::Unvoted`], a pixel inside the mask's outline
-    /// ([`Inside::OffOutline`]).
-    Owned,
-    /// A point nothing voted for: seen only on the measured surface ([`surface_pixel`]), inside the mask
-    /// itself. With the outline reach the living room's side table grew 25 cm to the wall behind it, a
-    /// Gaussian a pixel past the outline at a time.
-    Unvoted,
+    /// A point nothing voted for, or another instance's: seen only on the measured surface
+    /// ([`surface_pixel`]), as far inside the mask as [`Inside`] says, never with the outline reach: with
+    /// it the living room's side table grew 25 cm to the wall behind it, a Gaussian a pixel past the
+    /// outline at a time.
+    OnSurface(Inside),
 }
 
 /// Per centre: whether every session whose views saw it had it inside the masks in at least `min_share`
@@ -209,15 +203,14 @@ fn mask_counts(
         for (count, &p) in counts.iter_mut().zip(centers) {
             let pixel = match evidence {
                 Evidence::Voted => visible_pixel(p, &camera_from_world, view),
-                Evidence::Unvoted => surface_pixel(p, &camera_from_world, view),
-                Evidence::Owned => surface_pixel(p, &camera_from_world, view),
+                Evidence::OnSurface(_) => surface_pixel(p, &camera_from_world, view),
             };
             if let Some((u, v)) = pixel {
                 count.seen += 1;
                 let inside = match evidence {
                     Evidence::Voted => near_mask(&observation.mask, u, v),
-                    Evidence::Unvoted => observation.mask.contains(u, v),
-                    Evidence::Owned => inside_mask_interior(&observation.mask, u, v),
+                    Evidence::OnSurface(Inside::Mask) => observation.mask.contains(u, v),
+                    Evidence::OnSurface(Inside::OffOutline) => inside_mask_interior(&observation.mask, u, v),
                 };
                 count.inside += u32::from(inside);
             }

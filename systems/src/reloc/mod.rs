@@ -113,6 +113,14 @@ pub fn taken(origin: PoseOrigin, refined: &Refined, config: &RelocConfig) -> boo
         && (origin == PoseOrigin::Tracking || relative_loss(refined) <= PLACED_SHARE * config.max_relative_loss)
 }
 
+/// Notes a refinement the frame did not take in its record: the refused pose, its loss and mask.
+fn record_refused(record: &mut RelocRecord, refined: &Refined) {
+    record.loss = refined.loss;
+    record.mask_share = refined.mask_share;
+    record.contrast = refined.contrast;
+    record.refused = Some(refined.world_from_camera);
+}
+
 /// The Relocalize stage's system: see the module documentation.
 #[allow(clippy::too_many_arguments)]
 pub fn relocalize_frame(
@@ -231,10 +239,7 @@ pub fn relocalize_frame(
                             best = Some((start, refined));
                         }
                     } else {
-                        record.loss = refined.loss;
-                        record.mask_share = refined.mask_share;
-                        record.contrast = refined.contrast;
-                        record.refused = Some(refined.world_from_camera);
+                        record_refused(&mut record, &refined);
                     }
                 }
                 Err(e) => failures.record("relocalize", renderer.name(), &e),
@@ -247,10 +252,7 @@ pub fn relocalize_frame(
         // round (see `PLACED_SHARE`). Otherwise the next attempts (the fallback, the map's rendered views)
         // are tried; a frame none of them places confidently is lost, and the next frame is placed anew.
         if !taken(origin, &refined, &config.reloc) {
-            record.loss = refined.loss;
-            record.mask_share = refined.mask_share;
-            record.contrast = refined.contrast;
-            record.refused = Some(refined.world_from_camera);
+            record_refused(&mut record, &refined);
             continue;
         }
         held = Some((origin, start, refined));
