@@ -35,9 +35,14 @@ yaw_deg = 5.0
 /// The tiny room with a 16-frame revisit and `changes` (TOML `[[revisit.change]]` tables), generated into
 /// `dir`.
 fn tiny_with(dir: &Path, name: &str, changes: &str) -> PathBuf {
+    tiny_perceived(dir, name, changes, |perception| perception.to_string())
+}
+
+/// The same, with the tiny room's `[perception]` table as `perceive` rewrites it.
+fn tiny_perceived(dir: &Path, name: &str, changes: &str, perceive: impl Fn(&str) -> String) -> PathBuf {
     let tiny = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("scenarios/tiny.toml")).unwrap();
     let head = &tiny[..tiny.find("[[revisit]]").unwrap()];
-    let perception = &tiny[tiny.find("[perception]").unwrap()..];
+    let perception = perceive(&tiny[tiny.find("[perception]").unwrap()..]);
     let text =
         format!("{}{REVISIT}\n{changes}\n{perception}", head.replace("name = \"tiny\"", &format!("name = \"{name}\"")));
     let toml = dir.join(format!("{name}.toml"));
@@ -322,4 +327,44 @@ fn refine_tiny_removal(base: Config) -> dgsg_systems::change::local_refine::Refi
     assert!(frozen > 1000, "{frozen} frozen Gaussians");
     assert!(moved > 0, "the update region moved");
     refined
+}
+
+#[test]
+fn a_false_detection_in_a_revisit_seeds_nothing_over_the_map() {
+    // Many false detections (2 per frame, the oracle's boxes on whatever lies there): each becomes an
+    // instance of the revisit that is never confirmed. When the revisit ends, none may have Gaussians left
+    // over the mapping session's: its copies of the surfaces go with the evidence it never got.
+    let dir = tempfile::tempdir().unwrap();
+    let seq = tiny_perceived(dir.path(), "tiny_false", "", |perception| {
+        assert!(perception.contains("false_positives_per_frame = 0.2"), "the tiny room's perception changed");
+        perception.replace("false_positives_per_frame = 0.2", "false_positives_per_frame = 2.0")
+    });
+    let config = Config::default();
+    let min_detections = config.graph.min_detections;
+    let (mut engine, _) = replay(&seq, config);
+    let world = &mut engine.world;
+    use dgsg_components::gaussian::{OfInstance, SeededBy, SpawnedIn};
+    use dgsg_components::instance::{Born, DetectionCount};
+    let mut instances = world.query::<(bevy_ecs::entity::Entity, &Born, &DetectionCount)>();
+    let unconfirmed: std::collections::HashSet<_> = instances
+        .iter(world)
+        .filter(|(_, born, detections)| born.session == 1 && detections.0 < min_detections)
+        .map(|(e, ..)| e)
+        .collect();
+    assert!(!unconfirmed.is_empty(), "the revisit's false detections made no instance");
+    let mut gaussians = world.query::<(&SeededBy, &SpawnedIn, Option<&OfInstance>)>();
+    let mapped: std::collections::HashSet<(bevy_ecs::entity::Entity, u16)> = gaussians
+        .iter(world)
+        .filter(|(_, spawned, _)| spawned.0 == 0)
+        .map(|(seed, ..)| (seed.block, seed.voxel))
+        .collect();
+    let over_the_map: Vec<_> = gaussians
+        .iter(world)
+        .filter(|(seed, spawned, label)| {
+            spawned.0 == 1
+                && mapped.contains(&(seed.block, seed.voxel))
+                && label.is_some_and(|l| unconfirmed.contains(&l.0))
+        })
+        .collect();
+    assert!(over_the_map.is_empty(), "{} Gaussians of unconfirmed instances over the map's", over_the_map.len());
 }

@@ -67,6 +67,12 @@ pub struct OfInstance(pub Entity);
 #[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SpawnedIn(pub u32);
 
+/// Densify seeded this Gaussian in a revisit, for an instance the revisit found, in a voxel that already
+/// held the Gaussian named here (an older instance's: the table top under a laptop put on it). The voxel's
+/// link moved to this one; the older one stays, labelled as it was.
+#[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ReseededOver(pub Entity);
+
 /// The voxel that seeded this Gaussian: its block entity and the voxel's index inside the block.
 #[derive(Component, Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SeededBy {

@@ -5,7 +5,7 @@ use bevy_ecs::prelude::*;
 use dgsg_components::Config;
 use dgsg_components::config::SeedPosition;
 use dgsg_components::frame::FeedStatus;
-use dgsg_components::gaussian::{Gaussian, OfInstance, SeededBy, SpawnedIn, logit, sh0_from_rgb};
+use dgsg_components::gaussian::{Gaussian, OfInstance, ReseededOver, SeededBy, SpawnedIn, logit, sh0_from_rgb};
 use dgsg_components::instance::{Born, InstanceIndex};
 use dgsg_components::voxel::{FrameVoxels, Voxel, VoxelBlock, VoxelIndex, block_and_local, voxel_center};
 use glam::{Quat, Vec3};
@@ -103,6 +103,9 @@ pub fn densify_new_voxels(
             SeededBy { block: block_entity, voxel: voxel_index as u16 },
             SpawnedIn(status.session()),
         ));
+        if let (Some(_), Some(existing)) = (reseed_for, voxel.gaussian) {
+            gaussian.insert(ReseededOver(existing));
+        }
         if let Some(instance) = reseed_for.or_else(|| instances.entities.get(&voted_instance(voxel)).copied()) {
             gaussian.insert(OfInstance(instance));
         }

@@ -48,6 +48,11 @@ pub fn frame_posed(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>
     current.frame.as_ref().is_some_and(|f| f.world_from_camera.is_some())
 }
 
+/// Run condition: the session's feed ended without an error (the session-end steps run).
+pub fn session_ended(status: bevy_ecs::system::Res<dgsg_components::frame::FeedStatus>) -> bool {
+    status.ended && status.error.is_none()
+}
+
 /// Run condition for every stage after Ingest: a frame is in the loop.
 pub fn frame_present(current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>) -> bool {
     current.frame.is_some()

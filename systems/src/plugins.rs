@@ -151,6 +151,13 @@ impl Plugin for ChangePlugin {
                 .run_if(crate::frame_posed)
                 .before(DefaultSystem::named("densify"))
         });
+        // When a revisit ends, the unconfirmed instances' copies of the surfaces go before anything fits them.
+        engine.add_systems_to_with(SessionMode::Revisit, Stage::Refine, || {
+            (crate::change::unconfirmed::drop_unconfirmed_reseeds, crate::scene::sync_splat_scene)
+                .chain()
+                .run_if(crate::session_ended)
+                .before(DefaultSystem::named("refine"))
+        });
         // Keyframes through the revisit; the localized refinement once it ends.
         engine.add_default_system_with("refine", Stage::Refine, || {
             (

@@ -16,6 +16,8 @@
 //! every Gaussian its label spread to; against the map as the session found it (without the instances the
 //! revisit found, which are not judged themselves).
 //!
+//! When the revisit ends, the Gaussians its unconfirmed instances seeded over the map go ([`unconfirmed`]).
+//!
 //! Systems: [`check_consistency`] (scores and evidence), [`removal::apply_removals`],
 //! [`identity::settle_additions`], then the scene's extract, so Integrate, Associate and Densify see the map
 //! without what was removed.
@@ -25,6 +27,7 @@ pub mod core;
 pub mod identity;
 pub mod local_refine;
 pub mod removal;
+pub mod unconfirmed;
 
 use bevy_ecs::entity::EntityHashSet;
 use bevy_ecs::prelude::*;
