@@ -28,6 +28,11 @@ use std::collections::HashMap;
 
 use hierarchy::{HierarchyNode, assign_parents, rest_on_support, surface_under};
 
+/// How far over the mapped floor a box that rests on nothing else may start and still stand on the floor:
+/// furniture legs and a pot's foot leave 5–15 cm of a floor-standing thing's bottom unmapped, and nothing
+/// fixed to a wall hangs that low (sockets and skirting are part of the wall).
+const FLOOR_REACH: f32 = 0.15;
+
 /// Archived depth keeps every 4th pixel in x and y: enough to tell which Gaussians a view saw, at 1/16 of
 /// the memory.
 const ARCHIVE_DEPTH_STRIDE: u32 = 4;
@@ -840,8 +845,9 @@ pub fn build_scene_graph(
     let unknown: Vec<usize> = (0..drafts.len())
         .filter(|&i| drafts[i].description.source == "offline" && !offline.knows(&drafts[i].description.category))
         .collect();
+    let floor_z = roles::floor_height(scene.params().means.iter().map(|m| m[2]));
     if !unknown.is_empty()
-        && let Some(floor_z) = roles::floor_height(scene.params().means.iter().map(|m| m[2]))
+        && let Some(floor_z) = floor_z
     {
         for i in unknown {
             let role = roles::geometric_role(&hierarchy, i, floor_z);
@@ -867,6 +873,17 @@ pub fn build_scene_graph(
             let surface = hierarchy[asset].max.z;
             let draft = &mut drafts[child];
             if rest_on_support(&mut draft.min, draft.max, surface, margin) {
+                draft.center = (draft.min + draft.max) / 2.0;
+            }
+        }
+    }
+    // What rests on nothing else and starts near the floor stands on the floor, and its box starts there:
+    // the rug's reached 2.7 cm under it (the floor's noise), the living room's tables stopped 8–9 cm over
+    // it (the quantile box drops the few Gaussians of thin legs), the plants 6–7 cm (the pot's foot, under
+    // its own bulge from every view).
+    if let Some(floor_z) = floor_z {
+        for (draft, parent) in drafts.iter_mut().zip(&parents) {
+            if parent.is_none() && rest_on_support(&mut draft.min, draft.max, floor_z, FLOOR_REACH) {
                 draft.center = (draft.min + draft.max) / 2.0;
             }
         }

@@ -60,16 +60,40 @@ pub fn geometric_role(nodes: &[HierarchyNode], i: usize, floor_z: f32) -> Role {
     Role::Standalone
 }
 
-/// The height of the mapped floor: the 1st percentile of the Gaussian centres' heights, which is the floor
-/// wherever the scan saw any of it, robust to the few Gaussians depth noise puts below it. `None` for an
+/// The height of the mapped floor: the densest 5 mm band of the Gaussian centres' heights in the 10 cm
+/// above their 1st percentile, refined to the median of the heights within 1.5 cm of it. `None` for an
 /// empty map.
+///
+/// The 1st percentile alone is robust to the few Gaussians depth noise puts below the floor, but it is the
+/// low tail of the floor's own spread, one to two centimetres under the surface at this sensor's noise; a
+/// box that rests on the floor starts at this height, so it must be the surface. The floor is the largest
+/// horizontal surface at the bottom of a room, so its band is the densest one there (a rug 1 cm above it
+/// covers a fraction of it), and the median within a noise width of the band is its height.
 pub fn floor_height(heights: impl Iterator<Item = f32>) -> Option<f32> {
+    // The band a floor's Gaussians fill: a few noise widths (about 1 cm each at 2 m).
+    const SEARCH: f32 = 0.10;
+    const BIN: f32 = 0.005;
+    const HALF_WIDTH: f32 = 0.015;
     let mut z: Vec<f32> = heights.filter(|h| h.is_finite()).collect();
     if z.is_empty() {
         return None;
     }
     let at = z.len() / 100;
-    Some(*z.select_nth_unstable_by(at, f32::total_cmp).1)
+    let low = *z.select_nth_unstable_by(at, f32::total_cmp).1;
+    let bins = (SEARCH / BIN).round() as usize;
+    let mut counts = vec![0u32; bins];
+    for &h in &z {
+        let bin = ((h - low) / BIN).floor();
+        if (0.0..bins as f32).contains(&bin) {
+            counts[bin as usize] += 1;
+        }
+    }
+    // The first of equal bins: the lowest of two equally dense bands.
+    let densest = (0..bins).fold(0, |best, i| if counts[i] > counts[best] { i } else { best });
+    let centre = low + (densest as f32 + 0.5) * BIN;
+    let mut near: Vec<f32> = z.into_iter().filter(|h| (h - centre).abs() <= HALF_WIDTH).collect();
+    let mid = near.len() / 2;
+    Some(*near.select_nth_unstable_by(mid, f32::total_cmp).1)
 }
 
 #[cfg(test)]
@@ -113,12 +137,24 @@ mod tests {
     }
 
     #[test]
-    fn the_floor_is_the_low_percentile_of_the_map() {
+    fn the_floor_is_the_surface_of_the_densest_low_band() {
         let mut heights: Vec<f32> = (0..1000).map(|i| (i % 100) as f32 / 100.0 * 2.0).collect();
         heights.push(-0.5); // one stray Gaussian below the floor
         heights.push(f32::NAN);
         let floor = floor_height(heights.into_iter()).unwrap();
         assert!((0.0..0.05).contains(&floor), "{floor}");
         assert_eq!(floor_height(std::iter::empty()), None);
+        // A floor at 0.3 m with up to ±2 cm of noise (the sum of two uniform errors, so peaked at the
+        // surface), a rug 1 cm over a part of it with the same noise, furniture above: the floor's low
+        // tail, and so the 1st percentile, is more than a centimetre under its surface.
+        let noise = |i: usize| ((i * 7919 % 41) as f32 - 20.0) / 2000.0 + ((i * 104_729 % 41) as f32 - 20.0) / 2000.0;
+        let mut room: Vec<f32> = (0..4000).map(|i| 0.3 + noise(i)).collect();
+        room.extend((0..300).map(|i| 0.31 + noise(i + 4000)));
+        room.extend((0..3000).map(|i| 0.35 + (i as f32) / 3000.0 * 2.0));
+        let mut sorted = room.clone();
+        sorted.sort_by(f32::total_cmp);
+        assert!(sorted[sorted.len() / 100] < 0.29, "the test's floor is not noisy enough");
+        let floor = floor_height(room.into_iter()).unwrap();
+        assert!((floor - 0.3).abs() < 0.003, "{floor}");
     }
 }
