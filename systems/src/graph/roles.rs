@@ -92,6 +92,7 @@ pub fn floor_height(heights: impl Iterator<Item = f32>) -> Option<f32> {
     let densest = (0..bins).fold(0, |best, i| if counts[i] > counts[best] { i } else { best });
     let centre = low + (densest as f32 + 0.5) * BIN;
     let mut near: Vec<f32> = z.into_iter().filter(|h| (h - centre).abs() <= HALF_WIDTH).collect();
+    // Never empty: the densest band holds at least one height, within half a band of its centre.
     let mid = near.len() / 2;
     Some(*near.select_nth_unstable_by(mid, f32::total_cmp).1)
 }
