@@ -144,7 +144,7 @@ pub fn scene_metrics(
     let min_detections = world.resource::<dgsg_components::Config>().graph.min_detections;
     let mut instances = world.query::<(&InstanceId, &dgsg_components::instance::DetectionCount)>();
     let live = instances.iter(world).count();
-    let confirmed = instances.iter(world).filter(|(_, d)| d.0 >= min_detections).count();
+    let confirmed = instances.iter(world).filter(|(_, d)| d.confirmed(min_detections)).count();
     m.set("instances.count", live);
     // Hypotheses fused from at least graph.min_detections detections: the ones the scene graph keeps.
     m.set("instances.confirmed", confirmed);

@@ -30,6 +30,14 @@ pub struct Born {
 #[derive(Component, Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct DetectionCount(pub u32);
 
+impl DetectionCount {
+    /// Whether the instance has the evidence the scene graph asks of a node (`graph.min_detections`), which
+    /// is also what makes a revisit's instance an addition.
+    pub fn confirmed(self, min_detections: u32) -> bool {
+        self.0 >= min_detections
+    }
+}
+
 /// One view that observed the instance, kept for best-view selection and for captioning.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ViewObservation {

@@ -64,5 +64,5 @@ pub fn frame_present_or_session_end(
     current: bevy_ecs::system::Res<dgsg_components::CurrentFrame>,
     status: bevy_ecs::system::Res<dgsg_components::frame::FeedStatus>,
 ) -> bool {
-    current.frame.is_some() || (status.ended && status.error.is_none())
+    current.frame.is_some() || session_ended(status)
 }

@@ -168,7 +168,7 @@ pub fn settle_additions(
         .filter(|(_, id, _, detections, _, born)| {
             born.session == session
                 && session > 0
-                && detections.0 >= config.graph.min_detections
+                && detections.confirmed(config.graph.min_detections)
                 && !settled.moved.contains(&id.0)
         })
         .map(|(e, id, ..)| (e, id.0))

@@ -20,10 +20,11 @@ use dgsg_components::voxel::VoxelBlock;
 
 /// Whether an instance is one this `session` found and never confirmed.
 pub fn unconfirmed_in(session: u32, born: &Born, detections: &DetectionCount, min_detections: u32) -> bool {
-    born.session == session && detections.0 < min_detections
+    born.session == session && !detections.confirmed(min_detections)
 }
 
-/// The Refine stage's first step when a revisit ends (before the localized refinement fits the region):
+/// The Refine stage's first step when a revisit ends (run condition [`crate::session_ended`]; before the
+/// localized refinement fits the region):
 /// despawns the reseeded Gaussians of the instances the revisit found and never confirmed, and points their
 /// voxels back at the Gaussians they were seeded over (a tombstone where that one was pruned since, as
 /// pruning leaves it). The instances themselves stay, with their votes: they never make a node.
@@ -36,9 +37,6 @@ pub fn drop_unconfirmed_reseeds(
     instances: Query<(&Born, &DetectionCount)>,
     mut blocks: Query<&mut VoxelBlock>,
 ) {
-    if !status.ended || status.error.is_some() || status.session() == 0 {
-        return;
-    }
     let session = status.session();
     let min_detections = config.graph.min_detections;
     let mut dropped: Vec<(u32, Entity, Entity, SeededBy)> = reseeded

@@ -607,7 +607,7 @@ pub fn build_scene_graph(
     let configured: Option<&dyn Captioner> = captioner.as_deref().map(|c| c.0.as_ref());
 
     let confirmed: Vec<_> =
-        instances.iter().filter(|(_, _, detections, _)| detections.0 >= config.graph.min_detections).collect();
+        instances.iter().filter(|(_, _, detections, _)| detections.confirmed(config.graph.min_detections)).collect();
     let by_instance: HashMap<Entity, InstanceGaussians> = confirmed
         .iter()
         .map(|&(entity, id, detections, _)| {
