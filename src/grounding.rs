@@ -20,6 +20,10 @@ use crate::sequence::{GtQuery, SceneGroundTruth};
 pub const INSTANCES_FILE: &str = "instances.json";
 pub const INSTANCES_FORMAT: &str = "dgsg-instances";
 pub const INSTANCES_VERSION: u32 = 1;
+/// Every scored query of a run, one record each (`dgsg run --out` on a sequence with `queries.json`).
+pub const GROUNDING_FILE: &str = "grounding.json";
+pub const GROUNDING_FORMAT: &str = "dgsg-grounding";
+pub const GROUNDING_VERSION: u32 = 1;
 
 /// `instances.json`: each graph node's fused feature, so that a run folder can be queried later. A map
 /// folder's `instances.json` has the same header and richer records (`crate::map::state::MapInstanceRecord`);
@@ -264,6 +268,63 @@ pub fn vlm_images(
     }
 }
 
+/// `grounding.json`: each session's scored queries, what the metrics' accuracies count, one by one, for
+/// reading a miss (which node answered, how far its box is from the target's).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroundingDocument {
+    pub format: String,
+    pub version: u32,
+    pub sessions: Vec<SessionGrounding>,
+}
+
+impl GroundingDocument {
+    pub fn new(sessions: Vec<SessionGrounding>) -> Self {
+        Self { format: GROUNDING_FORMAT.into(), version: GROUNDING_VERSION, sessions }
+    }
+}
+
+/// The queries of one session, scored on the map as that session left it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SessionGrounding {
+    pub session: String,
+    pub queries: Vec<QueryRecord>,
+}
+
+/// One scored query: the query as `queries.json` gives it, the answer (none when it could not be grounded,
+/// with `error` saying why) and the 3D IoU of the answer's box with the target's true box in the session.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct QueryRecord {
+    pub id: u32,
+    pub text: String,
+    pub kind: String,
+    pub difficulty: String,
+    pub target: u32,
+    /// The target object's name in the scene's ground truth.
+    pub target_name: String,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub answer: Option<RecordedAnswer>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    pub iou: f32,
+    /// IoU ≥ 0.25 and ≥ 0.5: what `acc25` and `acc50` count.
+    pub hit25: bool,
+    pub hit50: bool,
+    /// Without RoI views.
+    pub latency_ms: f64,
+}
+
+/// The answered node as scored: its box (centre and size, metres) and who chose it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RecordedAnswer {
+    pub node: u32,
+    pub category: String,
+    pub center: [f32; 3],
+    pub size: [f32; 3],
+    pub score: f32,
+    pub reasoner: String,
+    pub reason: String,
+}
+
 /// Acc@0.25 and Acc@0.5 over a set of queries, by difficulty and kind, and the latency.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GroundingScores {
@@ -280,6 +341,8 @@ pub struct GroundingScores {
     /// Queries the VLM parser / reasoner gave no usable answer for, which the offline step answered.
     pub vlm_parse_fallbacks: usize,
     pub vlm_reason_fallbacks: usize,
+    /// Every scored query, in the order scored.
+    pub records: Vec<QueryRecord>,
 }
 
 impl GroundingScores {
@@ -342,25 +405,49 @@ pub fn score_queries_with(
         .iter()
         .filter_map(|o| o.state_in(session).map(|s| (o.id, (Vec3::from(s.aabb_min), Vec3::from(s.aabb_max)))))
         .collect();
+    let names: HashMap<u32, &str> = scene.objects.iter().map(|o| (o.id, o.name.as_str())).collect();
     for q in queries.iter().filter(|q| q.session == session) {
         let Some(&truth) = boxes.get(&q.target) else { continue };
         let t0 = std::time::Instant::now();
         let answer = answer_of(q);
         let latency_ms = t0.elapsed().as_secs_f64() * 1e3;
         scores.latencies_ms.push(latency_ms);
-        let iou = match answer {
+        let (iou, recorded, error) = match answer {
             Ok(a) => {
                 let (c, s) = (Vec3::from(a.center), Vec3::from(a.size));
                 let iou = mind::box_iou((c - s / 2.0, c + s / 2.0), truth);
+                let recorded = RecordedAnswer {
+                    node: a.node,
+                    category: a.category.clone(),
+                    center: a.center,
+                    size: a.size,
+                    score: a.score,
+                    reasoner: a.reasoner.clone(),
+                    reason: a.reason.clone(),
+                };
                 scores.answered.push((q.id, a, latency_ms));
-                iou
+                (iou, Some(recorded), None)
             }
             Err(e) => {
                 tracing::debug!("query {} `{}`: {e}", q.id, q.text);
                 scores.failed += 1;
-                0.0
+                (0.0, None, Some(e))
             }
         };
+        scores.records.push(QueryRecord {
+            id: q.id,
+            text: q.text.clone(),
+            kind: q.kind.clone(),
+            difficulty: q.difficulty.clone(),
+            target: q.target,
+            target_name: names.get(&q.target).map_or_else(String::new, |n| n.to_string()),
+            answer: recorded,
+            error,
+            iou,
+            hit25: iou >= 0.25,
+            hit50: iou >= 0.5,
+            latency_ms,
+        });
         scores.add(String::new(), iou);
         scores.add(q.difficulty.clone(), iou);
         scores.add(format!("kind.{}", q.kind), iou);

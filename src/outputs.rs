@@ -19,11 +19,12 @@ pub const RELOC_FILE: &str = "reloc.json";
 /// The changes applied to the map by revisits, and every consistency check (written after a revisit).
 pub const CHANGES_FILE: &str = "changes.json";
 /// What a run folder holds besides Rerun recordings a run saved into it.
-pub const RUN_ENTRIES: [&str; 7] = [
+pub const RUN_ENTRIES: [&str; 8] = [
     RUN_FILE,
     METRICS_FILE,
     crate::graph::GRAPH_FILE,
     crate::grounding::INSTANCES_FILE,
+    crate::grounding::GROUNDING_FILE,
     RENDERS_DIR,
     RELOC_FILE,
     CHANGES_FILE,

@@ -116,6 +116,9 @@ pub struct RunReport {
     /// Written to `metrics.json`, not to `run.json`.
     #[serde(skip)]
     pub metrics: crate::metrics::Metrics,
+    /// Each session's scored queries, written to `grounding.json`, not to `run.json`.
+    #[serde(skip)]
+    pub grounding: Vec<crate::grounding::SessionGrounding>,
 }
 
 /// Each perception model's mean time per perceived frame, in milliseconds.
@@ -254,6 +257,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     let mut dynamic = crate::dynamic::DynamicScores::default();
     let mut revisit_metrics = crate::metrics::Metrics::default();
     let mut grounding_metrics = crate::metrics::Metrics::default();
+    let mut grounding_records: Vec<crate::grounding::SessionGrounding> = Vec::new();
     // A map loaded from a map folder: its last session's node → object match is the baseline of the first
     // revisit here, as the match taken at that session's end is in a replay of the whole recording.
     engine.world.init_resource::<crate::map::MapHistory>();
@@ -332,6 +336,8 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 "grounding".to_string()
             };
             scores.write(&mut grounding_metrics, &prefix);
+            grounding_records
+                .push(crate::grounding::SessionGrounding { session: session.name.clone(), queries: scores.records });
         }
         // The revisit's ground-truth changes (none for a layout without them), for its metrics.
         let changes = if session.mode == SessionMode::Revisit && ended {
@@ -403,6 +409,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         perception_ms: perception_ms(engine),
         renderer: crate::render::renderer_name(engine),
         metrics: Default::default(),
+        grounding: grounding_records,
     };
     let mut metrics = session_metrics.unwrap_or_default();
     if dynamic.total() > 0 || dynamic.unmapped > 0 {
@@ -501,8 +508,8 @@ fn unstaged(outputs: &RunOutputs, path: &Path) -> Option<PathBuf> {
     path.strip_prefix(outputs.dir()).ok().map(|inside| outputs.target().join(inside))
 }
 
-/// run.json, graph.json, instances.json, metrics.json and (after a revisit) reloc.json and changes.json into
-/// `dir`.
+/// run.json, graph.json, instances.json, metrics.json, (with queries) grounding.json and (after a revisit)
+/// reloc.json and changes.json into `dir`.
 fn write_outputs(engine: &mut Engine, dir: &Path, report: &RunReport) -> anyhow::Result<()> {
     write_run_json(dir, report)?;
     let graph = crate::graph::GraphDocument::from_world(&mut engine.world);
@@ -526,6 +533,11 @@ fn write_outputs(engine: &mut Engine, dir: &Path, report: &RunReport) -> anyhow:
             changes: &log.records,
             checks: log.checks.iter().map(|(instance, check)| InstanceCheck { instance: *instance, check }).collect(),
         };
+        crate::atomic::write_json_atomic(&path, &document).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if !report.grounding.is_empty() {
+        let path = dir.join(crate::grounding::GROUNDING_FILE);
+        let document = crate::grounding::GroundingDocument::new(report.grounding.clone());
         crate::atomic::write_json_atomic(&path, &document).with_context(|| format!("writing {}", path.display()))?;
     }
     crate::metrics::write(dir, &report.metrics)

@@ -73,6 +73,32 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     assert!(m.get_f64("grounding.kind.category.acc25").is_some());
     let (text_ms, roi_ms) = (m.get_f64("grounding.latency_ms.mean"), m.get_f64("grounding.latency_roi_ms.mean"));
     assert!(roi_ms.unwrap() > text_ms.unwrap(), "rendering the RoI views takes time: {roi_ms:?} vs {text_ms:?}");
+
+    // grounding.json: each mapping query once, its answer's box scored against the target's true box as
+    // the metrics count it.
+    let text = std::fs::read_to_string(run.join(dgsg::grounding::GROUNDING_FILE)).unwrap();
+    let document: dgsg::grounding::GroundingDocument = serde_json::from_str(&text).unwrap();
+    assert_eq!(document.format, dgsg::grounding::GROUNDING_FORMAT);
+    let session = document.sessions.iter().find(|s| s.session == "mapping").expect("the mapping session's queries");
+    let mut ids: Vec<u32> = session.queries.iter().map(|r| r.id).collect();
+    ids.sort_unstable();
+    let mut expected: Vec<u32> = mapping.iter().map(|q| q.id).collect();
+    expected.sort_unstable();
+    assert_eq!(ids, expected, "one record per mapping query");
+    for record in &session.queries {
+        let answer =
+            record.answer.as_ref().unwrap_or_else(|| panic!("`{}` unanswered: {:?}", record.text, record.error));
+        let target = scene.objects.iter().find(|o| o.id == record.target).unwrap();
+        assert_eq!(record.target_name, target.name);
+        let state = target.state_in("mapping").unwrap();
+        let (c, s) = (Vec3::from(answer.center), Vec3::from(answer.size));
+        let iou =
+            dgsg::systems::mind::box_iou((c - s / 2.0, c + s / 2.0), (state.aabb_min.into(), state.aabb_max.into()));
+        assert!((iou - record.iou).abs() < 1e-5, "`{}`: IoU {} recorded, {iou} from its box", record.text, record.iou);
+        assert_eq!((record.hit25, record.hit50), (iou >= 0.25, iou >= 0.5));
+    }
+    let hits50 = session.queries.iter().filter(|r| r.hit50).count() as f64;
+    assert_eq!(m.get_f64("grounding.acc50"), Some(hits50 / session.queries.len() as f64));
     drop(engine);
 
     // The recording holds each query's candidates, answer and RoI views (complete now the engine is gone).
