@@ -346,6 +346,22 @@ pub struct GroundingScores {
 }
 
 impl GroundingScores {
+    /// `other`'s queries added to these: the scores over both sets (a scenario's `queries.json` whole, its
+    /// sessions' queries pooled).
+    pub fn merge(&mut self, other: &GroundingScores) {
+        for (group, &(n, hit25, hit50)) in &other.groups {
+            let g = self.groups.entry(group.clone()).or_default();
+            g.0 += n;
+            g.1 += hit25;
+            g.2 += hit50;
+        }
+        self.latencies_ms.extend_from_slice(&other.latencies_ms);
+        self.roi_latencies_ms.extend_from_slice(&other.roi_latencies_ms);
+        self.failed += other.failed;
+        self.vlm_parse_fallbacks += other.vlm_parse_fallbacks;
+        self.vlm_reason_fallbacks += other.vlm_reason_fallbacks;
+    }
+
     fn add(&mut self, group: String, iou: f32) {
         let g = self.groups.entry(group).or_default();
         g.0 += 1;
@@ -565,4 +581,98 @@ pub fn collect(
         let _ = (query, views);
     }
     Some(scores)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sequence::{GtObject, GtRole};
+
+    fn query(id: u32, session: &str, kind: &str) -> GtQuery {
+        GtQuery {
+            id,
+            text: "the box".into(),
+            session: session.into(),
+            target: 1,
+            anchors: vec![],
+            kind: kind.into(),
+            difficulty: "unique".into(),
+        }
+    }
+
+    /// An answer whose box is the unit cube moved by `dx` along x.
+    fn answer_at(dx: f32) -> mind::Answer {
+        mind::Answer {
+            query: "the box".into(),
+            parsed: mind::parse::parse("the box").unwrap(),
+            node: 7,
+            category: "box".into(),
+            caption: String::new(),
+            center: [0.5 + dx, 0.5, 0.5],
+            size: [1.0; 3],
+            score: 1.0,
+            satisfied: true,
+            reason: String::new(),
+            target_candidates: vec![(7, 1.0)],
+            anchor_candidates: vec![],
+            anchors: vec![],
+            reasoner: "offline".into(),
+        }
+    }
+
+    /// Each query scored against the target's box in its session, recorded one by one, and the sessions
+    /// pooled by `merge` as the records add up: the unit cube answered exactly (IoU 1), half a cube off
+    /// (IoU 1/3: a hit at 0.25, not at 0.5) and not at all (a miss, counted as failed).
+    #[test]
+    fn sessions_pool_into_the_scores_their_records_give() {
+        let scene = SceneGroundTruth {
+            room_min: [0.0; 3],
+            room_max: [4.0; 3],
+            objects: vec![GtObject {
+                id: 1,
+                name: "box_1".into(),
+                category: "box".into(),
+                role: GtRole::Ordinary,
+                aabb_min: [0.0; 3],
+                aabb_max: [1.0; 3],
+                parent: None,
+                relation: None,
+                sessions: vec!["a".into(), "b".into()],
+                shape: None,
+                color: None,
+                color2: None,
+                size: None,
+                states: vec![],
+            }],
+            sessions: vec![],
+        };
+        let queries =
+            [query(1, "a", "category"), query(2, "a", "near"), query(3, "a", "near"), query(4, "b", "category")];
+        let offsets = HashMap::from([(1, Some(0.0)), (2, Some(0.5)), (3, None), (4, Some(0.0))]);
+        let answer = |q: &GtQuery| offsets[&q.id].map(answer_at).ok_or_else(|| "no candidate".to_string());
+        let a = score_queries_with(&scene, &queries, "a", answer);
+        let b = score_queries_with(&scene, &queries, "b", answer);
+        let ious: Vec<f32> = a.records.iter().map(|r| r.iou).collect();
+        assert!((ious[0] - 1.0).abs() < 1e-6 && (ious[1] - 1.0 / 3.0).abs() < 1e-6 && ious[2] == 0.0, "{ious:?}");
+        assert_eq!(
+            a.records.iter().map(|r| (r.hit25, r.hit50)).collect::<Vec<_>>(),
+            [(true, true), (true, false), (false, false)]
+        );
+        assert_eq!(a.records[2].error.as_deref(), Some("no candidate"));
+        assert!(a.records[2].answer.is_none());
+        assert_eq!(a.records[0].target_name, "box_1");
+        assert_eq!(a.groups[""], (3, 2, 1));
+        assert_eq!(a.groups["kind.near"], (2, 1, 0));
+        let mut all = a.clone();
+        all.merge(&b);
+        assert_eq!(all.groups[""], (4, 3, 2));
+        assert_eq!(all.groups["kind.category"], (2, 2, 2));
+        assert_eq!(all.groups["kind.near"], (2, 1, 0));
+        assert_eq!(all.failed, 1);
+        assert_eq!(all.latencies_ms.len(), 4);
+        let mut m = Metrics::default();
+        all.write(&mut m, "grounding_all");
+        assert_eq!(m.get_f64("grounding_all.acc50"), Some(0.5));
+        assert_eq!(m.get_f64("grounding_all.kind.category.acc50"), Some(1.0));
+    }
 }

@@ -258,6 +258,8 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
     let mut revisit_metrics = crate::metrics::Metrics::default();
     let mut grounding_metrics = crate::metrics::Metrics::default();
     let mut grounding_records: Vec<crate::grounding::SessionGrounding> = Vec::new();
+    // All sessions' queries pooled: the scenario's `queries.json` as one set (`grounding_all.*`).
+    let mut grounding_total = crate::grounding::GroundingScores::default();
     // A map loaded from a map folder: its last session's node → object match is the baseline of the first
     // revisit here, as the match taken at that session's end is in a replay of the whole recording.
     engine.world.init_resource::<crate::map::MapHistory>();
@@ -336,6 +338,7 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
                 "grounding".to_string()
             };
             scores.write(&mut grounding_metrics, &prefix);
+            grounding_total.merge(&scores);
             grounding_records
                 .push(crate::grounding::SessionGrounding { session: session.name.clone(), queries: scores.records });
         }
@@ -416,6 +419,9 @@ pub fn replay(engine: &mut Engine, options: &RunOptions) -> anyhow::Result<RunRe
         dynamic.write(&mut metrics, "dynamic");
     }
     metrics.extend(revisit_metrics);
+    if report.grounding.len() > 1 {
+        grounding_total.write(&mut grounding_metrics, "grounding_all");
+    }
     metrics.extend(grounding_metrics);
     metrics.extend(crate::metrics::collect_run(engine, &report));
     if dynamic.total() > 0 {

@@ -99,6 +99,9 @@ fn every_tiny_query_is_answered_with_its_target_and_dgsg_query_reads_the_run_fol
     }
     let hits50 = session.queries.iter().filter(|r| r.hit50).count() as f64;
     assert_eq!(m.get_f64("grounding.acc50"), Some(hits50 / session.queries.len() as f64));
+    // The mapping session alone was replayed: its records, and no pooled scores of one session.
+    assert_eq!(document.sessions.len(), 1);
+    assert_eq!(m.get_f64("grounding_all.queries"), None);
     drop(engine);
 
     // The recording holds each query's candidates, answer and RoI views (complete now the engine is gone).
