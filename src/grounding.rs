@@ -325,6 +325,10 @@ pub struct RecordedAnswer {
     pub reason: String,
 }
 
+/// The 3D IoU with the target's box at which an answer counts for Acc@0.25 and for Acc@0.5 (ScanRefer's).
+pub const HIT25_IOU: f32 = 0.25;
+pub const HIT50_IOU: f32 = 0.5;
+
 /// Acc@0.25 and Acc@0.5 over a set of queries, by difficulty and kind, and the latency.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct GroundingScores {
@@ -347,7 +351,7 @@ pub struct GroundingScores {
 
 impl GroundingScores {
     /// `other`'s queries added to these: the scores over both sets (a scenario's `queries.json` whole, its
-    /// sessions' queries pooled).
+    /// sessions' queries pooled). The records and answers stay with their own session's scores.
     pub fn merge(&mut self, other: &GroundingScores) {
         for (group, &(n, hit25, hit50)) in &other.groups {
             let g = self.groups.entry(group.clone()).or_default();
@@ -365,8 +369,8 @@ impl GroundingScores {
     fn add(&mut self, group: String, iou: f32) {
         let g = self.groups.entry(group).or_default();
         g.0 += 1;
-        g.1 += (iou >= 0.25) as usize;
-        g.2 += (iou >= 0.5) as usize;
+        g.1 += (iou >= HIT25_IOU) as usize;
+        g.2 += (iou >= HIT50_IOU) as usize;
     }
 
     /// `prefix.acc25`, `prefix.acc50`, `prefix.queries`, `prefix.<difficulty>.acc25`, …,
@@ -460,8 +464,8 @@ pub fn score_queries_with(
             answer: recorded,
             error,
             iou,
-            hit25: iou >= 0.25,
-            hit50: iou >= 0.5,
+            hit25: iou >= HIT25_IOU,
+            hit50: iou >= HIT50_IOU,
             latency_ms,
         });
         scores.add(String::new(), iou);
