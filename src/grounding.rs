@@ -290,8 +290,9 @@ pub struct SessionGrounding {
     pub queries: Vec<QueryRecord>,
 }
 
-/// One scored query: the query as `queries.json` gives it, the answer (none when it could not be grounded,
-/// with `error` saying why) and the 3D IoU of the answer's box with the target's true box in the session.
+/// One scored query: the query as `queries.json` gives it, the answer as `dgsg query --json` prints it (none
+/// when it could not be grounded, with `error` saying why) and the 3D IoU of the answer's box with the
+/// target's true box in the session.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct QueryRecord {
     pub id: u32,
@@ -302,7 +303,7 @@ pub struct QueryRecord {
     /// The target object's name in the scene's ground truth.
     pub target_name: String,
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub answer: Option<RecordedAnswer>,
+    pub answer: Option<mind::Answer>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     pub iou: f32,
@@ -311,18 +312,6 @@ pub struct QueryRecord {
     pub hit50: bool,
     /// Without RoI views.
     pub latency_ms: f64,
-}
-
-/// The answered node as scored: its box (centre and size, metres) and who chose it.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct RecordedAnswer {
-    pub node: u32,
-    pub category: String,
-    pub center: [f32; 3],
-    pub size: [f32; 3],
-    pub score: f32,
-    pub reasoner: String,
-    pub reason: String,
 }
 
 /// The 3D IoU with the target's box at which an answer counts for Acc@0.25 and for Acc@0.5 (ScanRefer's).
@@ -340,18 +329,16 @@ pub struct GroundingScores {
     pub roi_latencies_ms: Vec<f64>,
     /// Queries that could not be grounded (parse error, no candidate): counted as misses.
     pub failed: usize,
-    /// Each answered query: its id, the answer and its latency without RoI views.
-    pub answered: Vec<(u32, mind::Answer, f64)>,
     /// Queries the VLM parser / reasoner gave no usable answer for, which the offline step answered.
     pub vlm_parse_fallbacks: usize,
     pub vlm_reason_fallbacks: usize,
-    /// Every scored query, in the order scored.
+    /// Every scored query, in the order scored, with its answer.
     pub records: Vec<QueryRecord>,
 }
 
 impl GroundingScores {
     /// `other`'s queries added to these: the scores over both sets (a scenario's `queries.json` whole, its
-    /// sessions' queries pooled). The records and answers stay with their own session's scores.
+    /// sessions' queries pooled). The records stay with their own session's scores.
     pub fn merge(&mut self, other: &GroundingScores) {
         for (group, &(n, hit25, hit50)) in &other.groups {
             let g = self.groups.entry(group.clone()).or_default();
@@ -435,18 +422,7 @@ pub fn score_queries_with(
         let (iou, recorded, error) = match answer {
             Ok(a) => {
                 let (c, s) = (Vec3::from(a.center), Vec3::from(a.size));
-                let iou = mind::box_iou((c - s / 2.0, c + s / 2.0), truth);
-                let recorded = RecordedAnswer {
-                    node: a.node,
-                    category: a.category.clone(),
-                    center: a.center,
-                    size: a.size,
-                    score: a.score,
-                    reasoner: a.reasoner.clone(),
-                    reason: a.reason.clone(),
-                };
-                scores.answered.push((q.id, a, latency_ms));
-                (iou, Some(recorded), None)
+                (mind::box_iou((c - s / 2.0, c + s / 2.0), truth), Some(a), None)
             }
             Err(e) => {
                 tracing::debug!("query {} `{}`: {e}", q.id, q.text);
@@ -570,11 +546,13 @@ pub fn collect(
     scores.vlm_reason_fallbacks = reason_fallbacks;
     // Each answer's RoI views, rendered from the map as it is: their time is the latency with RoI views,
     // and with a Rerun stream they are logged with the answer.
-    for (query, answer, latency_ms) in &scores.answered {
+    let mut roi_latencies_ms = Vec::new();
+    let answered = scores.records.iter().filter_map(|r| r.answer.as_ref().map(|a| (r.id, a, r.latency_ms)));
+    for (query, answer, latency_ms) in answered {
         let t0 = std::time::Instant::now();
         let views = roi_images(world, &nodes, answer);
         if views.is_ok() {
-            scores.roi_latencies_ms.push(latency_ms + t0.elapsed().as_secs_f64() * 1e3);
+            roi_latencies_ms.push(latency_ms + t0.elapsed().as_secs_f64() * 1e3);
         }
         #[cfg(feature = "rerun")]
         if let Err(e) = crate::logging::log_grounding(world, &format!("{session}/q{query}"), answer, &nodes, views.ok())
@@ -584,6 +562,7 @@ pub fn collect(
         #[cfg(not(feature = "rerun"))]
         let _ = (query, views);
     }
+    scores.roi_latencies_ms = roi_latencies_ms;
     Some(scores)
 }
 

@@ -10,6 +10,7 @@
 //! mIoU 0.86 against the mapping session's 0.95; the office's 0.77 against 0.95). When the revisit ends,
 //! those copies go and each voxel links back to the Gaussian it held before.
 
+use bevy_ecs::entity::EntityHashSet;
 use bevy_ecs::prelude::*;
 use dgsg_components::Config;
 use dgsg_components::frame::FeedStatus;
@@ -34,18 +35,23 @@ pub fn drop_unconfirmed_reseeds(
     status: Res<FeedStatus>,
     scene: Res<SplatScene>,
     reseeded: Query<(Entity, &ReseededOver, &OfInstance, &SeededBy)>,
-    instances: Query<(&Born, &DetectionCount)>,
+    instances: Query<(Entity, &Born, &DetectionCount)>,
     mut blocks: Query<&mut VoxelBlock>,
 ) {
     let session = status.session();
     let min_detections = config.graph.min_detections;
+    // The few instances first, so the walk over the reseeded Gaussians looks each label up in a set.
+    let unconfirmed: EntityHashSet = instances
+        .iter()
+        .filter(|(_, born, detections)| unconfirmed_in(session, born, detections, min_detections))
+        .map(|(instance, ..)| instance)
+        .collect();
+    if unconfirmed.is_empty() {
+        return;
+    }
     let mut dropped: Vec<(u32, Entity, Entity, SeededBy)> = reseeded
         .iter()
-        .filter(|(_, _, label, _)| {
-            instances
-                .get(label.0)
-                .is_ok_and(|(born, detections)| unconfirmed_in(session, born, detections, min_detections))
-        })
+        .filter(|(_, _, label, _)| unconfirmed.contains(&label.0))
         .filter_map(|(gaussian, over, _, seeded)| scene.row(gaussian).map(|row| (row, gaussian, over.0, *seeded)))
         .collect();
     // In row order, not the query's: despawns swap-remove rows, and the order they come in decides the rows'

@@ -20,7 +20,7 @@ pub mod roi;
 use dgsg_components::backend::{BackendError, TextEncoder};
 pub use dgsg_components::graph::Relation;
 use glam::Vec3;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// A scene-graph node as grounding reads it.
 #[derive(Clone, Debug, PartialEq)]
@@ -68,7 +68,7 @@ impl MindNode {
 }
 
 /// A grounded query.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Answer {
     pub query: String,
     pub parsed: parse::ParsedQuery,

@@ -10,10 +10,10 @@
 //! as relations ("the red one"; they stay in the phrase, which the text encoder scores), or chained
 //! relations ("the mug on the table next to the sofa": the first relation wins, the rest is its anchor).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// How the Target relates to its Anchors.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SpatialRelation {
     /// No anchor: the Target phrase alone.
@@ -36,7 +36,7 @@ pub enum SpatialRelation {
 }
 
 /// An extreme among the Target's candidates.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Superlative {
     /// By box volume.
@@ -47,7 +47,7 @@ pub enum Superlative {
 }
 
 /// A parsed query.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ParsedQuery {
     /// The Target's noun phrase ("coffee table"), articles and the superlative removed.
     pub target: String,
