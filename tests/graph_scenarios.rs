@@ -58,6 +58,45 @@ fn graph_matches_ground_truth(name: &str) {
     }
     let tree = doc.tree();
     assert_eq!(tree.lines().count(), doc.nodes.len() + 1, "{tree}");
+
+    // Things with a round footprint (mugs, vases, plants, bins) reach their true box, the side no view
+    // faced included (`graph/round.rs`): in the living room and the office several stand before a wall or
+    // in a corner and are seen from one side only (the side-table mug's box reached 5.4 cm of its 9 cm
+    // depth, the corner plant's 31 of 55 cm). The tabletop's and tiny's cameras circle their tables, and
+    // their boxes fall short for other reasons (a bottle on a cabinet behind the table at 0.49), so they
+    // are printed, not checked here.
+    let round = dgsg::systems::graph::round::categories(None);
+    let scene: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(seq.join("scene.json")).unwrap()).unwrap();
+    let ious: Vec<(String, f64)> = scene["objects"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|o| dgsg::systems::graph::round::is_round(o["category"].as_str().unwrap(), &round))
+        .filter(|o| o["states"].as_array().unwrap().iter().any(|s| s["session"] == "mapping"))
+        .map(|o| {
+            let corner = |key: &str| -> [f64; 3] { serde_json::from_value(o[key].clone()).unwrap() };
+            let (lo, hi) = (corner("aabb_min"), corner("aabb_max"));
+            let best = doc.nodes.iter().map(|n| box_iou(n.center, n.size, lo, hi)).fold(0.0, f64::max);
+            (o["name"].as_str().unwrap().to_string(), best)
+        })
+        .collect();
+    eprintln!("{name}: round things' box IoU {ious:?}");
+    if matches!(name, "living_room" | "office") {
+        assert!(ious.iter().all(|(_, iou)| *iou >= 0.5), "{name}: {ious:?}\n{tree}");
+    }
+}
+
+/// 3D IoU of a node's box (centre, size) with the box `[lo, hi]`.
+fn box_iou(center: [f32; 3], size: [f32; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
+    let (mut inter, mut node, mut truth) = (1.0, 1.0, 1.0);
+    for a in 0..3 {
+        let (n0, n1) = (f64::from(center[a] - size[a] / 2.0), f64::from(center[a] + size[a] / 2.0));
+        inter *= (n1.min(hi[a]) - n0.max(lo[a])).max(0.0);
+        node *= n1 - n0;
+        truth *= hi[a] - lo[a];
+    }
+    inter / (node + truth - inter)
 }
 
 #[test]

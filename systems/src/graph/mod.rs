@@ -11,6 +11,7 @@ pub mod mask_extent;
 pub mod masked_view;
 pub mod offline;
 pub mod roles;
+pub mod round;
 pub mod silhouette;
 
 use bevy_ecs::prelude::*;
@@ -665,6 +666,7 @@ pub fn build_scene_graph(
     let unlabelled =
         config.graph.adopt_unlabelled.then(|| unlabelled_gaussians(&scene, adopt::STEP_VOXELS * config.voxel.size));
 
+    let round_categories = round::categories(config.graph.round_categories.as_deref());
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
     // kept from an earlier build.
@@ -743,6 +745,15 @@ pub fn build_scene_graph(
                 Some((lo, hi)) => (min.min(lo), max.max(hi)),
                 None => (min, max),
             }
+        };
+        // A round thing's side no view faced (see `round`), by the detector's category: the configured
+        // captioner names it only after the box is made.
+        let (min, max) = match perceived_category(observations) {
+            Some(category) if round::is_round(&category, &round_categories) => {
+                let placed_in = born.get(entity).map_or(0, |b| b.session);
+                round::completed_footprint(min, max, round::eyes_since(&observations.0, placed_in))
+            }
+            _ => (min, max),
         };
         if final_build && tracing::enabled!(tracing::Level::DEBUG) {
             let candidates: Vec<String> = best_view::nearest_to_centroid(&observations.0, k)
