@@ -65,7 +65,7 @@ fn graph_matches_ground_truth(name: &str) {
     // depth, the corner plant's 31 of 55 cm). The tabletop's and tiny's cameras circle their tables, and
     // their boxes fall short for other reasons (a bottle on a cabinet behind the table at 0.49), so they
     // are printed, not checked here.
-    let round = dgsg::systems::graph::round::categories(None);
+    let round = dgsg::systems::graph::round::categories(&config.graph.round_categories);
     let scene: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(seq.join("scene.json")).unwrap()).unwrap();
     let ious: Vec<(String, f64)> = scene["objects"]

@@ -563,10 +563,10 @@ pub struct GraphConfig {
     /// lexicon of the offline captioner. A category not in the lexicon is looked up by its last word
     /// ("coffee table" → "table"), else its role comes from the map's geometry (see `graph/roles.rs`).
     pub roles: std::collections::BTreeMap<String, crate::graph::Role>,
-    /// Categories whose footprint is round (matched by the whole phrase or its last word): a node's box of
-    /// one grows its shorter horizontal axis to the longer one's extent on the side no view faced
-    /// (`graph/round.rs`). Unset: the built-in list (mugs, bottles, vases, bowls, bins, plants, …); `[]`: off.
-    pub round_categories: Option<Vec<String>>,
+    /// Categories whose footprint is round (matched by the whole phrase or its last word, singular or
+    /// plural): a node's box of one grows its shorter horizontal axis to the longer one's extent on the side
+    /// no view faced (`graph/round.rs`). The default is [`crate::graph::ROUND_CATEGORIES`]; `[]`: off.
+    pub round_categories: Vec<String>,
 }
 impl Default for GraphConfig {
     fn default() -> Self {
@@ -587,7 +587,7 @@ impl Default for GraphConfig {
             mask_share: 0.5,
             mask_views: 16,
             roles: Default::default(),
-            round_categories: None,
+            round_categories: crate::graph::ROUND_CATEGORIES.iter().map(|c| c.to_string()).collect(),
         }
     }
 }
@@ -1207,7 +1207,7 @@ impl Config {
         if self.graph.mask_views == 0 {
             return Err(err("graph.mask_views", "0".into(), "an integer ≥ 1"));
         }
-        if let Some(blank) = self.graph.round_categories.iter().flatten().find(|c| c.trim().is_empty()) {
+        if let Some(blank) = self.graph.round_categories.iter().find(|c| c.trim().is_empty()) {
             return Err(err("graph.round_categories", format!("{blank:?}"), "category names, none blank"));
         }
         if (self.mind.parser == MindStepKind::Vlm || self.mind.reasoner == MindStepKind::Vlm)

@@ -5,6 +5,14 @@ use bevy_ecs::entity::Entity;
 use glam::{Affine3A, Vec3};
 use serde::{Deserialize, Serialize};
 
+/// Categories whose footprint is round for nearly every instance (`graph.round_categories`' default):
+/// drinkware, containers turned on a wheel or moulded round, potted plants (the foliage grows round about its
+/// pot) and round fruit. A phrase is also matched by its last word ("water bottle" → bottle).
+pub const ROUND_CATEGORIES: &[&str] = &[
+    "apple", "ball", "bin", "bottle", "bowl", "bucket", "can", "cup", "glass", "jar", "mug", "orange", "plant",
+    "plate", "pot", "tumbler", "vase",
+];
+
 /// The paper's three node roles.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]

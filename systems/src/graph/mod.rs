@@ -666,7 +666,7 @@ pub fn build_scene_graph(
     let unlabelled =
         config.graph.adopt_unlabelled.then(|| unlabelled_gaussians(&scene, adopt::STEP_VOXELS * config.voxel.size));
 
-    let round_categories = round::categories(config.graph.round_categories.as_deref());
+    let round_categories = round::categories(&config.graph.round_categories);
     let k = config.graph.top_k_views as usize;
     // Best views decoded at most once per build (several nodes often share one), and only for colours not
     // kept from an earlier build.

@@ -13,27 +13,15 @@
 use dgsg_components::instance::ViewObservation;
 use glam::Vec3;
 
-/// Categories whose footprint is round for nearly every instance (`graph.round_categories`' default):
-/// drinkware, containers turned on a wheel or moulded round, potted plants (the foliage grows round about
-/// its pot) and round fruit. A phrase is also matched by its last word ("water bottle" → bottle).
-pub const BUILT_IN_ROUND: &[&str] = &[
-    "apple", "ball", "bin", "bottle", "bowl", "bucket", "can", "cup", "glass", "jar", "mug", "orange", "plant",
-    "plate", "pot", "tumbler", "vase",
-];
-
 /// A view faces a side of a box's axis when its line of sight to the box's centre has at least this
 /// component along the axis, toward the side (horizontally, of unit length): about 15°. A view from nearly
 /// across the axis sees that side edge-on, at the rim of its silhouette, where the surface it samples is
 /// the round side's narrowest sliver.
 pub const FACING: f32 = 0.25;
 
-/// The round categories of `graph.round_categories` (`None`: [`BUILT_IN_ROUND`]), normalized for
-/// [`is_round`].
-pub fn categories(configured: Option<&[String]>) -> Vec<String> {
-    match configured {
-        Some(list) => list.iter().map(|c| normalize(c)).collect(),
-        None => BUILT_IN_ROUND.iter().map(|c| c.to_string()).collect(),
-    }
+/// `graph.round_categories` normalized for [`is_round`] (see [`dgsg_components::graph::ROUND_CATEGORIES`]).
+pub fn categories(configured: &[String]) -> Vec<String> {
+    configured.iter().map(|c| normalize(c)).collect()
 }
 
 /// Whether `category` is one of `round` (see [`categories`]): the whole phrase, else its last word, singular
@@ -93,7 +81,7 @@ mod tests {
     use super::*;
 
     fn round() -> Vec<String> {
-        categories(None)
+        categories(&dgsg_components::config::GraphConfig::default().round_categories)
     }
 
     #[test]
@@ -106,7 +94,7 @@ mod tests {
         assert!(!is_round("book", &round));
         assert!(!is_round("bottle opener", &round));
         assert!(!is_round("mug", &[]));
-        assert!(is_round("coffee Pot", &categories(Some(&["Coffee  pot".to_string()]))));
+        assert!(is_round("coffee Pot", &categories(&["Coffee  pot".to_string()])));
     }
 
     /// A 9 cm mug at the origin seen from the −y side only: its box reaches 5.4 cm of its depth.
