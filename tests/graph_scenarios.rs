@@ -6,8 +6,10 @@ mod common;
 
 use dgsg::engine::Engine;
 use dgsg::graph::GraphDocument;
+use dgsg::systems::mind::box_iou;
 use dgsg_components::Config;
 use dgsg_components::graph::Role;
+use glam::Vec3;
 
 fn graph_matches_ground_truth(name: &str) {
     let dir = tempfile::tempdir().unwrap();
@@ -68,16 +70,21 @@ fn graph_matches_ground_truth(name: &str) {
     let round = dgsg::systems::graph::round::categories(&config.graph.round_categories);
     let scene: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(seq.join("scene.json")).unwrap()).unwrap();
-    let ious: Vec<(String, f64)> = scene["objects"]
+    let ious: Vec<(String, f32)> = scene["objects"]
         .as_array()
         .unwrap()
         .iter()
         .filter(|o| dgsg::systems::graph::round::is_round(o["category"].as_str().unwrap(), &round))
         .filter(|o| o["states"].as_array().unwrap().iter().any(|s| s["session"] == "mapping"))
         .map(|o| {
-            let corner = |key: &str| -> [f64; 3] { serde_json::from_value(o[key].clone()).unwrap() };
-            let (lo, hi) = (corner("aabb_min"), corner("aabb_max"));
-            let best = doc.nodes.iter().map(|n| box_iou(n.center, n.size, lo, hi)).fold(0.0, f64::max);
+            let corner =
+                |key: &str| -> Vec3 { Vec3::from(serde_json::from_value::<[f32; 3]>(o[key].clone()).unwrap()) };
+            let truth = (corner("aabb_min"), corner("aabb_max"));
+            let node_box = |n: &dgsg::graph::NodeRecord| {
+                let (c, s) = (Vec3::from(n.center), Vec3::from(n.size));
+                (c - s / 2.0, c + s / 2.0)
+            };
+            let best = doc.nodes.iter().map(|n| box_iou(node_box(n), truth)).fold(0.0, f32::max);
             (o["name"].as_str().unwrap().to_string(), best)
         })
         .collect();
@@ -85,18 +92,6 @@ fn graph_matches_ground_truth(name: &str) {
     if matches!(name, "living_room" | "office") {
         assert!(ious.iter().all(|(_, iou)| *iou >= 0.5), "{name}: {ious:?}\n{tree}");
     }
-}
-
-/// 3D IoU of a node's box (centre, size) with the box `[lo, hi]`.
-fn box_iou(center: [f32; 3], size: [f32; 3], lo: [f64; 3], hi: [f64; 3]) -> f64 {
-    let (mut inter, mut node, mut truth) = (1.0, 1.0, 1.0);
-    for a in 0..3 {
-        let (n0, n1) = (f64::from(center[a] - size[a] / 2.0), f64::from(center[a] + size[a] / 2.0));
-        inter *= (n1.min(hi[a]) - n0.max(lo[a])).max(0.0);
-        node *= n1 - n0;
-        truth *= hi[a] - lo[a];
-    }
-    inter / (node + truth - inter)
 }
 
 #[test]

@@ -748,8 +748,9 @@ pub fn build_scene_graph(
         };
         // A round thing's side no view faced (see `round`), by the detector's category: the configured
         // captioner names it only after the box is made.
-        let (min, max) = match perceived_category(observations) {
-            Some(category) if round::is_round(&category, &round_categories) => {
+        let perceived = perceived_category(observations);
+        let (min, max) = match perceived.as_deref() {
+            Some(category) if round::is_round(category, &round_categories) => {
                 let placed_in = born.get(entity).map_or(0, |b| b.session);
                 round::completed_footprint(min, max, round::eyes_since(&observations.0, placed_in))
             }
@@ -789,7 +790,6 @@ pub fn build_scene_graph(
         let description = match reuse {
             Some(c) => c.description.clone(),
             None => {
-                let perceived = perceived_category(observations);
                 let masked = match (use_configured, best) {
                     (true, Some((i, _))) if configured.is_some_and(|c| c.uses_images()) => {
                         let view = &observations.0[i];
